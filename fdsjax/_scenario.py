@@ -1,0 +1,703 @@
+"""Scenario: UAVs, mission points, threats, terrain source and planner settings.
+
+A scenario is read from a TOML file (`load_scenario`) or built from a dict
+(`Scenario.from_dict`). Validation collects *every* problem at once and raises one
+`ScenarioError` whose message lists them, each naming its field, e.g.
+``uav[3].speed: minimum 60 is above maximum 30``. Everything here runs on the host
+(numpy); `Scenario.threats()` and `Scenario.terrain` give the JAX-side pytrees.
+
+The schema (every key, its unit and default) is documented in ``configs/README.md``.
+Indices in files are 0-based (UAV i, mission point j), as in ``plan.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "UAV",
+    "Target",
+    "Radar",
+    "NoFly",
+    "TerrainSpec",
+    "Weights",
+    "PlannerSettings",
+    "Scenario",
+    "ScenarioError",
+    "load_scenario",
+]
+
+
+class ScenarioError(ValueError):
+    """A scenario failed validation; `problems` lists each problem as ``field: message``."""
+
+    def __init__(self, problems: list[str], source: str | None = None):
+        self.problems = list(problems)
+        self.source = source
+        head = f"{source}: " if source else ""
+        n = len(self.problems)
+        lines = "\n".join(f"  - {p}" for p in self.problems)
+        super().__init__(f"{head}{n} problem{'s' if n != 1 else ''} in scenario:\n{lines}")
+
+
+# --------------------------------------------------------------------------- records
+
+
+@dataclasses.dataclass(frozen=True)
+class UAV:
+    """One UAV (Table 4 columns).
+
+    start: departure point [x, y, z] (length unit); max_range: D_i (Eq. 13–14, length unit);
+    speed: (V_min, V_max) (Eq. 15–16, length unit per hour); max_time: T_time (Eq. 17–18, h);
+    payload: U_missile, the payload it can carry (Eq. 19–20); wait: (min, max) wait before
+    departure T_wait (Eq. 23–24, h).
+    """
+
+    start: tuple[float, float, float]
+    max_range: float
+    speed: tuple[float, float]
+    max_time: float
+    payload: float
+    wait: tuple[float, float] = (0.0, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Target:
+    """One mission point: position [x, y, z] and the payload its strike needs."""
+
+    position: tuple[float, float, float]
+    payload: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Radar:
+    """Radar threat (Eq. 8–9): centre [x, y, z], scan radius R_r, threat degree k."""
+
+    center: tuple[float, float, float]
+    radius: float
+    k: float
+
+
+@dataclasses.dataclass(frozen=True)
+class NoFly:
+    """No-fly zone (Eq. 10): vertical cylinder with axis at [x, y], radius R_z, height."""
+
+    center: tuple[float, float]
+    radius: float
+    height: float
+
+
+@dataclasses.dataclass(frozen=True)
+class TerrainSpec:
+    """Where the terrain comes from.
+
+    source: ``"builtin"`` (the shipped USGS DEM), ``"flat"`` or a raster path (relative
+    paths are resolved against the scenario file's folder). fit_box: optional
+    (xmin, xmax, ymin, ymax) the raster is stretched onto; height_range: optional (lo, hi)
+    the heights are rescaled to; height: the flat terrain's height; nodata: ``"fill"``
+    or ``"error"``.
+    """
+
+    source: str = "builtin"
+    fit_box: tuple[float, float, float, float] | None = None
+    height_range: tuple[float, float] | None = None
+    height: float = 0.0
+    nodata: str = "fill"
+
+
+@dataclasses.dataclass(frozen=True)
+class Weights:
+    """Cost weights.
+
+    mu, lam, tau: Eq. (11) scale factors of distance, time and penalties. threat,
+    terrain, turn: path-cost weights of the threat cost (Eq. 8–10 summed along the flown
+    trajectory), the terrain-clearance penalty and the turn-angle penalty. violation: the
+    penalty of one violated constraint (1000 in Eq. 14, 16, 18, 20, 22, 24).
+    """
+
+    mu: float = 1.0
+    lam: float = 1.0
+    tau: float = 1.0
+    threat: float = 1.0
+    terrain: float = 100.0
+    turn: float = 100.0
+    violation: float = 1000.0
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerSettings:
+    """Search settings (Tables 2, 6 and 8), see configs/README.md for each."""
+
+    population: int = 50
+    generations: int = 500
+    key_points: int = 5
+    pa: tuple[float, float, float] = (10.0, 10.0, 5.0)
+    ceiling: float = 50.0
+    aux_offset: tuple[float, float, float] = (10.0, 0.0, 5.0)
+    samples: int = 48
+    candidates: int = 16
+    groups: int = 5
+    domain: str = "fds"
+    min_clearance: float = 0.0
+    max_turn_deg: float = 60.0
+    F: float = 0.4
+    CR: float = 0.5
+    seed: int = 0
+    weights: Weights = dataclasses.field(default_factory=Weights)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. Build with `load_scenario` or `Scenario.from_dict`."""
+
+    name: str
+    unit: str
+    uavs: tuple[UAV, ...]
+    targets: tuple[Target, ...]
+    radars: tuple[Radar, ...] = ()
+    nofly: tuple[NoFly, ...] = ()
+    order: tuple[tuple[int, int], ...] = ()
+    min_separation: float = 0.0
+    terrain_spec: TerrainSpec = dataclasses.field(default_factory=TerrainSpec)
+    planner: PlannerSettings = dataclasses.field(default_factory=PlannerSettings)
+    terrain: Any = dataclasses.field(default=None, compare=False, repr=False)
+    source: str | None = None
+
+    # ----------------------------------------------------------------- derived arrays
+    @property
+    def n_uavs(self) -> int:
+        return len(self.uavs)
+
+    @property
+    def n_targets(self) -> int:
+        return len(self.targets)
+
+    def starts(self) -> np.ndarray:
+        return np.array([u.start for u in self.uavs], dtype=np.float64).reshape(-1, 3)
+
+    def target_positions(self) -> np.ndarray:
+        return np.array([t.position for t in self.targets], dtype=np.float64).reshape(-1, 3)
+
+    def threats(self):
+        """The JAX-side `Threats` pytree of this scenario's radars and no-fly zones."""
+        from ._threats import Threats
+
+        return Threats.create(
+            radars=[(r.center, r.radius, r.k) for r in self.radars],
+            nofly=[(z.center, z.radius, z.height) for z in self.nofly],
+        )
+
+    def replace(self, **changes) -> "Scenario":
+        """A copy with some fields changed (planner settings via ``planner=``)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """Plain-data form (JSON-ready), the inverse of `from_dict` up to defaults."""
+        d = dataclasses.asdict(self)
+        d.pop("terrain", None)
+        d.pop("source", None)
+        d["uav"] = d.pop("uavs")
+        d["target"] = d.pop("targets")
+        d["radar"] = d.pop("radars")
+        d["terrain"] = d.pop("terrain_spec")
+        w = d["planner"]["weights"]
+        w["lambda"] = w.pop("lam")
+        return _lists(d)
+
+    @classmethod
+    def from_dict(
+        cls,
+        data: dict,
+        *,
+        base_dir: str | Path | None = None,
+        source: str | None = None,
+        load_terrain: bool = True,
+    ) -> "Scenario":
+        """Validate a parsed scenario (the TOML layout) and build it.
+
+        Raises:
+            ScenarioError: listing every problem found, each naming its field.
+        """
+        return _build(data, base_dir=base_dir, source=source, load_terrain=load_terrain)
+
+
+def _lists(x):
+    if isinstance(x, dict):
+        return {k: _lists(v) for k, v in x.items() if v is not None}
+    if isinstance(x, (list, tuple)):
+        return [_lists(v) for v in x]
+    return x
+
+
+def load_scenario(path: str | Path, *, load_terrain: bool = True) -> Scenario:
+    """Read and validate a TOML scenario file.
+
+    Raises:
+        ScenarioError: the file is missing, unreadable, not TOML, or invalid; the message
+            lists every problem.
+    """
+    path = Path(path)
+    src = str(path)
+    try:
+        text = path.read_bytes()
+    except FileNotFoundError:
+        raise ScenarioError([f"file not found: {src}"], source=src) from None
+    except OSError as e:
+        raise ScenarioError([f"cannot read file: {e.strerror or e}"], source=src) from None
+    try:
+        data = tomllib.loads(text.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise ScenarioError([f"not UTF-8 text: {e.reason} at byte {e.start}"], source=src) from None
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError([f"malformed TOML: {e}"], source=src) from None
+    return _build(data, base_dir=path.parent, source=src, load_terrain=load_terrain)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+class _Errors:
+    def __init__(self):
+        self.items: list[str] = []
+
+    def add(self, field: str, msg: str) -> None:
+        self.items.append(f"{field}: {msg}")
+
+
+_MISSING = object()
+
+
+def _take(table: dict, allowed: dict[str, Any], where: str, err: _Errors) -> dict:
+    """Split a table into known keys (with defaults) and flag unknown keys."""
+    out = {}
+    for k in table:
+        if k not in allowed:
+            close = _closest(k, allowed)
+            hint = f" (did you mean '{close}'?)" if close else ""
+            err.add(f"{where}{k}" if where else k, f"unknown key{hint}")
+    for k, default in allowed.items():
+        out[k] = table.get(k, default)
+    return out
+
+
+def _closest(word: str, options) -> str | None:
+    import difflib
+
+    m = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
+    return m[0] if m else None
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _number(v, field: str, err: _Errors, *, positive=False, nonneg=False, required=True):
+    if v is _MISSING or v is None:
+        if required:
+            err.add(field, "missing (required)")
+        return None
+    if not _is_number(v):
+        err.add(field, f"expected a number, got {_describe(v)}")
+        return None
+    x = float(v)
+    if not math.isfinite(x):
+        err.add(field, f"must be finite, got {v}")
+        return None
+    if positive and not x > 0:
+        err.add(field, f"must be > 0, got {_fmt(x)}")
+        return None
+    if nonneg and x < 0:
+        err.add(field, f"must be >= 0, got {_fmt(x)}")
+        return None
+    return x
+
+
+def _integer(v, field: str, err: _Errors, *, minimum: int | None = None):
+    if v is _MISSING or v is None:
+        err.add(field, "missing (required)")
+        return None
+    if isinstance(v, bool) or not isinstance(v, int):
+        if isinstance(v, float) and v.is_integer():
+            v = int(v)
+        else:
+            err.add(field, f"expected an integer, got {_describe(v)}")
+            return None
+    if minimum is not None and v < minimum:
+        err.add(field, f"must be >= {minimum}, got {v}")
+        return None
+    return int(v)
+
+
+def _vector(v, n: int, field: str, err: _Errors, *, positive=False, nonneg=False):
+    if v is _MISSING or v is None:
+        err.add(field, "missing (required)")
+        return None
+    if not isinstance(v, (list, tuple)):
+        err.add(field, f"expected a list of {n} numbers, got {_describe(v)}")
+        return None
+    if len(v) != n:
+        err.add(field, f"expected {n} numbers, got {len(v)}")
+        return None
+    out = []
+    ok = True
+    for i, x in enumerate(v):
+        y = _number(x, f"{field}[{i}]", err, positive=positive, nonneg=nonneg)
+        ok &= y is not None
+        out.append(y)
+    return tuple(out) if ok else None
+
+
+def _range(v, field: str, err: _Errors, *, nonneg=True, positive=False, strict=False):
+    r = _vector(v, 2, field, err, nonneg=nonneg, positive=positive)
+    if r is None:
+        return None
+    lo, hi = r
+    if lo > hi or (strict and lo == hi):
+        err.add(field, f"minimum {_fmt(lo)} is above maximum {_fmt(hi)}")
+        return None
+    return r
+
+
+def _string(v, field: str, err: _Errors, choices=None):
+    if not isinstance(v, str):
+        err.add(field, f"expected a string, got {_describe(v)}")
+        return None
+    if choices is not None and v not in choices:
+        err.add(field, f"must be one of {', '.join(repr(c) for c in choices)}, got {v!r}")
+        return None
+    return v
+
+
+def _describe(v) -> str:
+    if isinstance(v, bool):
+        return f"a boolean ({str(v).lower()})"
+    if isinstance(v, str):
+        return f"a string ({v!r})"
+    if isinstance(v, dict):
+        return "a table"
+    if isinstance(v, list):
+        return f"a list of {len(v)}"
+    return f"{type(v).__name__} ({v!r})"
+
+
+def _fmt(x: float) -> str:
+    return f"{x:g}"
+
+
+def _table_list(data: dict, key: str, err: _Errors) -> list[dict]:
+    v = data.get(key, [])
+    if not isinstance(v, list) or not all(isinstance(t, dict) for t in v):
+        err.add(key, f"expected an array of tables ([[{key}]]), got {_describe(v)}")
+        return []
+    return v
+
+
+_UNITS = {"km": 1000.0, "m": 1.0}
+
+
+def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
+    err = _Errors()
+    if not isinstance(data, dict):
+        raise ScenarioError(["top level: expected a table"], source=source)
+    top = _take(
+        data,
+        {
+            "name": "scenario",
+            "unit": "km",
+            "min_separation": 0.0,
+            "order": [],
+            "terrain": {},
+            "uav": [],
+            "target": [],
+            "radar": [],
+            "nofly": [],
+            "planner": {},
+        },
+        "",
+        err,
+    )
+    name = _string(top["name"], "name", err) or "scenario"
+    unit = _string(top["unit"], "unit", err, choices=tuple(_UNITS)) or "km"
+    min_sep = _number(top["min_separation"], "min_separation", err, nonneg=True)
+
+    # -- UAVs
+    uavs = []
+    for i, t in enumerate(_table_list(data, "uav", err)):
+        w = f"uav[{i}]."
+        f = _take(
+            t,
+            {
+                "start": _MISSING,
+                "max_range": _MISSING,
+                "speed": _MISSING,
+                "max_time": _MISSING,
+                "payload": _MISSING,
+                "wait": [0.0, 0.0],
+            },
+            w,
+            err,
+        )
+        start = _vector(f["start"], 3, w + "start", err)
+        rng = _number(f["max_range"], w + "max_range", err, positive=True)
+        speed = _range(f["speed"], w + "speed", err, positive=True)
+        tmax = _number(f["max_time"], w + "max_time", err, positive=True)
+        pay = _number(f["payload"], w + "payload", err, nonneg=True)
+        wait = _range(f["wait"], w + "wait", err)
+        if None not in (start, rng, speed, tmax, pay, wait):
+            uavs.append(UAV(start, rng, speed, tmax, pay, wait))
+        else:
+            uavs.append(None)
+    n_uav_tables = len(uavs)
+    if n_uav_tables == 0 and "uav" not in [e.split(":")[0] for e in err.items]:
+        err.add("uav", "at least one [[uav]] is required")
+
+    # -- mission points
+    targets = []
+    for j, t in enumerate(_table_list(data, "target", err)):
+        w = f"target[{j}]."
+        f = _take(t, {"position": _MISSING, "payload": 1.0}, w, err)
+        pos = _vector(f["position"], 3, w + "position", err)
+        pay = _number(f["payload"], w + "payload", err, nonneg=True)
+        targets.append(Target(pos, pay) if None not in (pos, pay) else None)
+    if len(targets) == 0 and "target" not in [e.split(":")[0] for e in err.items]:
+        err.add("target", "at least one [[target]] is required")
+    if n_uav_tables and targets and n_uav_tables != len(targets):
+        err.add(
+            "target",
+            f"{len(targets)} mission points for {n_uav_tables} UAVs: each UAV takes exactly "
+            "one mission point and each mission point one UAV (Eq. 12, N = M)",
+        )
+
+    # -- threats
+    radars = []
+    for r, t in enumerate(_table_list(data, "radar", err)):
+        w = f"radar[{r}]."
+        f = _take(t, {"center": _MISSING, "radius": _MISSING, "k": _MISSING}, w, err)
+        c = _vector(f["center"], 3, w + "center", err)
+        rad = _number(f["radius"], w + "radius", err, positive=True)
+        k = _number(f["k"], w + "k", err, positive=True)
+        if None not in (c, rad, k):
+            radars.append(Radar(c, rad, k))
+    nofly = []
+    for z, t in enumerate(_table_list(data, "nofly", err)):
+        w = f"nofly[{z}]."
+        f = _take(t, {"center": _MISSING, "radius": _MISSING, "height": _MISSING}, w, err)
+        c = _vector(f["center"], 2, w + "center", err)
+        rad = _number(f["radius"], w + "radius", err, positive=True)
+        h = _number(f["height"], w + "height", err, positive=True)
+        if None not in (c, rad, h):
+            nofly.append(NoFly(c, rad, h))
+
+    # -- order constraints
+    order = []
+    ov = top["order"]
+    if not isinstance(ov, list):
+        err.add("order", f"expected a list of [before, after] pairs, got {_describe(ov)}")
+        ov = []
+    m = len(targets)
+    for o, pair in enumerate(ov):
+        w = f"order[{o}]"
+        if (
+            not isinstance(pair, list)
+            or len(pair) != 2
+            or not all(isinstance(x, int) and not isinstance(x, bool) for x in pair)
+        ):
+            err.add(w, f"expected [before, after] as two mission-point indices, got {pair!r}")
+            continue
+        a, b = pair
+        bad = [x for x in pair if not 0 <= x < m]
+        if bad:
+            err.add(w, f"mission point {bad[0]} does not exist (0-based, {m} mission points)")
+            continue
+        if a == b:
+            err.add(w, f"mission point {a} cannot come before itself")
+            continue
+        order.append((a, b))
+    if order and _has_cycle(order, m):
+        err.add("order", "the order constraints form a cycle: no plan can satisfy them")
+
+    # -- terrain
+    tt = top["terrain"]
+    if not isinstance(tt, dict):
+        err.add("terrain", f"expected a table, got {_describe(tt)}")
+        tt = {}
+    f = _take(
+        tt,
+        {"source": "builtin", "fit_box": None, "height_range": None, "height": 0.0, "nodata": "fill"},
+        "terrain.",
+        err,
+    )
+    tsrc = _string(f["source"], "terrain.source", err)
+    fit_box = None
+    if f["fit_box"] is not None:
+        fit_box = _vector(f["fit_box"], 4, "terrain.fit_box", err)
+        if fit_box is not None and not (fit_box[0] < fit_box[1] and fit_box[2] < fit_box[3]):
+            err.add("terrain.fit_box", "expected [xmin, xmax, ymin, ymax] with xmin < xmax, ymin < ymax")
+            fit_box = None
+    hr = None
+    if f["height_range"] is not None:
+        hr = _range(f["height_range"], "terrain.height_range", err, nonneg=False)
+    th = _number(f["height"], "terrain.height", err)
+    nodata = _string(f["nodata"], "terrain.nodata", err, choices=("fill", "error"))
+    if tsrc is not None and tsrc not in ("builtin", "flat"):
+        p = Path(tsrc)
+        if not p.is_absolute() and base_dir is not None:
+            p = Path(base_dir) / p
+        if not p.exists():
+            err.add("terrain.source", f"raster file not found: {p}")
+        tsrc = str(p)
+    tspec = TerrainSpec(tsrc or "builtin", fit_box, hr, th if th is not None else 0.0, nodata or "fill")
+
+    # -- planner
+    planner = _planner(top["planner"], err)
+
+    if err.items:
+        raise ScenarioError(err.items, source=source)
+
+    scen = Scenario(
+        name=name,
+        unit=unit,
+        uavs=tuple(uavs),
+        targets=tuple(targets),
+        radars=tuple(radars),
+        nofly=tuple(nofly),
+        order=tuple(order),
+        min_separation=min_sep,
+        terrain_spec=tspec,
+        planner=planner,
+        source=source,
+    )
+    if load_terrain:
+        try:
+            terrain = make_terrain(tspec, unit)
+        except ValueError as e:
+            raise ScenarioError([f"terrain.source: {e}"], source=source) from None
+        scen = dataclasses.replace(scen, terrain=terrain)
+        geo = _geometry_problems(scen)
+        if geo:
+            raise ScenarioError(geo, source=source)
+    return scen
+
+
+def _has_cycle(order, m) -> bool:
+    succ = {i: [] for i in range(m)}
+    for a, b in order:
+        succ[a].append(b)
+    state = [0] * m  # 0 new, 1 on stack, 2 done
+
+    def visit(v) -> bool:
+        state[v] = 1
+        for w in succ[v]:
+            if state[w] == 1 or (state[w] == 0 and visit(w)):
+                return True
+        state[v] = 2
+        return False
+
+    return any(state[v] == 0 and visit(v) for v in range(m))
+
+
+_PLANNER_DEFAULTS = dataclasses.asdict(PlannerSettings())
+_WEIGHT_KEYS = {"mu": "mu", "lambda": "lam", "tau": "tau", "threat": "threat", "terrain": "terrain",
+                "turn": "turn", "violation": "violation"}
+
+
+def _planner(pt, err: _Errors) -> PlannerSettings:
+    if not isinstance(pt, dict):
+        err.add("planner", f"expected a table, got {_describe(pt)}")
+        pt = {}
+    allowed = {k: v for k, v in _PLANNER_DEFAULTS.items() if k != "weights"}
+    allowed["weights"] = {}
+    f = _take(pt, allowed, "planner.", err)
+    d = PlannerSettings()
+    kw = {}
+    kw["population"] = _integer(f["population"], "planner.population", err, minimum=6)
+    kw["generations"] = _integer(f["generations"], "planner.generations", err, minimum=1)
+    kw["key_points"] = _integer(f["key_points"], "planner.key_points", err, minimum=1)
+    kw["samples"] = _integer(f["samples"], "planner.samples", err, minimum=8)
+    kw["candidates"] = _integer(f["candidates"], "planner.candidates", err, minimum=1)
+    kw["groups"] = _integer(f["groups"], "planner.groups", err, minimum=1)
+    kw["seed"] = _integer(f["seed"], "planner.seed", err, minimum=0)
+    kw["pa"] = _vector(f["pa"], 3, "planner.pa", err, nonneg=True)
+    kw["aux_offset"] = _vector(f["aux_offset"], 3, "planner.aux_offset", err)
+    kw["ceiling"] = _number(f["ceiling"], "planner.ceiling", err)
+    kw["min_clearance"] = _number(f["min_clearance"], "planner.min_clearance", err, nonneg=True)
+    kw["max_turn_deg"] = _number(f["max_turn_deg"], "planner.max_turn_deg", err, positive=True)
+    if kw["max_turn_deg"] is not None and kw["max_turn_deg"] > 180:
+        err.add("planner.max_turn_deg", f"must be <= 180 degrees, got {_fmt(kw['max_turn_deg'])}")
+    kw["F"] = _number(f["F"], "planner.F", err, positive=True)
+    kw["CR"] = _number(f["CR"], "planner.CR", err, nonneg=True)
+    if kw["CR"] is not None and kw["CR"] > 1:
+        err.add("planner.CR", f"must be in [0, 1], got {_fmt(kw['CR'])}")
+    kw["domain"] = _string(f["domain"], "planner.domain", err, choices=("fds", "full"))
+    if kw["population"] and kw["groups"] and kw["population"] % kw["groups"]:
+        err.add(
+            "planner.groups",
+            f"population {kw['population']} cannot be split into {kw['groups']} equal groups "
+            "(Alg. 4 divides the population into groups of the same size)",
+        )
+    wt = f["weights"]
+    if not isinstance(wt, dict):
+        err.add("planner.weights", f"expected a table, got {_describe(wt)}")
+        wt = {}
+    wdef = dataclasses.asdict(Weights())
+    wf = _take(wt, {k: wdef[v] for k, v in _WEIGHT_KEYS.items()}, "planner.weights.", err)
+    wkw = {}
+    for k, attr in _WEIGHT_KEYS.items():
+        wkw[attr] = _number(wf[k], f"planner.weights.{k}", err, nonneg=True)
+    if any(v is None for v in kw.values()) or any(v is None for v in wkw.values()):
+        return d
+    return PlannerSettings(weights=Weights(**wkw), **kw)
+
+
+def make_terrain(spec: TerrainSpec, unit: str):
+    """Load the terrain a `TerrainSpec` names, in the scenario's length unit."""
+    from ._terrain import Terrain
+
+    if spec.source == "flat":
+        box = spec.fit_box or (0.0, 100.0, 0.0, 100.0)
+        return Terrain.flat(spec.height, box=box)
+    if spec.source == "builtin":
+        return Terrain.builtin(unit=unit, fit_box=spec.fit_box, height_range=spec.height_range)
+    return Terrain.from_raster(
+        spec.source, unit=unit, fit_box=spec.fit_box, height_range=spec.height_range,
+        nodata=spec.nodata,
+    )
+
+
+def _geometry_problems(s: Scenario) -> list[str]:
+    """Points under the terrain, outside the terrain, inside no-fly zones, above the ceiling."""
+    import jax.numpy as jnp
+
+    out = []
+    xmin, xmax, ymin, ymax = s.terrain.extent
+    ceiling = s.planner.ceiling
+    pts = [(f"uav[{i}].start", u.start) for i, u in enumerate(s.uavs)]
+    pts += [(f"target[{j}].position", t.position) for j, t in enumerate(s.targets)]
+    xy = jnp.asarray(np.array([p[:2] for _, p in pts], dtype=np.float32))
+    ground = np.asarray(s.terrain.height(xy), dtype=np.float64)
+    tol = 1e-6 * max(1.0, float(np.abs(ground).max()))
+    for (field, p), g in zip(pts, ground):
+        x, y, z = p
+        if not (xmin <= x <= xmax and ymin <= y <= ymax):
+            out.append(
+                f"{field}: ({_fmt(x)}, {_fmt(y)}) is outside the terrain "
+                f"x [{_fmt(xmin)}, {_fmt(xmax)}], y [{_fmt(ymin)}, {_fmt(ymax)}]"
+            )
+        elif z < g - tol:
+            out.append(f"{field}: z = {_fmt(z)} is under the terrain (ground height {g:.4g} there)")
+        if z > ceiling:
+            out.append(f"{field}: z = {_fmt(z)} is above planner.ceiling = {_fmt(ceiling)}")
+        for k, zone in enumerate(s.nofly):
+            d = math.hypot(x - zone.center[0], y - zone.center[1])
+            if d < zone.radius and z <= zone.height:
+                out.append(
+                    f"{field}: inside nofly[{k}] (horizontal distance {d:.4g} < radius "
+                    f"{_fmt(zone.radius)}, z {_fmt(z)} <= height {_fmt(zone.height)})"
+                )
+    return out
