@@ -1,0 +1,679 @@
+"""Terrain: a DEM raster as a regular height grid with a differentiable bilinear lookup.
+
+Host side (this module's classmethods and ``to_geotiff``) reads and writes rasters with
+rasterio and never runs under jit. Device side is :meth:`Terrain.height`, a pure function of
+the grid leaves and the query points, usable under ``jit``, ``vmap`` and ``grad``.
+
+The paper (Sec. 3.1, "Environment Modeling"; Algorithm 2 line 1, "choose a simulated
+Terrain") reads a USGS 1:24,000 DEM as its terrain obstacle. Any raster that rasterio reads
+works here, USGS ASCII DEM (``.dem``) included.
+
+Conventions (every reader of a ``Terrain`` relies on them):
+
+* **Grid nodes are pixel centres** (pixel-is-area): node ``(i, j)`` is the centre of a raster
+  pixel. ``z[i, j]`` is the height at ``x = x0 + j*dx``, ``y = y0 + i*dy``; row ``i`` grows
+  **south to north** (the raster's north-up rows are flipped), column ``j`` west to east.
+* **Local frame.** A raster in a projected CRS maps to ``x = (X - X_min)*k/unit_m``,
+  ``y = (Y - Y_min)*k/unit_m``, where ``X_min, Y_min`` is the south-west pixel centre and
+  ``k`` is the CRS's linear unit in metres (1 for metres, 0.3048 for feet); so
+  ``x0 = y0 = 0``. A geographic raster (degrees) maps by the equirectangular projection about
+  its centre latitude ``lat0`` (mean of the southernmost and northernmost pixel-centre
+  latitudes): ``x = (lon - lon_min)*cos(lat0)*R*pi/180/unit_m``,
+  ``y = (lat - lat_min)*R*pi/180/unit_m`` with ``R = 6371008.8`` m (the IUGG mean radius).
+  A raster without a CRS has its transform's units taken as **metres**.
+* **Heights** are taken as metres (or the band's declared unit when it is a foot unit), and
+  divided by ``unit_m`` like the horizontal coordinates, so ``z`` is in scenario units.
+* ``unit`` is ``"m"`` (``unit_m = 1``) or ``"km"`` (``unit_m = 1000``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import warnings
+from importlib import resources
+from typing import Any
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+__all__ = ["EARTH_RADIUS_M", "GeoRef", "Terrain", "TerrainError"]
+
+#: Mean Earth radius (IUGG), metres; the sphere of the equirectangular local frame.
+EARTH_RADIUS_M = 6371008.8
+
+_UNIT_M = {"m": 1.0, "km": 1000.0}
+
+# Band unit strings GDAL drivers report for heights; anything unlisted is taken as metres.
+_FOOT = 0.3048
+_US_FOOT = 1200.0 / 3937.0
+_HEIGHT_UNIT_M = {
+    "": 1.0,
+    "m": 1.0,
+    "metre": 1.0,
+    "meter": 1.0,
+    "metres": 1.0,
+    "meters": 1.0,
+    "km": 1000.0,
+    "kilometre": 1000.0,
+    "kilometer": 1000.0,
+    "ft": _FOOT,
+    "foot": _FOOT,
+    "feet": _FOOT,
+    "international foot": _FOOT,
+    "us-ft": _US_FOOT,
+    "ftus": _US_FOOT,
+    "us survey foot": _US_FOOT,
+    "foot_us": _US_FOOT,
+}
+
+# Tags that mark a file written by Terrain.to_geotiff (its transform is in local units).
+_TAG_FORMAT = "FDSJAX_TERRAIN"
+_TAG_GRID = "FDSJAX_GRID"
+_TAG_GEOREF = "FDSJAX_GEOREF"
+_TAG_UNIT = "FDSJAX_UNIT"
+_FORMAT_VERSION = "1"
+
+_BUILTIN_NAME = "jacksboro_fault_dem.tif"
+
+
+class TerrainError(ValueError):
+    """Bad terrain input: an unreadable raster, nodata, a rotated grid, a bad argument."""
+
+
+def _unit_m(unit: str, name: str = "unit") -> float:
+    if unit not in _UNIT_M:
+        raise TerrainError(f"{name} must be one of {sorted(_UNIT_M)}, got {unit!r}")
+    return _UNIT_M[unit]
+
+
+def _finite_float(value: Any, name: str) -> float:
+    try:
+        out = float(value)
+    except (TypeError, ValueError) as err:
+        raise TerrainError(f"{name} must be a real number, got {value!r}") from err
+    if not math.isfinite(out):
+        raise TerrainError(f"{name} must be finite, got {out}")
+    return out
+
+
+def _interval(value: Any, name: str, n: int) -> tuple[float, ...]:
+    """Validate ``n`` finite numbers in pairs ``(lo, hi)`` with ``lo < hi``."""
+    try:
+        items = tuple(value)
+    except TypeError as err:
+        raise TerrainError(f"{name} must be a sequence of {n} numbers, got {value!r}") from err
+    if len(items) != n:
+        raise TerrainError(f"{name} must have {n} numbers, got {len(items)}")
+    out = tuple(_finite_float(v, f"{name}[{k}]") for k, v in enumerate(items))
+    for k in range(0, n, 2):
+        if not out[k] < out[k + 1]:
+            raise TerrainError(f"{name}: need {name}[{k}] < {name}[{k + 1}], got {out}")
+    return out
+
+
+# ----------------------------------------------------------------------------- GeoRef
+
+
+@dataclasses.dataclass(frozen=True)
+class GeoRef:
+    """How the local frame maps back to the source raster's CRS (host metadata, hashable).
+
+    ``local_to_crs = (a, b, c, d, e, f)`` is always an affine map from local scenario
+    coordinates ``(x, y)`` to raster-CRS coordinates ``(X, Y)``::
+
+        X = a*x + b*y + c
+        Y = d*x + e*y + f
+
+    For a projected CRS, ``X, Y`` are in the CRS's own linear unit (metres, feet...). For a
+    geographic CRS (``geographic=True``) they are ``(lon, lat)`` in degrees, and the affine is
+    the *exact* inverse of the equirectangular local map (which is itself affine in lon/lat).
+    ``fit_box`` and unit changes are composed into the affine, so it stays exact.
+
+    Attributes:
+        crs_wkt: WKT of the raster's CRS; ``""`` when the raster had none (then ``X, Y`` are
+            the raster's transform coordinates, taken as metres).
+        local_to_crs: the six affine coefficients above, Python floats.
+        geographic: whether the CRS is geographic (degrees).
+    """
+
+    crs_wkt: str
+    local_to_crs: tuple[float, float, float, float, float, float]
+    geographic: bool
+
+    def __post_init__(self):
+        coeffs = tuple(_finite_float(v, "GeoRef.local_to_crs") for v in self.local_to_crs)
+        if len(coeffs) != 6:
+            raise TerrainError(f"GeoRef.local_to_crs needs 6 coefficients, got {len(coeffs)}")
+        a, b, _, d, e, _ = coeffs
+        if a * e - b * d == 0.0:
+            raise TerrainError("GeoRef.local_to_crs is singular (a*e - b*d == 0)")
+        object.__setattr__(self, "local_to_crs", coeffs)
+        object.__setattr__(self, "crs_wkt", str(self.crs_wkt))
+        object.__setattr__(self, "geographic", bool(self.geographic))
+
+    def then_local(self, sx: float, tx: float, sy: float, ty: float) -> GeoRef:
+        """The GeoRef after the local frame is remapped by ``x' = sx*x + tx, y' = sy*y + ty``."""
+        a, b, c, d, e, f = self.local_to_crs
+        # x = (x' - tx)/sx, so X = a/sx*x' + b/sy*y' + (c - a*tx/sx - b*ty/sy).
+        return GeoRef(
+            self.crs_wkt,
+            (
+                a / sx,
+                b / sy,
+                c - a * tx / sx - b * ty / sy,
+                d / sx,
+                e / sy,
+                f - d * tx / sx - e * ty / sy,
+            ),
+            self.geographic,
+        )
+
+    def local_to_crs_xy(self, xy: ArrayLike) -> np.ndarray:
+        """Map local points ``[..., 2]`` to raster-CRS coordinates ``[..., 2]`` (float64)."""
+        xy = np.asarray(xy, dtype=np.float64)
+        a, b, c, d, e, f = self.local_to_crs
+        x, y = xy[..., 0], xy[..., 1]
+        return np.stack([a * x + b * y + c, d * x + e * y + f], axis=-1)
+
+    def crs_xy_to_local(self, XY: ArrayLike) -> np.ndarray:
+        """Inverse of :meth:`local_to_crs_xy`."""
+        XY = np.asarray(XY, dtype=np.float64)
+        a, b, c, d, e, f = self.local_to_crs
+        det = a * e - b * d
+        X, Y = XY[..., 0] - c, XY[..., 1] - f
+        return np.stack([(e * X - b * Y) / det, (a * Y - d * X) / det], axis=-1)
+
+    def _crs(self):
+        if not self.crs_wkt:
+            raise TerrainError("this terrain has no CRS, so it cannot be mapped to lon/lat")
+        from rasterio.crs import CRS
+
+        return CRS.from_wkt(self.crs_wkt)
+
+    def _is_wgs84_lonlat(self, crs) -> bool:
+        return self.geographic and crs.to_epsg() == 4326
+
+    def local_to_lonlat(self, xy: ArrayLike) -> np.ndarray:
+        """Map local points ``[..., 2]`` to WGS 84 ``(lon, lat)`` degrees ``[..., 2]``.
+
+        For an EPSG:4326 raster this is the exact inverse of the equirectangular local map;
+        for any other CRS the CRS coordinates go through ``rasterio.warp.transform``.
+
+        Raises:
+            TerrainError: the terrain has no CRS.
+        """
+        XY = self.local_to_crs_xy(xy)
+        crs = self._crs()
+        if self._is_wgs84_lonlat(crs):
+            return XY
+        from rasterio.warp import transform
+
+        flat = XY.reshape(-1, 2)
+        lon, lat = transform(crs, "EPSG:4326", flat[:, 0], flat[:, 1])
+        return np.stack([np.asarray(lon), np.asarray(lat)], axis=-1).reshape(XY.shape)
+
+    def lonlat_to_local(self, lonlat: ArrayLike) -> np.ndarray:
+        """Inverse of :meth:`local_to_lonlat`: WGS 84 ``(lon, lat)`` ``[..., 2]`` to local."""
+        lonlat = np.asarray(lonlat, dtype=np.float64)
+        crs = self._crs()
+        if self._is_wgs84_lonlat(crs):
+            return self.crs_xy_to_local(lonlat)
+        from rasterio.warp import transform
+
+        flat = lonlat.reshape(-1, 2)
+        X, Y = transform("EPSG:4326", crs, flat[:, 0], flat[:, 1])
+        XY = np.stack([np.asarray(X), np.asarray(Y)], axis=-1).reshape(lonlat.shape)
+        return self.crs_xy_to_local(XY)
+
+    def to_json(self) -> str:
+        return json.dumps(
+            {
+                "crs_wkt": self.crs_wkt,
+                "local_to_crs": list(self.local_to_crs),
+                "geographic": self.geographic,
+            }
+        )
+
+    @classmethod
+    def from_json(cls, text: str) -> GeoRef | None:
+        data = json.loads(text)
+        if data is None:
+            return None
+        return cls(str(data["crs_wkt"]), tuple(data["local_to_crs"]), bool(data["geographic"]))
+
+
+# ---------------------------------------------------------------------------- Terrain
+
+
+class Terrain(eqx.Module):
+    """A regular height grid in scenario units with a bilinear, differentiable lookup.
+
+    ``z[i, j]`` is the height at ``(x0 + j*dx, y0 + i*dy)``; rows run south to north. The
+    scalars are float32 array leaves, so a ``Terrain`` can be passed through ``jit`` and
+    differentiated; ``georef`` is static host metadata (see :class:`GeoRef`).
+
+    Build one with :meth:`from_raster`, :meth:`builtin`, :meth:`from_array` or :meth:`flat`
+    (these validate on the host); the plain constructor does not validate.
+    """
+
+    z: Float[Array, "ny nx"]
+    x0: Float[Array, ""]
+    y0: Float[Array, ""]
+    dx: Float[Array, ""]
+    dy: Float[Array, ""]
+    georef: GeoRef | None = eqx.field(static=True, default=None)
+
+    # ------------------------------------------------------------------ device side
+
+    def height(self, xy: Float[ArrayLike, "*batch 2"]) -> Float[Array, "*batch"]:
+        """Bilinear terrain height at points ``xy[..., :2] = (x, y)``, clamped at the edges.
+
+        Only ``xy[..., 0]`` and ``xy[..., 1]`` are read, so 3-D points ``(x, y, z)`` work too.
+        Points outside the grid take the value at the nearest edge point (their gradient
+        across the edge is zero). Gradients w.r.t. ``xy`` and ``z`` are finite everywhere,
+        grid nodes included (there the one-sided derivative of the cell above/right is used).
+        Pure JAX: works under ``jit``, ``vmap`` and ``grad``; any batch shape.
+
+        Args:
+            xy: query points, last axis ``(x, y)`` in scenario units.
+
+        Returns:
+            heights ``[*batch]`` in scenario units.
+        """
+        xy = jnp.asarray(xy)
+        ny, nx = self.z.shape
+        fx = jnp.clip((xy[..., 0] - self.x0) / self.dx, 0.0, nx - 1)
+        fy = jnp.clip((xy[..., 1] - self.y0) / self.dy, 0.0, ny - 1)
+        # The floor index stops at n-2 so the last node is reached with weight 1, not by
+        # reading past the grid.
+        j0 = jnp.clip(jnp.floor(fx), 0, nx - 2).astype(jnp.int32)
+        i0 = jnp.clip(jnp.floor(fy), 0, ny - 2).astype(jnp.int32)
+        tx = fx - j0
+        ty = fy - i0
+        z00 = self.z[i0, j0]
+        z01 = self.z[i0, j0 + 1]
+        z10 = self.z[i0 + 1, j0]
+        z11 = self.z[i0 + 1, j0 + 1]
+        south = z00 + tx * (z01 - z00)
+        north = z10 + tx * (z11 - z10)
+        return south + ty * (north - south)
+
+    # -------------------------------------------------------------------- host side
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(ny, nx)``."""
+        return tuple(self.z.shape)
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """``(xmin, xmax, ymin, ymax)`` of the grid nodes, host floats."""
+        ny, nx = self.z.shape
+        x0, y0, dx, dy = (float(v) for v in (self.x0, self.y0, self.dx, self.dy))
+        return (x0, x0 + (nx - 1) * dx, y0, y0 + (ny - 1) * dy)
+
+    def xs(self) -> np.ndarray:
+        """Node x coordinates ``[nx]`` (host, float64)."""
+        return float(self.x0) + np.arange(self.z.shape[1]) * float(self.dx)
+
+    def ys(self) -> np.ndarray:
+        """Node y coordinates ``[ny]`` (host, float64), south to north."""
+        return float(self.y0) + np.arange(self.z.shape[0]) * float(self.dy)
+
+    @classmethod
+    def from_array(
+        cls,
+        z: Float[ArrayLike, "ny nx"],
+        *,
+        x0: float = 0.0,
+        y0: float = 0.0,
+        dx: float = 1.0,
+        dy: float = 1.0,
+        georef: GeoRef | None = None,
+    ) -> Terrain:
+        """A terrain from a height array whose row ``i`` is ``y = y0 + i*dy`` (south first).
+
+        Args:
+            z: heights ``[ny, nx]``, at least 2x2, finite.
+            x0, y0: coordinates of node ``(0, 0)``.
+            dx, dy: node spacing, > 0.
+            georef: optional geo-reference of the local frame.
+
+        Raises:
+            TerrainError: any argument is invalid (the message names it).
+        """
+        try:
+            z_host = np.asarray(z, dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            raise TerrainError(f"z must be a numeric array: {err}") from err
+        if z_host.ndim != 2:
+            raise TerrainError(f"z must be 2-D [ny, nx], got shape {z_host.shape}")
+        if z_host.shape[0] < 2 or z_host.shape[1] < 2:
+            raise TerrainError(f"z must be at least 2x2, got shape {z_host.shape}")
+        with np.errstate(over="ignore"):  # overflow is reported below as non-finite
+            z32 = z_host.astype(np.float32)
+        if not np.all(np.isfinite(z32)):
+            bad = int(np.count_nonzero(~np.isfinite(z32)))
+            raise TerrainError(f"z has {bad} non-finite value(s) (NaN, inf or float32 overflow)")
+        scalars = {}
+        for name, value in (("x0", x0), ("y0", y0), ("dx", dx), ("dy", dy)):
+            v = _finite_float(value, name)
+            if name in ("dx", "dy") and not np.float32(v) > 0:
+                raise TerrainError(f"{name} must be > 0, got {v}")
+            scalars[name] = jnp.asarray(v, dtype=jnp.float32)
+        if georef is not None and not isinstance(georef, GeoRef):
+            raise TerrainError(f"georef must be a GeoRef or None, got {type(georef).__name__}")
+        return cls(z=jnp.asarray(z32), georef=georef, **scalars)
+
+    @classmethod
+    def flat(
+        cls,
+        height: float = 0.0,
+        *,
+        box: tuple[float, float, float, float] = (0.0, 100.0, 0.0, 100.0),
+        n: int = 8,
+    ) -> Terrain:
+        """A constant-height terrain over ``box = (xmin, xmax, ymin, ymax)`` with ``n x n`` nodes."""
+        xmin, xmax, ymin, ymax = _interval(box, "box", 4)
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
+            raise TerrainError(f"n must be an integer >= 2, got {n!r}")
+        h = _finite_float(height, "height")
+        return cls.from_array(
+            np.full((int(n), int(n)), h),
+            x0=xmin,
+            y0=ymin,
+            dx=(xmax - xmin) / (n - 1),
+            dy=(ymax - ymin) / (n - 1),
+        )
+
+    @classmethod
+    def builtin(
+        cls,
+        *,
+        unit: str = "km",
+        fit_box: tuple[float, float, float, float] | None = None,
+        height_range: tuple[float, float] | None = None,
+    ) -> Terrain:
+        """The shipped DEM: USGS 3 arc-second elevations around the Jacksboro fault, Tennessee.
+
+        344 x 403 nodes, lon -84.4133..-84.0783, lat 36.4467..36.7325 (pixel centres), about
+        29.9 km x 31.8 km, heights 236..1076 m. See ``fdsjax/data/PROVENANCE.md``.
+
+        Args:
+            unit, fit_box, height_range: as in :meth:`from_raster`.
+        """
+        ref = resources.files("fdsjax").joinpath("data", _BUILTIN_NAME)
+        with resources.as_file(ref) as path:
+            return cls.from_raster(path, unit=unit, fit_box=fit_box, height_range=height_range)
+
+    @classmethod
+    def from_raster(
+        cls,
+        path: str | os.PathLike,
+        *,
+        unit: str | None = None,
+        fit_box: tuple[float, float, float, float] | None = None,
+        height_range: tuple[float, float] | None = None,
+        nodata: str = "fill",
+    ) -> Terrain:
+        """Read band 1 of any raster rasterio reads (GeoTIFF, USGS ASCII DEM, ...) on the host.
+
+        The raster is mapped to the local frame described in the module docstring (pixel
+        centres are nodes, rows flipped to south-to-north). A file written by
+        :meth:`to_geotiff` is recognised by its tags and read back as exactly the grid that
+        was written (its transform is already in local units).
+
+        Args:
+            path: raster file.
+            unit: scenario length unit, ``"m"`` or ``"km"``. ``None`` (default) means
+                ``"km"`` for an ordinary raster, and the file's own unit for a file written by
+                :meth:`to_geotiff` (so it reads back unchanged). Naming a unit for such a file
+                converts from its recorded unit; if it recorded none, ``unit`` is ignored.
+            fit_box: ``(xmin, xmax, ymin, ymax)``: after the local mapping, rescale x and y
+                linearly (each on its own) so the nodes span exactly this box; the GeoRef
+                is composed with the rescale, so it still maps to the raster CRS.
+            height_range: ``(lo, hi)``: rescale heights linearly so min -> lo, max -> hi.
+            nodata: ``"fill"`` replaces nodata / NaN cells by the nearest valid cell's value
+                (Euclidean distance in map units); ``"error"`` raises. An all-nodata raster
+                always raises.
+
+        Raises:
+            TerrainError: unreadable or missing file (with rasterio's message), nodata under
+                ``nodata="error"``, all nodata, a rotated or sheared transform, an unsupported
+                CRS, or a bad argument.
+        """
+        if unit is not None:
+            _unit_m(unit)
+        if nodata not in ("fill", "error"):
+            raise TerrainError(f"nodata must be 'fill' or 'error', got {nodata!r}")
+        box = None if fit_box is None else _interval(fit_box, "fit_box", 4)
+        hrange = None if height_range is None else _interval(height_range, "height_range", 2)
+
+        raw = _read_band(path)
+        band = _handle_nodata(raw["band"], raw["invalid"], raw["res"], path, nodata)
+        grid = _local_grid(raw, band, unit, path)
+
+        z, x0, y0, dx, dy, georef = (grid[k] for k in ("z", "x0", "y0", "dx", "dy", "georef"))
+        ny, nx = z.shape
+        if box is not None:
+            sx = (box[1] - box[0]) / ((nx - 1) * dx)
+            sy = (box[3] - box[2]) / ((ny - 1) * dy)
+            tx, ty = box[0] - sx * x0, box[2] - sy * y0
+            if georef is not None:
+                georef = georef.then_local(sx, tx, sy, ty)
+            x0, y0 = box[0], box[2]
+            dx, dy = (box[1] - box[0]) / (nx - 1), (box[3] - box[2]) / (ny - 1)
+        if hrange is not None:
+            zmin, zmax = float(z.min()), float(z.max())
+            if zmax == zmin:
+                raise TerrainError(
+                    f"height_range: raster {os.fspath(path)!r} is flat (all heights {zmin}), "
+                    "so it cannot be rescaled"
+                )
+            lo, hi = hrange
+            z = np.clip(lo + (z - zmin) * ((hi - lo) / (zmax - zmin)), lo, hi)
+        return cls.from_array(z, x0=x0, y0=y0, dx=dx, dy=dy, georef=georef)
+
+    def to_geotiff(self, path: str | os.PathLike, *, unit: str | None = None) -> None:
+        """Write the grid as a float32 GeoTIFF in scenario units, in the local frame.
+
+        The file is north-up (rows flipped back), its transform is in local units
+        (top-left pixel corner ``(x0 - dx/2, y0 + (ny - 1/2)*dy)``, pixel size ``dx, dy``) and
+        it has no CRS. Tags hold what GIS tools cannot: ``FDSJAX_TERRAIN`` (format version),
+        ``FDSJAX_GRID`` (JSON ``x0, y0, dx, dy`` as exact float32 values), ``FDSJAX_GEOREF``
+        (JSON of :class:`GeoRef` or ``null``) and ``FDSJAX_UNIT`` (``unit`` or ``""``).
+        ``Terrain.from_raster(path)`` reads back identical ``z, x0, y0, dx, dy`` and georef.
+
+        Args:
+            path: output file (overwritten).
+            unit: the scenario unit the grid is in, recorded for readers; optional.
+
+        Raises:
+            TerrainError: the file cannot be written, or ``unit`` is invalid.
+        """
+        if unit is not None:
+            _unit_m(unit)
+        import rasterio
+        from rasterio.errors import RasterioError
+        from rasterio.transform import Affine
+
+        z = np.asarray(self.z, dtype=np.float32)[::-1]
+        ny, nx = z.shape
+        x0, y0, dx, dy = (float(np.float32(v)) for v in (self.x0, self.y0, self.dx, self.dy))
+        transform = Affine(dx, 0.0, x0 - 0.5 * dx, 0.0, -dy, y0 + (ny - 0.5) * dy)
+        tags = {
+            _TAG_FORMAT: _FORMAT_VERSION,
+            _TAG_GRID: json.dumps({"x0": x0, "y0": y0, "dx": dx, "dy": dy}),
+            _TAG_GEOREF: "null" if self.georef is None else self.georef.to_json(),
+            _TAG_UNIT: unit or "",
+        }
+        try:
+            with rasterio.open(
+                path,
+                "w",
+                driver="GTiff",
+                width=nx,
+                height=ny,
+                count=1,
+                dtype="float32",
+                transform=transform,
+                compress="deflate",
+                predictor=3,
+            ) as dst:
+                dst.write(z, 1)
+                dst.update_tags(**tags)
+        except (RasterioError, OSError) as err:
+            raise TerrainError(f"cannot write terrain GeoTIFF {os.fspath(path)!r}: {err}") from err
+
+
+# ---------------------------------------------------------------------- raster reading
+
+
+def _read_band(path: str | os.PathLike) -> dict[str, Any]:
+    """Band 1 (float64, scale/offset applied), its invalid mask and the raster metadata."""
+    import rasterio
+    from rasterio.errors import NotGeoreferencedWarning, RasterioError
+
+    name = os.fspath(path)
+    try:
+        with warnings.catch_warnings():
+            # A raster without a geotransform is legal input: its pixel grid is used as is.
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            with rasterio.open(name) as src:
+                if src.count < 1:
+                    raise TerrainError(f"terrain raster {name!r} has no bands")
+                band = src.read(1).astype(np.float64)
+                valid = src.read_masks(1) != 0
+                scale, offset = src.scales[0], src.offsets[0]
+                out = {
+                    "transform": src.transform,
+                    "crs": src.crs,
+                    "tags": src.tags(),
+                    "height_unit": (src.units[0] or "").strip().lower(),
+                }
+    except TerrainError:
+        raise
+    except (RasterioError, OSError) as err:
+        raise TerrainError(f"cannot read terrain raster {name!r}: {err}") from err
+    if scale is not None and offset is not None and (scale != 1.0 or offset != 0.0):
+        band = band * scale + offset
+    t = out["transform"]
+    if t.b != 0.0 or t.d != 0.0:
+        raise TerrainError(
+            f"terrain raster {name!r} has a rotated or sheared transform "
+            f"(b={t.b}, d={t.d}); warp it to a north-up grid first (gdalwarp)"
+        )
+    if t.a == 0.0 or t.e == 0.0:
+        raise TerrainError(f"terrain raster {name!r} has a zero pixel size in its transform")
+    if band.shape[0] < 2 or band.shape[1] < 2:
+        raise TerrainError(f"terrain raster {name!r} must be at least 2x2, got {band.shape}")
+    out["band"] = band
+    out["invalid"] = ~valid | ~np.isfinite(band)
+    out["res"] = (abs(t.e), abs(t.a))
+    return out
+
+
+def _handle_nodata(band, invalid, res, path, nodata: str) -> np.ndarray:
+    name = os.fspath(path)
+    count = int(np.count_nonzero(invalid))
+    if count == 0:
+        return band
+    if count == band.size:
+        raise TerrainError(f"terrain raster {name!r} is all nodata ({count} cells)")
+    if nodata == "error":
+        raise TerrainError(
+            f"terrain raster {name!r} has {count} nodata/NaN cell(s) of {band.size}; "
+            "pass nodata='fill' to fill them from the nearest valid cell"
+        )
+    from scipy.ndimage import distance_transform_edt
+
+    # Indices of the nearest valid (zero in `invalid`) cell, in map distance.
+    rows, cols = distance_transform_edt(
+        invalid, sampling=res, return_distances=False, return_indices=True
+    )
+    return band[rows, cols]
+
+
+def _local_grid(raw: dict[str, Any], band: np.ndarray, unit: str | None, path) -> dict[str, Any]:
+    """Map the north-up (or south-up) raster to the south-to-north local grid."""
+    t, crs, tags = raw["transform"], raw["crs"], raw["tags"]
+    H, W = band.shape
+    # Pixel centres: X_j = c + (j + 1/2) a, Y_r = f + (r + 1/2) e.
+    if t.e < 0:
+        band = band[::-1]
+        y_min, d_y = t.f + (H - 0.5) * t.e, -t.e
+    else:
+        y_min, d_y = t.f + 0.5 * t.e, t.e
+    if t.a < 0:
+        band = band[:, ::-1]
+        x_min, d_x = t.c + (W - 0.5) * t.a, -t.a
+    else:
+        x_min, d_x = t.c + 0.5 * t.a, t.a
+
+    if tags.get(_TAG_FORMAT):
+        return _fdsjax_grid(tags, band, x_min, y_min, d_x, d_y, unit, path)
+
+    unit_m = _unit_m(unit or "km")
+    z_scale = _HEIGHT_UNIT_M.get(raw["height_unit"], 1.0) / unit_m
+    if crs is None:
+        k, wkt, geographic = 1.0 / unit_m, "", False
+        kx = ky = k
+    elif crs.is_geographic:
+        lat_lo, lat_hi = y_min, y_min + (H - 1) * d_y
+        if not (-90.0 <= lat_lo and lat_hi <= 90.0):
+            raise TerrainError(
+                f"terrain raster {os.fspath(path)!r}: latitudes {lat_lo}..{lat_hi} "
+                "are outside [-90, 90]"
+            )
+        lat0 = math.radians(0.5 * (lat_lo + lat_hi))
+        ky = EARTH_RADIUS_M * math.pi / 180.0 / unit_m
+        kx = math.cos(lat0) * ky
+        wkt, geographic = crs.to_wkt(), True
+    elif crs.is_projected:
+        _, factor = crs.linear_units_factor
+        kx = ky = factor / unit_m
+        wkt, geographic = crs.to_wkt(), False
+    else:
+        raise TerrainError(
+            f"terrain raster {os.fspath(path)!r}: CRS {crs} is neither projected nor "
+            "geographic; reproject it first"
+        )
+    georef = GeoRef(wkt, (1.0 / kx, 0.0, x_min, 0.0, 1.0 / ky, y_min), geographic)
+    return {
+        "z": band * z_scale,
+        "x0": 0.0,
+        "y0": 0.0,
+        "dx": d_x * kx,
+        "dy": d_y * ky,
+        "georef": georef,
+    }
+
+
+def _fdsjax_grid(tags, band, x_min, y_min, d_x, d_y, unit, path) -> dict[str, Any]:
+    """A file written by Terrain.to_geotiff: transform in local units, heights as written."""
+    name = os.fspath(path)
+    try:
+        georef = GeoRef.from_json(tags.get(_TAG_GEOREF, "null"))
+        grid = json.loads(tags[_TAG_GRID]) if _TAG_GRID in tags else None
+    except (ValueError, KeyError, TypeError) as err:
+        raise TerrainError(f"terrain raster {name!r} has corrupt fdsjax tags: {err}") from err
+    x0, y0, dx, dy = x_min, y_min, d_x, d_y
+    if grid is not None:
+        exact = tuple(float(grid[k]) for k in ("x0", "y0", "dx", "dy"))
+        # The tags carry the float32 values bit-exactly; trust them only while they still
+        # describe this file's transform (a GIS tool may have cropped it and kept the tags).
+        if np.allclose(exact, (x0, y0, dx, dy), rtol=1e-6, atol=1e-6 * max(d_x, d_y)):
+            x0, y0, dx, dy = exact
+    file_unit = tags.get(_TAG_UNIT, "") or None
+    if unit is not None and file_unit in _UNIT_M and unit != file_unit:
+        s = _UNIT_M[file_unit] / _UNIT_M[unit]
+        band = band * s
+        x0, y0, dx, dy = x0 * s, y0 * s, dx * s, dy * s
+        if georef is not None:
+            georef = georef.then_local(s, 0.0, s, 0.0)
+    return {"z": band, "x0": x0, "y0": y0, "dx": dx, "dy": dy, "georef": georef}
