@@ -146,6 +146,7 @@ class PlannerSettings:
     domain: str = "fds"
     min_clearance: float = 0.0
     max_turn_deg: float = 60.0
+    threat_margin: float = 0.02
     F: float = 0.4
     CR: float = 0.5
     seed: int = 0
@@ -184,13 +185,18 @@ class Scenario:
     def target_positions(self) -> np.ndarray:
         return np.array([t.position for t in self.targets], dtype=np.float64).reshape(-1, 3)
 
-    def threats(self):
-        """The JAX-side `Threats` pytree of this scenario's radars and no-fly zones."""
+    def threats(self, *, margin: float = 0.0):
+        """The JAX-side `Threats` pytree of this scenario's radars and no-fly zones.
+
+        margin: grow every radius (and no-fly height) by this fraction, for the search's
+        safety margin (``planner.threat_margin``); k is unchanged.
+        """
         from ._threats import Threats
 
+        g = 1.0 + margin
         return Threats.create(
-            radars=[(r.center, r.radius, r.k) for r in self.radars],
-            nofly=[(z.center, z.radius, z.height) for z in self.nofly],
+            radars=[(r.center, r.radius * g, r.k) for r in self.radars],
+            nofly=[(z.center, z.radius * g, z.height * g) for z in self.nofly],
         )
 
     def replace(self, **changes) -> "Scenario":
@@ -628,6 +634,7 @@ def _planner(pt, err: _Errors) -> PlannerSettings:
     kw["ceiling"] = _number(f["ceiling"], "planner.ceiling", err)
     kw["min_clearance"] = _number(f["min_clearance"], "planner.min_clearance", err, nonneg=True)
     kw["max_turn_deg"] = _number(f["max_turn_deg"], "planner.max_turn_deg", err, positive=True)
+    kw["threat_margin"] = _number(f["threat_margin"], "planner.threat_margin", err, nonneg=True)
     if kw["max_turn_deg"] is not None and kw["max_turn_deg"] > 180:
         err.add("planner.max_turn_deg", f"must be <= 180 degrees, got {_fmt(kw['max_turn_deg'])}")
     kw["F"] = _number(f["F"], "planner.F", err, positive=True)

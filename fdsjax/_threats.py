@@ -218,10 +218,41 @@ class Threats(eqx.Module):
         return jnp.sum(self.radar_costs(point)) + jnp.sum(self.nofly_costs(point))
 
     def costs(self, points: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch"]:
-        """:meth:`cost` of every point of a ``[..., 3]`` batch (vmapped)."""
+        """:meth:`cost` of every point of a ``[..., 3]`` batch, the fast path of the search.
+
+        The same arithmetic as :func:`radar_threat` and :func:`nofly_threat`, laid out as
+        ``[threat, point]`` arrays so that the long point axis is the minor (vectorised)
+        one; a vmap of :meth:`cost` puts the 2–8 threats there instead and runs ~3x slower
+        on CPU inside the path cost.
+        """
         points = jnp.asarray(points)
         flat = points.reshape(-1, 3)
-        return jax.vmap(self.cost)(flat).reshape(points.shape[:-1])
+        x, y, z = flat[:, 0][None, :], flat[:, 1][None, :], flat[:, 2][None, :]
+        total = jnp.zeros(flat.shape[:1], flat.dtype)
+        if self.n_radars:
+            c = self.radar_center
+            d2 = (x - c[:, :1]) ** 2 + (y - c[:, 1:2]) ** 2 + (z - c[:, 2:3]) ** 2
+            r2 = (self.radar_radius**2)[:, None]
+            inside = d2 < r2
+            s2 = jnp.where(inside, d2 / r2, 0.0)
+            ratio = ((self.radar_k / self.radar_radius) ** 2)[:, None] / (s2 + RADAR_EPS_FRACTION**2)
+            total = total + jnp.sum(jnp.where(inside, ratio**2, 0.0), axis=0)
+        if self.n_nofly:
+            c = self.nofly_center
+            d2 = (x - c[:, :1]) ** 2 + (y - c[:, 1:2]) ** 2
+            r2 = (self.nofly_radius**2)[:, None]
+            inside = (d2 < r2) & (z <= self.nofly_height[:, None])
+            q = jnp.where(inside, d2 / r2, 0.0)
+            total = total + jnp.sum(jnp.where(inside, 1.0 / (1.0 + q * q), 0.0), axis=0)
+        return total.reshape(points.shape[:-1])
+
+    def inside_any(self, points: Float[ArrayLike, "*batch 3"]) -> tuple[Bool[Array, "*batch"], Bool[Array, "*batch"]]:
+        """(inside some radar, inside some no-fly zone) for every point of a batch."""
+        points = jnp.asarray(points)
+        flat = points.reshape(-1, 3)
+        radar = jax.vmap(lambda p: jnp.any(self.inside_radar(p)))(flat)
+        nofly = jax.vmap(lambda p: jnp.any(self.inside_nofly(p)))(flat)
+        return radar.reshape(points.shape[:-1]), nofly.reshape(points.shape[:-1])
 
     def inside_radar(self, point: Float[ArrayLike, " 3"]) -> Bool[Array, " R"]:
         """Whether one point lies inside each radar's ball (``d_r < R_r``, Eq. 8-9)."""

@@ -1,0 +1,209 @@
+"""Feasible domain space (Section 4.1, Algorithm 3, Figures 4–5).
+
+For one UAV–mission-point pair (U, T) the *vertical section* is the vertical strip
+through U and T. Key point i (i = 1..K) has its own feasible box, centred on the section
+point ``c_i = U + i/(K+1) · (T − U)`` and spanned in the section frame by
+``Pa = [Δx, Δy, Δz]``: ±Δx along the track (horizontal unit vector U→T), ±Δy across it
+(horizontal, perpendicular) and ±Δz vertically. This is the reading of Figure 5's
+``V = [x_i + Δx, y_i + Δy, z_i + Δz]`` written in configs/README.md.
+
+Genes are the unit cube: each key point has three genes g ∈ [0, 1]³ and
+``k_i = c_i + R · ((2g − 1) ⊙ Pa)`` with R = [e_along, e_cross, e_up]. The DE solvers
+reflect genes into [0, 1] after mutation, so every individual stays inside its domain
+(reparametrisation, not clipping of points). Then, in this order:
+
+* key points are sorted by their along-track coordinate, so that overlapping boxes
+  (Δx > half the box spacing) never make the route double back;
+* z is capped at the altitude ceiling (Alg. 3, line 8: ``if C(3) > 50, C(3) = 50``);
+* z is lifted to at least ``ground + min_clearance`` (the terrain-following correction:
+  a key point is never placed under the mountain it is meant to hug).
+
+Full-space mode (FS-ADEA, Experiment 4) uses the same genes with every key point's box
+replaced by the whole scenario box (terrain extent × [ground, ceiling]).
+
+The auxiliary point (Alg. 3, line 1, printed garbled as
+``(U(1) + 10, U(1) + 5, U(1) + 5)``) is read as ``A = U + a_along·e_along +
+a_cross·e_cross + a_up·e_up`` with ``aux_offset = [a_along, a_cross, a_up]``
+(default [10, 0, 5]): a departure point ahead of the UAV and above it.
+
+`sample_genes` is Algorithm 3's rejection sampler in fixed shape: for each key point in
+turn it draws a fixed number of candidates, keeps the first that lies outside every
+threat and makes an angle of 120°–180° with the two points before it, or else the least
+violating candidate.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+from jaxtyping import Array, Float, PRNGKeyArray
+
+__all__ = ["PairDomain", "make_domain", "genes_to_key_points", "control_points", "sample_genes",
+           "turn_cosines"]
+
+
+class PairDomain(eqx.Module):
+    """The feasible domain of one UAV–mission-point pair (all array leaves).
+
+    start, target, aux: U, T and the auxiliary point A, [3].
+    centers: [K, 3] the centre of each key point's box.
+    frame: [3, 3] columns are the box axes (along, cross, up for the FDS domain).
+    half: [3] half-widths of the box along the frame axes.
+    along: [3] the horizontal unit vector U→T (for ordering the key points).
+    ceiling, min_clearance: scalars.
+    """
+
+    start: Float[Array, "3"]
+    target: Float[Array, "3"]
+    aux: Float[Array, "3"]
+    centers: Float[Array, "K 3"]
+    frame: Float[Array, "3 3"]
+    half: Float[Array, "3"]
+    along: Float[Array, "3"]
+    ceiling: Float[Array, ""]
+    min_clearance: Float[Array, ""]
+
+
+def _section_frame(start, target):
+    d = target - start
+    h = jnp.array([d[0], d[1], 0.0], dtype=d.dtype)
+    hn = jnp.sqrt(h[0] ** 2 + h[1] ** 2)
+    # A UAV straight above/below its mission point has no horizontal direction: use +x.
+    safe = hn > 1e-9
+    e_along = jnp.where(safe, h / jnp.where(safe, hn, 1.0), jnp.array([1.0, 0.0, 0.0], d.dtype))
+    e_up = jnp.array([0.0, 0.0, 1.0], dtype=d.dtype)
+    e_cross = jnp.cross(e_up, e_along)
+    return e_along, e_cross, e_up
+
+
+def make_domain(
+    start: Float[Array, "3"],
+    target: Float[Array, "3"],
+    *,
+    pa: Float[Array, "3"],
+    aux_offset: Float[Array, "3"],
+    ceiling,
+    min_clearance,
+    n_key: int,
+    full_box: Float[Array, "2 3"] | None = None,
+) -> PairDomain:
+    """Build the feasible domain of one pair (Alg. 3).
+
+    Args:
+        start, target: U and T, [3].
+        pa: Pa = [Δx, Δy, Δz], half-widths of each key point's box in the section frame.
+        aux_offset: [along, cross, up] offset of the auxiliary point from U.
+        ceiling: altitude cap of key points (Alg. 3, line 8).
+        min_clearance: key points are lifted to at least this height above the ground.
+        n_key: K, the number of key points (static).
+        full_box: when given ([[xmin, ymin, zmin], [xmax, ymax, zmax]]), full-space mode:
+            every key point ranges over this whole box (FS-ADEA).
+    """
+    start = jnp.asarray(start)
+    target = jnp.asarray(target, dtype=start.dtype)
+    e_along, e_cross, e_up = _section_frame(start, target)
+    aux_offset = jnp.asarray(aux_offset, dtype=start.dtype)
+    aux = start + aux_offset[0] * e_along + aux_offset[1] * e_cross + aux_offset[2] * e_up
+    aux = aux.at[2].set(jnp.minimum(aux[2], ceiling))
+    frac = jnp.arange(1, n_key + 1, dtype=start.dtype) / (n_key + 1)
+    if full_box is None:
+        centers = start[None, :] + frac[:, None] * (target - start)[None, :]
+        frame = jnp.stack([e_along, e_cross, e_up], axis=1)
+        half = jnp.asarray(pa, dtype=start.dtype)
+    else:
+        full_box = jnp.asarray(full_box, dtype=start.dtype)
+        centers = jnp.broadcast_to(0.5 * (full_box[0] + full_box[1]), (n_key, 3))
+        frame = jnp.eye(3, dtype=start.dtype)
+        half = 0.5 * (full_box[1] - full_box[0])
+    return PairDomain(
+        start=start,
+        target=target,
+        aux=aux,
+        centers=centers,
+        frame=frame,
+        half=half,
+        along=e_along,
+        ceiling=jnp.asarray(ceiling, start.dtype),
+        min_clearance=jnp.asarray(min_clearance, start.dtype),
+    )
+
+
+def _place(dom: PairDomain, g: Float[Array, "K 3"], terrain) -> Float[Array, "K 3"]:
+    """Unit-cube genes → points, ceiling cap and terrain lift (no ordering)."""
+    local = (2.0 * g - 1.0) * dom.half
+    pts = dom.centers + local @ dom.frame.T
+    z = jnp.minimum(pts[:, 2], dom.ceiling)
+    ground = terrain.height(pts[:, :2])
+    z = jnp.maximum(z, ground + dom.min_clearance)
+    return pts.at[:, 2].set(z)
+
+
+def genes_to_key_points(dom: PairDomain, genes: Float[Array, "G"], terrain) -> Float[Array, "K 3"]:
+    """Map one individual's genes (3K values in [0, 1]) to its K key points, ordered along track."""
+    k = dom.centers.shape[0]
+    pts = _place(dom, genes.reshape(k, 3), terrain)
+    s = (pts - dom.start) @ dom.along
+    return pts[jnp.argsort(s)]
+
+
+def control_points(dom: PairDomain, key_points: Float[Array, "K 3"]) -> Float[Array, "C 3"]:
+    """The B-spline control points L = (U, A, k_1..k_K, T) of Section 4.3."""
+    return jnp.concatenate([dom.start[None], dom.aux[None], key_points, dom.target[None]], axis=0)
+
+
+def turn_cosines(polyline: Float[Array, "C 3"]) -> Float[Array, "C-2"]:
+    """cos of the angle α at each interior vertex between its two neighbours (α = 180° straight).
+
+    The paper's limit 120° ≤ α ≤ 180° is ``cos α <= -0.5``. Zero-length legs give
+    cos α = -1 (no turn), so the value is always finite.
+    """
+    a = polyline[:-2] - polyline[1:-1]
+    b = polyline[2:] - polyline[1:-1]
+    na2 = jnp.sum(a * a, axis=-1)
+    nb2 = jnp.sum(b * b, axis=-1)
+    ok = (na2 > 1e-18) & (nb2 > 1e-18)
+    denom = jnp.sqrt(jnp.where(ok, na2 * nb2, 1.0))
+    c = jnp.where(ok, jnp.sum(a * b, axis=-1) / denom, -1.0)
+    return jnp.clip(c, -1.0, 1.0)
+
+
+def sample_genes(
+    key: PRNGKeyArray,
+    dom: PairDomain,
+    terrain,
+    threats,
+    *,
+    n_candidates: int,
+    max_turn_deg,
+) -> Float[Array, "G"]:
+    """Algorithm 3 in fixed shape: one individual whose key points avoid threats and sharp turns.
+
+    Key points are drawn in order k_1..k_K. For each, ``n_candidates`` candidates are drawn
+    uniformly in its box; a candidate passes when it is outside every radar and no-fly zone
+    and the angle (k_{i-2}, k_{i-1}, candidate) is within [180° − max_turn, 180°] (k_0 = A,
+    k_{-1} = U). The first passing candidate is kept (``argmax`` of the mask); when none
+    passes, the one with the smallest violation.
+    """
+    k = dom.centers.shape[0]
+    cos_lim = jnp.cos(jnp.pi - jnp.deg2rad(max_turn_deg))
+    keys = jr.split(key, k)
+
+    def body(carry, inp):
+        prev2, prev = carry
+        subkey, center = inp
+        g = jr.uniform(subkey, (n_candidates, 3), dtype=dom.start.dtype)
+        one = eqx.tree_at(lambda d: d.centers, dom, center[None, :])
+        pts = jax.vmap(lambda gi: _place(one, gi[None, :], terrain)[0])(g)
+        inside = jax.vmap(lambda p: jnp.sum(threats.inside_radar(p)) + jnp.sum(threats.inside_nofly(p)))(pts)
+        poly = jax.vmap(lambda p: jnp.stack([prev2, prev, p]))(pts)
+        c = jax.vmap(lambda q: turn_cosines(q)[0])(poly)
+        angle_violation = jnp.maximum(c - cos_lim, 0.0)
+        ok = (inside == 0) & (angle_violation <= 0.0)
+        score = inside.astype(g.dtype) + angle_violation
+        pick = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmin(score))
+        return (prev, pts[pick]), g[pick]
+
+    _, genes = jax.lax.scan(body, (dom.start, dom.aux), (keys, dom.centers))
+    return genes.reshape(-1)

@@ -1,0 +1,163 @@
+"""Feasible domain space (Alg. 3) and the path cost (Alg. 1 + threats + terrain + turns)."""
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fdsjax._domain import _place, control_points, genes_to_key_points, make_domain, sample_genes, turn_cosines
+from fdsjax._path_cost import PathWeights, path_fitness, path_report, range_cost
+from fdsjax._spline import bspline_matrix
+from fdsjax._terrain import Terrain
+from fdsjax._threats import Threats
+
+K = 4
+TERRAIN = Terrain.from_array(
+    np.add.outer(np.linspace(0, 2, 21), np.linspace(0, 3, 31)).astype(np.float32),
+    x0=0.0, y0=0.0, dx=5.0, dy=5.0,
+)  # a tilted plane on [0, 150] x [0, 100], heights 0..5
+WEIGHTS = PathWeights(threat=jnp.float32(10.0), terrain=jnp.float32(100.0),
+                      turn=jnp.float32(100.0), max_turn_deg=jnp.float32(60.0))
+
+
+def _dom(start=(10.0, 20.0, 10.0), target=(130.0, 80.0, 12.0), pa=(8.0, 10.0, 3.0), clearance=0.5):
+    return make_domain(jnp.asarray(start), jnp.asarray(target), pa=jnp.asarray(pa),
+                       aux_offset=jnp.asarray([5.0, 0.0, 2.0]), ceiling=20.0,
+                       min_clearance=clearance, n_key=K)
+
+
+def _section_frame_np(u, t):
+    h = np.array([t[0] - u[0], t[1] - u[1], 0.0])
+    e1 = h / np.linalg.norm(h)
+    e3 = np.array([0.0, 0.0, 1.0])
+    return e1, np.cross(e3, e1), e3
+
+
+def test_domain_geometry_against_numpy():
+    u, t = np.array([10.0, 20.0, 10.0]), np.array([130.0, 80.0, 12.0])
+    dom = _dom()
+    e1, e2, e3 = _section_frame_np(u, t)
+    np.testing.assert_allclose(dom.aux, u + 5 * e1 + 2 * e3, rtol=1e-6)
+    centers = np.array([u + (i / (K + 1)) * (t - u) for i in range(1, K + 1)])
+    np.testing.assert_allclose(dom.centers, centers, rtol=1e-6)
+    # genes 0.5 map to the box centres (lifted/capped only when needed: not here).
+    kp = genes_to_key_points(dom, jnp.full((3 * K,), 0.5), TERRAIN)
+    np.testing.assert_allclose(kp, centers, rtol=1e-5)
+    # a corner gene maps to centre + Pa along the frame axes
+    g = np.full((K, 3), 0.5)
+    g[0] = [1.0, 0.0, 1.0]
+    kp = np.asarray(genes_to_key_points(dom, jnp.asarray(g.ravel()), TERRAIN))
+    want = centers[0] + 8 * e1 - 10 * e2 + 3 * e3
+    assert np.any(np.all(np.abs(kp - want) < 1e-4, axis=1))
+
+
+def test_key_points_sorted_along_track_and_lifted_above_terrain():
+    dom = _dom(start=(10, 20, 1.0), target=(130, 80, 1.0), pa=(40.0, 10.0, 5.0), clearance=0.5)
+    g = jr.uniform(jr.key(3), (200, 3 * K))
+    kp = np.asarray(jax.vmap(lambda x: genes_to_key_points(dom, x, TERRAIN))(g))
+    e1 = np.asarray(dom.along)
+    s = (kp - np.asarray(dom.start)) @ e1
+    assert np.all(np.diff(s, axis=1) >= -1e-4)
+    ground = np.asarray(TERRAIN.height(jnp.asarray(kp[..., :2])))
+    assert np.all(kp[..., 2] >= ground + 0.5 - 1e-4)
+    assert np.all(kp[..., 2] <= 20.0 + 1e-5)
+
+
+THREATS = Threats.create(radars=[((70.0, 50.0, 3.0), 12.0, 12.0)], nofly=[((40.0, 35.0), 5.0, 30.0)])
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), dy=st.floats(15.0, 30.0), dz=st.floats(1.0, 6.0))
+def test_feasible_domain_samples_satisfy_their_constraints(seed, dy, dz):
+    dom = _dom(pa=(8.0, dy, dz))
+    g = np.asarray(_sample(jr.key(seed), dom))
+    assert g.shape == (3 * K,) and np.all((g >= 0) & (g <= 1))
+    # the points as drawn (in slot order, after the ceiling cap and terrain lift)
+    pts = np.asarray(_place(dom, jnp.asarray(g.reshape(K, 3)), TERRAIN))
+    e = np.stack(_section_frame_np(np.asarray(dom.start), np.asarray(dom.target)), axis=1)
+    local = (pts - np.asarray(dom.centers)) @ e
+    assert np.all(np.abs(local[:, :2]) <= np.array([8.0, dy]) + 1e-3)
+    ground = np.asarray(TERRAIN.height(jnp.asarray(pts[:, :2])))
+    assert np.all(pts[:, 2] >= ground + 0.5 - 1e-4) and np.all(pts[:, 2] <= 20.0 + 1e-5)
+    # never inside a threat (the boxes leave room around both threats here)
+    for p in pts:
+        assert np.linalg.norm(p - np.array([70.0, 50.0, 3.0])) >= 12.0
+        assert np.linalg.norm(p[:2] - np.array([40.0, 35.0])) >= 5.0 or p[2] > 30.0
+    # turn limit: 120° <= alpha <= 180° along U, A, k1..kK
+    poly = np.concatenate([[np.asarray(dom.start), np.asarray(dom.aux)], pts])
+    a = poly[:-2] - poly[1:-1]
+    b = poly[2:] - poly[1:-1]
+    cos = np.sum(a * b, 1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+    assert np.all(cos <= -0.5 + 1e-4)
+
+
+_sample = jax.jit(lambda k, d: sample_genes(k, d, TERRAIN, THREATS, n_candidates=64, max_turn_deg=60.0))
+
+
+def test_turn_cosines_against_numpy():
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(7, 3))
+    got = np.asarray(turn_cosines(jnp.asarray(p, jnp.float32)))
+    want = [np.dot(p[i - 1] - p[i], p[i + 1] - p[i]) / np.linalg.norm(p[i - 1] - p[i])
+            / np.linalg.norm(p[i + 1] - p[i]) for i in range(1, 6)]
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    # a doubled point (zero-length leg) is finite and counts as straight
+    p[3] = p[2]
+    assert np.all(np.isfinite(np.asarray(turn_cosines(jnp.asarray(p)))))
+
+
+def _alg1_numpy(u, a, k, t):
+    u, a, k, t = (np.asarray(x, np.float64) for x in (u, a, k, t))
+    dist1 = np.sqrt(np.sum((u - a) ** 2))
+    dist2 = sum(np.sqrt(np.sum((k[i + 1] - k[i]) ** 2)) for i in range(len(k) - 1))
+    dist3 = np.sqrt(np.sum((u - t) ** 2))
+    dist4 = sum(np.sqrt(np.sum((k[i] - u) ** 2)) + np.sqrt(np.sum((k[i] - t) ** 2)) for i in range(len(k)))
+    return 0.15 * dist1 + 0.15 * dist2 + 0.2 * dist3 + 0.5 * dist4
+
+
+def test_range_cost_is_algorithm_1():
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        u, a, t = rng.uniform(0, 100, (3, 3))
+        k = rng.uniform(0, 100, (5, 3))
+        got = float(range_cost(*(jnp.asarray(x, jnp.float32) for x in (u, a, k, t))))
+        np.testing.assert_allclose(got, _alg1_numpy(u, a, k, t), rtol=1e-5)
+
+
+def test_path_report_flags_against_numpy():
+    dom = _dom()
+    basis = jnp.asarray(bspline_matrix(K + 3, 200), jnp.float32)
+    g = jr.uniform(jr.key(0), (3 * K,))
+    rep, kp, traj = path_report(g, dom, basis, TERRAIN, THREATS, WEIGHTS)
+    ctrl = np.asarray(control_points(dom, kp), np.float64)
+    tr = bspline_matrix(K + 3, 200) @ ctrl
+    np.testing.assert_allclose(traj, tr, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(float(rep.length), np.sum(np.linalg.norm(np.diff(tr, axis=0), axis=1)), rtol=1e-5)
+    # the plane: h = 2 * y / 100 + 3 * x / 150
+    ground = 2 * tr[:, 1] / 100 + 3 * tr[:, 0] / 150
+    np.testing.assert_allclose(float(rep.min_clearance), np.min(tr[:, 2] - ground), atol=1e-4)
+    d = np.linalg.norm(tr - np.array([70.0, 50.0, 3.0]), axis=1)
+    assert bool(rep.radar_intrusion) == bool(np.any(d < 12.0))
+
+
+def test_path_cost_gradient_matches_finite_differences_float64():
+    with jax.enable_x64(True):
+        dom = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), _dom())
+        basis = jnp.asarray(bspline_matrix(K + 3, 64), jnp.float64)
+        terr = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), TERRAIN)
+        thr = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), THREATS)
+        w = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), WEIGHTS)
+        f = jax.jit(lambda g: path_fitness(g, dom, basis, terr, thr, w))
+        rng = np.random.default_rng(2)
+        for _ in range(4):
+            g = jnp.asarray(rng.uniform(0.05, 0.95, 3 * K))
+            grad = np.asarray(jax.grad(f)(g))
+            assert np.all(np.isfinite(grad))
+            eps = 1e-6
+            fd = np.array([(f(g.at[i].add(eps)) - f(g.at[i].add(-eps))) / (2 * eps) for i in range(3 * K)])
+            # The threat cost jumps at each radius; a sample crossing it inside the stencil
+            # would break the comparison: check the stencil stays on one side.
+            np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-4)

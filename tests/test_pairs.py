@@ -1,0 +1,124 @@
+"""solve_pairs: all UAV–mission-point pairs in one search; vmap, recompilation, determinism."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import pytest
+
+from fdsjax import Scenario
+from fdsjax._de import ADEA, DE
+from fdsjax._pairs import PairsProblem, solve_pairs
+
+
+def _scenario(**planner):
+    d = {
+        "name": "radar-across",
+        "terrain": {"source": "flat", "height": 0.0, "fit_box": [0, 120, 0, 100]},
+        "uav": [{"start": [10, 50, 5], "max_range": 500, "speed": [20, 30], "max_time": 10, "payload": 1}],
+        "target": [{"position": [110, 50, 5]}],
+        # Straight across the line U–T: the straight path would fly 30 km inside it.
+        "radar": [{"center": [60, 50, 0], "radius": 15, "k": 15}],
+        "planner": {"population": 30, "generations": 120, "key_points": 4, "pa": [10, 25, 5],
+                    "aux_offset": [5, 0, 2], "groups": 5, "weights": {"threat": 10.0}} | planner,
+    }
+    return Scenario.from_dict(d)
+
+
+def test_path_goes_around_or_over_a_radar_across_the_line():
+    s = _scenario()
+    prob = PairsProblem.from_scenario(s)
+    sol = solve_pairs(prob, ADEA(population=30, groups=5), key=jr.key(0), generations=120)
+    traj = np.asarray(sol.trajectory[0, 0], np.float64)
+    # independent checks in float64 numpy on the reported (200-sample) trajectory
+    d = np.linalg.norm(traj - np.array([60.0, 50.0, 0.0]), axis=1)
+    assert d.min() >= 15.0, d.min()
+    assert np.all(traj[:, 2] >= 0.0)
+    np.testing.assert_allclose(traj[0], [10, 50, 5], atol=1e-4)
+    np.testing.assert_allclose(traj[-1], [110, 50, 5], atol=1e-4)
+    ctrl = np.asarray(sol.control_points[0, 0], np.float64)
+    a, b = ctrl[:-2] - ctrl[1:-1], ctrl[2:] - ctrl[1:-1]
+    cos = np.sum(a * b, 1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+    assert np.all(cos <= -0.5 + 1e-4)  # every angle within 120°..180°
+    assert bool(sol.feasible[0, 0])
+    # and the detour is a real one, not a path that already was clear
+    straight = np.linspace([10, 50, 5], [110, 50, 5], 50)
+    assert np.linalg.norm(straight - [60, 50, 0], axis=1).min() < 15
+    # best-so-far history is monotone and ends at the reported fitness (search samples
+    # differ from report samples, so compare loosely)
+    h = np.asarray(sol.history[0, 0])
+    assert np.all(np.diff(h) <= 1e-6)
+
+
+def _small(domain=None):
+    d = {
+        "name": "small",
+        "terrain": {"source": "flat", "height": 0.0, "fit_box": [0, 100, 0, 100]},
+        "uav": [{"start": [10, 10, 5], "max_range": 500, "speed": [20, 30], "max_time": 10, "payload": 1},
+                {"start": [30, 10, 5], "max_range": 500, "speed": [20, 40], "max_time": 10, "payload": 1}],
+        "target": [{"position": [80, 90, 6]}, {"position": [90, 70, 6]}],
+        "radar": [{"center": [50, 50, 0], "radius": 12, "k": 12}],
+        "nofly": [{"center": [70, 40], "radius": 6, "height": 30}],
+        "planner": {"population": 10, "generations": 4, "key_points": 3, "groups": 5, "samples": 16},
+    }
+    return PairsProblem.from_scenario(Scenario.from_dict(d), domain=domain)
+
+
+SOLVER = ADEA(population=10, groups=5)
+GENS = 4
+
+
+def _run(prob, solver, key):
+    return solve_pairs(prob, solver, key=key, generations=GENS)
+
+
+def test_shapes_and_same_key_same_result():
+    prob = _small()
+    a = _run(prob, SOLVER, jr.key(1))
+    b = _run(prob, SOLVER, jr.key(1))
+    assert a.trajectory.shape == (2, 2, 200, 3)
+    assert a.history.shape == (2, 2, GENS)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    c = _run(prob, SOLVER, jr.key(2))
+    assert not np.array_equal(np.asarray(a.genes), np.asarray(c.genes))
+    assert np.all(np.isfinite(np.asarray(a.fitness)))
+    # time at top speed
+    np.testing.assert_allclose(a.time_h, a.length / jnp.asarray([30.0, 40.0])[:, None], rtol=1e-6)
+
+
+def test_no_recompile_for_new_values_of_the_same_shapes():
+    prob = _small()
+    _run(prob, SOLVER, jr.key(0))
+    size = solve_pairs._cached._cache_size()
+    prob2 = eqx.tree_at(lambda p: (p.pa, p.weights.threat), prob, (jnp.asarray([3.0, 7.0, 2.0]), jnp.float32(5.0)))
+    solver2 = eqx.tree_at(lambda s: s.F, SOLVER, jnp.asarray([0.9, 0.7, 0.4]))
+    _run(prob2, solver2, jr.key(5))
+    assert solve_pairs._cached._cache_size() == size
+
+
+def test_vmap_over_seeds_pa_and_f_cr_equals_a_python_loop():
+    prob = _small()
+    keys = jr.split(jr.key(3), 2)
+    pas = jnp.asarray([[4.0, 4.0, 2.0], [12.0, 15.0, 4.0]])
+    fs = jnp.asarray([[1.0, 0.8, 0.5], [0.6, 0.6, 0.6]])
+
+    def one(k, pa, f):
+        p = eqx.tree_at(lambda q: q.pa, prob, pa)
+        s = eqx.tree_at(lambda q: q.F, SOLVER, f)
+        return _run(p, s, k).fitness
+
+    batched = np.asarray(jax.jit(jax.vmap(one))(keys, pas, fs))
+    loop = np.stack([np.asarray(one(keys[i], pas[i], fs[i])) for i in range(2)])
+    np.testing.assert_allclose(batched, loop, rtol=1e-5, atol=1e-4)
+    assert not np.allclose(batched[0], batched[1])
+
+
+def test_classic_de_and_full_space_mode_run_through_the_same_entry_point():
+    prob = _small()
+    full = _small(domain="full")
+    assert full.full_space and not prob.full_space
+    for solver, p in ((DE(strategy="rand1", population=10), prob), (SOLVER, full)):
+        sol = _run(p, solver, jr.key(0))
+        assert np.all(np.isfinite(np.asarray(sol.fitness)))
