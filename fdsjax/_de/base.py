@@ -1,0 +1,571 @@
+"""The differential-evolution machinery shared by every solver (Section 2.2, Eq. 1-7).
+
+A solver is an immutable :class:`AbstractSolver` Module whose array fields are its float
+hyperparameters (so ``jax.vmap`` over solver instances works) and whose static fields are sizes
+and names. It offers ``init(key, problem) -> State`` and ``step(key, state, problem) ->
+(State, Info)``; :func:`solve` runs ``step`` in one ``lax.scan`` over the generations.
+
+Everything is written for ONE problem (one population ``[NP, D]``); callers ``vmap`` over
+problems, seeds or hyperparameters.
+
+The operators, and the readings of the paper they fix:
+
+- initial population (Eq. 1-2): uniform in the box, or ``NP`` draws of ``Problem.sample``;
+- mutation (Eq. 3-5 and Algorithm 4): :func:`mutate` with per-individual strategy codes
+  :data:`RAND_1` (I), :data:`TARGET_TO_BEST_2` (II), :data:`BEST_1` (III). Every strategy adds
+  ONE scaled difference ``F * (x_r2 - x_r3)``; indices ``r1, r2, r3`` are mutually distinct and
+  differ from ``i`` (:func:`draw_indices`). Eq. (4) and Eq. (5) print their difference as
+  ``x_r1 - x_r2``; since ``(r1, r2, r3)`` is a uniformly random ordered triple, ``x_r2 - x_r3``
+  is the same random vector, which lets all strategies share one difference;
+- bound handling: :func:`reflect` mirrors out-of-box genes back into ``[lower, upper]``
+  (periodically, so far overshoots land inside too);
+- binomial crossover (Eq. 6): :func:`binomial_crossover` with a forced ``j_rand``; a gene comes
+  from the mutant when ``rand < CR`` (strict, so ``CR = 0`` takes exactly the ``j_rand`` gene
+  and ``CR = 1`` takes every gene; Eq. 6 prints ``<=``, which differs only when ``rand``
+  equals ``CR`` exactly);
+- greedy selection (Eq. 7): :func:`greedy_select`. The paper prints ``f(u) >= f(x)`` (a
+  maximisation reading); fdsjax minimises and keeps the trial when ``f(u) <= f(x)`` (ties go to
+  the trial, which lets a population drift across plateaus).
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+from jaxtyping import Array, Float, Int, PRNGKeyArray, PyTree, Shaped, UInt32
+
+__all__ = [
+    "BEST_1",
+    "N_STRATEGIES",
+    "RAND_1",
+    "TARGET_TO_BEST_2",
+    "AbstractSolver",
+    "Info",
+    "Problem",
+    "Solution",
+    "State",
+    "binomial_crossover",
+    "de_generation",
+    "draw_indices",
+    "evaluate",
+    "greedy_select",
+    "init_state",
+    "mutate",
+    "random_words",
+    "reflect",
+    "solve",
+    "stable_ranks",
+    "words_to_int",
+    "words_to_uniform",
+]
+
+#: Strategy I of Algorithm 4, DE/rand/1 (Eq. 3): ``x_r1 + F (x_r2 - x_r3)``.
+RAND_1 = 0
+#: Strategy II of Algorithm 4, "DE/target-to-best/2" as printed there:
+#: ``x_i + F (x_best - x_i) + F (x_r2 - x_r3)``. This is also DE/current-to-best/1 (Eq. 5).
+TARGET_TO_BEST_2 = 1
+#: Strategy III of Algorithm 4, DE/best/1 (Eq. 4): ``x_best + F (x_r2 - x_r3)``.
+BEST_1 = 2
+#: Length of :attr:`Info.strategy_counts`.
+N_STRATEGIES = 3
+
+
+def float_dtype():
+    """The default float dtype (float32, or float64 under ``jax.enable_x64``)."""
+    return jnp.result_type(float)
+
+
+def as_float_array(x) -> Array:
+    """Converter for float array fields: a strongly typed default-float array.
+
+    Strong typing matters: a weakly typed leaf (from a Python float) and a strongly typed one
+    have different abstract values, so mixing them between calls would recompile.
+    """
+    return jnp.asarray(x, dtype=float_dtype())
+
+
+def concrete(x) -> np.ndarray | None:
+    """``x`` as a numpy array when its value is known (not a tracer), else ``None``."""
+    try:
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+
+
+def check_int(name: str, value: object, minimum: int) -> int:
+    """``value`` as an int ``>= minimum``, or a ``ValueError`` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        kind = type(value).__name__
+        raise ValueError(f"{name} must be an int, got {value!r} of type {kind}")  # noqa: TRY004
+    if int(value) < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {int(value)}")
+    return int(value)
+
+
+def check_rates(name: str, value: Array, *, lo: float, hi: float | None) -> None:
+    """Raise ``ValueError`` naming ``name`` when a concrete ``value`` leaves ``[lo, hi]``."""
+    v = concrete(value)
+    if v is None:  # traced (e.g. built inside vmap): nothing to check on the host
+        return
+    bad = ~np.isfinite(v) | (v < lo) | ((v > hi) if hi is not None else False)
+    if np.any(bad):
+        span = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
+        raise ValueError(f"{name} must be finite and in {span}, got {v.tolist()}")
+
+
+# Random numbers. A generation draws ONE flat block of 32-bit words from its key, and the
+# operators below take their slice of words as input: on CPU a flat `jr.bits` is several times
+# cheaper (and much faster to compile) than separate `randint`/`uniform`/`permutation` calls on
+# small 2-D shapes, and random numbers dominate a generation's cost when the objective is cheap.
+# It also makes every operator a deterministic function that tests can feed with numpy words.
+
+
+def random_words(key: PRNGKeyArray, shape: tuple[int, ...]) -> UInt32[Array, "*shape"]:
+    """Uniform 32-bit words of the given shape, drawn as one flat ``jr.bits`` call."""
+    return jr.bits(key, (math.prod(shape),), dtype=jnp.uint32).reshape(shape)
+
+
+def words_to_uniform(words: UInt32[Array, "*s"], dtype=None) -> Float[Array, "*s"]:
+    """Uniform floats in ``[0, 1)`` on the grid ``k / 2**24`` from the top 24 bits of each word."""
+    dtype = float_dtype() if dtype is None else dtype
+    return (words >> 8).astype(dtype) * jnp.asarray(2.0**-24, dtype)
+
+
+def words_to_int(words: UInt32[Array, "*s"], n) -> Int[Array, "*s"]:
+    """Integers in ``[0, n)`` as ``word % n`` (int32; ``n`` broadcasts against ``words``).
+
+    The modulo bias is below ``n / 2**32`` (``< 1e-6`` for any population size in use); it buys
+    one word per integer instead of ``jr.randint``'s two.
+    """
+    return (words % jnp.asarray(n, jnp.uint32)).astype(jnp.int32)
+
+
+def stable_ranks(x: Shaped[Array, "*batch n"]) -> Int[Array, "*batch n"]:
+    """The rank of each entry along the last axis, ties broken by position (a stable argsort's
+    inverse): ``ranks[..., i] = #{j : x_j < x_i or (x_j == x_i and j < i)}``.
+
+    Short rows use an ``O(n^2)`` comparison count, which vectorises and beats XLA's comparator
+    sort on CPU by an order of magnitude for the population sizes DE uses; long rows use
+    ``argsort``. Both give the same result. ``x`` must not contain NaN.
+    """
+    n = x.shape[-1]
+    i = jnp.arange(n, dtype=jnp.int32)
+    if n <= _PAIRWISE_RANK_MAX:
+        xi, xj = x[..., :, None], x[..., None, :]
+        before = (xj < xi) | ((xj == xi) & (i[None, :] < i[:, None]))
+        return jnp.sum(before, axis=-1, dtype=jnp.int32)
+    order = jnp.argsort(x, axis=-1, stable=True)
+    flat = order.reshape(-1, n)
+    ranks = jax.vmap(lambda o: jnp.zeros(n, jnp.int32).at[o].set(i))(flat)
+    return ranks.reshape(x.shape)
+
+
+_PAIRWISE_RANK_MAX = 128
+
+
+class Problem(eqx.Module):
+    """Minimise ``fn(x, args)`` over the box ``lower <= x <= upper``.
+
+    Attributes:
+        fn: the objective of ONE individual, ``fn(x: [D], args) -> scalar``. Static (hashed by
+            identity): reuse the same function object between calls to avoid recompiling.
+            Non-finite values (NaN, +-inf) count as +inf (a failed individual, never selected
+            over a finite one).
+        lower: lower bounds ``[D]`` (a leading batch axis is allowed when the problem is to be
+            vmapped over, e.g. ``[pairs, D]``).
+        upper: upper bounds, the same shape as ``lower``; ``lower <= upper``.
+        args: any pytree handed to ``fn`` and ``sample``; array leaves are traced, so new
+            values of the same shapes do not recompile.
+        sample: draws ONE initial individual, ``sample(key, args) -> [D]`` (e.g. the feasible
+            domain sampler of Algorithm 3). ``None``: uniform in the box (Eq. 1-2). Samples
+            outside the box are reflected into it.
+    """
+
+    fn: Callable[[Float[Array, " D"], PyTree], Float[Array, ""]] = eqx.field(static=True)
+    lower: Float[Array, "*batch D"] = eqx.field(converter=as_float_array)
+    upper: Float[Array, "*batch D"] = eqx.field(converter=as_float_array)
+    args: PyTree = None
+    sample: Callable[[PRNGKeyArray, PyTree], Float[Array, " D"]] | None = eqx.field(
+        static=True, default=None
+    )
+
+    def __check_init__(self):
+        if not callable(self.fn):
+            raise ValueError(f"fn must be callable, got {type(self.fn).__name__}")  # noqa: TRY004
+        if self.sample is not None and not callable(self.sample):
+            raise ValueError(f"sample must be callable or None, got {type(self.sample).__name__}")
+        if self.lower.ndim < 1:
+            raise ValueError(f"lower must have shape [D], got shape {self.lower.shape}")
+        if self.lower.shape != self.upper.shape:
+            raise ValueError(
+                f"lower and upper must have the same shape, got {self.lower.shape} and "
+                f"{self.upper.shape}"
+            )
+        lo, hi = concrete(self.lower), concrete(self.upper)
+        if lo is not None and hi is not None:
+            if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+                raise ValueError("lower and upper must be finite")
+            if np.any(lo > hi):
+                where = np.argwhere(lo > hi)[0].tolist()
+                raise ValueError(f"lower must be <= upper, but not at index {where}")
+
+
+class State(eqx.Module):
+    """The state of a DE run between generations.
+
+    Attributes:
+        population: the individuals ``x_i(g)``, ``[NP, D]``, every one inside the box.
+        fitness: ``f(x_i(g))``, ``[NP]``; non-finite objective values are stored as +inf.
+        best_x: the population's best individual (lowest fitness; the first on ties), ``[D]``.
+            Under greedy selection this is also the best individual ever seen.
+        best_f: its fitness, a scalar; non-increasing over generations.
+        generation: how many generations have been run (0 after ``init``).
+    """
+
+    population: Float[Array, "NP D"]
+    fitness: Float[Array, " NP"]
+    best_x: Float[Array, " D"]
+    best_f: Float[Array, ""]
+    generation: Int[Array, ""]
+
+
+class Info(eqx.Module):
+    """What one generation reports (stacked over generations in :class:`Solution`).
+
+    Attributes:
+        best_f: the best fitness after the generation (best so far).
+        mean_f: the population's mean fitness after the generation (+inf if any is +inf).
+        strategy_counts: how many individuals used strategy I (DE/rand/1), II (target-to-best)
+            and III (DE/best/1) this generation; a classic DE counts all of its population
+            under its one strategy (current-to-best/1 under II, see :data:`TARGET_TO_BEST_2`).
+    """
+
+    best_f: Float[Array, ""]
+    mean_f: Float[Array, ""]
+    strategy_counts: Int[Array, " 3"]
+
+
+class Solution(eqx.Module):
+    """The result of :func:`solve`.
+
+    Attributes:
+        best_x: the best individual found, ``[D]``.
+        best_f: its fitness.
+        history: best-so-far fitness after each generation, ``[G]`` (non-increasing).
+        info: :class:`Info` stacked over generations (each leaf has a leading ``[G]`` axis).
+        state: the final :class:`State`.
+    """
+
+    best_x: Float[Array, " D"]
+    best_f: Float[Array, ""]
+    history: Float[Array, " G"]
+    info: Info
+    state: State
+
+
+class AbstractSolver(eqx.Module):
+    """A population-based minimiser over a box: ``init`` then repeated ``step``.
+
+    Every concrete solver has a static int field ``population`` (``NP``). It is not declared
+    here so that each solver can order its own fields (``DE("best1")``).
+    """
+
+    @abc.abstractmethod
+    def init(self, key: PRNGKeyArray, problem: Problem) -> State:
+        """The generation-0 state: an initial population and its fitness."""
+
+    @abc.abstractmethod
+    def step(self, key: PRNGKeyArray, state: State, problem: Problem) -> tuple[State, Info]:
+        """One generation: mutation, crossover, bound handling, selection."""
+
+
+def _check_box(problem: Problem) -> None:
+    if problem.lower.ndim != 1:
+        raise ValueError(
+            f"problem.lower must have shape [D] inside solve, got {problem.lower.shape}; "
+            "to solve a batch of problems, jax.vmap over solve"
+        )
+
+
+def evaluate(problem: Problem, population: Float[Array, "NP D"]) -> Float[Array, " NP"]:
+    """The fitness of every individual: ``vmap`` of ``problem.fn``; non-finite values → +inf.
+
+    Failure is data: an objective that returns NaN or +-inf for an individual makes that
+    individual the worst possible (+inf), instead of poisoning ``argmin`` and the means.
+    (-inf is treated as a failure too rather than as an unbeatable optimum.)
+
+    Args:
+        problem: the problem whose ``fn`` and ``args`` are used.
+        population: ``[NP, D]`` individuals.
+
+    Returns:
+        ``[NP]`` fitness values in the population's dtype, never NaN.
+    """
+    f = jax.vmap(problem.fn, in_axes=(0, None))(population, problem.args)
+    f = jnp.asarray(f)
+    if f.shape != population.shape[:1]:
+        raise ValueError(f"problem.fn must return a scalar per individual, got shape {f.shape[1:]}")
+    f = f.astype(population.dtype)
+    return jnp.where(jnp.isfinite(f), f, jnp.inf)
+
+
+def reflect(
+    x: Float[Array, "*shape D"], lower: Float[Array, " D"], upper: Float[Array, " D"]
+) -> Float[Array, "*shape D"]:
+    """Bound handling: mirror out-of-box genes back into ``[lower, upper]``.
+
+    A gene ``d`` beyond a bound lands ``d`` inside it. Far overshoots are reflected
+    periodically (the box is unfolded with period ``2 (upper - lower)``), then clipped against
+    rounding. Genes already inside are returned unchanged, bit for bit. Non-finite genes go to
+    a bound (``+inf → upper``, ``-inf → lower``) or, for NaN, to the box's centre. A box of
+    zero width yields ``lower``.
+
+    Args:
+        x: genes, any leading shape, last axis ``D``.
+        lower, upper: the box, ``[D]`` (broadcast against ``x``).
+
+    Returns:
+        genes of the same shape inside ``[lower, upper]``.
+    """
+    width = upper - lower
+    period = 2 * width
+    y = jnp.mod(x - lower, jnp.where(period > 0, period, 1))
+    y = jnp.where(y > width, period - y, y)
+    out = jnp.clip(lower + y, lower, upper)
+    out = jnp.where((x >= lower) & (x <= upper), x, out)
+    out = jnp.where(x == jnp.inf, upper, out)
+    out = jnp.where(x == -jnp.inf, lower, out)
+    return jnp.where(jnp.isnan(x), jnp.clip((lower + upper) / 2, lower, upper), out)
+
+
+def draw_indices(words: UInt32[Array, "NP 3"]) -> Int[Array, "NP 3"]:
+    """For each individual ``i``, indices ``r1, r2, r3``: mutually distinct and all ``!= i``.
+
+    Each row is uniform (up to the modulo bias of :func:`words_to_int`) over the
+    ``(NP-1)(NP-2)(NP-3)`` ordered triples. Fixed shape and ``O(NP)``: ``r1`` is drawn from
+    ``NP - 1`` values and stepped past ``i``; ``r2`` from ``NP - 2`` values stepped past the
+    sorted ``{i, r1}``; ``r3`` from ``NP - 3`` values stepped past the sorted ``{i, r1, r2}``.
+
+    Args:
+        words: ``[NP, 3]`` uniform random 32-bit words (:func:`random_words`); ``NP >= 4``.
+
+    Returns:
+        ``[NP, 3]`` int32 indices (columns ``r1, r2, r3``).
+    """
+    n = words.shape[0]
+    check_int("population", n, 4)
+    i = jnp.arange(n, dtype=jnp.int32)
+    u = words_to_int(words, jnp.array([n - 1, n - 2, n - 3], dtype=jnp.uint32))
+
+    def skip(r, excluded_sorted):
+        # Map r ∈ [0, n - k) onto [0, n) minus k excluded values: step past each, in order.
+        for e in excluded_sorted:
+            r = r + (r >= e)
+        return r
+
+    r1 = skip(u[:, 0], (i,))
+    a, b = jnp.minimum(i, r1), jnp.maximum(i, r1)
+    r2 = skip(u[:, 1], (a, b))
+    lo, hi = jnp.minimum(a, r2), jnp.maximum(b, r2)
+    r3 = skip(u[:, 2], (lo, a + b + r2 - lo - hi, hi))
+    return jnp.stack([r1, r2, r3], axis=1)
+
+
+def mutate(
+    population: Float[Array, "NP D"],
+    best_x: Float[Array, " D"],
+    indices: Int[Array, "NP 3"],
+    strategy: Int[Array, " NP"],
+    F: Float[Array, " NP"],
+) -> Float[Array, "NP D"]:
+    """Mutant vectors ``v_i`` (Eq. 3-5, Algorithm 4), one strategy code per individual.
+
+    ``v_i = base_i + F_i (x_r2 - x_r3)`` with ``base_i`` = ``x_r1`` (:data:`RAND_1`),
+    ``x_i + F_i (x_best - x_i)`` (:data:`TARGET_TO_BEST_2`) or ``x_best`` (:data:`BEST_1`).
+
+    Args:
+        population: ``x(g)``, ``[NP, D]``.
+        best_x: ``x_best(g)``, ``[D]``.
+        indices: ``[NP, 3]`` from :func:`draw_indices` (columns ``r1, r2, r3``).
+        strategy: ``[NP]`` strategy codes in ``{0, 1, 2}``.
+        F: ``[NP]`` scale factors.
+
+    Returns:
+        ``[NP, D]`` mutants (not yet inside the box).
+    """
+    x = population
+    f = F[:, None]
+    s = strategy[:, None]
+    base = jnp.where(
+        s == RAND_1,
+        x[indices[:, 0]],
+        jnp.where(s == TARGET_TO_BEST_2, x + f * (best_x - x), best_x),
+    )
+    return base + f * (x[indices[:, 1]] - x[indices[:, 2]])
+
+
+def binomial_crossover(
+    words: UInt32[Array, "NP D1"],
+    population: Float[Array, "NP D"],
+    mutants: Float[Array, "NP D"],
+    CR: Float[Array, " NP"],
+) -> Float[Array, "NP D"]:
+    """Binomial crossover, Eq. (6): gene ``j`` of trial ``i`` is the mutant's when
+    ``rand_ij < CR_i`` or ``j = j_rand_i``, else the parent's.
+
+    ``rand_ij`` is ``words[i, j]`` as a uniform in ``[0, 1)`` (:func:`words_to_uniform`) and
+    ``j_rand_i = words[i, D] % D`` (:func:`words_to_int`), so every trial takes at least one
+    mutant gene, and ``CR = 0`` takes exactly one.
+
+    Args:
+        words: ``[NP, D + 1]`` uniform random 32-bit words (:func:`random_words`).
+        population: parents ``x(g)``, ``[NP, D]``.
+        mutants: ``v(g + 1)``, ``[NP, D]``.
+        CR: ``[NP]`` crossover rates in ``[0, 1]``.
+
+    Returns:
+        trial vectors ``u(g + 1)``, ``[NP, D]``.
+    """
+    d = population.shape[1]
+    j_rand = words_to_int(words[:, d:], d)
+    rand = words_to_uniform(words[:, :d], CR.dtype)
+    take = (rand < CR[:, None]) | (jnp.arange(d) == j_rand)
+    return jnp.where(take, mutants, population)
+
+
+def greedy_select(
+    population: Float[Array, "NP D"],
+    fitness: Float[Array, " NP"],
+    trials: Float[Array, "NP D"],
+    trial_fitness: Float[Array, " NP"],
+) -> tuple[Float[Array, "NP D"], Float[Array, " NP"]]:
+    """Greedy selection, Eq. (7), read for minimisation: keep ``u_i`` when ``f(u_i) <= f(x_i)``.
+
+    Returns:
+        the next population and its fitness; no individual's fitness ever increases.
+    """
+    take = trial_fitness <= fitness
+    return (
+        jnp.where(take[:, None], trials, population),
+        jnp.where(take, trial_fitness, fitness),
+    )
+
+
+def _with_best(population, fitness, generation) -> State:
+    i = jnp.argmin(fitness)
+    return State(population, fitness, population[i], fitness[i], generation)
+
+
+def init_state(key: PRNGKeyArray, problem: Problem, population: int) -> State:
+    """Generation 0 (Eq. 1-2): ``NP`` individuals, uniform in the box or from ``problem.sample``.
+
+    Args:
+        key: a PRNG key.
+        problem: the problem; ``lower``/``upper`` of shape ``[D]``.
+        population: ``NP``.
+
+    Returns:
+        the initial :class:`State`.
+    """
+    _check_box(problem)
+    lower, upper = problem.lower, problem.upper
+    (d,) = lower.shape
+    if problem.sample is None:
+        x = lower + words_to_uniform(random_words(key, (population, d)), lower.dtype) * (
+            upper - lower
+        )
+    else:
+        x = jax.vmap(problem.sample, in_axes=(0, None))(jr.split(key, population), problem.args)
+        x = jnp.asarray(x)
+        if x.shape != (population, d):
+            raise ValueError(
+                f"problem.sample must return one individual of shape ({d},), got {x.shape[1:]}"
+            )
+        x = x.astype(lower.dtype)
+    x = reflect(x, lower, upper)
+    return _with_best(x, evaluate(problem, x), jnp.array(0, dtype=jnp.int32))
+
+
+def de_generation(
+    key: PRNGKeyArray,
+    state: State,
+    problem: Problem,
+    strategy: Int[Array, " NP"],
+    F: Float[Array, " NP"],
+    CR: Float[Array, " NP"],
+) -> tuple[State, Info]:
+    """One DE generation with per-individual strategy, ``F`` and ``CR``.
+
+    Mutation (:func:`mutate`), binomial crossover (Eq. 6), reflection into the box,
+    evaluation, greedy selection (Eq. 7).
+
+    Args:
+        key: this generation's key.
+        state: the current state.
+        problem: the problem.
+        strategy, F, CR: ``[NP]`` per-individual strategy codes, scale factors, crossover rates.
+
+    Returns:
+        the next state and this generation's :class:`Info`.
+    """
+    _check_box(problem)
+    x = state.population
+    n, d = x.shape
+    words = random_words(key, (n, 3 + d + 1))
+    v = mutate(x, state.best_x, draw_indices(words[:, :3]), strategy, F)
+    u = reflect(binomial_crossover(words[:, 3:], x, v, CR), problem.lower, problem.upper)
+    pop, fit = greedy_select(x, state.fitness, u, evaluate(problem, u))
+    new = _with_best(pop, fit, state.generation + 1)
+    counts = jnp.sum(strategy[:, None] == jnp.arange(N_STRATEGIES), axis=0, dtype=jnp.int32)
+    return new, Info(best_f=new.best_f, mean_f=jnp.mean(fit), strategy_counts=counts)
+
+
+@eqx.filter_jit
+def _solve(solver: AbstractSolver, problem: Problem, key: PRNGKeyArray, generations: int):
+    k_init, k_run = jr.split(key)
+
+    def body(state, k):
+        return solver.step(k, state, problem)
+
+    state, info = jax.lax.scan(body, solver.init(k_init, problem), jr.split(k_run, generations))
+    return Solution(
+        best_x=state.best_x, best_f=state.best_f, history=info.best_f, info=info, state=state
+    )
+
+
+def solve(
+    solver: AbstractSolver, problem: Problem, *, key: PRNGKeyArray, generations: int
+) -> Solution:
+    """Minimise ``problem`` with ``solver`` for a fixed number of generations.
+
+    One jit-compiled ``lax.scan`` over the generations (``generations`` is static; the
+    solver's float hyperparameters and the problem's arrays are traced, so new values of the
+    same shapes reuse the compiled code). Generation ``g`` uses the ``g``-th key of
+    ``jr.split`` of the run key; the same key gives the same result bit for bit.
+
+    To solve many problems at once, ``jax.vmap`` over ``solve`` (e.g. over problems whose
+    array leaves carry a leading pair axis, over keys, or over solver instances).
+
+    Args:
+        solver: an :class:`AbstractSolver` (``ADEA``, ``DE``).
+        problem: the :class:`Problem`; ``lower``/``upper`` of shape ``[D]``.
+        key: a PRNG key.
+        generations: number of generations ``G >= 1``.
+
+    Returns:
+        a :class:`Solution`.
+    """
+    if not isinstance(solver, AbstractSolver):
+        kind = type(solver).__name__
+        raise ValueError(f"solver must be an AbstractSolver, got {kind}")  # noqa: TRY004
+    if not isinstance(problem, Problem):
+        raise ValueError(f"problem must be a Problem, got {type(problem).__name__}")  # noqa: TRY004
+    generations = check_int("generations", generations, 1)
+    return _solve(solver, problem, key, generations)

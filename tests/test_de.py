@@ -1,0 +1,481 @@
+"""The DE solver family (Eq. 1-7, Algorithm 4, Table 1) against independent references."""
+
+import itertools
+import math
+
+import equinox as eqx
+import hypothesis.strategies as st
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from scipy import stats
+
+from fdsjax._de import ADEA, DE, Problem, evaluate, solve
+from fdsjax._de.adaptive import BETTER, INFERIOR, MODERATE, classify, draw_strategies
+from fdsjax._de.base import (
+    binomial_crossover,
+    draw_indices,
+    greedy_select,
+    mutate,
+    reflect,
+    stable_ranks,
+)
+
+D = 10
+SEEDS = jr.split(jr.key(20240611), 10)
+
+
+# ---------------------------------------------------------------- test functions (float32)
+def sphere(x):
+    return jnp.sum(x**2)
+
+
+def rosenbrock(x):
+    return jnp.sum(100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1.0 - x[:-1]) ** 2)
+
+
+def rastrigin(x):
+    return 10.0 * x.shape[0] + jnp.sum(x**2 - 10.0 * jnp.cos(2 * jnp.pi * x))
+
+
+FUNCTIONS = (sphere, rosenbrock, rastrigin)
+# Classic domains: Rosenbrock on De Jong's [-2.048, 2.048]^D.
+BOXES = (5.12, 2.048, 5.12)
+
+
+def benchmark(x, which):
+    # One objective for the three functions, chosen by a traced index, so one compiled
+    # solve per solver runs all of them (vmapped over functions and seeds).
+    return jax.lax.switch(which, FUNCTIONS, x)
+
+
+# Tests share one problem, solver configuration and generation count where they can, so the
+# compiled solve is reused (filter_jit caches on the static fn, sizes and generations).
+def quad(x, a):
+    return jnp.sum((x - a) ** 2)
+
+
+P5 = Problem(quad, -2 * jnp.ones(5), 2 * jnp.ones(5), args=jnp.full(5, 0.3))
+ADEA20 = ADEA(population=20, groups=4)  # groups of 5: 2 better, 1 moderate, 2 inferior
+G = 40
+
+
+# ---------------------------------------------------------------- convergence
+# Per (solver, function): F, CR and the generation budget G (10-D), and a tolerance on f (global
+# minimum 0 for all three) that >= 9 of the 10 seeds must meet. Tolerances: sphere 1e-6;
+# Rosenbrock 1e-4 (its other local minimum has f ~ 3.99); Rastrigin 1e-3 (float32 resolves it
+# to ~1e-5; every other local minimum has f >= 0.99).
+# ADEA runs Table 1 as is (NP = 50, 5 groups). The classic strategies use textbook settings per
+# function: low CR on the separable Rastrigin, high CR on the non-separable Rosenbrock.
+# DE/best/1 and DE/current-to-best/1 with F = 0.5, CR = 0.9 lose diversity and stall even on the
+# sphere (at ~1e-2 / ~1e-4 in ~3 of 10 seeds; a numpy re-implementation stalls likewise), and at
+# NP = 50 they fall into Rosenbrock's local minimum in 6-11% of seeds whatever F, CR in
+# {0.5..0.9} x {0.1, 0.5, 0.9}; so they run with NP = 150. Measured success rates over 100 other
+# seeds at these budgets: 100% everywhere except ADEA/Rosenbrock 97%, best1/Rosenbrock 98%.
+TOL = (1e-6, 1e-4, 1e-3)
+CASES = {
+    # name: (solver, [(F, CR, G) for sphere, rosenbrock, rastrigin])
+    "ADEA": (ADEA(), [(None, None, 500), (None, None, 2000), (None, None, 1000)]),
+    "rand1": (DE("rand1"), [(0.5, 0.9, 500), (0.7, 0.9, 1500), (0.5, 0.1, 1000)]),
+    "best1": (
+        DE("best1", population=150),
+        [(0.7, 0.9, 500), (0.9, 0.9, 1500), (0.9, 0.1, 1000)],
+    ),
+    "current_to_best1": (
+        DE("current_to_best1", population=150),
+        [(0.7, 0.9, 500), (0.8, 0.9, 1500), (0.5, 0.1, 1000)],
+    ),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_reaches_known_minimum(name):
+    solver, settings_ = CASES[name]
+    g_max = max(g for *_, g in settings_)
+    if isinstance(solver, ADEA):
+        F = jnp.broadcast_to(solver.F, (3, 3))
+        CR = jnp.broadcast_to(solver.CR, (3, 3))
+    else:
+        F = jnp.array([f for f, _, _ in settings_])
+        CR = jnp.array([c for _, c, _ in settings_])
+
+    def run(F, CR, which, box, key):
+        s = eqx.tree_at(lambda s: (s.F, s.CR), solver, (F, CR))
+        p = Problem(benchmark, -box * jnp.ones(D), box * jnp.ones(D), args=which)
+        return solve(s, p, key=key, generations=g_max).history
+
+    run = jax.vmap(jax.vmap(run, (None, None, None, None, 0)), (0, 0, 0, 0, None))
+    history = np.asarray(run(F, CR, jnp.arange(3), jnp.array(BOXES), SEEDS))  # [3, 10, G]
+    for f, ((*_, g), tol) in enumerate(zip(settings_, TOL)):
+        best = history[f, :, g - 1]
+        assert np.sum(best < tol) >= 9, (name, FUNCTIONS[f].__name__, g, best)
+
+
+# ---------------------------------------------------------------- operators
+def numpy_uniform(words):
+    return (words >> 8).astype(np.float64) * 2.0**-24
+
+
+@pytest.mark.parametrize("cr", [0.0, 0.3, 1.0])
+def test_binomial_crossover_numpy_reading(cr):
+    rng = np.random.default_rng(1)
+    n, d = 40, 7
+    x = rng.normal(size=(n, d)).astype(np.float32)
+    v = (x + 1 + rng.random((n, d))).astype(np.float32)  # every mutant gene differs
+    words = rng.integers(0, 2**32, (n, d + 1), dtype=np.uint32)
+    crs = np.full(n, cr, np.float32)
+    u = np.asarray(binomial_crossover(jnp.asarray(words), x, v, jnp.asarray(crs)))
+    # Eq. (6): from the mutant where rand < CR or j == j_rand.
+    j_rand = words[:, d] % d
+    take = (numpy_uniform(words[:, :d]) < cr) | (np.arange(d)[None, :] == j_rand[:, None])
+    np.testing.assert_array_equal(u, np.where(take, v, x))
+    changed = (u != x).sum(axis=1)
+    if cr == 0.0:
+        np.testing.assert_array_equal(changed, 1)  # exactly the forced j_rand gene
+        np.testing.assert_array_equal(u[np.arange(n), j_rand], v[np.arange(n), j_rand])
+    if cr == 1.0:
+        np.testing.assert_array_equal(changed, d)
+
+
+def test_crossover_rate_frequency():
+    # Frequency of mutant genes outside j_rand is CR (binomial 5-sigma band).
+    n, d, cr = 2000, 9, 0.3
+    words = jr.bits(jr.key(5), (n, d + 1), dtype=jnp.uint32)
+    x = jnp.zeros((n, d))
+    u = np.asarray(binomial_crossover(words, x, x + 1, jnp.full(n, cr)))
+    j_rand = np.asarray(words[:, d]) % d
+    not_forced = np.arange(d)[None, :] != j_rand[:, None]
+    k, trials = u[not_forced].sum(), not_forced.sum()
+    assert abs(k - cr * trials) < 5 * math.sqrt(trials * cr * (1 - cr))
+
+
+def reflect_reference(x, lo, hi):
+    """Periodic reflection in float64: unfold ``x`` into copies of the box of alternating
+    orientation (the triangle wave through the box)."""
+    if lo == hi:
+        return lo
+    t = (x - lo) / (hi - lo)
+    k = math.floor(t)
+    frac = t - k
+    return lo + frac * (hi - lo) if k % 2 == 0 else hi - frac * (hi - lo)
+
+
+@settings(max_examples=200, deadline=None)
+@given(  # no subnormals: XLA on CPU flushes them to zero
+    st.floats(-10, 10, width=32, allow_subnormal=False),
+    st.floats(0, 5, width=32, allow_subnormal=False),
+    st.lists(st.floats(-60, 60, width=32, allow_subnormal=False), min_size=8, max_size=8),
+)
+def test_reflect_in_bounds_and_matches_reference(lo, width, xs):
+    hi = lo + width
+    xs32 = np.asarray(xs, np.float32)
+    lo32, hi32 = np.float32(lo), np.float32(hi)
+    got = np.asarray(reflect(jnp.asarray(xs32), jnp.full(1, lo32), jnp.full(1, hi32)))
+    assert np.all((got >= lo32) & (got <= hi32))
+    inside = (xs32 >= lo32) & (xs32 <= hi32)
+    np.testing.assert_array_equal(got[inside], xs32[inside])  # in-box genes untouched
+    ref = [reflect_reference(float(x), float(lo32), float(hi32)) for x in xs32]
+    np.testing.assert_allclose(got, ref, atol=1e-5 * (1 + abs(lo) + 60))
+
+
+def test_reflect_non_finite_and_far():
+    lo, hi = jnp.array([0.0, -1.0, 2.0]), jnp.array([1.0, 1.0, 2.0])
+    x = jnp.array([[jnp.inf, -jnp.inf, 5.0], [jnp.nan, 1e30, -1e30], [1.25, -1.5, 2.0]])
+    got = np.asarray(reflect(x, lo, hi))
+    assert np.all(np.isfinite(got)) and np.all((got >= lo) & (got <= hi))
+    np.testing.assert_array_equal(got[0], [1.0, -1.0, 2.0])
+    np.testing.assert_array_equal(got[1, 0], 0.5)  # NaN → the box centre
+    np.testing.assert_allclose(got[2], [0.75, -0.5, 2.0])
+
+
+_draw_indices = jax.jit(draw_indices)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.sampled_from([4, 5, 17, 50]), st.integers(0, 2**31))
+def test_draw_indices_distinct_and_not_i(n, seed):
+    words = np.random.default_rng(seed).integers(0, 2**32, (n, 3), dtype=np.uint32)
+    r = np.asarray(_draw_indices(jnp.asarray(words)))
+    assert r.min() >= 0 and r.max() < n
+    i = np.arange(n)
+    assert np.all((r[:, 0] != i) & (r[:, 1] != i) & (r[:, 2] != i))
+    assert np.all((r[:, 0] != r[:, 1]) & (r[:, 0] != r[:, 2]) & (r[:, 1] != r[:, 2]))
+
+
+def test_draw_indices_uniform_over_triples():
+    n, reps = 5, 4800  # 4 * 3 * 2 = 24 ordered triples per individual
+    words = jr.bits(jr.key(9), (reps, n, 3), dtype=jnp.uint32)
+    r = np.asarray(jax.vmap(draw_indices)(words))
+    for i in range(n):
+        triples = [t for t in itertools.permutations(range(n), 3) if i not in t]
+        counts = np.array([np.all(r[:, i] == t, axis=1).sum() for t in triples])
+        assert counts.sum() == reps
+        assert stats.chisquare(counts).pvalue > 1e-4
+
+
+def test_mutate_matches_equations():
+    rng = np.random.default_rng(3)
+    n, d = 6, 4
+    x = rng.normal(size=(n, d)).astype(np.float32)
+    best = x[2]
+    r = np.array([[1, 2, 3], [0, 2, 4], [0, 1, 5], [4, 5, 0], [5, 3, 1], [3, 4, 2]])
+    s = np.array([0, 1, 2, 0, 1, 2])
+    F = np.array([0.5, 0.8, 1.0, 0.3, 0.9, 0.1], np.float32)
+    v = np.asarray(mutate(x, best, r, s, F))
+    for i in range(n):
+        f, (r1, r2, r3) = F[i], r[i]
+        expected = {
+            0: x[r1] + f * (x[r2] - x[r3]),  # I, Eq. (3)
+            1: x[i] + f * (best - x[i]) + f * (x[r2] - x[r3]),  # II, Algorithm 4
+            2: best + f * (x[r2] - x[r3]),  # III, Eq. (4) / Algorithm 4
+        }[s[i]]
+        np.testing.assert_allclose(v[i], expected, rtol=1e-6, atol=1e-6)
+
+
+def test_greedy_select_minimises():
+    fx = jnp.array([1.0, 2.0, 3.0, jnp.inf])
+    fu = jnp.array([0.5, 2.0, 4.0, 7.0])
+    x, u = jnp.zeros((4, 2)), jnp.ones((4, 2))
+    pop, fit = greedy_select(x, fx, u, fu)
+    np.testing.assert_array_equal(fit, [0.5, 2.0, 3.0, 7.0])
+    np.testing.assert_array_equal(pop[:, 0], [1, 1, 0, 1])  # ties go to the trial
+
+
+def test_stable_ranks_matches_numpy():
+    rng = np.random.default_rng(0)
+    for n in (7, 128, 129, 300):  # both the pairwise and the argsort path
+        x = rng.integers(0, 5, (3, n)).astype(np.float32)  # many ties
+        ref = np.argsort(np.argsort(x, axis=-1, kind="stable"), axis=-1, kind="stable")
+        np.testing.assert_array_equal(stable_ranks(jnp.asarray(x)), ref)
+
+
+# ---------------------------------------------------------------- Algorithm 4 classes
+def test_classes_are_tertiles_of_random_equal_groups():
+    n, groups = 50, 5
+    size = n // groups
+    edge = round(size / 3)  # 3 better, 4 moderate, 3 inferior
+    reps = 400
+    keys = jr.split(jr.key(11), reps)
+    fitness = jr.normal(jr.key(12), (reps, n))  # continuous: no ties
+    solver = ADEA(population=n, groups=groups)
+    group, klass, strategy = (np.asarray(a) for a in jax.vmap(solver.strategies)(keys, fitness))
+    fitness = np.asarray(fitness)
+    together = np.zeros((n, n))
+    for rep in range(reps):
+        for g in range(groups):
+            members = np.flatnonzero(group[rep] == g)
+            assert members.size == size
+            order = members[np.argsort(fitness[rep, members])]
+            expected = np.full(size, MODERATE)
+            expected[:edge], expected[size - edge :] = BETTER, INFERIOR
+            np.testing.assert_array_equal(klass[rep, order], expected)
+            together[np.ix_(members, members)] += 1
+    # The division is uniformly random: two given individuals share a group w.p. (S-1)/(n-1).
+    off = together[~np.eye(n, dtype=bool)] / reps
+    assert abs(off.mean() - (size - 1) / (n - 1)) < 0.01
+    p = (size - 1) / (n - 1)
+    assert np.all(np.abs(off - p) < 5 * math.sqrt(p * (1 - p) / reps))
+    # Strategy masks: better → III only; moderate → II or III; inferior → any, uniformly.
+    assert np.all(strategy[klass == BETTER] == 2)
+    mod, inf = strategy[klass == MODERATE], strategy[klass == INFERIOR]
+    assert set(np.unique(mod)) == {1, 2}
+    assert abs(np.mean(mod == 2) - 0.5) < 5 * math.sqrt(0.25 / mod.size)
+    counts = np.bincount(inf, minlength=3)
+    assert stats.chisquare(counts).pvalue > 1e-4
+
+
+@pytest.mark.parametrize("size, better, inferior", [(1, 0, 0), (2, 1, 1), (4, 1, 1), (5, 2, 2)])
+def test_class_sizes_small_groups(size, better, inferior):
+    f = jnp.arange(size * 2, dtype=jnp.float32)[::-1]
+    _, klass = classify(jnp.arange(size * 2, dtype=jnp.uint32), f, 2)
+    counts = np.bincount(np.asarray(klass), minlength=3)
+    np.testing.assert_array_equal(
+        counts, [2 * better, 2 * (size - better - inferior), 2 * inferior]
+    )
+
+
+def test_draw_strategies_thresholds():
+    words = jnp.array([0, 2**31 - 256, 2**31, 2**32 - 1] * 3, dtype=jnp.uint32)
+    klass = jnp.array([BETTER] * 4 + [MODERATE] * 4 + [INFERIOR] * 4)
+    got = np.asarray(draw_strategies(words, klass))
+    np.testing.assert_array_equal(got, [2, 2, 2, 2, 1, 1, 2, 2, 0, 1, 1, 2])
+
+
+def test_info_strategy_counts_respect_classes():
+    counts = np.asarray(solve(ADEA20, P5, key=jr.key(0), generations=G).info.strategy_counts)
+    np.testing.assert_array_equal(counts.sum(axis=1), 20)
+    # 4 groups of 5: the 8 better individuals always use III, the 8 inferior ones alone may
+    # use I (each with probability 1/3).
+    assert np.all(counts[:, 2] >= 8) and np.all(counts[:, 0] <= 8)
+    assert counts[:, 0].mean() == pytest.approx(8 / 3, abs=0.75)
+    for strategy, slot in (("rand1", 0), ("current_to_best1", 1), ("best1", 2)):
+        c = solve(DE(strategy, population=10), P5, key=jr.key(0), generations=G).info
+        expected = np.zeros((G, 3), int)
+        expected[:, slot] = 10
+        np.testing.assert_array_equal(c.strategy_counts, expected)
+
+
+# ---------------------------------------------------------------- solve: semantics
+def _box_problem(fn, d=5):
+    return Problem(fn, -2 * jnp.ones(d), 2 * jnp.ones(d), args=jnp.full(d, 0.3))
+
+
+def test_selection_never_increases_fitness_and_history_monotone():
+    p, solver = P5, ADEA20
+    step = eqx.filter_jit(solver.step)
+    state = eqx.filter_jit(solver.init)(jr.key(1), p)
+    for g, key in enumerate(jr.split(jr.key(2), 30)):
+        new, info = step(key, state, p)
+        assert np.all(np.asarray(new.fitness) <= np.asarray(state.fitness))
+        # The stored fitness is the objective of the stored individual (numpy float64).
+        pop = np.asarray(new.population, np.float64)
+        assert np.all((pop >= -2) & (pop <= 2))  # reflection keeps every individual in the box
+        np.testing.assert_allclose(new.fitness, ((pop - 0.3) ** 2).sum(1), rtol=1e-5, atol=1e-6)
+        assert new.best_f == np.min(new.fitness) == info.best_f
+        assert int(new.generation) == g + 1
+        state = new
+    h = np.asarray(solve(solver, p, key=jr.key(3), generations=G).history)
+    assert np.all(np.diff(h) <= 0)
+
+
+def test_same_key_same_result_bitwise():
+    a = solve(ADEA20, P5, key=jr.key(7), generations=G)
+    b = solve(ADEA(population=20, groups=4), P5, key=jr.key(7), generations=G)
+    c = solve(ADEA20, P5, key=jr.key(8), generations=G)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a.state.population, c.state.population)
+
+
+def test_vmap_over_F_CR_equals_loop():
+    p = P5
+    Fs = jnp.array([[1.0, 0.8, 0.5], [0.6, 0.6, 0.6], [0.9, 0.3, 0.7]])
+    CRs = jnp.array([[0.9, 0.5, 0.1], [0.2, 0.4, 0.6], [1.0, 0.0, 0.5]])
+    run = lambda F, CR: solve(
+        ADEA(population=20, groups=4, F=F, CR=CR), p, key=jr.key(4), generations=G
+    )
+    batched = jax.vmap(run)(Fs, CRs)
+    for i in range(3):
+        one = run(Fs[i], CRs[i])
+        np.testing.assert_allclose(batched.history[i], one.history, rtol=1e-6)
+        np.testing.assert_allclose(batched.best_x[i], one.best_x, rtol=1e-5, atol=1e-6)
+    de_run = lambda F: solve(DE("rand1", population=10, F=F), p, key=jr.key(4), generations=G)
+    de_batched = jax.vmap(de_run)(jnp.array([0.4, 0.9]))
+    np.testing.assert_allclose(de_batched.history[1], de_run(0.9).history, rtol=1e-6)
+
+
+def test_vmap_over_seeds_and_problems_equals_loop():
+    d = 3
+    centres = jnp.array([[0.1, 0.2, 0.3], [-1.0, 0.5, 1.5], [1.0, 1.0, -1.0]])
+    problems = Problem(
+        lambda x, c: jnp.sum((x - c) ** 2),
+        -2 * jnp.ones((3, d)),
+        2 * jnp.ones((3, d)),
+        args=centres,
+    )
+    keys = jr.split(jr.key(5), 3)
+    run = lambda p, k: solve(DE("rand1", population=20), p, key=k, generations=300)
+    batched = jax.vmap(run)(problems, keys)
+    for i in range(3):
+        p = Problem(problems.fn, problems.lower[i], problems.upper[i], args=centres[i])
+        one = run(p, keys[i])
+        np.testing.assert_allclose(batched.history[i], one.history, rtol=1e-6)
+        np.testing.assert_allclose(one.best_x, centres[i], atol=1e-3)  # found each centre
+
+
+def test_no_recompile_on_new_hyperparameters_or_args():
+    traces = []
+
+    def fn(x, a):
+        traces.append(None)  # runs at trace time only
+        return jnp.sum((x - a) ** 2)
+
+    p = _box_problem(fn)
+    solve(ADEA(population=10, groups=2), p, key=jr.key(0), generations=5)
+    n = len(traces)
+    assert n > 0
+    solve(
+        ADEA(population=10, groups=2, F=(0.3, 0.4, 0.5), CR=(0.5, 0.5, 0.5)),
+        p,
+        key=jr.key(1),
+        generations=5,
+    )
+    p2 = Problem(fn, -3 * jnp.ones(5), 3 * jnp.ones(5), args=jnp.full(5, -1.0))
+    solve(ADEA(population=10, groups=2), p2, key=jr.key(2), generations=5)
+    assert len(traces) == n
+    solve(DE(F=0.7), p, key=jr.key(0), generations=5)
+    m = len(traces)
+    solve(DE(F=jnp.array(0.2), CR=0.3), p2, key=jr.key(3), generations=5)
+    assert len(traces) == m
+
+
+def test_nan_fitness_is_inf():
+    # The objective fails (NaN / -inf) on half the box; failure never wins and never leaks.
+    def fn(x, a):
+        return jnp.where(x[0] > 0, jnp.nan, jnp.where(x[1] > 1.5, -jnp.inf, jnp.sum(x**2)))
+
+    p = _box_problem(fn)
+    f = evaluate(p, jnp.array([[1.0, 0, 0, 0, 0], [-1.0, 1.8, 0, 0, 0], [-1.0, 0, 0, 0, 0]]))
+    np.testing.assert_array_equal(f, [jnp.inf, jnp.inf, 1.0])
+    sol = solve(ADEA(population=20, groups=2), p, key=jr.key(0), generations=100)
+    assert np.isfinite(sol.best_f) and sol.best_x[0] <= 0
+    assert sol.best_f < 1e-2
+    for leaf in jax.tree.leaves(sol):
+        assert not np.any(np.isnan(np.asarray(leaf, np.float64)))
+
+
+def test_all_nan_objective_stays_data():
+    p = _box_problem(lambda x, a: jnp.nan * jnp.sum(x))
+    sol = solve(DE(population=6), p, key=jr.key(0), generations=3)
+    assert np.all(np.isinf(sol.history)) and np.all(np.isfinite(sol.best_x))
+
+
+def test_init_uniform_in_box_and_sample():
+    lower, upper = jnp.array([-1.0, 0.0, 10.0]), jnp.array([1.0, 0.5, 30.0])
+    p = Problem(lambda x, a: jnp.sum(x), lower, upper)
+    pop = np.asarray(eqx.filter_jit(ADEA(population=2000, groups=1).init)(jr.key(0), p).population)
+    for j in range(3):  # Eq. (2): uniform on each gene's interval
+        lo, w = float(lower[j]), float(upper[j] - lower[j])
+        assert stats.kstest(pop[:, j], stats.uniform(lo, w).cdf).pvalue > 1e-3
+    # A custom sampler draws each individual; out-of-box samples are reflected in.
+    sampler = lambda k, a: jnp.array([0.5, 0.25, 20.0]) + 0.1 * jr.normal(k, (3,))
+    ps = Problem(lambda x, a: jnp.sum(x), lower, upper, sample=sampler)
+    pop = np.asarray(eqx.filter_jit(DE(population=500).init)(jr.key(1), ps).population)
+    assert np.all((pop >= lower) & (pop <= upper))
+    np.testing.assert_allclose(pop.mean(0), [0.5, 0.25, 20.0], atol=0.02)
+    assert np.all(pop[:, 1] <= 0.5) and np.any(pop[:, 1] > 0.45)  # reflected, not clipped
+
+
+# ---------------------------------------------------------------- validation
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: ADEA(population=50, groups=7), "groups"),
+        (lambda: ADEA(population=3, groups=1), "population"),
+        (lambda: ADEA(F=(1.0, 0.5)), "F must have shape"),
+        (lambda: ADEA(CR=(0.9, 0.5, 1.5)), "CR"),
+        (lambda: DE("rand2"), "strategy"),
+        (lambda: DE(F=-0.1), "F"),
+        (lambda: DE(population=2.5), "population"),
+        (lambda: Problem(sphere, jnp.ones(3), jnp.zeros(3)), "lower must be <= upper"),
+        (lambda: Problem(sphere, jnp.ones(3), jnp.ones(2)), "same shape"),
+        (lambda: Problem(sphere, jnp.array([0.0, jnp.nan]), jnp.ones(2)), "finite"),
+    ],
+)
+def test_bad_configuration(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_bad_solve_arguments():
+    p = P5
+    with pytest.raises(ValueError, match="generations"):
+        solve(DE(), p, key=jr.key(0), generations=0)
+    with pytest.raises(ValueError, match="scalar"):
+        solve(DE(), _box_problem(lambda x, a: x), key=jr.key(0), generations=1)
+    batched = Problem(p.fn, jnp.zeros((2, 5)), jnp.ones((2, 5)), args=p.args)
+    with pytest.raises(ValueError, match="vmap"):
+        solve(DE(), batched, key=jr.key(0), generations=1)
