@@ -5,6 +5,34 @@ The public API; every name is re-exported from a private module (see ARCHITECTUR
 
 from importlib.metadata import PackageNotFoundError, version as _version
 
+from ._assign import (
+    AssignProblem as AssignProblem,
+    AssignResult as AssignResult,
+    evaluate_assignment as evaluate_assignment,
+    exact_assignment as exact_assignment,
+    solve_assignment as solve_assignment,
+)
+from ._coding import (
+    codes_from_permutation as codes_from_permutation,
+    correct_permutation as correct_permutation,
+)
+from ._de import (
+    ADEA as ADEA,
+    DE as DE,
+    AbstractSolver as AbstractSolver,
+    Problem as Problem,
+    Solution as Solution,
+    solve as solve,
+)
+from ._domain import PairDomain as PairDomain, make_domain as make_domain
+from ._export import load_plan as load_plan, write_outputs as write_outputs
+from ._pairs import (
+    PairsProblem as PairsProblem,
+    PairsSolution as PairsSolution,
+    solve_pairs as solve_pairs,
+)
+from ._path_cost import PathReport as PathReport, PathWeights as PathWeights
+from ._plan import Plan as Plan, plan as plan, plan_document as plan_document
 from ._scenario import (
     NoFly as NoFly,
     PlannerSettings as PlannerSettings,
@@ -17,6 +45,10 @@ from ._scenario import (
     Weights as Weights,
     load_scenario as load_scenario,
 )
+from ._spline import bspline_eval as bspline_eval, bspline_matrix as bspline_matrix
+from ._terrain import GeoRef as GeoRef, Terrain as Terrain, TerrainError as TerrainError
+from ._threats import Threats as Threats
+from ._verify import verify_plan as verify_plan
 
 try:
     __version__ = _version("fdsjax")

@@ -147,6 +147,7 @@ class PlannerSettings:
     min_clearance: float = 0.0
     max_turn_deg: float = 60.0
     threat_margin: float = 0.02
+    polish: int = 8
     F: float = 0.4
     CR: float = 0.5
     seed: int = 0
@@ -629,6 +630,7 @@ def _planner(pt, err: _Errors) -> PlannerSettings:
     kw["candidates"] = _integer(f["candidates"], "planner.candidates", err, minimum=1)
     kw["groups"] = _integer(f["groups"], "planner.groups", err, minimum=1)
     kw["seed"] = _integer(f["seed"], "planner.seed", err, minimum=0)
+    kw["polish"] = _integer(f["polish"], "planner.polish", err, minimum=0)
     kw["pa"] = _vector(f["pa"], 3, "planner.pa", err, nonneg=True)
     kw["aux_offset"] = _vector(f["aux_offset"], 3, "planner.aux_offset", err)
     kw["ceiling"] = _number(f["ceiling"], "planner.ceiling", err)

@@ -48,6 +48,8 @@ __all__ = ["RADAR_EPS_FRACTION", "RADAR_MAX_K_RATIO", "Threats", "nofly_threat",
 RADAR_EPS_FRACTION = 1e-3
 """Pole guard: ``eps = RADAR_EPS_FRACTION * radius`` in ``(k / sqrt(d^2 + eps^2))^4``."""
 
+_UNROLL = 32  # threats unrolled in Threats.costs; more go through a vmap of cost
+
 RADAR_MAX_K_RATIO = 1e3
 """Largest ``k / radius`` that :meth:`Threats.create` accepts (keeps the guarded peak finite)."""
 
@@ -218,32 +220,34 @@ class Threats(eqx.Module):
         return jnp.sum(self.radar_costs(point)) + jnp.sum(self.nofly_costs(point))
 
     def costs(self, points: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch"]:
-        """:meth:`cost` of every point of a ``[..., 3]`` batch, the fast path of the search.
+        """:meth:`cost` of every point of a ``[..., 3]`` batch: the fast path of the search.
 
-        The same arithmetic as :func:`radar_threat` and :func:`nofly_threat`, laid out as
-        ``[threat, point]`` arrays so that the long point axis is the minor (vectorised)
-        one; a vmap of :meth:`cost` puts the 2–8 threats there instead and runs ~3x slower
-        on CPU inside the path cost.
+        The same arithmetic as :func:`radar_threat` and :func:`nofly_threat`, written on the
+        coordinate vectors ``x, y, z`` with one unrolled term per threat (up to
+        ``_UNROLL`` threats), so XLA fuses it into one vectorised loop over the points. The
+        plain broadcast ``[threat, point]`` form with a sum over the short threat axis ran
+        ~15x slower on CPU, and a vmap of :meth:`cost` slower still.
         """
         points = jnp.asarray(points)
         flat = points.reshape(-1, 3)
-        x, y, z = flat[:, 0][None, :], flat[:, 1][None, :], flat[:, 2][None, :]
-        total = jnp.zeros(flat.shape[:1], flat.dtype)
-        if self.n_radars:
-            c = self.radar_center
-            d2 = (x - c[:, :1]) ** 2 + (y - c[:, 1:2]) ** 2 + (z - c[:, 2:3]) ** 2
-            r2 = (self.radar_radius**2)[:, None]
-            inside = d2 < r2
-            s2 = jnp.where(inside, d2 / r2, 0.0)
-            ratio = ((self.radar_k / self.radar_radius) ** 2)[:, None] / (s2 + RADAR_EPS_FRACTION**2)
-            total = total + jnp.sum(jnp.where(inside, ratio**2, 0.0), axis=0)
-        if self.n_nofly:
-            c = self.nofly_center
-            d2 = (x - c[:, :1]) ** 2 + (y - c[:, 1:2]) ** 2
-            r2 = (self.nofly_radius**2)[:, None]
-            inside = (d2 < r2) & (z <= self.nofly_height[:, None])
-            q = jnp.where(inside, d2 / r2, 0.0)
-            total = total + jnp.sum(jnp.where(inside, 1.0 / (1.0 + q * q), 0.0), axis=0)
+        x, y, z = flat[:, 0], flat[:, 1], flat[:, 2]
+        if self.n_radars + self.n_nofly > _UNROLL:
+            return jax.vmap(self.cost)(flat).reshape(points.shape[:-1])
+        total = jnp.zeros_like(x)
+        for r in range(self.n_radars):
+            c = self.radar_center[r]
+            s2 = ((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2) / self.radar_radius[r] ** 2
+            inside = s2 < 1.0
+            ratio = (self.radar_k[r] / self.radar_radius[r]) ** 2 / (
+                jnp.where(inside, s2, 0.0) + RADAR_EPS_FRACTION**2
+            )
+            total = total + jnp.where(inside, ratio * ratio, 0.0)
+        for k in range(self.n_nofly):
+            c = self.nofly_center[k]
+            q = ((x - c[0]) ** 2 + (y - c[1]) ** 2) / self.nofly_radius[k] ** 2
+            inside = (q < 1.0) & (z <= self.nofly_height[k])
+            q = jnp.where(inside, q, 0.0)
+            total = total + jnp.where(inside, 1.0 / (1.0 + q * q), 0.0)
         return total.reshape(points.shape[:-1])
 
     def inside_any(self, points: Float[ArrayLike, "*batch 3"]) -> tuple[Bool[Array, "*batch"], Bool[Array, "*batch"]]:

@@ -38,6 +38,29 @@ def _parser() -> argparse.ArgumentParser:
     sc.add_argument("config", nargs="?", help="scenario TOML file (default: built-in demo)")
     sc.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
     sc.add_argument("--force", action="store_true", help="replace a non-empty output folder")
+
+    rn = sub.add_parser(
+        "run",
+        help="plan a scenario: paths for every pair, assignment, checks, outputs",
+        description="Plan CONFIG (default: the built-in scenario) and write plan.json, "
+        "trajectories.csv, terrain.tif, figures and one QGC WPL mission per UAV into DIR. "
+        "Exit 0: feasible plan; 2: bad input; 3: a plan that violates some constraint.",
+    )
+    rn.add_argument("config", nargs="?", help="scenario TOML file (default: built-in demo)")
+    rn.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
+    rn.add_argument("--seed", type=int, default=None, help="PRNG seed (default: planner.seed)")
+    rn.add_argument("--force", action="store_true", help="replace a non-empty output folder")
+    rn.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    rn.add_argument("--quiet", action="store_true", help="no progress lines")
+
+    vf = sub.add_parser(
+        "verify",
+        help="re-check a written plan against its terrain.tif and threats",
+        description="Independently re-check DIR/plan.json against DIR/terrain.tif. Exit 0 when "
+        "nothing is violated, 3 when something is (each violation printed; those the plan did "
+        "not report are marked), 2 when DIR is not a readable plan.",
+    )
+    vf.add_argument("dir", help="a folder written by 'fdsjax run' (or any tool following the schema)")
     return p
 
 
@@ -53,6 +76,10 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     if args.command == "scenario":
         return _cmd_scenario(args)
+    if args.command == "run":
+        return _cmd_run(args)
+    if args.command == "verify":
+        return _cmd_verify(args)
     raise AssertionError(args.command)  # pragma: no cover
 
 
@@ -101,6 +128,92 @@ def _cmd_scenario(args) -> int:
     for p in paths:
         print(f"  wrote {Path(args.out) / p.name}")
     return EXIT_OK
+
+
+def _cmd_run(args) -> int:
+    import dataclasses
+    import time
+
+    from ._outdir import OutputDirError, atomic_output_dir, check_output_dir
+
+    try:
+        check_output_dir(args.out, force=args.force)
+    except OutputDirError as e:
+        _err(str(e))
+        return EXIT_BAD_INPUT
+    if args.seed is not None and args.seed < 0:
+        _err(f"--seed: must be >= 0, got {args.seed}")
+        return EXIT_BAD_INPUT
+    scen, problem = _load(args.config)
+    if scen is None:
+        _err(problem)
+        return EXIT_BAD_INPUT
+    if args.seed is not None:
+        scen = scen.replace(planner=dataclasses.replace(scen.planner, seed=args.seed))
+
+    from ._export import write_outputs
+    from ._plan import plan, plan_document
+
+    say = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    if say:
+        say(f"fdsjax: planning '{scen.name}' ({scen.source}), seed {scen.planner.seed}")
+    t0 = time.perf_counter()
+    timing: dict = {}
+    result = plan(scen, progress=say, timing=timing)
+    doc = plan_document(result, scen, timing=timing)
+    with atomic_output_dir(args.out, force=args.force) as tmp:
+        write_outputs(doc, scen, tmp, figures=not args.no_figures)
+    wall = time.perf_counter() - t0
+    _summary(doc, args.out, wall)
+    return EXIT_OK if doc["feasible"] else EXIT_INFEASIBLE
+
+
+def _summary(doc: dict, out, wall: float) -> None:
+    o = doc["objective"]
+    unit = doc["units"]["length"]
+    print(f"plan '{doc['scenario']['name']}': {'FEASIBLE' if doc['feasible'] else 'INFEASIBLE'}")
+    print("  assignment (UAV -> mission point): "
+          + ", ".join(f"{i}->{j}" for i, j in enumerate(doc["assignment"])))
+    print(f"  objective {o['total']:.6g} = distance {o['distance']:.6g} {unit}, "
+          f"time {o['time']:.4g} h, penalty {o['penalty']:.6g}")
+    if o["exact_optimum"] is not None:
+        gap = o["total"] - o["exact_optimum"]
+        print(f"  exact optimum {o['exact_optimum']:.6g} (gap {gap:.3g})")
+    sep = doc["min_separation"]
+    print(f"  smallest separation {'n/a' if sep is None else f'{sep:.4g} {unit}'}")
+    for r in doc["routes"]:
+        print(f"  UAV {r['uav']} -> {r['target']}: {r['length']:.4g} {unit} at {r['speed']:.4g} "
+              f"{unit}/h after {r['wait_h']:.3g} h wait; clearance {r['min_terrain_clearance']:.3g}, "
+              f"largest turn {r['max_heading_change_deg']:.3g} deg")
+    for v in doc["violations"]:
+        print(f"  VIOLATION {v['constraint']}: uav {v['uav']}, target {v['target']}: "
+              f"value {v['value']:.6g}, limit {v['limit']:.6g}")
+    t = doc["timing"]
+    print(f"  time: compile {t['compile_s']:.1f} s, run {t['run_s']:.2f} s, wall {wall:.1f} s")
+    print(f"  wrote {out}/")
+
+
+def _cmd_verify(args) -> int:
+    from ._export import PlanError, load_plan
+    from ._verify import compare_with_reported, verify_plan
+
+    try:
+        doc = load_plan(Path(args.dir) / "plan.json")
+        found = verify_plan(args.dir)
+    except (PlanError, ValueError, OSError) as e:
+        _err(str(e))
+        return EXIT_BAD_INPUT
+    unreported = compare_with_reported(found, doc.get("violations", []))
+    unrep_ids = {id(v) for v in unreported}
+    for v in found:
+        mark = "  (NOT REPORTED by the plan)" if id(v) in unrep_ids else ""
+        what = "REPORT MISMATCH" if v.get("kind") == "report" else "VIOLATION"
+        print(f"{what} {v['constraint']}: uav {v['uav']}, target {v['target']}: "
+              f"value {v['value']:.6g}, limit {v['limit']:.6g}{mark}")
+        if v.get("detail"):
+            print(f"    {v['detail']}")
+    print(f"verify {args.dir}: {len(found)} violation(s), {len(unreported)} not reported by the plan")
+    return EXIT_OK if not found else EXIT_INFEASIBLE
 
 
 if __name__ == "__main__":  # pragma: no cover

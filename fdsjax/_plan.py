@@ -1,0 +1,474 @@
+"""`plan()`: the whole FDS-ADEA pipeline, scenario in, checked team plan out.
+
+1. `solve_pairs`: ADEA over every UAV–mission-point pair at once (feasible domain space,
+   path cost on the flown B-spline) → pair matrices d(i, j), t(i, j), feasibility.
+2. `solve_assignment`: permutation DE with code correction on Eq. (11) with the
+   constraints of Eq. (12)–(24) and separation; the timing rule decides speeds and waits.
+3. For N ≤ 8, `exact_assignment` enumerates every permutation under the same objective,
+   so the DE's gap to the optimum is known.
+4. Each assigned route is re-checked densely (every straight segment between two reported
+   samples is subdivided) for terrain clearance, radar and no-fly intrusion and turns; the
+   plan's violations list names each one with its value and limit.
+
+`plan_document` turns a `Plan` into the ``fdsjax.plan/1`` dict written as plan.json.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from ._assign import (
+    EXACT_MAX_N,
+    AssignProblem,
+    AssignResult,
+    exact_assignment,
+    list_violations,
+    solve_assignment,
+)
+from ._de import ADEA
+from ._pairs import PairsProblem, PairsSolution, solve_pairs
+
+__all__ = ["Plan", "plan", "plan_document", "SCHEMA", "route_checks"]
+
+SCHEMA = "fdsjax.plan/1"
+_SUBDIVIDE = 16  # parts per straight segment in the clearance check
+_SEPARATION_TIMES = 8192  # instants of the reported team separation
+
+
+class Plan(eqx.Module):
+    """A planned team mission (a pytree of arrays; `plan_document` makes it JSON).
+
+    pairs: every pair's best path (`PairsSolution`, [N, M]); problem: the assignment
+    problem built from them (`AssignProblem`); assignment: the chosen
+    assignment and its timing (`AssignResult`); exact: the enumerated optimum (N ≤ 8) or
+    None; assignment_history: [G] best Eq. (11) total per generation; pairs_history: [G]
+    the sum over pairs of the best path cost per generation; trajectory: [N, S, 3] each
+    UAV's flown route; time_h: [N, S] the clock at each sample (wait + arc length / speed);
+    control_points: [N, K+3, 3]; length: [N]; min_clearance: [N] the smallest height
+    above the terrain along the densified route; max_turn_deg: [N]; radar_distance:
+    [N, R] closest approach to each radar centre; nofly_distance: [N, Z] closest
+    horizontal approach to each no-fly axis while below its height (inf if never);
+    max_z: [N] highest point of the route; separation: [N, N] the smallest distance
+    between two UAVs while both are airborne, on a fine time grid (`team_separation`, inf
+    if never both airborne); min_separation: its minimum.
+    """
+
+    pairs: PairsSolution
+    problem: AssignProblem
+    assignment: AssignResult
+    exact: AssignResult | None
+    assignment_history: Float[Array, " G"]
+    pairs_history: Float[Array, " G"]
+    trajectory: Float[Array, "N S 3"]
+    time_h: Float[Array, "N S"]
+    control_points: Float[Array, "N C 3"]
+    length: Float[Array, " N"]
+    min_clearance: Float[Array, " N"]
+    max_turn_deg: Float[Array, " N"]
+    radar_distance: Float[Array, "N R"]
+    nofly_distance: Float[Array, "N Z"]
+    max_z: Float[Array, " N"]
+    separation: Float[Array, "N N"]
+    min_separation: Float[Array, ""]
+    perm: Int[Array, " N"]
+
+
+def _arclen(traj):
+    seg = jnp.sqrt(jnp.sum((traj[..., 1:, :] - traj[..., :-1, :]) ** 2, axis=-1))
+    return jnp.concatenate([jnp.zeros_like(seg[..., :1]), jnp.cumsum(seg, axis=-1)], axis=-1)
+
+
+def assign_problem(scenario, pairs: PairsSolution, *, n_time: int = 128) -> AssignProblem:
+    """The `AssignProblem` of a scenario's pair solutions."""
+    w = scenario.planner.weights
+    order = np.array(scenario.order, dtype=np.int32).reshape(-1, 2)
+    return AssignProblem(
+        length=pairs.length,
+        path_ok=pairs.feasible,
+        traj=pairs.trajectory,
+        arclen=_arclen(pairs.trajectory),
+        vmin=[u.speed[0] for u in scenario.uavs],
+        vmax=[u.speed[1] for u in scenario.uavs],
+        wmin=[u.wait[0] for u in scenario.uavs],
+        wmax=[u.wait[1] for u in scenario.uavs],
+        max_range=[u.max_range for u in scenario.uavs],
+        max_time=[u.max_time for u in scenario.uavs],
+        capacity=[u.payload for u in scenario.uavs],
+        need=[t.payload for t in scenario.targets],
+        order=order,
+        min_sep=scenario.min_separation,
+        mu=w.mu,
+        lam=w.lam,
+        tau=w.tau,
+        violation=w.violation,
+        n_time=n_time,
+    )
+
+
+def _terrain_lipschitz(terrain) -> Float[Array, ""]:
+    """A bound on the bilinear terrain's slope |∇h| (max cell slope along x plus along y)."""
+    z = terrain.z
+    gx = jnp.max(jnp.abs(jnp.diff(z, axis=1))) / terrain.dx
+    gy = jnp.max(jnp.abs(jnp.diff(z, axis=0))) / terrain.dy
+    return jnp.sqrt(gx**2 + gy**2)
+
+
+def route_checks(traj, terrain, threats, subdivide: int = _SUBDIVIDE):
+    """Checks of one route [S, 3] flown as straight segments between its samples.
+
+    Returns:
+        clearance: a guaranteed lower bound of the height above the terrain along every
+            segment: each segment is split into `subdivide` parts and the smallest sampled
+            clearance of a part is lowered by ``sqrt(1 + G²) · part_length / 2`` (G the
+            terrain's largest slope), the most the clearance can dip between two points;
+        radar: [R] exact closest distance of the route's segments to each radar centre;
+        nofly: [Z] exact closest horizontal distance to each no-fly axis over the parts of
+            the segments at or below the zone's height (inf if the route is never that low);
+        zmax: the highest point.
+    """
+    a, b = traj[:-1], traj[1:]
+    d = b - a
+    u = jnp.linspace(0.0, 1.0, subdivide + 1)
+    pts = a[:, None, :] + u[None, :, None] * d[:, None, :]  # [S-1, sub+1, 3]
+    clear = pts[..., 2] - terrain.height(pts[..., :2])
+    seg_len = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    dip = jnp.sqrt(1.0 + _terrain_lipschitz(terrain) ** 2) * seg_len / (2 * subdivide)
+    clearance = jnp.min(jnp.min(clear, axis=1) - dip)
+
+    def seg_point_t(c, a, d, lo, hi):
+        # Parameter in [lo, hi] of the point of a + t·d closest to c (d may be zero).
+        dd = jnp.sum(d * d)
+        t = jnp.where(dd > 0, jnp.sum((c - a) * d) / jnp.where(dd > 0, dd, 1.0), 0.0)
+        return jnp.clip(t, lo, hi)
+
+    def radar_dist(c):
+        t = jax.vmap(lambda aa, dd: seg_point_t(c, aa, dd, 0.0, 1.0))(a, d)
+        q = a + t[:, None] * d
+        return jnp.sqrt(jnp.min(jnp.sum((q - c) ** 2, axis=-1)))
+
+    def nofly_dist(c2, h):
+        # Sub-interval [t0, t1] of each segment with z <= h (z is linear along it).
+        dz = d[:, 2]
+        tz = (h - a[:, 2]) / jnp.where(dz == 0, 1.0, dz)
+        t0 = jnp.where(dz < 0, jnp.maximum(tz, 0.0), 0.0)
+        t1 = jnp.where(dz > 0, jnp.minimum(tz, 1.0), 1.0)
+        never = (t0 > t1) | (a[:, 2] + 0.5 * (t0 + t1) * dz > h)
+        t = jax.vmap(lambda aa, dd, lo, hi: seg_point_t(c2, aa[:2], dd[:2], lo, hi))(a, d, t0, t1)
+        q = a[:, :2] + t[:, None] * d[:, :2]
+        d2 = jnp.where(never, jnp.inf, jnp.sum((q - c2) ** 2, axis=-1))
+        return jnp.sqrt(jnp.min(d2))
+
+    rd = jax.vmap(radar_dist)(threats.radar_center)
+    nd = jax.vmap(nofly_dist)(threats.nofly_center, threats.nofly_height)
+    return clearance, rd, nd, jnp.max(traj[:, 2])
+
+
+@eqx.filter_jit
+def _assemble(pairs: PairsSolution, result: AssignResult, terrain, threats):
+    n = pairs.length.shape[0]
+    idx = jnp.arange(n)
+    perm = result.perm
+    traj = pairs.trajectory[idx, perm]
+    ctrl = pairs.control_points[idx, perm]
+    arc = _arclen(traj)
+    t = result.wait[:, None] + arc / result.speed[:, None]
+    clear, rd, nd, zmax = jax.vmap(lambda x: route_checks(x, terrain, threats))(traj)
+    sep = team_separation(t, traj)
+    return traj, t, ctrl, arc[:, -1], clear, pairs.report.max_turn_deg[idx, perm], rd, nd, zmax, sep
+
+
+def team_separation(time_h, traj, n_time: int = _SEPARATION_TIMES):
+    """[N, N] smallest distance between UAVs i and j airborne at the same moment (inf if never).
+
+    Each UAV flies its polyline `traj[i]` through the clock `time_h[i]` (airborne from its
+    first to its last sample); positions are compared on a common grid of `n_time`
+    instants, fine enough that the error is far below the 1 % the verifier allows.
+    """
+    t0, t1 = jnp.min(time_h[:, 0]), jnp.max(time_h[:, -1])
+    grid = jnp.linspace(t0, t1, n_time)
+
+    def pos(ti, xi):
+        return jnp.stack([jnp.interp(grid, ti, xi[:, k]) for k in range(3)], axis=-1)
+
+    p = jax.vmap(pos)(time_h, traj)  # [N, T, 3]
+    up = (grid[None, :] >= time_h[:, :1]) & (grid[None, :] <= time_h[:, -1:])
+    n = traj.shape[0]
+
+    def pair_min(i, j):
+        d = jnp.sqrt(jnp.sum((p[i] - p[j]) ** 2, axis=-1))
+        both = up[i] & up[j] & (i != j)
+        return jnp.min(jnp.where(both, d, jnp.inf))
+
+    return jax.vmap(lambda i: jax.vmap(lambda j: pair_min(i, j))(jnp.arange(n)))(jnp.arange(n))
+
+
+def _say(progress, msg):
+    if progress is not None:
+        progress(msg)
+
+
+def plan(
+    scenario,
+    *,
+    key=None,
+    solver=None,
+    assignment_solver=None,
+    generations: int | None = None,
+    assignment_generations: int | None = None,
+    exact: bool | None = None,
+    progress: Callable[[str], None] | None = None,
+    timing: dict | None = None,
+) -> Plan:
+    """Plan a whole team mission.
+
+    Args:
+        scenario: a validated `Scenario`.
+        key: PRNG key (default: ``jr.key(scenario.planner.seed)``).
+        solver: the pair solver (default ``ADEA(population, groups)`` from the scenario).
+        assignment_solver: the assignment DE (default the same settings).
+        generations, assignment_generations: default ``planner.generations``.
+        exact: enumerate the optimal assignment (default: when N ≤ 8).
+        progress: called with one line per stage (e.g. ``print``).
+        timing: if a dict is given, ``compile_s`` and ``run_s`` are stored in it.
+
+    Returns:
+        the `Plan`.
+    """
+    p = scenario.planner
+    key = jr.key(p.seed) if key is None else key
+    solver = solver or ADEA(population=p.population, groups=p.groups)
+    assignment_solver = assignment_solver or ADEA(population=p.population, groups=p.groups)
+    gens = generations or p.generations
+    agens = assignment_generations or p.generations
+    n = scenario.n_uavs
+    exact = (n <= EXACT_MAX_N) if exact is None else exact
+    k_pairs, k_assign = jr.split(key)
+    compile_s = run_s = 0.0
+
+    problem = PairsProblem.from_scenario(scenario)
+    _say(progress, f"[1/3] pair planning: {n} x {scenario.n_targets} pairs, population "
+                   f"{solver.population}, {gens} generations")
+    t0 = time.perf_counter()
+    compiled = solve_pairs.lower(problem, solver, key=k_pairs, generations=gens).compile()
+    t1 = time.perf_counter()
+    pairs = compiled(problem, solver, key=k_pairs, generations=gens)
+    jax.block_until_ready(pairs.fitness)
+    t2 = time.perf_counter()
+    compile_s += t1 - t0
+    run_s += t2 - t1
+    nfeas = int(np.asarray(pairs.feasible).sum())
+    _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s; "
+                   f"{nfeas} of {n * scenario.n_targets} pair paths feasible")
+
+    aprob = assign_problem(scenario, pairs)
+    _say(progress, f"[2/3] assignment: permutation DE, {agens} generations"
+                   + (f", then up to {p.polish} swap/rotation moves" if p.polish else "")
+                   + (f" + exact enumeration of {_fact(n)} assignments" if exact and n > 1 else ""))
+    t0 = time.perf_counter()
+    result, ahist = solve_assignment(aprob, assignment_solver, key=k_assign, generations=agens,
+                                     polish=p.polish)
+    jax.block_until_ready(result.total)
+    t1 = time.perf_counter()
+    best = exact_assignment(aprob) if exact and n > 1 else None
+    if best is not None:
+        jax.block_until_ready(best.total)
+    t2 = time.perf_counter()
+    # Compilation and run are not separated here (assignment is small): counted as run.
+    run_s += t2 - t0
+    msg = f"      DE total {float(result.total):.4g} in {t1 - t0:.2f} s"
+    if best is not None:
+        msg += f"; exact optimum {float(best.total):.4g} in {t2 - t1:.2f} s"
+    _say(progress, msg)
+
+    _say(progress, "[3/3] dense route checks")
+    t0 = time.perf_counter()
+    threats = scenario.threats()
+    traj, t, ctrl, length, clear, turn, rd, nd, zmax, sep = _assemble(
+        pairs, result, scenario.terrain, threats)
+    jax.block_until_ready(traj)
+    run_s += time.perf_counter() - t0
+    hist_pairs = jnp.sum(pairs.history.reshape(-1, pairs.history.shape[-1]), axis=0)
+    if timing is not None:
+        timing["compile_s"] = compile_s
+        timing["run_s"] = run_s
+    return Plan(
+        pairs=pairs,
+        problem=aprob,
+        assignment=result,
+        exact=best,
+        assignment_history=ahist,
+        pairs_history=hist_pairs,
+        trajectory=traj,
+        time_h=t,
+        control_points=ctrl,
+        length=length,
+        min_clearance=clear,
+        max_turn_deg=turn,
+        radar_distance=rd,
+        nofly_distance=nd,
+        max_z=zmax,
+        separation=sep,
+        min_separation=jnp.min(sep),
+        perm=result.perm,
+    )
+
+
+def _fact(n):
+    import math
+
+    return math.factorial(n)
+
+
+# --------------------------------------------------------------------------- plan.json
+
+
+def _f(x) -> float:
+    return float(np.asarray(x))
+
+
+def plan_violations(plan: Plan, scenario) -> list[dict]:
+    """Every violated constraint of a plan, each with its value and limit.
+
+    The assignment's own list (range, speed, time, payload, order, wait) with its generic
+    ``"path"`` entries replaced by what is wrong with the path, from the dense route checks
+    (``terrain_clearance``, ``radar``, ``nofly``, ``turn``, ``ceiling``), and separation from
+    the fine time grid of `team_separation` (the search used a coarser one).
+    """
+    out = [v for v in list_violations(plan.problem, plan.assignment)
+           if v["constraint"] not in ("path", "separation")]
+    p = scenario.planner
+    perm = np.asarray(plan.perm)
+    clear = np.asarray(plan.min_clearance)
+    turn = np.asarray(plan.max_turn_deg)
+    rd = np.asarray(plan.radar_distance)
+    nd = np.asarray(plan.nofly_distance)
+    zmax = np.asarray(plan.max_z)
+    sep = np.asarray(plan.separation)
+    n = scenario.n_uavs
+    for i in range(n):
+        for k in range(i + 1, n):
+            if sep[i, k] < scenario.min_separation:
+                out.append(dict(constraint="separation", uav=i, target=int(perm[i]), value=float(sep[i, k]),
+                                limit=float(scenario.min_separation), other_uav=k,
+                                other_target=int(perm[k])))
+    for i in range(n):
+        j = int(perm[i])
+        if clear[i] < p.min_clearance:
+            out.append(dict(constraint="terrain_clearance", uav=i, target=j, value=float(clear[i]),
+                            limit=float(p.min_clearance)))
+        for r, radar in enumerate(scenario.radars):
+            if rd[i, r] < radar.radius:
+                out.append(dict(constraint="radar", uav=i, target=j, value=float(rd[i, r]),
+                                limit=float(radar.radius), radar=r))
+        for z, zone in enumerate(scenario.nofly):
+            if nd[i, z] < zone.radius:
+                out.append(dict(constraint="nofly", uav=i, target=j, value=float(nd[i, z]),
+                                limit=float(zone.radius), nofly=z))
+        if turn[i] > p.max_turn_deg + 1e-3:
+            out.append(dict(constraint="turn", uav=i, target=j, value=float(turn[i]),
+                            limit=float(p.max_turn_deg)))
+        if zmax[i] > p.ceiling + 1e-4:
+            out.append(dict(constraint="ceiling", uav=i, target=j, value=float(zmax[i]),
+                            limit=float(p.ceiling)))
+    return out
+
+def _num(x):
+    """A finite float, or None (JSON null) for inf/NaN: no non-finite number reaches a file."""
+    v = float(np.asarray(x))
+    return v if np.isfinite(v) else None
+
+
+def _lst(a) -> list:
+    a = np.asarray(a, dtype=np.float64)
+    if not np.all(np.isfinite(a)):
+        raise ValueError("non-finite value in a plan array")  # a bug, never silent garbage
+    return a.tolist()
+
+
+def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
+    """The ``fdsjax.plan/1`` document of a plan (plain JSON-ready data, no NaN or inf)."""
+    import dataclasses
+
+    from . import __version__
+
+    p = scenario.planner
+    perm = np.asarray(plan.perm)
+    a = plan.assignment
+    violations = plan_violations(plan, scenario)
+    unit = scenario.unit
+    planner = dataclasses.asdict(p)
+    planner["weights"]["lambda"] = planner["weights"].pop("lam")
+    planner = {k: (list(v) if isinstance(v, tuple) else v) for k, v in planner.items()}
+    routes = []
+    speed = np.asarray(a.speed)
+    wait = np.asarray(a.wait)
+    for i in range(scenario.n_uavs):
+        routes.append(
+            dict(
+                uav=i,
+                target=int(perm[i]),
+                control_points=_lst(plan.control_points[i]),
+                trajectory=_lst(plan.trajectory[i]),
+                time_h=_lst(plan.time_h[i]),
+                length=_f(plan.length[i]),
+                speed=float(speed[i]),
+                wait_h=float(wait[i]),
+                min_terrain_clearance=_f(plan.min_clearance[i]),
+                max_heading_change_deg=_f(plan.max_turn_deg[i]),
+            )
+        )
+    pairs = plan.pairs
+    fit = np.asarray(pairs.fitness, dtype=np.float64)
+    return {
+        "schema": SCHEMA,
+        "units": {"length": unit, "time": "h", "speed": f"{unit}/h"},
+        "scenario": {
+            "name": scenario.name,
+            "terrain": "terrain.tif",
+            "radars": [dict(center=list(r.center), radius=r.radius, k=r.k) for r in scenario.radars],
+            "nofly": [dict(center=list(z.center), radius=z.radius, height=z.height) for z in scenario.nofly],
+            "uavs": [
+                dict(start=list(u.start), max_range=u.max_range, speed=list(u.speed),
+                     max_time=u.max_time, payload=u.payload, wait=list(u.wait))
+                for u in scenario.uavs
+            ],
+            "targets": [dict(position=list(t.position), payload=t.payload) for t in scenario.targets],
+            "order": [list(o) for o in scenario.order],
+            "min_separation": scenario.min_separation,
+        },
+        "planner": planner,
+        "assignment": [int(j) for j in perm],
+        "feasible": len(violations) == 0,
+        "violations": violations,
+        "objective": {
+            "total": _f(a.total),
+            "distance": _f(a.distance),
+            "time": _f(a.time),
+            "penalty": _f(a.penalty),
+            "exact_optimum": None if plan.exact is None else _f(plan.exact.total),
+            "exact_assignment": None if plan.exact is None else [int(j) for j in np.asarray(plan.exact.perm)],
+        },
+        "routes": routes,
+        "pairs": {
+            "length": _lst(pairs.length),
+            "time_h": _lst(pairs.time_h),
+            "fitness": [[v if np.isfinite(v) else None for v in row] for row in fit.tolist()],
+            "feasible": np.asarray(pairs.feasible).tolist(),
+        },
+        "min_separation": _num(plan.min_separation),
+        "convergence": {
+            "pairs": _lst(plan.pairs_history),
+            "assignment": _lst(plan.assignment_history),
+        },
+        "timing": dict(timing or {"compile_s": 0.0, "run_s": 0.0}),
+        "versions": {"fdsjax": __version__, "jax": jax.__version__},
+    }

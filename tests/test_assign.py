@@ -1,0 +1,775 @@
+"""The cooperative assignment (Section 3.2, Eq. 11-24) against independent references.
+
+References: a float64 numpy/pure-Python version of the documented rules (loops; the timing
+rule in topological order rather than by Jacobi passes), an exact closest-approach
+computation for the separation (merged sample times, no grid), brute-force enumeration with
+itertools, and scipy's linear programming for the optimality of the timing rule.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment, linprog
+
+from fdsjax._assign import (
+    UAV_CONSTRAINTS,
+    AssignProblem,
+    code_bounds,
+    evaluate_assignment,
+    exact_assignment,
+    list_violations,
+    schedule,
+    solve_assignment,
+)
+from fdsjax._coding import codes_from_permutation, correct_permutation
+from fdsjax._de import ADEA
+
+# --------------------------------------------------------------------------- instances
+
+
+def polyline_problem(starts, targets, *, mids=None, samples=9, **kw) -> dict:
+    """Arrays of an AssignProblem whose pair (i, j) flies start_i -> [mid_ij ->] target_j.
+
+    Each path is a polyline through its corner points, sampled at ``samples`` points evenly
+    in arc length per leg; length = its exact arc length. Returns a dict of numpy float64
+    arrays (and whatever is in ``kw``), ready for ``AssignProblem(**d)``.
+    """
+    starts, targets = np.asarray(starts, float), np.asarray(targets, float)
+    n, m = len(starts), len(targets)
+    traj = np.zeros((n, m, samples, 3))
+    for i in range(n):
+        for j in range(m):
+            corners = [starts[i]] + ([] if mids is None else [mids[i][j]]) + [targets[j]]
+            corners = np.asarray(corners, float)
+            legs = len(corners) - 1
+            # samples points: corners included, the rest spread over the legs.
+            u = np.linspace(0, legs, samples)
+            k = np.minimum(u.astype(int), legs - 1)
+            f = (u - k)[:, None]
+            traj[i, j] = corners[k] * (1 - f) + corners[k + 1] * f
+    seg = np.linalg.norm(np.diff(traj, axis=2), axis=-1)
+    arclen = np.concatenate([np.zeros((n, m, 1)), np.cumsum(seg, axis=2)], axis=2)
+    d = dict(length=arclen[..., -1], path_ok=np.ones((n, m), bool), traj=traj, arclen=arclen)
+    ones = np.ones(n)
+    d.update(
+        vmin=30 * ones,
+        vmax=50 * ones,
+        wmin=0 * ones,
+        wmax=0 * ones,
+        max_range=1e4 * ones,
+        max_time=1e3 * ones,
+        capacity=ones,
+        need=np.ones(m),
+        order=np.zeros((0, 2), int),
+        min_sep=0.0,
+        mu=1.0,
+        lam=1.0,
+        tau=1.0,
+        violation=1000.0,
+        order_margin=1e-3,
+        n_time=64,
+    )
+    d.update(kw)
+    return d
+
+
+def random_problem(seed: int, n: int, *, bent=True, n_order=2, n_time=48, samples=9) -> dict:
+    """A random instance where every kind of violation can occur for some assignment."""
+    rng = np.random.default_rng(seed)
+    starts = np.c_[rng.uniform(0, 100, (n, 2)), rng.uniform(10, 20, n)]
+    targets = np.c_[rng.uniform(0, 100, (n, 2)), rng.uniform(0, 5, n)]
+    mids = None
+    if bent:
+        offset = np.concatenate([rng.normal(0, 10, (n, n, 2)), rng.normal(0, 2, (n, n, 1))], -1)
+        mids = (starts[:, None] + targets[None]) / 2 + offset
+    vmin = rng.uniform(20, 40, n)
+    wmin = rng.uniform(0, 1, n)
+    perm = rng.permutation(n)  # a random topological order of the mission points
+    pairs = set()
+    while len(pairs) < min(n_order, n * (n - 1) // 2):
+        a, b = sorted(rng.choice(n, 2, replace=False))
+        pairs.add((int(perm[a]), int(perm[b])))
+    return polyline_problem(
+        starts,
+        targets,
+        mids=mids,
+        samples=samples,
+        path_ok=rng.random((n, n)) > 0.15,
+        vmin=vmin,
+        vmax=vmin + rng.uniform(5, 30, n),
+        wmin=wmin,
+        wmax=wmin + rng.uniform(0, 1.5, n),
+        max_range=rng.uniform(50, 130, n),
+        max_time=rng.uniform(1.2, 4.0, n),
+        capacity=rng.choice([1.0, 2.0], n),
+        need=rng.choice([1.0, 2.0], n, p=[0.7, 0.3]),
+        order=np.array(sorted(pairs), int).reshape(-1, 2),
+        min_sep=rng.uniform(2, 6),
+        n_time=n_time,
+    )
+
+
+# --------------------------------------------------------------------------- float64 reference
+
+
+def ref_schedule(d: dict, perm) -> dict:
+    """The documented timing rule, in float64, processing mission points in topological order."""
+    n = len(perm)
+    dist = np.array([d["length"][i, perm[i]] for i in range(n)])
+    t_fast = dist / d["vmax"]
+    t_cap = np.maximum(t_fast, np.minimum(dist / d["vmin"], d["max_time"]))
+    early, late = d["wmin"] + t_fast, d["wmax"] + t_cap
+    owner = {int(perm[i]): i for i in range(n)}
+    arr = early.copy()
+    preds = {j: [int(a) for a, b in d["order"] if b == j] for j in range(n)}
+    done: set[int] = set()
+    for _ in range(n):  # Kahn: a mission point is final once all its predecessors are
+        for j in range(n):
+            if j in done or any(a not in done for a in preds[j]):
+                continue
+            u = owner[j]
+            for a in preds[j]:
+                want = arr[owner[a]] + d["order_margin"]
+                if want <= late[u]:
+                    arr[u] = max(arr[u], want)
+            done.add(j)
+    delay = arr - early
+    wait = d["wmin"] + np.minimum(delay, d["wmax"] - d["wmin"])
+    t = t_fast + delay - (wait - d["wmin"])
+    speed = np.where(
+        dist > 0, np.clip(dist / np.where(t > 0, t, 1), d["vmin"], d["vmax"]), d["vmax"]
+    )
+    flight = np.where(dist > 0, dist / speed, 0.0)
+    return dict(speed=speed, wait=wait, flight=flight, arrival=wait + flight, dist=dist)
+
+
+def ref_positions(d: dict, perm, sched: dict, times) -> np.ndarray:
+    """[T, N, 3] positions at the given instants (clamped to start/end), np.interp per axis."""
+    n = len(perm)
+    out = np.zeros((len(times), n, 3))
+    for i in range(n):
+        arc, pts = d["arclen"][i, perm[i]], d["traj"][i, perm[i]]
+        ft = sched["flight"][i]
+        frac = np.clip((times - sched["wait"][i]) / ft, 0, 1) if ft > 0 else np.ones(len(times))
+        for c in range(3):
+            out[:, i, c] = np.interp(frac * arc[-1], arc, pts[:, c])
+    return out
+
+
+def ref_separation_grid(d: dict, perm, sched: dict) -> np.ndarray:
+    """[N, N] closest approach by the documented grid rule (uniform + departures/arrivals)."""
+    n = len(perm)
+    w, arr = sched["wait"], sched["arrival"]
+    grid = np.sort(np.r_[np.linspace(w.min(), arr.max(), d["n_time"]), w, arr])
+    pos = ref_positions(d, perm, sched, grid)
+    out = np.full((n, n), np.inf)
+    for i in range(n):
+        for j in range(i + 1, n):
+            for k in range(len(grid) - 1):
+                lo, hi = grid[k], grid[k + 1]
+                if not (w[i] <= lo and hi <= arr[i] and w[j] <= lo and hi <= arr[j]):
+                    continue
+                r0 = pos[k, i] - pos[k, j]
+                dr = (pos[k + 1, i] - pos[k + 1, j]) - r0
+                s = 0.0 if dr @ dr == 0 else min(max(-(r0 @ dr) / (dr @ dr), 0.0), 1.0)
+                out[i, j] = min(out[i, j], float(np.linalg.norm(r0 + s * dr)))
+            out[j, i] = out[i, j]
+    return out
+
+
+def exact_separation(d: dict, perm, sched: dict, i: int, j: int) -> float:
+    """Exact closest approach of UAVs i, j flying their polylines at constant speed (no grid)."""
+
+    def times(u):
+        arc = d["arclen"][u, perm[u]]
+        return sched["wait"][u] + arc / arc[-1] * sched["flight"][u], d["traj"][u, perm[u]]
+
+    (ti, pi), (tj, pj) = times(i), times(j)
+    lo, hi = max(ti[0], tj[0]), min(ti[-1], tj[-1])
+    if lo > hi:
+        return math.inf
+    ts = np.unique(np.r_[ti, tj, lo, hi])
+    ts = ts[(ts >= lo) & (ts <= hi)]
+
+    def at(t, tt, pp):
+        return np.stack([np.interp(t, tt, pp[:, c]) for c in range(3)], -1)
+
+    r = at(ts, ti, pi) - at(ts, tj, pj)
+    best = float(np.linalg.norm(r[0]))  # also the answer when they overlap for an instant
+    for k in range(len(ts) - 1):
+        r0, dr = r[k], r[k + 1] - r[k]
+        s = 0.0 if dr @ dr == 0 else min(max(-(r0 @ dr) / (dr @ dr), 0.0), 1.0)
+        best = min(best, float(np.linalg.norm(r0 + s * dr)))
+    return best
+
+
+def ref_evaluate(d: dict, perm, sep=None) -> dict:
+    """Eq. (11) and every violation, float64, loops."""
+    perm = [int(x) for x in perm]
+    n = len(perm)
+    s = ref_schedule(d, perm)
+    v = {name: [False] * n for name in UAV_CONSTRAINTS}
+    for i in range(n):
+        j = perm[i]
+        v["max_range"][i] = s["dist"][i] > d["max_range"][i]
+        v["speed"][i] = not (d["vmin"][i] <= s["speed"][i] <= d["vmax"][i])
+        v["max_time"][i] = s["flight"][i] > d["max_time"][i]
+        v["payload"][i] = d["need"][j] > d["capacity"][i]
+        v["wait"][i] = not (d["wmin"][i] <= s["wait"][i] <= d["wmax"][i])
+        v["path"][i] = not d["path_ok"][i, j]
+    owner = {perm[i]: i for i in range(n)}
+    order = [bool(s["arrival"][owner[a]] >= s["arrival"][owner[b]]) for a, b in d["order"]]
+    sep = ref_separation_grid(d, perm, s) if sep is None else sep
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n) if sep[i, j] < d["min_sep"]]
+    count = sum(map(sum, v.values())) + sum(order) + len(pairs)
+    total = (
+        d["mu"] * s["dist"].sum() + d["lam"] * s["flight"].max() + d["tau"] * d["violation"] * count
+    )
+    return dict(s, violated=v, order=order, pairs=pairs, count=count, total=total, sep=sep)
+
+
+def brute_force(d: dict) -> tuple[float, tuple]:
+    """The smallest reference total over all permutations (itertools)."""
+    n = len(d["vmin"])
+    best = min((ref_evaluate(d, p)["total"], p) for p in itertools.permutations(range(n)))
+    return best
+
+
+def problem(d: dict) -> AssignProblem:
+    return AssignProblem(**d)
+
+
+# --------------------------------------------------------------------------- evaluate vs reference
+
+
+@pytest.mark.parametrize("seed,n", [(0, 3), (1, 4), (2, 5), (3, 5), (4, 4)])
+def test_evaluate_matches_float64_reference(seed, n):
+    d = random_problem(seed, n, n_order=3)
+    p = problem(d)
+    rng = np.random.default_rng(100 + seed)
+    for perm in [np.arange(n)] + [rng.permutation(n) for _ in range(3)]:
+        r = evaluate_assignment(p, jnp.asarray(perm))
+        ref = ref_evaluate(d, perm)
+        np.testing.assert_allclose(r.speed, ref["speed"], rtol=1e-5)
+        np.testing.assert_allclose(r.wait, ref["wait"], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(r.flight_time, ref["flight"], rtol=1e-5)
+        np.testing.assert_allclose(r.arrival, ref["arrival"], rtol=1e-5)
+        for k, name in enumerate(UAV_CONSTRAINTS):
+            assert r.violations.uav_violated[k].tolist() == ref["violated"][name], name
+        assert r.violations.order_violated.tolist() == ref["order"]
+        got_pairs = [
+            (i, j) for i in range(n) for j in range(i + 1, n) if r.violations.pair_violated[i, j]
+        ]
+        assert got_pairs == ref["pairs"]
+        pd = np.asarray(r.violations.pair_distance)
+        finite = np.isfinite(ref["sep"])
+        assert np.array_equal(np.isfinite(pd), finite)
+        np.testing.assert_allclose(pd[finite], ref["sep"][finite], rtol=1e-4, atol=1e-3)
+        assert int(r.n_violations) == ref["count"]
+        np.testing.assert_allclose(r.total, ref["total"], rtol=1e-5)
+        np.testing.assert_allclose(r.distance, ref["dist"].sum(), rtol=1e-5)
+        np.testing.assert_allclose(r.time, ref["flight"].max(), rtol=1e-5)
+        np.testing.assert_allclose(r.penalty, 1000.0 * ref["count"], rtol=1e-6)
+        want_min = ref["sep"].min()
+        assert (np.isinf(want_min) and np.isinf(r.min_separation)) or np.isclose(
+            r.min_separation, want_min, rtol=1e-4, atol=1e-3
+        )
+
+
+def test_random_instances_exercise_every_violation():
+    """The instances above are not vacuous: over a few of them, each constraint is broken."""
+    seen = {name: 0 for name in UAV_CONSTRAINTS + ("order", "separation")}
+    for seed in range(6):
+        d = random_problem(seed, 5, n_order=3)
+        for perm in itertools.islice(itertools.permutations(range(5)), 0, 120, 7):
+            ref = ref_evaluate(d, perm)
+            for name in UAV_CONSTRAINTS:
+                seen[name] += sum(ref["violated"][name])
+            seen["order"] += sum(ref["order"])
+            seen["separation"] += len(ref["pairs"])
+    assert seen.pop("speed") == 0 and seen.pop("wait") == 0  # the rule keeps these
+    assert all(c > 0 for c in seen.values()), seen
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_separation_exact_on_straight_paths(seed):
+    """On straight paths flown at constant speed the interval rule is exact (no grid error)."""
+    d = random_problem(seed, 5, bent=False, n_time=8, n_order=3)
+    p = problem(d)
+    perm = np.random.default_rng(seed).permutation(5)
+    r = evaluate_assignment(p, jnp.asarray(perm))
+    sched = ref_schedule(d, perm)
+    for i in range(5):
+        for j in range(i + 1, 5):
+            want = exact_separation(d, perm, sched, i, j)
+            got = float(r.violations.pair_distance[i, j])
+            if math.isinf(want):
+                assert math.isinf(got)
+            else:
+                assert got == pytest.approx(want, rel=1e-4, abs=2e-3)
+
+
+def test_separation_bent_paths_close_to_exact():
+    """On bent paths the grid rule approaches the exact closest approach as n_time grows."""
+    d = random_problem(7, 5, bent=True, n_order=0)
+    perm = np.arange(5)
+    sched = ref_schedule(d, perm)
+    exact = np.array(
+        [
+            [exact_separation(d, perm, sched, i, j) if i != j else np.inf for j in range(5)]
+            for i in range(5)
+        ]
+    )
+    finite = np.isfinite(exact)
+    errs = []
+    for n_time in (8, 512):
+        r = evaluate_assignment(problem(dict(d, n_time=n_time)), jnp.asarray(perm))
+        got = np.asarray(r.violations.pair_distance)
+        assert np.array_equal(np.isfinite(got), finite)
+        errs.append(np.max(np.abs(got[finite] - exact[finite])))
+    assert errs[-1] < 0.05 and errs[-1] <= errs[0]
+
+
+def test_separation_analytic_crossing():
+    """Two UAVs crossing at the same time: distance 0 at the crossing, at t = 50.25 / 50 h."""
+    d = polyline_problem(
+        [[0, 0, 0], [0, 10, 0]], [[100, 10, 0], [100, 0, 0]], min_sep=5.0, n_time=7
+    )
+    r = evaluate_assignment(problem(d), jnp.array([0, 1]))
+    assert float(r.violations.pair_distance[0, 1]) == pytest.approx(0.0, abs=1e-3)
+    assert float(r.violations.pair_time[0, 1]) == pytest.approx(np.hypot(50, 5) / 50, rel=1e-5)
+    assert bool(r.violations.pair_violated[0, 1]) and bool(r.violations.pair_violated[1, 0])
+    assert float(r.min_separation) == pytest.approx(0.0, abs=1e-3)
+    assert int(r.n_violations) == 1  # one per pair, not per close instant
+
+
+def test_separation_ground_and_after_strike_do_not_count():
+    # UAV 1 sits at (50, 0) until t = 2.5 h; UAV 0 flies through (50, 0) at t = 1 h and
+    # strikes (100, 0) at t = 2 h.
+    d = polyline_problem(
+        [[0, 0, 0], [50, 0, 0]],
+        [[100, 0, 0], [50, 100, 0]],
+        min_sep=5.0,
+        vmin=np.array([50.0, 50.0]),
+        wmin=np.array([0.0, 2.5]),
+        wmax=np.array([0.0, 2.5]),
+    )
+    r = evaluate_assignment(problem(d), jnp.array([0, 1]))
+    assert not bool(r.violations.pair_violated[0, 1])
+    assert np.isinf(float(r.min_separation))  # never both airborne
+    # Departing at the very instant of the other's strike: both airborne at that instant.
+    d["wmin"] = d["wmax"] = np.array([0.0, 2.0])
+    r = evaluate_assignment(problem(d), jnp.array([0, 1]))
+    assert float(r.min_separation) == pytest.approx(50.0)
+    assert float(r.violations.pair_time[0, 1]) == pytest.approx(2.0)
+    # UAV 0 strikes (50, 0) at t = 1 h; UAV 1 departs from (50, -1) at t = 1.5 h.
+    d = polyline_problem(
+        [[0, 0, 0], [50, -1, 0]],
+        [[50, 0, 0], [50, 100, 0]],
+        min_sep=5.0,
+        vmin=np.array([50.0, 50.0]),
+        wmin=np.array([0.0, 1.5]),
+        wmax=np.array([0.0, 1.5]),
+    )
+    r = evaluate_assignment(problem(d), jnp.array([0, 1]))
+    assert not bool(r.violations.pair_violated[0, 1])
+    # Same, but UAV 1 departs at t = 0.9 h while UAV 0 is 5 km out: a conflict.
+    d["wmin"] = d["wmax"] = np.array([0.0, 0.9])
+    r = evaluate_assignment(problem(d), jnp.array([0, 1]))
+    assert bool(r.violations.pair_violated[0, 1])
+    assert float(r.min_separation) < 5.0
+
+
+# --------------------------------------------------------------------------- one constraint each
+
+
+def two_by_two(**kw) -> dict:
+    """UAVs at (0,0) and (0,50); targets at (100,0) and (100,50): identity is the short one."""
+    return polyline_problem([[0, 0, 0], [0, 50, 0]], [[100, 0, 0], [100, 50, 0]], **kw)
+
+
+def names(p, r):
+    return [(v["constraint"], v["uav"]) for v in list_violations(p, r)]
+
+
+def test_no_constraint_identity_is_optimal():
+    d = two_by_two()
+    p = problem(d)
+    best = exact_assignment(p)
+    assert best.perm.tolist() == [0, 1] and int(best.n_violations) == 0
+    np.testing.assert_allclose(best.total, 200 + 100 / 50, rtol=1e-6)
+
+
+def test_c1_max_range():
+    d = two_by_two(max_range=np.array([99.0, 1e4]))
+    p = problem(d)
+    r = evaluate_assignment(p, jnp.array([0, 1]))
+    assert names(p, r) == [("max_range", 0)]
+    (v,) = list_violations(p, r)
+    assert v["target"] == 0 and v["value"] == pytest.approx(100) and v["limit"] == 99
+    # UAV 0's path to target 1 is short, UAV 1's to target 0 long: identity is best ...
+    length = np.array([[100.0, 95.0], [120.0, 100.0]])
+    assert exact_assignment(problem(two_by_two(length=length))).perm.tolist() == [0, 1]
+    # ... unless UAV 0's range is below 100.
+    best = exact_assignment(problem(two_by_two(length=length, max_range=np.array([99.0, 1e4]))))
+    assert best.perm.tolist() == [1, 0] and int(best.n_violations) == 0
+
+
+def test_c2_speed_and_c6_wait_with_an_explicit_timing():
+    d = two_by_two(wmax=np.array([1.0, 1.0]))
+    p = problem(d)
+    r = evaluate_assignment(
+        p, jnp.array([0, 1]), speed=jnp.array([60.0, 40.0]), wait=jnp.array([0.5, 0.0])
+    )
+    assert names(p, r) == [("speed", 0)]
+    assert list_violations(p, r)[0]["limit"] == 50
+    r = evaluate_assignment(
+        p, jnp.array([0, 1]), speed=jnp.array([25.0, 40.0]), wait=jnp.array([0.5, 0.0])
+    )
+    assert names(p, r) == [("speed", 0)] and list_violations(p, r)[0]["limit"] == 30
+    r = evaluate_assignment(
+        p, jnp.array([0, 1]), speed=jnp.array([40.0, 40.0]), wait=jnp.array([1.5, -0.1])
+    )
+    assert names(p, r) == [("wait", 0), ("wait", 1)]
+    assert [v["limit"] for v in list_violations(p, r)] == [1.0, 0.0]
+    # The timing rule's own speeds and waits never break C2 / C6.
+    r = evaluate_assignment(p, jnp.array([0, 1]))
+    assert int(r.n_violations) == 0
+    np.testing.assert_allclose(r.speed, [50, 50])
+    np.testing.assert_allclose(r.wait, [0, 0])
+
+
+def test_c3_max_time():
+    d = two_by_two(max_time=np.array([1.9, 1e3]))  # 100 km at 50 km/h: 2 h
+    p = problem(d)
+    r = evaluate_assignment(p, jnp.array([0, 1]))
+    assert names(p, r) == [("max_time", 0)]
+    v = list_violations(p, r)[0]
+    assert v["value"] == pytest.approx(2.0) and v["limit"] == pytest.approx(1.9)
+    length = np.array([[100.0, 90.0], [115.0, 100.0]])
+    assert exact_assignment(problem(two_by_two(length=length))).perm.tolist() == [0, 1]
+    best = exact_assignment(problem(two_by_two(length=length, max_time=np.array([1.9, 1e3]))))
+    assert best.perm.tolist() == [1, 0] and int(best.n_violations) == 0
+
+
+def test_c4_payload():
+    d = two_by_two(capacity=np.array([1.0, 2.0]), need=np.array([2.0, 1.0]))
+    p = problem(d)
+    r = evaluate_assignment(p, jnp.array([0, 1]))
+    assert names(p, r) == [("payload", 0)]
+    v = list_violations(p, r)[0]
+    assert v["value"] == 2 and v["limit"] == 1 and v["target"] == 0
+    best = exact_assignment(p)
+    assert best.perm.tolist() == [1, 0] and int(best.n_violations) == 0
+
+
+def test_c5_order_makes_the_later_uav_wait_then_slow_down():
+    # Target 1 (UAV 1, 50 km, 1 h) must come after target 0 (UAV 0, 100 km, 2 h).
+    base = polyline_problem(
+        [[0, 0, 0], [50, 50, 0]],
+        [[100, 0, 0], [100, 50, 0]],
+        vmin=np.array([10.0, 10.0]),
+        order=np.array([[0, 1]]),
+    )
+    p = problem(dict(base, wmax=np.array([0.0, 5.0])))
+    r = evaluate_assignment(p, jnp.array([0, 1]))
+    assert int(r.n_violations) == 0
+    np.testing.assert_allclose(r.wait, [0.0, 1.0 + 1e-3], rtol=1e-5)  # waits, full speed
+    np.testing.assert_allclose(r.speed, [50.0, 50.0])
+    assert float(r.arrival[1]) > float(r.arrival[0])
+    # Without wait it slows down: 50 km in 2.001 h.
+    p = problem(dict(base, wmax=np.array([0.0, 0.5])))
+    r = evaluate_assignment(p, jnp.array([0, 1]))
+    assert int(r.n_violations) == 0
+    np.testing.assert_allclose(r.wait, [0.0, 0.5])
+    np.testing.assert_allclose(r.flight_time[1], 2.0 + 1e-3 - 0.5, rtol=1e-5)
+    np.testing.assert_allclose(r.speed[1], 50 / 1.501, rtol=1e-5)
+    # Neither can make it (vmin 40: at most 1.25 h): violated, and UAV 1 is not delayed.
+    p = problem(dict(base, vmin=np.array([10.0, 40.0]), wmax=np.array([0.0, 0.5])))
+    r = evaluate_assignment(p, jnp.array([0, 1]))
+    assert names(p, r) == [("order", 1)]
+    v = list_violations(p, r)[0]
+    assert v["target"] == 1 and v["before_target"] == 0 and v["before_uav"] == 0
+    assert v["value"] == pytest.approx(1.0) and v["limit"] == pytest.approx(2.0)
+    np.testing.assert_allclose(r.wait, [0, 0])
+    np.testing.assert_allclose(r.speed, [50, 50])
+    # The flight-time limit caps the slowdown too (the rule never trades C5 for C3).
+    p = problem(dict(base, max_time=np.array([1e3, 1.2]), wmax=np.array([0.0, 0.5])))
+    r = evaluate_assignment(p, jnp.array([0, 1]))
+    assert names(p, r) == [("order", 1)]
+
+
+def test_c5_order_changes_the_assignment():
+    # Identical UAVs; target 1 is nearer. Order (1 before 0) is met only if the UAV striking 1
+    # is the fast one.
+    d = polyline_problem(
+        [[0, 0, 0], [0, 10, 0]],
+        [[100, 0, 0], [60, 10, 0]],
+        vmin=np.array([10.0, 70.0]),
+        vmax=np.array([50.0, 80.0]),
+    )
+    free = exact_assignment(problem(d))
+    ordered = exact_assignment(problem(dict(d, order=np.array([[0, 1]]))))
+    assert int(free.n_violations) == 0 and int(ordered.n_violations) == 0
+    assert free.perm.tolist() != ordered.perm.tolist()
+    assert float(ordered.arrival[ordered.perm.tolist().index(0)]) < float(
+        ordered.arrival[ordered.perm.tolist().index(1)]
+    )
+
+
+def test_c7_path_not_ok():
+    d = two_by_two(path_ok=np.array([[False, True], [True, True]]))
+    p = problem(d)
+    r = evaluate_assignment(p, jnp.array([0, 1]))
+    assert names(p, r) == [("path", 0)]
+    best = exact_assignment(p)
+    assert best.perm.tolist() == [1, 0] and int(best.n_violations) == 0
+
+
+def test_c8_separation_changes_the_assignment():
+    # Identity: straight paths that cross at the same time. Swap: longer detours, 10+ apart.
+    starts, targets = [[0, 0, 0], [0, 10, 0]], [[100, 10, 0], [100, 0, 0]]
+    mids = [[[50, 5, 0], [50, -20, 0]], [[50, 30, 0], [50, 5, 0]]]
+    d = polyline_problem(starts, targets, mids=mids, min_sep=5.0)
+    no_sep = exact_assignment(problem(dict(d, min_sep=0.0)))
+    assert no_sep.perm.tolist() == [0, 1]
+    p = problem(d)
+    r = evaluate_assignment(p, jnp.array([0, 1]))
+    assert names(p, r) == [("separation", 0)]
+    v = list_violations(p, r)[0]
+    assert v["other_uav"] == 1 and v["limit"] == 5.0 and v["value"] < 1e-3
+    best = exact_assignment(p)
+    assert best.perm.tolist() == [1, 0] and int(best.n_violations) == 0
+    assert float(best.min_separation) == pytest.approx(10.0, rel=1e-5)
+
+
+# --------------------------------------------------------------------------- timing rule
+
+
+def lp_schedule(d: dict, perm):
+    """scipy: least total arrival, and least max flight time, under all order pairs (or None)."""
+    n = len(perm)
+    dist = np.array([d["length"][i, perm[i]] for i in range(n)])
+    t_fast = dist / d["vmax"]
+    t_cap = np.maximum(t_fast, np.minimum(dist / d["vmin"], d["max_time"]))
+    owner = {int(perm[i]): i for i in range(n)}
+    # Variables: w (n), t (n), z. Order: (w_a + t_a) - (w_b + t_b) <= -margin.
+    rows = []
+    for a, b in d["order"]:
+        row = np.zeros(2 * n + 1)
+        ua, ub = owner[int(a)], owner[int(b)]
+        row[ua] += 1
+        row[n + ua] += 1
+        row[ub] -= 1
+        row[n + ub] -= 1
+        rows.append(row)
+    rhs = [-d["order_margin"]] * len(rows)
+    for i in range(n):  # t_i - z <= 0
+        row = np.zeros(2 * n + 1)
+        row[n + i], row[-1] = 1, -1
+        rows.append(row)
+        rhs.append(0.0)
+    bounds = (
+        [(lo, hi) for lo, hi in zip(d["wmin"], d["wmax"])]
+        + [(lo, hi) for lo, hi in zip(t_fast, t_cap)]
+        + [(None, None)]
+    )
+    c_arr = np.r_[np.ones(2 * n), 0]
+    res = linprog(c_arr, A_ub=np.array(rows), b_ub=rhs, bounds=bounds, method="highs")
+    if res.status == 2:
+        return None
+    assert res.status == 0
+    arrival = res.x[:n] + res.x[n : 2 * n]
+    res2 = linprog(
+        np.r_[np.zeros(2 * n), 1], A_ub=np.array(rows), b_ub=rhs, bounds=bounds, method="highs"
+    )
+    return arrival, res2.x[-1]
+
+
+def test_timing_rule_meets_order_whenever_possible():
+    """Random chains and DAGs: when an LP finds a timing meeting every order pair, the rule
+    meets them all, with the LP's least arrivals and least max flight time (its optimality)."""
+    sched_jit = jax.jit(schedule)
+    feasible = infeasible = 0
+    for seed in range(60):
+        rng = np.random.default_rng(seed)
+        n, n_order = [(3, 3), (5, 4), (6, 8)][seed % 3]  # three shapes: three compilations
+        d = random_problem(1000 + seed, n, n_order=n_order)
+        d["max_time"] = d["max_time"] * rng.choice([1.0, 100.0])
+        perm = rng.permutation(n)
+        p = problem(d)
+        s = sched_jit(p, jnp.asarray(perm))
+        # In the problem's own (float32) values: the windows are exact.
+        assert np.all(s.speed >= p.vmin) and np.all(s.speed <= p.vmax)
+        assert np.all(s.wait >= p.wmin) and np.all(s.wait <= p.wmax)
+        lp = lp_schedule(d, perm)
+        if lp is None:
+            infeasible += 1
+            continue
+        feasible += 1
+        owner = np.argsort(perm)
+        arrival = np.asarray(s.arrival)
+        for a, b in d["order"]:  # Eq. (21), strict
+            assert arrival[owner[a]] < arrival[owner[b]], seed
+        np.testing.assert_allclose(s.arrival, lp[0], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(jnp.max(s.flight_time), lp[1], rtol=1e-5, atol=1e-5)
+    assert feasible >= 10 and infeasible >= 5, (feasible, infeasible)
+
+
+def test_schedule_jit_vmap_matches_loop():
+    d = random_problem(5, 5, n_order=3)
+    p = problem(d)
+    perms = jnp.asarray(np.array(list(itertools.permutations(range(5)))[::11]))
+    batched = jax.jit(jax.vmap(evaluate_assignment, in_axes=(None, 0)))(p, perms)
+    for k in range(perms.shape[0]):
+        one = evaluate_assignment(p, perms[k])
+        np.testing.assert_allclose(batched.total[k], one.total, rtol=1e-6)
+        np.testing.assert_array_equal(
+            batched.violations.uav_violated[k], one.violations.uav_violated
+        )
+
+
+# --------------------------------------------------------------------------- exact and DE
+
+
+@pytest.mark.parametrize("seed,n", [(11, 4), (12, 5), (13, 5)])
+def test_exact_matches_brute_force(seed, n):
+    d = random_problem(seed, n, n_order=3, n_time=16)
+    best = exact_assignment(problem(d), chunk=7)  # a chunk that does not divide n!
+    want_total, _ = brute_force(d)
+    np.testing.assert_allclose(best.total, want_total, rtol=1e-5)
+    ref = ref_evaluate(d, best.perm.tolist())
+    np.testing.assert_allclose(ref["total"], want_total, rtol=1e-5)
+
+
+def test_exact_matches_brute_force_on_random_cost_matrices():
+    """Distance-only objective on a random cost matrix (a linear assignment problem)."""
+    rng = np.random.default_rng(3)
+    for n in (4, 5):
+        # Same shapes as the instances above (no recompilation); the order pairs can always
+        # be met by waiting, and nothing else is constrained.
+        d = random_problem(20 + n, n, n_order=3, n_time=16)
+        cost = rng.uniform(10, 100, (n, n))
+        d.update(
+            length=cost,
+            lam=0.0,
+            min_sep=0.0,
+            path_ok=np.ones((n, n), bool),
+            max_range=1e4 * np.ones(n),
+            max_time=1e4 * np.ones(n),
+            need=np.ones(n),
+            capacity=np.ones(n),
+            wmax=1e4 * np.ones(n),
+        )
+        best = exact_assignment(problem(d), chunk=7)
+        want = min(sum(cost[i, p[i]] for i in range(n)) for p in itertools.permutations(range(n)))
+        np.testing.assert_allclose(best.total, want, rtol=1e-6)
+        _, cols = linear_sum_assignment(cost)
+        assert best.perm.tolist() == cols.tolist()
+
+
+def test_exact_rejects_large_teams():
+    d = polyline_problem(np.zeros((9, 3)), np.ones((9, 3)))
+    with pytest.raises(ValueError, match="N=9"):
+        exact_assignment(problem(d))
+
+
+def test_code_correction_round_trip():
+    """The fitness sees corrected permutations, and written-back codes stay in the DE box."""
+    n = 8
+    lo, hi = code_bounds(n)
+    perms = np.array(list(itertools.permutations(range(n)))[::97])
+    # The box edges too: each value owns a cell of width 1, the edges decode to 0 and n - 1.
+    rows = np.concatenate([perms, [lo, hi]]).astype(np.float32)
+    back = jax.jit(
+        jax.vmap(
+            lambda c: correct_permutation(codes_from_permutation(correct_permutation(c, n)), n)
+        )
+    )(rows)
+    np.testing.assert_array_equal(back[:-2], perms)
+    assert back[-2, 0] == 0 and back[-1, 0] == n - 1
+    codes = np.asarray(jax.vmap(codes_from_permutation)(jnp.asarray(perms)))
+    assert np.all(codes >= lo) and np.all(codes <= hi)
+
+
+DE_SOLVER = ADEA(population=40, groups=4)
+DE_INSTANCES = (40, 41, 42)  # the first three of the instance seeds measured in the report
+
+
+def de_runs(n: int, generations: int, polish: int):
+    """Totals of 10 seeded DE runs on each of three random n x n instances, and the optima."""
+    ds = [random_problem(s, n, n_order=3, n_time=16) for s in DE_INSTANCES]
+    ps = [problem(d) for d in ds]
+    optima = np.array([float(exact_assignment(p).total) for p in ps])
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *ps)
+    keys = jr.split(jr.key(0), 10)
+
+    def one(p, key):
+        return solve_assignment(p, DE_SOLVER, key=key, generations=generations, polish=polish)
+
+    run = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, None)))
+    res, hist = run(stacked, keys)
+    assert hist.shape == (3, 10, generations)
+    assert np.all(np.diff(np.asarray(hist), axis=-1) <= 0)  # best-so-far
+    assert np.all(np.asarray(res.total) <= np.asarray(hist[..., -1]) * (1 + 1e-6))
+    # Every reported result is a valid permutation scored by the same rules.
+    perms = np.asarray(res.perm).reshape(-1, n)
+    assert all(sorted(q) == list(range(n)) for q in perms.tolist())
+    hits = np.isclose(np.asarray(res.total), optima[:, None], rtol=1e-6)
+    # history[-1] is the DE's own best, before any polish.
+    hits_de = np.isclose(np.asarray(hist[..., -1]), optima[:, None], rtol=1e-6)
+    return hits, hits_de, np.asarray(res.total), optima
+
+
+@pytest.mark.slow
+def test_de_reaches_enumerated_optimum_6x6():
+    """ADEA (NP 40, 4 groups, 60 generations) with code correction and Rule 2, no polish:
+    the enumerated optimum in at least 9 of 10 seeds on each of three random instances."""
+    hits, hits_de, totals, optima = de_runs(6, 60, polish=0)
+    assert np.array_equal(hits, hits_de)
+    assert np.all(hits.sum(axis=1) >= 9), (hits.sum(axis=1), totals, optima)
+
+
+@pytest.mark.slow
+def test_de_reaches_enumerated_optimum_8x8():
+    """8 x 8 (NP 40, 100 generations): DE + polish reaches the optimum in at least 9 of 10
+    seeds on each instance; DE alone in most runs (86 % measured over 12 instances)."""
+    hits, hits_de, totals, optima = de_runs(8, 100, polish=8)
+    assert np.all(hits.sum(axis=1) >= 9), (hits.sum(axis=1), totals, optima)
+    assert hits_de.sum() >= 21, hits_de.sum(axis=1)  # DE alone: >= 70 % of the 30 runs
+    assert np.all(hits >= hits_de)  # polishing never loses the optimum the DE found
+
+
+# --------------------------------------------------------------------------- input checks
+
+
+def test_bad_inputs_raise_clear_errors():
+    d = two_by_two()
+    with pytest.raises(ValueError, match="square"):
+        problem(dict(d, length=np.ones((2, 3))))
+    with pytest.raises(ValueError, match="vmin must be <= vmax"):
+        problem(dict(d, vmin=np.array([60.0, 30.0])))
+    with pytest.raises(ValueError, match="wait window"):
+        problem(dict(d, wmin=np.array([1.0, 0.0])))
+    with pytest.raises(ValueError, match="order entries"):
+        problem(dict(d, order=np.array([[0, 2]])))
+    with pytest.raises(ValueError, match="length must be finite"):
+        problem(dict(d, length=np.array([[np.inf, 1.0], [1.0, 1.0]])))
+    with pytest.raises(ValueError, match="traj must have shape"):
+        problem(dict(d, traj=d["traj"][..., :2]))
+    p = problem(d)
+    with pytest.raises(ValueError, match="permutation"):
+        evaluate_assignment(p, jnp.array([0, 0]))
+    with pytest.raises(ValueError, match="shape"):
+        evaluate_assignment(p, jnp.array([0, 1, 2]))
+    with pytest.raises(ValueError, match="together"):
+        evaluate_assignment(p, jnp.array([0, 1]), speed=jnp.ones(2))
+    with pytest.raises(ValueError, match="chunk"):
+        exact_assignment(p, chunk=0)

@@ -1,0 +1,158 @@
+"""The `fdsjax` command: scenario, run, verify; exit codes; nothing half-written."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from fdsjax._export import check_plan_document
+from fdsjax._verify import compare_with_reported, verify_plan
+from fdsjax.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TINY = """
+name = "tiny"
+unit = "km"
+min_separation = 1.0
+order = [[1, 0]]
+
+[terrain]
+source = "flat"
+height = 0.0
+fit_box = [0, 100, 0, 100]
+
+[planner]
+population = 10
+generations = 8
+key_points = 3
+samples = 16
+groups = 5
+pa = [5, 10, 3]
+aux_offset = [3, 0, 1]
+
+[[uav]]
+start = [10, 10, 5]
+max_range = {range0}
+speed = [20, 30]
+max_time = 10
+payload = 1
+wait = [0, 2]
+
+[[uav]]
+start = [40, 10, 5]
+max_range = 500
+speed = [20, 40]
+max_time = 10
+payload = 1
+wait = [0, 2]
+
+[[target]]
+position = [20, 90, 6]
+[[target]]
+position = [60, 90, 6]
+
+[[radar]]
+center = [80, 50, 0]
+radius = 8
+k = 8
+
+[[nofly]]
+center = [0, 50]
+radius = 5
+height = 30
+"""
+
+
+def _write(tmp_path, name="tiny.toml", range0=500):
+    p = tmp_path / name
+    p.write_text(TINY.format(range0=range0))
+    return p
+
+
+def _outputs(out):
+    return sorted(p.name for p in Path(out).iterdir())
+
+
+def test_run_writes_a_checked_plan(tmp_path, capsys):
+    cfg = _write(tmp_path)
+    out = tmp_path / "out"
+    rc = main(["run", str(cfg), "--out", str(out), "--quiet"])
+    text = capsys.readouterr().out
+    doc = json.loads((out / "plan.json").read_text())
+    assert rc == (0 if doc["feasible"] else 3), text
+    assert check_plan_document(doc) == []
+    assert _outputs(out) == sorted(["plan.json", "trajectories.csv", "terrain.tif", "plan_3d.png",
+                                    "plan_top.png", "convergence.png", "uav0.waypoints", "uav1.waypoints"])
+    assert sorted(doc["assignment"]) == [0, 1]
+    assert doc["objective"]["exact_optimum"] is not None
+    assert doc["objective"]["total"] >= doc["objective"]["exact_optimum"] - 1e-3
+    # the independent verifier finds nothing the plan did not report
+    found = verify_plan(out)
+    assert compare_with_reported(found, doc["violations"]) == []
+    assert {(v["constraint"], v["uav"]) for v in found if v.get("kind") != "report"} == \
+        {(v["constraint"], v["uav"]) for v in doc["violations"]}
+    assert main(["verify", str(out)]) == (0 if doc["feasible"] else 3)
+
+
+def test_infeasible_plan_exits_3_and_lists_the_violation(tmp_path, capsys):
+    cfg = _write(tmp_path, range0=20)  # UAV 0 cannot reach any mission point
+    out = tmp_path / "out"
+    rc = main(["run", str(cfg), "--out", str(out), "--quiet"])
+    text = capsys.readouterr().out
+    assert rc == 3
+    assert "INFEASIBLE" in text and "VIOLATION max_range: uav 0" in text
+    doc = json.loads((out / "plan.json").read_text())
+    assert doc["feasible"] is False
+    assert any(v["constraint"] == "max_range" and v["uav"] == 0 and v["limit"] == 20 for v in doc["violations"])
+    assert compare_with_reported(verify_plan(out), doc["violations"]) == []
+    assert main(["verify", str(out)]) == 3
+
+
+BAD_FILES = {
+    "missing": (None, "file not found"),
+    "malformed": ("name = 'x'\n[[uav]\n", "malformed TOML"),
+    "invalid": (TINY.format(range0=-3), "uav[0].max_range: must be > 0, got -3"),
+    "raster": (TINY.format(range0=500).replace('source = "flat"', 'source = "junk.tif"'),
+               "terrain.source"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_FILES))
+@pytest.mark.parametrize("command", ["run", "scenario"])
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, case, command):
+    text, message = BAD_FILES[case]
+    cfg = tmp_path / "bad.toml"
+    if text is not None:
+        cfg.write_text(text)
+    (tmp_path / "junk.tif").write_bytes(b"not a raster at all")
+    out = tmp_path / "out"
+    assert main([command, str(cfg), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert message in err
+    assert "Traceback" not in err
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
+
+
+def test_existing_output_is_not_overwritten_without_force(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    assert main(["scenario", "--out", str(out)]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert (out / "keep.txt").read_text() == "mine"
+    assert main(["scenario", "--out", str(out), "--force"]) == 0
+    assert _outputs(out) == ["scenario_3d.png", "scenario_top.png"]
+
+
+def test_scenario_command_on_a_shipped_config(tmp_path, capsys):
+    out = tmp_path / "s"
+    assert main(["scenario", str(ROOT / "configs" / "experiment2.toml"), "--out", str(out)]) == 0
+    assert "8 UAVs, 8 mission points" in capsys.readouterr().out
+    assert _outputs(out) == ["scenario_3d.png", "scenario_top.png"]
+
+
+def test_verify_on_a_folder_without_plan(tmp_path, capsys):
+    assert main(["verify", str(tmp_path)]) == 2
+    assert "plan.json" in capsys.readouterr().err
