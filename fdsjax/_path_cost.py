@@ -78,17 +78,22 @@ def range_cost(start, aux, key_points, target) -> Float[Array, ""]:
 
 
 def path_terms(dom: PairDomain, key_points, basis, terrain, threats, weights: PathWeights):
-    """All terms of one path; returns (fitness, trajectory, dict of terms)."""
+    """All terms of one path; returns (fitness, trajectory [S, 3], dict of terms).
+
+    The trajectory is computed as ``[3, S]`` rows x, y, z (``ctrl.T @ B.T``): with the
+    long sample axis contiguous, XLA vectorises the per-sample threat, terrain and length
+    terms; the ``[S, 3]`` layout made the same arithmetic ~2x slower on CPU.
+    """
     ctrl = control_points(dom, key_points)
-    traj = basis.astype(ctrl.dtype) @ ctrl
-    seg = _norm(traj[1:] - traj[:-1])
+    x, y, z = ctrl.T @ basis.astype(ctrl.dtype).T
+    seg = jnp.sqrt((x[1:] - x[:-1]) ** 2 + (y[1:] - y[:-1]) ** 2 + (z[1:] - z[:-1]) ** 2 + 1e-12)
     # Trapezoidal weights: each sample carries half of each adjacent segment.
     ds = jnp.concatenate([seg[:1] * 0.5, 0.5 * (seg[1:] + seg[:-1]), seg[-1:] * 0.5])
+    traj = jnp.stack([x, y, z], axis=-1)
     threat_s = threats.costs(traj)
-    ground = terrain.height(traj[:, :2])
-    clearance = traj[:, 2] - ground
+    clearance = z - terrain.height(jnp.stack([x, y], axis=-1))
     deficit = jnp.maximum(dom.min_clearance - clearance, 0.0)
-    over = jnp.maximum(traj[:, 2] - dom.ceiling, 0.0)
+    over = jnp.maximum(z - dom.ceiling, 0.0)
     cosines = turn_cosines(ctrl)
     cos_lim = jnp.cos(jnp.pi - jnp.deg2rad(weights.max_turn_deg))
     turn_excess = jnp.maximum(cosines - cos_lim, 0.0)
@@ -97,7 +102,7 @@ def path_terms(dom: PairDomain, key_points, basis, terrain, threats, weights: Pa
     fitness = (
         rc
         + weights.threat * threat
-        + weights.terrain * (jnp.sum(deficit * ds) + jnp.sum(over * ds))
+        + weights.terrain * jnp.sum((deficit + over) * ds)
         + weights.turn * jnp.sum(turn_excess)
     )
     terms = dict(
