@@ -26,6 +26,7 @@ from ._de import (
 )
 from ._domain import PairDomain as PairDomain, make_domain as make_domain
 from ._export import load_plan as load_plan, write_outputs as write_outputs
+from ._outdir import atomic_output_dir as atomic_output_dir
 from ._pairs import (
     PairsProblem as PairsProblem,
     PairsSolution as PairsSolution,

@@ -48,11 +48,14 @@ def scenario_3d(scenario, routes: Sequence | None = None, *, ax=None, title: str
     plt = _plt()
     if ax is None:
         fig = plt.figure(figsize=(10, 7.5))
-        ax = fig.add_subplot(projection="3d")
+        # Draw in zorder (routes over the terrain), not matplotlib's depth guess, which
+        # hides whole lines under the surface.
+        ax = fig.add_subplot(projection="3d", computed_zorder=False)
+        ax.view_init(elev=38, azim=-62)
     xs, ys, z = _grid(scenario.terrain)
     X, Y = np.meshgrid(xs, ys)
     ax.plot_surface(X, Y, z, cmap="terrain", linewidth=0, antialiased=False, alpha=0.75,
-                    rstride=1, cstride=1)
+                    rstride=1, cstride=1, zorder=1)
     u = np.linspace(0, 2 * np.pi, 32)
     for r in scenario.radars:
         v = np.linspace(0, np.pi / 2, 12)
@@ -61,14 +64,14 @@ def scenario_3d(scenario, routes: Sequence | None = None, *, ax=None, title: str
             cx + r.radius * np.outer(np.cos(u), np.sin(v)),
             cy + r.radius * np.outer(np.sin(u), np.sin(v)),
             cz + r.radius * np.outer(np.ones_like(u), np.cos(v)),
-            color="tab:red", alpha=0.18, linewidth=0,
+            color="tab:red", alpha=0.18, linewidth=0, zorder=2,
         )
     for zone in scenario.nofly:
         h = np.linspace(0, zone.height, 8)
         U, H = np.meshgrid(u, h)
         ax.plot_surface(zone.center[0] + zone.radius * np.cos(U),
                         zone.center[1] + zone.radius * np.sin(U), H,
-                        color="tab:purple", alpha=0.2, linewidth=0)
+                        color="tab:purple", alpha=0.3, linewidth=0, zorder=3)
     _points_and_routes(ax, scenario, routes, three_d=True)
     xmin, xmax, ymin, ymax = scenario.terrain.extent
     ax.set_box_aspect((xmax - xmin, ymax - ymin, 0.45 * max(xmax - xmin, ymax - ymin)))
@@ -112,17 +115,17 @@ def _points_and_routes(ax, scenario, routes, *, three_d: bool):
     dims = 3 if three_d else 2
     for i, p in enumerate(starts):
         ax.scatter(*p[:dims], color=cols[i], marker="o", s=50, edgecolor="k",
-                   label="UAV start" if i == 0 else None, zorder=5)
+                   label="UAV start" if i == 0 else None, zorder=11)
         if not three_d:
             ax.annotate(f"U{i}", p[:2], textcoords="offset points", xytext=(4, 4), fontsize=8)
     for j, p in enumerate(tgts):
         ax.scatter(*p[:dims], color="gold", marker="*", s=140, edgecolor="k",
-                   label="mission point" if j == 0 else None, zorder=5)
+                   label="mission point" if j == 0 else None, zorder=11)
         if not three_d:
             ax.annotate(f"T{j}", p[:2], textcoords="offset points", xytext=(4, -10), fontsize=8)
     for i, j, xyz in routes or ():
         xyz = np.asarray(xyz)
-        ax.plot(*xyz[:, :dims].T, color=cols[i % len(cols)], lw=2, zorder=6)
+        ax.plot(*xyz[:, :dims].T, color=cols[i % len(cols)], lw=2.2, zorder=10)
 
 
 def convergence(histories: dict[str, np.ndarray], *, ax=None, title: str = "convergence",
