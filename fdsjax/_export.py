@@ -65,6 +65,8 @@ from typing import Any
 
 import numpy as np
 
+from ._errors import ProblemsError
+
 __all__ = [
     "MAX_WAYPOINTS",
     "PLAN_CONSTRAINTS",
@@ -110,16 +112,10 @@ MAV_FRAME_LOCAL_ENU = 4
 _MAX_LISTED = 50
 
 
-class PlanError(ValueError):
+class PlanError(ProblemsError):
     """A plan document (or plan.json) failed the schema check; `problems` lists each one."""
 
-    def __init__(self, problems: list[str], source: str | None = None):
-        self.problems = list(problems)
-        self.source = source
-        head = f"{source}: " if source else ""
-        n = len(self.problems)
-        lines = "\n".join(f"  - {p}" for p in self.problems)
-        super().__init__(f"{head}{n} problem{'s' if n != 1 else ''} in plan document:\n{lines}")
+    what = "plan document"
 
 
 # --------------------------------------------------------------------------- plain data

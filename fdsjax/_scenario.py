@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from ._errors import ProblemsError
+
 __all__ = [
     "UAV",
     "Target",
@@ -34,16 +36,10 @@ __all__ = [
 ]
 
 
-class ScenarioError(ValueError):
+class ScenarioError(ProblemsError):
     """A scenario failed validation; `problems` lists each problem as ``field: message``."""
 
-    def __init__(self, problems: list[str], source: str | None = None):
-        self.problems = list(problems)
-        self.source = source
-        head = f"{source}: " if source else ""
-        n = len(self.problems)
-        lines = "\n".join(f"  - {p}" for p in self.problems)
-        super().__init__(f"{head}{n} problem{'s' if n != 1 else ''} in scenario:\n{lines}")
+    what = "scenario"
 
 
 # --------------------------------------------------------------------------- records
