@@ -455,6 +455,7 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
             "time": _f(a.time),
             "penalty": _f(a.penalty),
             "exact_optimum": None if plan.exact is None else _f(plan.exact.total),
+            "gap_to_exact": None if plan.exact is None else _f(a.total) - _f(plan.exact.total),
             "exact_assignment": None if plan.exact is None else [int(j) for j in np.asarray(plan.exact.perm)],
         },
         "routes": routes,
