@@ -173,6 +173,16 @@ def route_checks(traj, terrain, threats, subdivide: int = _SUBDIVIDE):
 
 
 @eqx.filter_jit
+def _assign_de(aprob, solver, key, generations: int, polish: int):
+    return solve_assignment(aprob, solver, key=key, generations=generations, polish=polish)
+
+
+@eqx.filter_jit
+def _exact(aprob):
+    return exact_assignment(aprob)
+
+
+@eqx.filter_jit
 def _assemble(pairs: PairsSolution, result: AssignResult, terrain, threats):
     n = pairs.length.shape[0]
     idx = jnp.arange(n)
@@ -273,20 +283,28 @@ def plan(
     _say(progress, f"[2/3] assignment: permutation DE, {agens} generations"
                    + (f", then up to {p.polish} swap/rotation moves" if p.polish else "")
                    + (f" + exact enumeration of {_fact(n)} assignments" if exact and n > 1 else ""))
+    # Each stage is compiled ahead of time, so compilation and run are timed apart.
     t0 = time.perf_counter()
-    result, ahist = solve_assignment(aprob, assignment_solver, key=k_assign, generations=agens,
-                                     polish=p.polish)
-    jax.block_until_ready(result.total)
+    de_run = _assign_de.lower(aprob, assignment_solver, k_assign, agens, p.polish).compile()
     t1 = time.perf_counter()
-    best = exact_assignment(aprob) if exact and n > 1 else None
-    if best is not None:
-        jax.block_until_ready(best.total)
+    result, ahist = de_run(aprob, assignment_solver, k_assign, agens, p.polish)
+    jax.block_until_ready(result.total)
     t2 = time.perf_counter()
-    # Compilation and run are not separated here (assignment is small): counted as run.
-    run_s += t2 - t0
-    msg = f"      DE total {float(result.total):.4g} in {t1 - t0:.2f} s"
-    if best is not None:
-        msg += f"; exact optimum {float(best.total):.4g} in {t2 - t1:.2f} s"
+    compile_s += t1 - t0
+    run_s += t2 - t1
+    msg = f"      DE total {float(result.total):.4g}: compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s"
+    best = None
+    if exact and n > 1:
+        t0 = time.perf_counter()
+        ex_run = _exact.lower(aprob).compile()
+        t1 = time.perf_counter()
+        best = ex_run(aprob)
+        jax.block_until_ready(best.total)
+        t2 = time.perf_counter()
+        compile_s += t1 - t0
+        run_s += t2 - t1
+        msg += (f"; exact optimum {float(best.total):.4g}: compiled in {t1 - t0:.1f} s, "
+                f"ran in {t2 - t1:.2f} s")
     _say(progress, msg)
 
     _say(progress, "[3/3] dense route checks")
