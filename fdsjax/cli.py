@@ -87,29 +87,33 @@ def _err(msg: str) -> None:
     print(f"fdsjax: error: {msg}", file=sys.stderr)
 
 
-def _load(config: str | None):
+def _load_for_output(args):
+    """Check ``--out`` first (before any work), then load the scenario.
+
+    Returns the scenario, or None after printing the problem (the caller exits 2).
+    """
+    from ._outdir import OutputDirError, check_output_dir
     from ._scenario import ScenarioError, load_scenario
-
-    path = Path(config) if config else default_config()
-    try:
-        return load_scenario(path), None
-    except ScenarioError as e:
-        return None, str(e)
-
-
-def _cmd_scenario(args) -> int:
-    from ._outdir import OutputDirError, atomic_output_dir, check_output_dir
 
     try:
         check_output_dir(args.out, force=args.force)
     except OutputDirError as e:
         _err(str(e))
-        return EXIT_BAD_INPUT
-    scen, problem = _load(args.config)
-    if scen is None:
-        _err(problem)
-        return EXIT_BAD_INPUT
+        return None
+    try:
+        return load_scenario(Path(args.config) if args.config else default_config())
+    except ScenarioError as e:
+        _err(str(e))
+        return None
+
+
+def _cmd_scenario(args) -> int:
     from . import plot
+    from ._outdir import atomic_output_dir
+
+    scen = _load_for_output(args)
+    if scen is None:
+        return EXIT_BAD_INPUT
 
     with atomic_output_dir(args.out, force=args.force) as tmp:
         paths = plot.save_scenario_figures(scen, tmp)
@@ -134,19 +138,13 @@ def _cmd_run(args) -> int:
     import dataclasses
     import time
 
-    from ._outdir import OutputDirError, atomic_output_dir, check_output_dir
+    from ._outdir import atomic_output_dir
 
-    try:
-        check_output_dir(args.out, force=args.force)
-    except OutputDirError as e:
-        _err(str(e))
-        return EXIT_BAD_INPUT
     if args.seed is not None and args.seed < 0:
         _err(f"--seed: must be >= 0, got {args.seed}")
         return EXIT_BAD_INPUT
-    scen, problem = _load(args.config)
+    scen = _load_for_output(args)
     if scen is None:
-        _err(problem)
         return EXIT_BAD_INPUT
     if args.seed is not None:
         scen = scen.replace(planner=dataclasses.replace(scen.planner, seed=args.seed))
