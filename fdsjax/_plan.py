@@ -6,8 +6,8 @@
    constraints of Eq. (12)–(24) and separation; the timing rule decides speeds and waits.
 3. For N ≤ 8, `exact_assignment` enumerates every permutation under the same objective,
    so the DE's gap to the optimum is known.
-4. Each assigned route is re-checked densely (every straight segment between two reported
-   samples is subdivided) for terrain clearance, radar and no-fly intrusion and turns; the
+4. Each assigned route is re-checked exactly as flown (straight segments between its
+   reported samples) for terrain clearance, radar and no-fly intrusion and turns; the
    plan's violations list names each one with its value and limit.
 
 `plan_document` turns a `Plan` into the ``fdsjax.plan/1`` dict written as plan.json.
@@ -40,7 +40,6 @@ from ._pairs import PairsProblem, PairsSolution, solve_pairs
 __all__ = ["Plan", "plan", "plan_document", "SCHEMA", "route_checks"]
 
 SCHEMA = "fdsjax.plan/1"
-_SUBDIVIDE = 16  # parts per straight segment in the clearance check
 _SEPARATION_TIMES = 8192  # instants of the reported team separation
 
 
@@ -54,7 +53,8 @@ class Plan(eqx.Module):
     the sum over pairs of the best path cost per generation; trajectory: [N, S, 3] each
     UAV's flown route; time_h: [N, S] the clock at each sample (wait + arc length / speed);
     control_points: [N, K+3, 3]; length: [N]; min_clearance: [N] the smallest height
-    above the terrain along the densified route; max_turn_deg: [N]; radar_distance:
+    above the terrain along the route's straight segments (exact, `route_clearance`);
+    max_turn_deg: [N]; radar_distance:
     [N, R] closest approach to each radar centre; nofly_distance: [N, Z] closest
     horizontal approach to each no-fly axis while below its height (inf if never);
     max_z: [N] highest point of the route; separation: [N, N] the smallest distance
@@ -114,22 +114,10 @@ def assign_problem(scenario, pairs: PairsSolution, *, n_time: int = 128) -> Assi
     )
 
 
-def _terrain_lipschitz(terrain) -> Float[Array, ""]:
-    """A bound on the bilinear terrain's slope |∇h| (max cell slope along x plus along y)."""
-    z = terrain.z
-    gx = jnp.max(jnp.abs(jnp.diff(z, axis=1))) / terrain.dx
-    gy = jnp.max(jnp.abs(jnp.diff(z, axis=0))) / terrain.dy
-    return jnp.sqrt(gx**2 + gy**2)
-
-
-def route_checks(traj, terrain, threats, subdivide: int = _SUBDIVIDE):
-    """Checks of one route [S, 3] flown as straight segments between its samples.
+def route_checks(traj, threats):
+    """Threat checks of one route [S, 3] flown as straight segments between its samples.
 
     Returns:
-        clearance: a guaranteed lower bound of the height above the terrain along every
-            segment: each segment is split into `subdivide` parts and the smallest sampled
-            clearance of a part is lowered by ``sqrt(1 + G²) · part_length / 2`` (G the
-            terrain's largest slope), the most the clearance can dip between two points;
         radar: [R] exact closest distance of the route's segments to each radar centre;
         nofly: [Z] exact closest horizontal distance to each no-fly axis over the parts of
             the segments at or below the zone's height (inf if the route is never that low);
@@ -137,12 +125,6 @@ def route_checks(traj, terrain, threats, subdivide: int = _SUBDIVIDE):
     """
     a, b = traj[:-1], traj[1:]
     d = b - a
-    u = jnp.linspace(0.0, 1.0, subdivide + 1)
-    pts = a[:, None, :] + u[None, :, None] * d[:, None, :]  # [S-1, sub+1, 3]
-    clear = pts[..., 2] - terrain.height(pts[..., :2])
-    seg_len = jnp.sqrt(jnp.sum(d * d, axis=-1))
-    dip = jnp.sqrt(1.0 + _terrain_lipschitz(terrain) ** 2) * seg_len / (2 * subdivide)
-    clearance = jnp.min(jnp.min(clear, axis=1) - dip)
 
     def seg_point_t(c, a, d, lo, hi):
         # Parameter in [lo, hi] of the point of a + t·d closest to c (d may be zero).
@@ -169,7 +151,21 @@ def route_checks(traj, terrain, threats, subdivide: int = _SUBDIVIDE):
 
     rd = jax.vmap(radar_dist)(threats.radar_center)
     nd = jax.vmap(nofly_dist)(threats.nofly_center, threats.nofly_height)
-    return clearance, rd, nd, jnp.max(traj[:, 2])
+    return rd, nd, jnp.max(traj[:, 2])
+
+
+def route_clearance(traj, terrain) -> float:
+    """Exact lowest height above the terrain along a route flown as straight segments.
+
+    Host-side and exact: each segment is split where it crosses a grid line, and on each
+    piece the bilinear terrain is a quadratic in the segment parameter whose minimum is found
+    analytically (`fdsjax._verify.min_clearance`, tested against dense brute force).
+    """
+    from ._verify import TerrainGrid, min_clearance
+
+    grid = TerrainGrid(z=np.asarray(terrain.z, np.float64), x0=float(terrain.x0),
+                       y0=float(terrain.y0), dx=float(terrain.dx), dy=float(terrain.dy))
+    return min_clearance(np.asarray(traj, np.float64), grid)[0]
 
 
 @eqx.filter_jit
@@ -183,7 +179,7 @@ def _exact(aprob):
 
 
 @eqx.filter_jit
-def _assemble(pairs: PairsSolution, result: AssignResult, terrain, threats):
+def _assemble(pairs: PairsSolution, result: AssignResult, threats):
     n = pairs.length.shape[0]
     idx = jnp.arange(n)
     perm = result.perm
@@ -191,9 +187,9 @@ def _assemble(pairs: PairsSolution, result: AssignResult, terrain, threats):
     ctrl = pairs.control_points[idx, perm]
     arc = _arclen(traj)
     t = result.wait[:, None] + arc / result.speed[:, None]
-    clear, rd, nd, zmax = jax.vmap(lambda x: route_checks(x, terrain, threats))(traj)
+    rd, nd, zmax = jax.vmap(lambda x: route_checks(x, threats))(traj)
     sep = team_separation(t, traj)
-    return traj, t, ctrl, arc[:, -1], clear, pairs.report.max_turn_deg[idx, perm], rd, nd, zmax, sep
+    return traj, t, ctrl, arc[:, -1], pairs.report.max_turn_deg[idx, perm], rd, nd, zmax, sep
 
 
 def team_separation(time_h, traj, n_time: int = _SEPARATION_TIMES):
@@ -310,9 +306,8 @@ def plan(
     _say(progress, "[3/3] dense route checks")
     t0 = time.perf_counter()
     threats = scenario.threats()
-    traj, t, ctrl, length, clear, turn, rd, nd, zmax, sep = _assemble(
-        pairs, result, scenario.terrain, threats)
-    jax.block_until_ready(traj)
+    traj, t, ctrl, length, turn, rd, nd, zmax, sep = _assemble(pairs, result, threats)
+    clear = jnp.asarray([route_clearance(x, scenario.terrain) for x in np.asarray(traj)])
     run_s += time.perf_counter() - t0
     hist_pairs = jnp.sum(pairs.history.reshape(-1, pairs.history.shape[-1]), axis=0)
     if timing is not None:

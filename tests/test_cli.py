@@ -31,8 +31,9 @@ groups = 5
 pa = [5, 10, 3]
 aux_offset = [3, 0, 1]
 
+# UAV 0 takes off from the ground: clearance 0 at the start must not count as a violation.
 [[uav]]
-start = [10, 10, 5]
+start = [10, 10, 0]
 max_range = {range0}
 speed = [20, 30]
 max_time = 10
