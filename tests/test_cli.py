@@ -86,6 +86,8 @@ def test_run_writes_a_checked_plan(tmp_path, capsys):
     assert _outputs(out) == sorted(["plan.json", "trajectories.csv", "terrain.tif", "plan_3d.png",
                                     "plan_top.png", "convergence.png", "uav0.waypoints", "uav1.waypoints"])
     assert sorted(doc["assignment"]) == [0, 1]
+    assert not [v for v in doc["violations"] if v["constraint"] == "terrain_clearance"]
+    assert min(r["min_terrain_clearance"] for r in doc["routes"]) >= 0.0
     assert doc["objective"]["exact_optimum"] is not None
     assert doc["objective"]["total"] >= doc["objective"]["exact_optimum"] - 1e-3
     # the independent verifier finds nothing the plan did not report
