@@ -140,7 +140,7 @@ def _place(dom: PairDomain, g: Float[Array, "K 3"], terrain) -> Float[Array, "K 
     return pts.at[:, 2].set(z)
 
 
-def genes_to_key_points(dom: PairDomain, genes: Float[Array, "G"], terrain) -> Float[Array, "K 3"]:
+def genes_to_key_points(dom: PairDomain, genes: Float[Array, " G"], terrain) -> Float[Array, "K 3"]:
     """Map one individual's genes (3K values in [0, 1]) to its K key points, ordered along track."""
     k = dom.centers.shape[0]
     pts = _place(dom, genes.reshape(k, 3), terrain)
@@ -153,7 +153,7 @@ def control_points(dom: PairDomain, key_points: Float[Array, "K 3"]) -> Float[Ar
     return jnp.concatenate([dom.start[None], dom.aux[None], key_points, dom.target[None]], axis=0)
 
 
-def turn_cosines(polyline: Float[Array, "C 3"]) -> Float[Array, "C-2"]:
+def turn_cosines(polyline: Float[Array, "C 3"]) -> Float[Array, " C-2"]:
     """cos of the angle α at each interior vertex between its two neighbours (α = 180° straight).
 
     The paper's limit 120° ≤ α ≤ 180° is ``cos α <= -0.5``. Zero-length legs give
@@ -177,7 +177,7 @@ def sample_genes(
     *,
     n_candidates: int,
     max_turn_deg,
-) -> Float[Array, "G"]:
+) -> Float[Array, " G"]:
     """Algorithm 3 in fixed shape: one individual whose key points avoid threats and sharp turns.
 
     Key points are drawn in order k_1..k_K. For each, ``n_candidates`` candidates are drawn

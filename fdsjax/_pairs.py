@@ -43,7 +43,7 @@ class PairsProblem(eqx.Module):
 
     starts: Float[Array, "N 3"]
     targets: Float[Array, "M 3"]
-    vmax: Float[Array, "N"]
+    vmax: Float[Array, " N"]
     pa: Float[Array, "3"]
     aux_offset: Float[Array, "3"]
     ceiling: Float[Array, ""]

@@ -21,7 +21,6 @@ so `jax.grad` of `path_fitness` is finite.
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 

@@ -15,7 +15,6 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from typing import Callable
 

@@ -4,7 +4,6 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

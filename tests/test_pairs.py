@@ -5,7 +5,6 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
-import pytest
 
 from fdsjax import Scenario
 from fdsjax._de import ADEA, DE
