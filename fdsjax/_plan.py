@@ -6,7 +6,8 @@
    constraints of Eq. (12)–(24) and separation; the timing rule decides speeds and waits.
 3. For N ≤ 8, `exact_assignment` enumerates every permutation under the same objective,
    so the DE's gap to the optimum is known.
-4. Each assigned route is re-checked exactly as flown (straight segments between its
+4. The chosen assignment is re-scored with a 2048-instant time grid (separation), and
+   each assigned route is re-checked exactly as flown (straight segments between its
    reported samples) for terrain clearance, radar and no-fly intrusion and turns; the
    plan's violations list names each one with its value and limit.
 
@@ -15,6 +16,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Callable
 
@@ -29,25 +31,29 @@ from ._assign import (
     EXACT_MAX_N,
     AssignProblem,
     AssignResult,
+    evaluate_assignment,
     exact_assignment,
     list_violations,
     solve_assignment,
 )
 from ._de import ADEA
+from ._export import SCHEMA
 from ._pairs import PairsProblem, PairsSolution, solve_pairs
 
 __all__ = ["Plan", "plan", "plan_document", "SCHEMA", "route_checks"]
 
-SCHEMA = "fdsjax.plan/1"
-_SEPARATION_TIMES = 8192  # instants of the reported team separation
+# The chosen assignment is re-scored on this many instants (the search uses 128); between
+# instants the assignment's separation check is exact for straight relative motion.
+_CHECK_TIMES = 2048
 
 
 class Plan(eqx.Module):
     """A planned team mission (a pytree of arrays; `plan_document` makes it JSON).
 
     pairs: every pair's best path (`PairsSolution`, [N, M]); problem: the assignment
-    problem built from them (`AssignProblem`); assignment: the chosen
-    assignment and its timing (`AssignResult`); exact: the enumerated optimum (N ≤ 8) or
+    problem built from them, on the fine check grid (`AssignProblem`); assignment: the
+    chosen assignment, its timing and its Eq. (11) score re-checked on that grid
+    (`AssignResult`; its separation is the reported one); exact: the enumerated optimum (N ≤ 8) or
     None; assignment_history: [G] best Eq. (11) total per generation; pairs_history: [G]
     the sum over pairs of the best path cost per generation; trajectory: [N, S, 3] each
     UAV's flown route; time_h: [N, S] the clock at each sample (wait + arc length / speed);
@@ -56,9 +62,7 @@ class Plan(eqx.Module):
     max_turn_deg: [N]; radar_distance:
     [N, R] closest approach to each radar centre; nofly_distance: [N, Z] closest
     horizontal approach to each no-fly axis while below its height (inf if never);
-    max_z: [N] highest point of the route; separation: [N, N] the smallest distance
-    between two UAVs while both are airborne, on a fine time grid (`team_separation`, inf
-    if never both airborne); min_separation: its minimum.
+    max_z: [N] highest point of the route.
     """
 
     pairs: PairsSolution
@@ -76,8 +80,6 @@ class Plan(eqx.Module):
     radar_distance: Float[Array, "N R"]
     nofly_distance: Float[Array, "N Z"]
     max_z: Float[Array, " N"]
-    separation: Float[Array, "N N"]
-    min_separation: Float[Array, ""]
     perm: Int[Array, " N"]
 
 
@@ -178,7 +180,9 @@ def _exact(aprob):
 
 
 @eqx.filter_jit
-def _assemble(pairs: PairsSolution, result: AssignResult, threats):
+def _check(check_problem: AssignProblem, pairs: PairsSolution, perm, threats):
+    """Re-score the chosen assignment on the fine grid and gather its routes' checks."""
+    result = evaluate_assignment(check_problem, perm)
     n = pairs.length.shape[0]
     idx = jnp.arange(n)
     perm = result.perm
@@ -187,33 +191,7 @@ def _assemble(pairs: PairsSolution, result: AssignResult, threats):
     arc = _arclen(traj)
     t = result.wait[:, None] + arc / result.speed[:, None]
     rd, nd, zmax = jax.vmap(lambda x: route_checks(x, threats))(traj)
-    sep = team_separation(t, traj)
-    return traj, t, ctrl, arc[:, -1], pairs.report.max_turn_deg[idx, perm], rd, nd, zmax, sep
-
-
-def team_separation(time_h, traj, n_time: int = _SEPARATION_TIMES):
-    """[N, N] smallest distance between UAVs i and j airborne at the same moment (inf if never).
-
-    Each UAV flies its polyline `traj[i]` through the clock `time_h[i]` (airborne from its
-    first to its last sample); positions are compared on a common grid of `n_time`
-    instants, fine enough that the error is far below the 1 % the verifier allows.
-    """
-    t0, t1 = jnp.min(time_h[:, 0]), jnp.max(time_h[:, -1])
-    grid = jnp.linspace(t0, t1, n_time)
-
-    def pos(ti, xi):
-        return jnp.stack([jnp.interp(grid, ti, xi[:, k]) for k in range(3)], axis=-1)
-
-    p = jax.vmap(pos)(time_h, traj)  # [N, T, 3]
-    up = (grid[None, :] >= time_h[:, :1]) & (grid[None, :] <= time_h[:, -1:])
-    n = traj.shape[0]
-
-    def pair_min(i, j):
-        d = jnp.sqrt(jnp.sum((p[i] - p[j]) ** 2, axis=-1))
-        both = up[i] & up[j] & (i != j)
-        return jnp.min(jnp.where(both, d, jnp.inf))
-
-    return jax.vmap(lambda i: jax.vmap(lambda j: pair_min(i, j))(jnp.arange(n)))(jnp.arange(n))
+    return result, traj, t, ctrl, arc[:, -1], pairs.report.max_turn_deg[idx, perm], rd, nd, zmax
 
 
 def _say(progress, msg):
@@ -277,7 +255,7 @@ def plan(
     aprob = assign_problem(scenario, pairs)
     _say(progress, f"[2/3] assignment: permutation DE, {agens} generations"
                    + (f", then up to {p.polish} swap/rotation moves" if p.polish else "")
-                   + (f" + exact enumeration of {_fact(n)} assignments" if exact and n > 1 else ""))
+                   + (f" + exact enumeration of {math.factorial(n)} assignments" if exact and n > 1 else ""))
     # Each stage is compiled ahead of time, so compilation and run are timed apart.
     t0 = time.perf_counter()
     de_run = _assign_de.lower(aprob, assignment_solver, k_assign, agens, p.polish).compile()
@@ -302,19 +280,26 @@ def plan(
                 f"ran in {t2 - t1:.2f} s")
     _say(progress, msg)
 
-    _say(progress, "[3/3] dense route checks")
-    t0 = time.perf_counter()
+    _say(progress, "[3/3] route checks")
     threats = scenario.threats()
-    traj, t, ctrl, length, turn, rd, nd, zmax, sep = _assemble(pairs, result, threats)
+    # The search scored separation on a coarse grid; the plan reports the fine one.
+    check_problem = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
+    t0 = time.perf_counter()
+    check = _check.lower(check_problem, pairs, result.perm, threats).compile()
+    t1 = time.perf_counter()
+    result, traj, t, ctrl, length, turn, rd, nd, zmax = check(check_problem, pairs, result.perm, threats)
     clear = jnp.asarray([route_clearance(x, scenario.terrain) for x in np.asarray(traj)])
-    run_s += time.perf_counter() - t0
+    t2 = time.perf_counter()
+    compile_s += t1 - t0
+    run_s += t2 - t1
+    _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s")
     hist_pairs = jnp.sum(pairs.history.reshape(-1, pairs.history.shape[-1]), axis=0)
     if timing is not None:
         timing["compile_s"] = compile_s
         timing["run_s"] = run_s
     return Plan(
         pairs=pairs,
-        problem=aprob,
+        problem=check_problem,
         assignment=result,
         exact=best,
         assignment_history=ahist,
@@ -328,16 +313,8 @@ def plan(
         radar_distance=rd,
         nofly_distance=nd,
         max_z=zmax,
-        separation=sep,
-        min_separation=jnp.min(sep),
         perm=result.perm,
     )
-
-
-def _fact(n):
-    import math
-
-    return math.factorial(n)
 
 
 # --------------------------------------------------------------------------- plan.json
@@ -350,13 +327,13 @@ def _f(x) -> float:
 def plan_violations(plan: Plan, scenario) -> list[dict]:
     """Every violated constraint of a plan, each with its value and limit.
 
-    The assignment's own list (range, speed, time, payload, order, wait) with its generic
+    The assignment's own list (range, speed, time, payload, order, wait, separation, all
+    scored on the fine check grid) with its generic
     ``"path"`` entries replaced by what is wrong with the path, from the dense route checks
-    (``terrain_clearance``, ``radar``, ``nofly``, ``turn``, ``ceiling``), and separation from
-    the fine time grid of `team_separation` (the search used a coarser one).
+    (``terrain_clearance``, ``radar``, ``nofly``, ``turn``, ``ceiling``).
     """
     out = [v for v in list_violations(plan.problem, plan.assignment)
-           if v["constraint"] not in ("path", "separation")]
+           if v["constraint"] != "path"]
     p = scenario.planner
     perm = np.asarray(plan.perm)
     clear = np.asarray(plan.min_clearance)
@@ -364,14 +341,7 @@ def plan_violations(plan: Plan, scenario) -> list[dict]:
     rd = np.asarray(plan.radar_distance)
     nd = np.asarray(plan.nofly_distance)
     zmax = np.asarray(plan.max_z)
-    sep = np.asarray(plan.separation)
     n = scenario.n_uavs
-    for i in range(n):
-        for k in range(i + 1, n):
-            if sep[i, k] < scenario.min_separation:
-                out.append(dict(constraint="separation", uav=i, target=int(perm[i]), value=float(sep[i, k]),
-                                limit=float(scenario.min_separation), other_uav=k,
-                                other_target=int(perm[k])))
     for i in range(n):
         j = int(perm[i])
         if clear[i] < p.min_clearance:
@@ -477,7 +447,7 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
             "fitness": [[v if np.isfinite(v) else None for v in row] for row in fit.tolist()],
             "feasible": np.asarray(pairs.feasible).tolist(),
         },
-        "min_separation": _num(plan.min_separation),
+        "min_separation": _num(a.min_separation),
         "convergence": {
             "pairs": _lst(plan.pairs_history),
             "assignment": _lst(plan.assignment_history),

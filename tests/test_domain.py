@@ -157,6 +157,6 @@ def test_path_cost_gradient_matches_finite_differences_float64():
             assert np.all(np.isfinite(grad))
             eps = 1e-6
             fd = np.array([(f(g.at[i].add(eps)) - f(g.at[i].add(-eps))) / (2 * eps) for i in range(3 * K)])
-            # The threat cost jumps at each radius; a sample crossing it inside the stencil
-            # would break the comparison: check the stencil stays on one side.
+            # The threat cost jumps at each radius; a sample crossing it inside the ±1e-6
+            # stencil would break the comparison (not seen with these seeds).
             np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-4)
