@@ -159,3 +159,28 @@ def test_scenario_command_on_a_shipped_config(tmp_path, capsys):
 def test_verify_on_a_folder_without_plan(tmp_path, capsys):
     assert main(["verify", str(tmp_path)]) == 2
     assert "plan.json" in capsys.readouterr().err
+
+
+def test_out_folder_is_created_with_its_parents(tmp_path):
+    """`fdsjax ... --out out/demo` on a fresh clone: `out/` does not exist yet."""
+    cfg = _write(tmp_path)
+    out = tmp_path / "new" / "deeper" / "demo"
+    assert main(["scenario", str(cfg), "--out", str(out)]) == 0
+    assert "scenario_top.png" in _outputs(out)
+
+
+def test_a_failed_write_leaves_no_created_parents(tmp_path):
+    from fdsjax._outdir import atomic_output_dir
+
+    out = tmp_path / "new" / "deeper" / "demo"
+    with pytest.raises(RuntimeError), atomic_output_dir(out) as tmp:
+        (tmp / "half.txt").write_text("x")
+        raise RuntimeError("interrupted")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_out_under_a_file_is_refused(tmp_path, capsys):
+    cfg = _write(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    assert main(["scenario", str(cfg), "--out", str(tmp_path / "afile" / "sub" / "demo")]) == 2
+    assert "is not a folder" in capsys.readouterr().err
