@@ -3,7 +3,7 @@
 The public API; every name is re-exported from a private module (see ARCHITECTURE.md).
 """
 
-from importlib.metadata import PackageNotFoundError, version as _version
+import importlib.metadata as _metadata
 
 from ._assign import (
     AssignProblem as AssignProblem,
@@ -25,7 +25,8 @@ from ._de import (
     solve as solve,
 )
 from ._domain import PairDomain as PairDomain, make_domain as make_domain
-from ._export import load_plan as load_plan, write_outputs as write_outputs
+from ._contract import load_plan as load_plan
+from ._export import write_outputs as write_outputs
 from ._outdir import atomic_output_dir as atomic_output_dir
 from ._pairs import (
     PairsProblem as PairsProblem,
@@ -52,6 +53,6 @@ from ._threats import Threats as Threats
 from ._verify import verify_plan as verify_plan
 
 try:
-    __version__ = _version("fdsjax")
-except PackageNotFoundError:  # running from a source tree
+    __version__ = _metadata.version("fdsjax")
+except _metadata.PackageNotFoundError:  # running from a source tree
     __version__ = "0.1.0"

@@ -24,6 +24,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from ._contract import ANGLE_TOL_DEG, REL_TOL
 from ._domain import PairDomain, control_points, genes_to_key_points, turn_cosines
 
 __all__ = ["PathWeights", "PathReport", "range_cost", "path_terms", "path_fitness", "path_report"]
@@ -137,8 +138,9 @@ def path_report(genes, dom: PairDomain, basis, terrain, threats, weights: PathWe
     feasible = (
         ~radar_in
         & ~nofly_in
-        & (min_clear >= dom.min_clearance - 1e-6)
-        & (max_turn <= weights.max_turn_deg + 1e-3)
+        # The plan contract's tolerances (_contract), as the route checks and the verifier.
+        & (min_clear >= dom.min_clearance - REL_TOL * jnp.maximum(1.0, jnp.abs(dom.min_clearance)))
+        & (max_turn <= weights.max_turn_deg + ANGLE_TOL_DEG)
         & ~above
     )
     rep = PathReport(

@@ -37,10 +37,17 @@ from ._assign import (
     solve_assignment,
 )
 from ._de import ADEA
-from ._export import SCHEMA
+from ._contract import SCHEMA
 from ._pairs import PairsProblem, PairsSolution, solve_pairs
+from ._routecheck import (
+    plan_scale,
+    route_checks,
+    route_clearance,
+    route_turn_deg,
+    route_violations,
+)
 
-__all__ = ["Plan", "plan", "plan_document", "SCHEMA", "route_checks"]
+__all__ = ["Plan", "plan", "plan_document"]
 
 # The chosen assignment is re-scored on this many instants (the search uses 128); between
 # instants the assignment's separation check is exact for straight relative motion.
@@ -59,7 +66,7 @@ class Plan(eqx.Module):
     UAV's flown route; time_h: [N, S] the clock at each sample (wait + arc length / speed);
     control_points: [N, K+3, 3]; length: [N]; min_clearance: [N] the smallest height
     above the terrain along the route's straight segments (exact, `route_clearance`);
-    max_turn_deg: [N]; radar_distance:
+    max_turn_deg: [N] largest heading change of the control polygon (`route_turn_deg`); radar_distance:
     [N, R] closest approach to each radar centre; nofly_distance: [N, Z] closest
     horizontal approach to each no-fly axis while below its height (inf if never);
     max_z: [N] highest point of the route.
@@ -115,60 +122,6 @@ def assign_problem(scenario, pairs: PairsSolution, *, n_time: int = 128) -> Assi
     )
 
 
-def route_checks(traj, threats):
-    """Threat checks of one route [S, 3] flown as straight segments between its samples.
-
-    Returns:
-        radar: [R] exact closest distance of the route's segments to each radar centre;
-        nofly: [Z] exact closest horizontal distance to each no-fly axis over the parts of
-            the segments at or below the zone's height (inf if the route is never that low);
-        zmax: the highest point.
-    """
-    a, b = traj[:-1], traj[1:]
-    d = b - a
-
-    def seg_point_t(c, a, d, lo, hi):
-        # Parameter in [lo, hi] of the point of a + t·d closest to c (d may be zero).
-        dd = jnp.sum(d * d)
-        t = jnp.where(dd > 0, jnp.sum((c - a) * d) / jnp.where(dd > 0, dd, 1.0), 0.0)
-        return jnp.clip(t, lo, hi)
-
-    def radar_dist(c):
-        t = jax.vmap(lambda aa, dd: seg_point_t(c, aa, dd, 0.0, 1.0))(a, d)
-        q = a + t[:, None] * d
-        return jnp.sqrt(jnp.min(jnp.sum((q - c) ** 2, axis=-1)))
-
-    def nofly_dist(c2, h):
-        # Sub-interval [t0, t1] of each segment with z <= h (z is linear along it).
-        dz = d[:, 2]
-        tz = (h - a[:, 2]) / jnp.where(dz == 0, 1.0, dz)
-        t0 = jnp.where(dz < 0, jnp.maximum(tz, 0.0), 0.0)
-        t1 = jnp.where(dz > 0, jnp.minimum(tz, 1.0), 1.0)
-        never = (t0 > t1) | (a[:, 2] + 0.5 * (t0 + t1) * dz > h)
-        t = jax.vmap(lambda aa, dd, lo, hi: seg_point_t(c2, aa[:2], dd[:2], lo, hi))(a, d, t0, t1)
-        q = a[:, :2] + t[:, None] * d[:, :2]
-        d2 = jnp.where(never, jnp.inf, jnp.sum((q - c2) ** 2, axis=-1))
-        return jnp.sqrt(jnp.min(d2))
-
-    rd = jax.vmap(radar_dist)(threats.radar_center)
-    nd = jax.vmap(nofly_dist)(threats.nofly_center, threats.nofly_height)
-    return rd, nd, jnp.max(traj[:, 2])
-
-
-def route_clearance(traj, terrain) -> float:
-    """Exact lowest height above the terrain along a route flown as straight segments.
-
-    Host-side and exact: each segment is split where it crosses a grid line, and on each
-    piece the bilinear terrain is a quadratic in the segment parameter whose minimum is found
-    analytically (`fdsjax._verify.min_clearance`, tested against dense brute force).
-    """
-    from ._verify import TerrainGrid, min_clearance
-
-    grid = TerrainGrid(z=np.asarray(terrain.z, np.float64), x0=float(terrain.x0),
-                       y0=float(terrain.y0), dx=float(terrain.dx), dy=float(terrain.dy))
-    return min_clearance(np.asarray(traj, np.float64), grid)[0]
-
-
 @eqx.filter_jit
 def _assign_de(aprob, solver, key, generations: int, polish: int):
     return solve_assignment(aprob, solver, key=key, generations=generations, polish=polish)
@@ -191,7 +144,7 @@ def _check(check_problem: AssignProblem, pairs: PairsSolution, perm, threats):
     arc = _arclen(traj)
     t = result.wait[:, None] + arc / result.speed[:, None]
     rd, nd, zmax = jax.vmap(lambda x: route_checks(x, threats))(traj)
-    return result, traj, t, ctrl, arc[:, -1], pairs.report.max_turn_deg[idx, perm], rd, nd, zmax
+    return result, traj, t, ctrl, arc[:, -1], rd, nd, zmax
 
 
 def _say(progress, msg):
@@ -287,8 +240,9 @@ def plan(
     t0 = time.perf_counter()
     check = _check.lower(check_problem, pairs, result.perm, threats).compile()
     t1 = time.perf_counter()
-    result, traj, t, ctrl, length, turn, rd, nd, zmax = check(check_problem, pairs, result.perm, threats)
+    result, traj, t, ctrl, length, rd, nd, zmax = check(check_problem, pairs, result.perm, threats)
     clear = jnp.asarray([route_clearance(x, scenario.terrain) for x in np.asarray(traj)])
+    turn = jnp.asarray([route_turn_deg(c) for c in np.asarray(ctrl)])
     t2 = time.perf_counter()
     compile_s += t1 - t0
     run_s += t2 - t1
@@ -334,34 +288,18 @@ def plan_violations(plan: Plan, scenario) -> list[dict]:
     """
     out = [v for v in list_violations(plan.problem, plan.assignment)
            if v["constraint"] != "path"]
-    p = scenario.planner
-    perm = np.asarray(plan.perm)
-    clear = np.asarray(plan.min_clearance)
-    turn = np.asarray(plan.max_turn_deg)
-    rd = np.asarray(plan.radar_distance)
-    nd = np.asarray(plan.nofly_distance)
-    zmax = np.asarray(plan.max_z)
-    n = scenario.n_uavs
-    for i in range(n):
-        j = int(perm[i])
-        if clear[i] < p.min_clearance:
-            out.append(dict(constraint="terrain_clearance", uav=i, target=j, value=float(clear[i]),
-                            limit=float(p.min_clearance)))
-        for r, radar in enumerate(scenario.radars):
-            if rd[i, r] < radar.radius:
-                out.append(dict(constraint="radar", uav=i, target=j, value=float(rd[i, r]),
-                                limit=float(radar.radius), radar=r))
-        for z, zone in enumerate(scenario.nofly):
-            if nd[i, z] < zone.radius:
-                out.append(dict(constraint="nofly", uav=i, target=j, value=float(nd[i, z]),
-                                limit=float(zone.radius), nofly=z))
-        if turn[i] > p.max_turn_deg + 1e-3:
-            out.append(dict(constraint="turn", uav=i, target=j, value=float(turn[i]),
-                            limit=float(p.max_turn_deg)))
-        if zmax[i] > p.ceiling + 1e-4:
-            out.append(dict(constraint="ceiling", uav=i, target=j, value=float(zmax[i]),
-                            limit=float(p.ceiling)))
-    return out
+    scale = plan_scale(scenario.terrain, plan.trajectory, plan.control_points)
+    return out + route_violations(
+        scenario,
+        np.asarray(plan.perm),
+        clearance=np.asarray(plan.min_clearance),
+        turn=np.asarray(plan.max_turn_deg),
+        radar_distance=np.asarray(plan.radar_distance),
+        nofly_distance=np.asarray(plan.nofly_distance),
+        max_z=np.asarray(plan.max_z),
+        scale=scale,
+    )
+
 
 def _num(x):
     """A finite float, or None (JSON null) for inf/NaN: no non-finite number reaches a file."""

@@ -75,12 +75,13 @@ in time between samples. Every measurement below is **exact on that polyline** (
     Not a permutation (N != M, or a mission point taken twice): value = distinct mission
     points taken, limit = M; ``uav``/``target`` null.
 
-Tolerances (``tol`` is relative; ``S`` = the largest absolute coordinate of the terrain grid,
-its heights, the trajectories and control points, at least 1, so that float32 rounding in the
-planner is not flagged): a length limit ``ℓ`` (clearance, distance, range, separation,
+Tolerances are the plan contract's (``fdsjax._contract``, the same numbers the planner judges
+with; ``tol`` replaces its ``REL_TOL``; ``S`` = the largest absolute coordinate of the terrain
+grid, its heights, the trajectories and control points, at least 1, so that float32 rounding in
+the planner is not flagged): a length limit ``ℓ`` (clearance, distance, range, separation,
 endpoint gap) is violated beyond ``tol·max(1, |ℓ|) + 16·ε₃₂·S`` (ε₃₂ = 2⁻²³); a time, speed,
-wait or payload limit beyond ``tol·max(1, |ℓ|)``; an angle beyond 0.01° (the planner itself
-allows 1e-3°). The ``reported_*`` comparisons use the stated 1 % / 0.1° margins plus these.
+wait or payload limit beyond ``tol·max(1, |ℓ|)``; an angle beyond ``ANGLE_TOL_DEG`` (1e-3°).
+The ``reported_*`` comparisons use the stated 1 % / 0.1° margins plus these.
 
 Every violation is a dict ``{"constraint", "uav", "target", "value", "limit"}`` (the
 vocabulary of ``plan.json``'s ``violations``) plus ``"detail"``, a sentence for people,
@@ -101,7 +102,18 @@ from pathlib import Path
 
 import numpy as np
 
-from ._export import PLAN_CONSTRAINTS, PlanError, load_plan
+from ._contract import (
+    ANGLE_TOL_DEG,
+    HEADING_REPORT_DEG,
+    PLAN_CONSTRAINTS,
+    REL_TOL,
+    REPORT_REL,
+    PlanError,
+    length_slack,
+    load_plan,
+    rel_slack,
+    scene_scale,
+)
 
 __all__ = [
     "CONSTRAINTS",
@@ -126,10 +138,6 @@ REPORT_CHECKS = (
 #: Every constraint name the verifier can return.
 CONSTRAINTS = PLAN_CONSTRAINTS + REPORT_CHECKS
 
-_EPS32 = float(np.finfo(np.float32).eps)
-_ANGLE_TOL_DEG = 1e-2
-_REPORT_REL = 1e-2
-_HEADING_REPORT_DEG = 0.1
 
 
 # --------------------------------------------------------------------------- terrain
@@ -401,7 +409,7 @@ def _where(q) -> str:
     return "(" + ", ".join(_fmt(float(v)) for v in q) + ")"
 
 
-def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = 1e-4) -> list[dict]:
+def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = REL_TOL) -> list[dict]:
     """Re-measure every constraint of a (schema-valid) plan document on `grid`.
 
     See the module docstring for each measurement and tolerance.
@@ -428,19 +436,18 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = 1e-4) -> list[
     routes = doc["routes"]
     out: list[dict] = []
 
-    arrays = [np.asarray(grid.z).ravel(), np.array([grid.x0, grid.y0]), grid.xs[-1:], grid.ys[-1:]]
-    for r in routes:
-        arrays += [
-            np.asarray(r["trajectory"], float).ravel(),
-            np.asarray(r["control_points"], float).ravel(),
-        ]
-    scale = max(1.0, float(np.max(np.abs(np.concatenate(arrays)))))
+    scale = scene_scale(
+        grid.z,
+        [grid.x0, grid.y0, grid.xs[-1], grid.ys[-1]],
+        *(r["trajectory"] for r in routes),
+        *(r["control_points"] for r in routes),
+    )
 
     def len_slack(limit):
-        return tol * max(1.0, abs(limit)) + 16 * _EPS32 * scale
+        return length_slack(limit, scale, tol)
 
-    def rel_slack(limit):
-        return tol * max(1.0, abs(limit))
+    def rel_slack_(limit):
+        return rel_slack(limit, tol)
 
     # -- assignment (Eq. 12)
     assign = doc["assignment"]
@@ -555,7 +562,7 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = 1e-4) -> list[
             )
 
         turn = max_turn_deg(r["control_points"])
-        if turn > turn_lim + _ANGLE_TOL_DEG:
+        if turn > turn_lim + ANGLE_TOL_DEG:
             _viol(
                 out,
                 "turn",
@@ -567,7 +574,7 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = 1e-4) -> list[
                 f"{_fmt(turn_lim)}",
             )
         rep_turn = float(r["max_heading_change_deg"])
-        if abs(rep_turn - turn) > _HEADING_REPORT_DEG + _ANGLE_TOL_DEG:
+        if abs(rep_turn - turn) > HEADING_REPORT_DEG + ANGLE_TOL_DEG:
             _viol(
                 out,
                 "reported_heading",
@@ -590,7 +597,7 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = 1e-4) -> list[
                 f"{who}: route length {_fmt(L)} {unit} exceeds max_range {_fmt(D)}",
             )
         rep_L = float(r["length"])
-        if abs(rep_L - L) > _REPORT_REL * L + len_slack(L):
+        if abs(rep_L - L) > REPORT_REL * L + len_slack(L):
             _viol(
                 out,
                 "reported_length",
@@ -603,7 +610,7 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = 1e-4) -> list[
 
         v = float(r["speed"])
         vmin, vmax = (float(x) for x in u["speed"])
-        if v < vmin - rel_slack(vmin):
+        if v < vmin - rel_slack_(vmin):
             _viol(
                 out,
                 "speed",
@@ -613,7 +620,7 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = 1e-4) -> list[
                 vmin,
                 f"{who}: speed {_fmt(v)} {unit}/h is below the UAV's minimum {_fmt(vmin)}",
             )
-        elif v > vmax + rel_slack(vmax):
+        elif v > vmax + rel_slack_(vmax):
             _viol(
                 out,
                 "speed",
@@ -626,7 +633,7 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = 1e-4) -> list[
 
         w = float(r["wait_h"])
         wlo, whi = (float(x) for x in u.get("wait", (0.0, 0.0)))
-        if w < wlo - rel_slack(wlo):
+        if w < wlo - rel_slack_(wlo):
             _viol(
                 out,
                 "wait",
@@ -636,7 +643,7 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = 1e-4) -> list[
                 wlo,
                 f"{who}: wait {_fmt(w)} h is shorter than the UAV's minimum {_fmt(wlo)}",
             )
-        elif w > whi + rel_slack(whi):
+        elif w > whi + rel_slack_(whi):
             _viol(
                 out,
                 "wait",
@@ -649,7 +656,7 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = 1e-4) -> list[
 
         flight = L / v
         T = float(u["max_time"])
-        if flight > T + rel_slack(T):
+        if flight > T + rel_slack_(T):
             _viol(
                 out,
                 "max_time",
@@ -661,7 +668,7 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = 1e-4) -> list[
             )
         expected = w + np.concatenate([[0.0], np.cumsum(seg)]) / v
         dev = float(np.max(np.abs(th - expected)))
-        allowed = _REPORT_REL * flight + rel_slack(max(w + flight, 1.0))
+        allowed = REPORT_REL * flight + rel_slack_(max(w + flight, 1.0))
         if dev > allowed:
             k = int(np.argmax(np.abs(th - expected)))
             _viol(
@@ -676,7 +683,7 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = 1e-4) -> list[
             )
 
         need, cap = float(tg["payload"]), float(u["payload"])
-        if need > cap + rel_slack(cap):
+        if need > cap + rel_slack_(cap):
             _viol(
                 out,
                 "payload",
@@ -691,7 +698,7 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = 1e-4) -> list[
     for a, b in s["order"]:
         if a in arrival and b in arrival:
             (ia, ta), (ib, tb) = arrival[a], arrival[b]
-            if tb < ta - rel_slack(ta):
+            if tb < ta - rel_slack_(ta):
                 _viol(
                     out,
                     "order",
@@ -734,7 +741,7 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = 1e-4) -> list[
     rep_sep = doc["min_separation"]
     if overall is not None and rep_sep is not None:
         rep_sep = float(rep_sep)
-        if rep_sep > overall * (1 + _REPORT_REL) + len_slack(overall):
+        if rep_sep > overall * (1 + REPORT_REL) + len_slack(overall):
             _viol(
                 out,
                 "reported_separation",
@@ -748,7 +755,7 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = 1e-4) -> list[
     return out
 
 
-def verify_plan(out_dir: str | os.PathLike, *, tol: float = 1e-4) -> list[dict]:
+def verify_plan(out_dir: str | os.PathLike, *, tol: float = REL_TOL) -> list[dict]:
     """Re-check a written plan folder: ``plan.json`` against its terrain GeoTIFF.
 
     Args:

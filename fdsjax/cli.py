@@ -192,7 +192,7 @@ def _summary(doc: dict, out, wall: float) -> None:
 
 
 def _cmd_verify(args) -> int:
-    from ._export import PlanError, load_plan
+    from ._contract import PlanError, load_plan
     from ._verify import compare_with_reported, verify_plan
 
     try:

@@ -12,7 +12,13 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["scenario_3d", "scenario_top", "convergence", "save_scenario_figures"]
+__all__ = [
+    "convergence",
+    "save_plan_figures",
+    "save_scenario_figures",
+    "scenario_3d",
+    "scenario_top",
+]
 
 
 def _plt():
@@ -160,3 +166,38 @@ def save_scenario_figures(scenario, out_dir: str | Path, routes: Sequence | None
         plt.close(fig)
         paths.append(p)
     return paths
+
+
+def save_plan_figures(doc: dict, scenario, out_dir: str | Path) -> list[Path]:
+    """A plan document's figures: ``plan_3d.png``, ``plan_top.png`` and ``convergence.png``.
+
+    The team's routes (``doc["routes"]``) over the scenario, 3D and top view, and the two
+    convergence curves (pair planning, assignment), one panel each.
+    """
+    out = Path(out_dir)
+    routes = [
+        (r["uav"], r["target"], np.asarray(r["trajectory"], dtype=np.float64))
+        for r in doc["routes"]
+    ]
+    paths = save_scenario_figures(scenario, out, routes=routes, prefix="plan")
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    curves = (
+        ("pairs", "pair planning (ADEA, all UAV–mission-point pairs)", "sum of best path costs"),
+        ("assignment", "assignment (permutation DE, Eq. 11)", "best objective"),
+    )
+    for ax, (key, title, ylabel) in zip(axes, curves):
+        h = np.asarray(doc["convergence"][key], dtype=np.float64)
+        if h.size:
+            convergence({key: h}, ax=ax, title=title, ylabel=ylabel)
+            # Penalties (1000 per violation) make early values decades above the final one.
+            if np.all(h > 0) and h.max() > 100 * h.min():
+                ax.set_yscale("log")
+        else:
+            ax.set_title(title)
+            ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
+    fig.tight_layout()
+    p = out / "convergence.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return paths + [p]

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from fdsjax._export import check_plan_document
+from fdsjax._contract import check_plan_document
 from fdsjax._verify import compare_with_reported, verify_plan
 from fdsjax.cli import main
 

@@ -20,15 +20,8 @@ import rasterio
 from scipy.interpolate import RegularGridInterpolator
 
 from fdsjax import Scenario
-from fdsjax._export import (
-    MAX_WAYPOINTS,
-    SCHEMA,
-    PlanError,
-    check_plan_document,
-    load_plan,
-    plain,
-    write_outputs,
-)
+from fdsjax._contract import SCHEMA, PlanError, check_plan_document, load_plan, plain
+from fdsjax._export import MAX_WAYPOINTS, write_outputs
 from fdsjax._outdir import atomic_output_dir
 from fdsjax._terrain import Terrain
 from fdsjax._verify import (

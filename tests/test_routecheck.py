@@ -1,0 +1,66 @@
+"""The pipeline's exact route checks (`fdsjax._routecheck`) against independent references.
+
+Clearance: scipy's bilinear `RegularGridInterpolator` sampled densely along the polyline, and
+the verifier's own code (`_verify.min_clearance`, written separately). Turn: the interior
+angle of the control polygon from float64 arccos.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.interpolate import RegularGridInterpolator
+
+from fdsjax._routecheck import route_clearance, route_turn_deg
+from fdsjax._verify import TerrainGrid, max_turn_deg, min_clearance
+
+
+class _Grid:
+    def __init__(self, z, x0, y0, dx, dy):
+        self.z, self.x0, self.y0, self.dx, self.dy = z, x0, y0, dx, dy
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_route_clearance_is_exact(seed):
+    rng = np.random.default_rng(seed)
+    ny, nx = rng.integers(2, 9, 2)
+    x0, y0, dx, dy = rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(0.3, 2), rng.uniform(0.3, 2)
+    z = rng.uniform(0, 3, (ny, nx))
+    xs, ys = x0 + np.arange(nx) * dx, y0 + np.arange(ny) * dy
+    rgi = RegularGridInterpolator((ys, xs), z)
+    # A polyline that also leaves the grid (the terrain is clamped at its edges there).
+    pts = np.column_stack([
+        rng.uniform(xs[0] - 2, xs[-1] + 2, 6),
+        rng.uniform(ys[0] - 2, ys[-1] + 2, 6),
+        rng.uniform(-1, 4, 6),
+    ])
+    t = np.linspace(0, 1, 50001)[:, None, None]
+    q = (pts[:-1][None] + t * (pts[1:] - pts[:-1])[None]).reshape(-1, 3)
+    qq = np.column_stack([np.clip(q[:, 1], ys[0], ys[-1]), np.clip(q[:, 0], xs[0], xs[-1])])
+    dense = float(np.min(q[:, 2] - rgi(qq)))
+    value = route_clearance(pts, _Grid(z, x0, y0, dx, dy))
+    assert value <= dense + 1e-12
+    assert dense - value < 5e-3  # dense sampling misses the exact minimum by O(slope * step)
+    ref, _ = min_clearance(pts, TerrainGrid(z, x0, y0, dx, dy))
+    assert value == pytest.approx(ref, abs=1e-10)
+
+
+def test_route_clearance_of_a_segment_along_a_grid_line_and_a_point_segment():
+    z = np.array([[0.0, 2.0], [4.0, 6.0]])
+    g = _Grid(z, 0.0, 0.0, 1.0, 1.0)
+    # Along y = 0 from x = 0 to 1: terrain 0 -> 2, route at z = 3: lowest clearance 1 at x = 1.
+    assert route_clearance([[0, 0, 3.0], [1, 0, 3.0]], g) == pytest.approx(1.0)
+    # A zero-length segment: the clearance at that point (centre: height 3).
+    assert route_clearance([[0.5, 0.5, 5.0], [0.5, 0.5, 5.0]], g) == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_route_turn_deg(seed):
+    rng = np.random.default_rng(seed)
+    c = rng.normal(size=(7, 3))
+    u, w = c[:-2] - c[1:-1], c[2:] - c[1:-1]
+    cos = np.sum(u * w, 1) / np.linalg.norm(u, axis=1) / np.linalg.norm(w, axis=1)
+    ref = float(np.max(180.0 - np.degrees(np.arccos(np.clip(cos, -1, 1)))))
+    assert route_turn_deg(c) == pytest.approx(ref, abs=1e-9)
+    assert route_turn_deg(c) == pytest.approx(max_turn_deg(c), abs=1e-9)
+    assert route_turn_deg([[0, 0, 0], [1, 0, 0], [1, 0, 0], [2, 0, 0]]) == 0.0
