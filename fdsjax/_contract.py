@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from ._errors import ProblemsError
+from ._errors import ProblemsError, number_problem
 
 __all__ = [
     "ANGLE_TOL_DEG",
@@ -182,19 +182,16 @@ class _Check:
     def num(self, v, field: str, *, gt=None, ge=None, le=None, null=False):
         if v is None and null:
             return None
-        if not _is_num(v):
+        bad = number_problem(v, gt=gt, ge=ge, le=le)
+        if bad is None:
+            return float(v)
+        kind, msg = bad
+        if kind == "type":
             self.add(field, f"expected a number{' or null' if null else ''}, got {_kind(v)}")
-            return None
-        x = float(v)
-        if not math.isfinite(x):
-            return None  # the non-finite walk reports it once
-        if gt is not None and not x > gt:
-            self.add(field, f"must be > {gt:g}, got {x:g}")
-        elif ge is not None and not x >= ge:
-            self.add(field, f"must be >= {ge:g}, got {x:g}")
-        elif le is not None and not x <= le:
-            self.add(field, f"must be <= {le:g}, got {x:g}")
-        return x
+        elif kind == "range":
+            self.add(field, msg)
+        # "finite": the non-finite walk reports it once
+        return None
 
     def integer(self, v, field: str, lo: int | None = None, hi: int | None = None, null=False):
         if v is None and null:

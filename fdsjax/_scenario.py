@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ._errors import ProblemsError
+from ._errors import ProblemsError, number_problem
 
 __all__ = [
     "UAV",
@@ -296,29 +296,17 @@ def _closest(word: str, options) -> str | None:
     return m[0] if m else None
 
 
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
 def _number(v, field: str, err: _Errors, *, positive=False, nonneg=False, required=True):
     if v is _MISSING or v is None:
         if required:
             err.add(field, "missing (required)")
         return None
-    if not _is_number(v):
-        err.add(field, f"expected a number, got {_describe(v)}")
+    bad = number_problem(v, gt=0 if positive else None, ge=0 if nonneg else None)
+    if bad is not None:
+        kind, msg = bad
+        err.add(field, f"{msg}, got {_describe(v)}" if kind == "type" else msg)
         return None
-    x = float(v)
-    if not math.isfinite(x):
-        err.add(field, f"must be finite, got {v}")
-        return None
-    if positive and not x > 0:
-        err.add(field, f"must be > 0, got {_fmt(x)}")
-        return None
-    if nonneg and x < 0:
-        err.add(field, f"must be >= 0, got {_fmt(x)}")
-        return None
-    return x
+    return float(v)
 
 
 def _integer(v, field: str, err: _Errors, *, minimum: int | None = None):

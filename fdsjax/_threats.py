@@ -54,6 +54,11 @@ RADAR_MAX_K_RATIO = 1e3
 """Largest ``k / radius`` that :meth:`Threats.create` accepts (keeps the guarded peak finite)."""
 
 
+def _in_nofly(s2, z, height):
+    """The one no-fly membership rule: ``s2 = d_z^2 / R_z^2 < 1`` and ``z <= height``."""
+    return (s2 < 1.0) & (z <= height)
+
+
 def radar_threat(
     point: Float[ArrayLike, " 3"],
     center: Float[ArrayLike, " 3"],
@@ -107,9 +112,9 @@ def nofly_threat(
         The scalar threat value in ``(1/2, 1]`` inside, 0 outside; finite gradient everywhere.
     """
     point, center = jnp.asarray(point), jnp.asarray(center)
-    d2 = jnp.sum((point[:2] - center) ** 2)
-    inside = (d2 < radius**2) & (point[2] <= height)
-    s2 = jnp.where(inside, d2 / radius**2, 0.0)
+    s2 = jnp.sum((point[:2] - center) ** 2) / radius**2
+    inside = _in_nofly(s2, point[2], height)
+    s2 = jnp.where(inside, s2, 0.0)
     return jnp.where(inside, 1.0 / (1.0 + s2**2), 0.0)
 
 
@@ -245,7 +250,7 @@ class Threats(eqx.Module):
         for k in range(self.n_nofly):
             c = self.nofly_center[k]
             q = ((x - c[0]) ** 2 + (y - c[1]) ** 2) / self.nofly_radius[k] ** 2
-            inside = (q < 1.0) & (z <= self.nofly_height[k])
+            inside = _in_nofly(q, z, self.nofly_height[k])
             q = jnp.where(inside, q, 0.0)
             total = total + jnp.where(inside, 1.0 / (1.0 + q * q), 0.0)
         return total.reshape(points.shape[:-1])
@@ -266,8 +271,8 @@ class Threats(eqx.Module):
     def inside_nofly(self, point: Float[ArrayLike, " 3"]) -> Bool[Array, " Z"]:
         """Whether one point lies inside each no-fly cylinder (``d_z < R_z``, ``z <= height``)."""
         point = jnp.asarray(point)
-        d2 = jnp.sum((point[:2] - self.nofly_center) ** 2, axis=-1)
-        return (d2 < self.nofly_radius**2) & (point[2] <= self.nofly_height)
+        s2 = jnp.sum((point[:2] - self.nofly_center) ** 2, axis=-1) / self.nofly_radius**2
+        return _in_nofly(s2, point[2], self.nofly_height)
 
 
 def _unpack(name: str, entry: object, fields: tuple[str, ...]) -> tuple:
