@@ -50,17 +50,18 @@ def atomic_output_dir(path: str | Path, *, force: bool = False):
 
     Missing parent folders are created first (``--out out/demo`` on a fresh clone). On an
     exception (or an interrupt) the temporary folder and the parents created here are
-    removed and `path` is left as it was: no half-written output ever appears under its
-    final name.
+    removed and `path` is left as it was (when the old folder had already been moved aside and
+    the new one fails to move in, the old one is moved back): no half-written output ever
+    appears under its final name.
     """
     final = check_output_dir(path, force=force)
     created = _missing_parents(final)
     parent = final.absolute().parent
     parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=parent))
+    old = None
     try:
         yield tmp
-        old = None
         if final.exists():
             old = parent / f".{final.name}.old-{os.getpid()}"
             os.rename(final, old)
@@ -68,6 +69,8 @@ def atomic_output_dir(path: str | Path, *, force: bool = False):
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
     except BaseException:
+        if old is not None and not final.exists():
+            os.rename(old, final)  # the new folder did not move in: put the old one back
         shutil.rmtree(tmp, ignore_errors=True)
         for d in reversed(created):
             with contextlib.suppress(OSError):

@@ -81,7 +81,11 @@ def test_run_writes_a_checked_plan(tmp_path, capsys):
     rc = main(["run", str(cfg), "--out", str(out), "--quiet"])
     text = capsys.readouterr().out
     doc = json.loads((out / "plan.json").read_text())
-    assert rc == (0 if doc["feasible"] else 3), text
+    # This small scenario has a feasible plan (range, speed, order, separation all slack), and
+    # the planner must find it: a feasible plan exits 0 with no violations.
+    assert doc["feasible"] is True and doc["violations"] == [], doc["violations"]
+    assert rc == 0, text
+    assert "FEASIBLE" in text and "INFEASIBLE" not in text
     assert check_plan_document(doc) == []
     assert _outputs(out) == sorted(["plan.json", "trajectories.csv", "terrain.tif", "plan_3d.png",
                                     "plan_top.png", "convergence.png", "uav0.waypoints", "uav1.waypoints"])
@@ -92,10 +96,25 @@ def test_run_writes_a_checked_plan(tmp_path, capsys):
     assert doc["objective"]["total"] >= doc["objective"]["exact_optimum"] - 1e-3
     # the independent verifier finds nothing the plan did not report
     found = verify_plan(out)
-    assert compare_with_reported(found, doc["violations"]) == []
-    assert {(v["constraint"], v["uav"]) for v in found if v.get("kind") != "report"} == \
-        {(v["constraint"], v["uav"]) for v in doc["violations"]}
-    assert main(["verify", str(out)]) == (0 if doc["feasible"] else 3)
+    assert found == []
+    assert main(["verify", str(out)]) == 0
+
+    # `run` never overwrites: a second run into the same folder is refused before any work
+    # and leaves the plan as it was; with --force it replaces the folder whole.
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    capsys.readouterr()
+    assert main(["run", str(cfg), "--out", str(out), "--quiet", "--no-figures"]) == 2
+    err = capsys.readouterr().err
+    assert "not empty" in err and "--force" in err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    (out / "stale.txt").write_text("from an older run")
+    rc = main(["run", str(cfg), "--out", str(out), "--quiet", "--no-figures", "--force",
+               "--seed", "7"])
+    assert rc in (0, 3)
+    assert _outputs(out) == sorted(["plan.json", "trajectories.csv", "terrain.tif",
+                                    "uav0.waypoints", "uav1.waypoints"])
+    assert json.loads((out / "plan.json").read_text())["planner"]["seed"] == 7
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
 
 
 def test_infeasible_plan_exits_3_and_lists_the_violation(tmp_path, capsys):
@@ -184,3 +203,28 @@ def test_out_under_a_file_is_refused(tmp_path, capsys):
     (tmp_path / "afile").write_text("x")
     assert main(["scenario", str(cfg), "--out", str(tmp_path / "afile" / "sub" / "demo")]) == 2
     assert "is not a folder" in capsys.readouterr().err
+
+
+def test_atomic_output_dir_restores_the_old_folder_when_the_final_rename_fails(tmp_path, monkeypatch):
+    import os
+
+    from fdsjax import _outdir
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "old.txt").write_text("previous result")
+    real = os.rename
+    calls = []
+
+    def flaky(src, dst):
+        calls.append((Path(src).name, Path(dst).name))
+        if len(calls) == 2:  # the old folder is moved aside, then the new one fails to move in
+            raise OSError("disk full")
+        real(src, dst)
+
+    monkeypatch.setattr(_outdir.os, "rename", flaky)
+    with pytest.raises(OSError, match="disk full"), _outdir.atomic_output_dir(out, force=True) as tmp:
+        (tmp / "new.txt").write_text("new result")
+    assert len(calls) == 3 and calls[0][0] == "out" and calls[2][1] == "out"  # moved back
+    assert _outputs(out) == ["old.txt"] and (out / "old.txt").read_text() == "previous result"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]

@@ -118,6 +118,29 @@ def test_classic_de_and_full_space_mode_run_through_the_same_entry_point():
     prob = _small()
     full = _small(domain="full")
     assert full.full_space and not prob.full_space
-    for solver, p in ((DE(strategy="rand1", population=10), prob), (SOLVER, full)):
-        sol = _run(p, solver, jr.key(0))
-        assert np.all(np.isfinite(np.asarray(sol.fitness)))
+    sols = {}
+    for name, solver, p in (("fds", DE(strategy="rand1", population=10), prob), ("full", SOLVER, full)):
+        sol = sols[name] = _run(p, solver, jr.key(0))
+        f = np.asarray(sol.fitness, np.float64)
+        assert np.all(np.isfinite(f))
+        # Every path runs from its UAV to its mission point (float64 check of the outputs).
+        ctrl = np.asarray(sol.control_points, np.float64)
+        traj = np.asarray(sol.trajectory, np.float64)
+        starts, targets = np.asarray(p.starts)[:, None], np.asarray(p.targets)[None]
+        np.testing.assert_allclose(ctrl[:, :, 0], np.broadcast_to(starts, ctrl[:, :, 0].shape), atol=1e-5)
+        np.testing.assert_allclose(ctrl[:, :, -1], np.broadcast_to(targets, ctrl[:, :, -1].shape), atol=1e-5)
+        np.testing.assert_allclose(traj[:, :, 0], ctrl[:, :, 0], atol=1e-4)
+        np.testing.assert_allclose(traj[:, :, -1], ctrl[:, :, -1], atol=1e-4)
+        # The best-so-far history never rises and is a real search (it improved).
+        h = np.asarray(sol.history, np.float64)
+        assert np.all(np.diff(h, axis=-1) <= 1e-6 * np.maximum(1.0, np.abs(h[..., :-1])))
+        assert np.all(h[..., -1] <= h[..., 0])
+        # Reported lengths are the flown trajectories' lengths.
+        seg = np.linalg.norm(np.diff(traj, axis=2), axis=-1).sum(-1)
+        np.testing.assert_allclose(np.asarray(sol.length), seg, rtol=1e-4)
+    # Full-space key points lie in the scenario box, and the mode really changes the search.
+    lo, hi = np.asarray(full.full_box, np.float64)
+    kp = np.asarray(sols["full"].key_points, np.float64)
+    assert np.all(kp >= lo - 1e-4) and np.all(kp <= hi + 1e-4)
+    fds_sol = _run(prob, SOLVER, jr.key(0))
+    assert not np.allclose(np.asarray(fds_sol.key_points), kp)

@@ -1,0 +1,70 @@
+"""`plan()` as a library call: the same inputs give the same plan; new values, no recompile."""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+
+import jax
+import jax.monitoring
+import numpy as np
+import pytest
+from test_cli import TINY
+
+from fdsjax import Scenario, plan, plan_document
+from fdsjax._verify import _radar_distance
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return Scenario.from_dict(tomllib.loads(TINY.format(range0=500)))
+
+
+def _doc(scen):
+    d = plan_document(plan(scen), scen)
+    d.pop("timing")  # wall-clock times, the only thing allowed to differ
+    return d
+
+
+def test_plan_is_deterministic(scenario):
+    first, second = _doc(scenario), _doc(scenario)
+    assert first == second
+    other = _doc(scenario.replace(planner=dataclasses.replace(scenario.planner, seed=11)))
+    assert other["routes"] != first["routes"]  # the seed matters, so the equality above is not vacuous
+
+
+class _CompileCounter:
+    """Counts XLA backend compilations through jax.monitoring (public, no private caches)."""
+
+    def __init__(self):
+        self.n = 0
+        self.on = False
+        jax.monitoring.register_event_duration_secs_listener(self)
+
+    def __call__(self, name, duration, **kw):
+        if self.on and name == "/jax/core/compile/backend_compile_duration":
+            self.n += 1
+
+
+def test_plan_does_not_recompile_for_new_values_of_the_same_shapes(scenario):
+    counter = _CompileCounter()
+    plan(scenario)
+    counter.on = True
+    moved = scenario.replace(
+        planner=dataclasses.replace(scenario.planner, seed=5),
+        radars=[dataclasses.replace(r, center=(r.center[0] - 3, r.center[1] + 2, r.center[2]),
+                                    radius=r.radius * 1.1) for r in scenario.radars],
+        nofly=[dataclasses.replace(z, radius=z.radius * 0.9) for z in scenario.nofly],
+    )
+    p = plan(moved)
+    counter.on = False
+    assert counter.n == 0
+    # ... and the new values were used: the reported radar distances are to the moved radar.
+    for i, traj in enumerate(np.asarray(p.trajectory, np.float64)):
+        d, _ = _radar_distance(traj, moved.radars[0].center)
+        assert float(p.radar_distance[i, 0]) == pytest.approx(d, rel=1e-5, abs=1e-4)
+    # The counter does see compilations (so the 0 above is a measurement, not a dead hook).
+    counter.on = True
+    jax.jit(lambda x: x * 3.0 + 1.0)(np.float32(2.0))
+    counter.on = False
+    assert counter.n == 1
