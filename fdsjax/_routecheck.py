@@ -27,7 +27,14 @@ import numpy as np
 
 from ._contract import ANGLE_TOL_DEG, length_slack, scene_scale
 
-__all__ = ["route_checks", "route_clearance", "route_turn_deg", "route_violations"]
+__all__ = [
+    "plan_scale",
+    "route_checks",
+    "route_clearance",
+    "route_clearances",
+    "route_turn_deg",
+    "route_violations",
+]
 
 
 def route_checks(traj, threats):
@@ -70,58 +77,76 @@ def route_checks(traj, threats):
     return rd, nd, jnp.max(traj[:, 2])
 
 
-def _segment_clearance(p, q, z, x0, y0, dx, dy) -> float:
-    """Lowest clearance over the segment p→q (grid index space, float64)."""
+def _segment_minima(a, b, z, x0, y0, dx, dy) -> np.ndarray:
+    """Lowest clearance over each segment a[k]→b[k] ([n, 3] each, float64); returns [n]."""
     ny, nx = z.shape
-    # Fractional grid coordinates along the segment: f(t) = fa + t·df.
-    fa = np.array([(p[0] - x0) / dx, (p[1] - y0) / dy])
-    df = np.array([(q[0] - p[0]) / dx, (q[1] - p[1]) / dy])
-    cuts = [0.0, 1.0]
-    for k, n in ((0, nx), (1, ny)):
-        if df[k] != 0.0:
-            lo, hi = sorted((fa[k], fa[k] + df[k]))
-            lines = np.arange(max(0, int(np.ceil(lo))), min(n - 1, int(np.floor(hi))) + 1)
-            cuts.extend(((lines - fa[k]) / df[k]).tolist())
-    ts = np.unique(np.clip(np.asarray(cuts), 0.0, 1.0))
-    if len(ts) == 1:
-        ts = np.array([0.0, 1.0])
-    best = np.inf
-    za, dz = p[2], q[2] - p[2]
-    for ta, tb in zip(ts[:-1], ts[1:]):
-        fm = fa + 0.5 * (ta + tb) * df
-        inside = (fm >= 0.0) & (fm <= np.array([nx - 1, ny - 1]))
-        j = int(min(max(np.floor(fm[0]), 0), nx - 2))
-        i = int(min(max(np.floor(fm[1]), 0), ny - 2))
-        # u(t) = pu + qu·t in the cell (constant where the edge clamp holds it).
-        pu = fa[0] - j if inside[0] else float(np.clip(fm[0], 0, nx - 1)) - j
-        qu = df[0] if inside[0] else 0.0
-        pv = fa[1] - i if inside[1] else float(np.clip(fm[1], 0, ny - 1)) - i
-        qv = df[1] if inside[1] else 0.0
-        z00, z10, z01, z11 = z[i, j], z[i, j + 1], z[i + 1, j], z[i + 1, j + 1]
-        au, av, c = z10 - z00, z01 - z00, z11 - z10 - z01 + z00
-        c2 = -c * qu * qv
-        c1 = dz - au * qu - av * qv - c * (pu * qv + pv * qu)
-        c0 = za - z00 - au * pu - av * pv - c * pu * pv
-        cand = [ta, tb]
-        if c2 > 0:
-            tv = -c1 / (2.0 * c2)
-            if ta < tv < tb:
-                cand.append(tv)
-        for t in cand:
-            best = min(best, c0 + c1 * t + c2 * t * t)
-    return float(best)
+    n = len(a)
+    size = np.array([nx - 1.0, ny - 1.0])
+    # Fractional grid coordinates along each segment: f(t) = fa + t·df.
+    fa = (a[:, :2] - [x0, y0]) / [dx, dy]
+    df = (b[:, :2] - a[:, :2]) / [dx, dy]
+    # Every grid line a segment crosses (the edge lines 0 and n-1 too: the clamp starts
+    # there) as a segment parameter, in a [n, width] table padded with NaN.
+    cols = [np.zeros((n, 1)), np.ones((n, 1))]
+    for k in (0, 1):
+        lo = np.clip(np.ceil(np.minimum(fa[:, k], fa[:, k] + df[:, k])), 0, size[k])
+        hi = np.clip(np.floor(np.maximum(fa[:, k], fa[:, k] + df[:, k])), 0, size[k])
+        cnt = np.where((df[:, k] != 0) & (hi >= lo), hi - lo + 1, 0).astype(np.int64)
+        width = int(cnt.max(initial=0))
+        if width:
+            lines = lo[:, None] + np.arange(width)[None]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (lines - fa[:, k : k + 1]) / df[:, k : k + 1]
+            cols.append(np.where(np.arange(width)[None] < cnt[:, None], np.clip(t, 0, 1), np.nan))
+    ts = np.sort(np.concatenate(cols, axis=1), axis=1)  # NaN sorts last
+    ta, tb = ts[:, :-1], ts[:, 1:]
+    ok = np.isfinite(tb) & (tb >= ta)
+    ta, tb = np.where(ok, ta, 0.0), np.where(ok, tb, 0.0)
+    fm = fa[:, None] + 0.5 * (ta + tb)[..., None] * df[:, None]  # [n, P, 2] piece midpoints
+    inside = (fm >= 0) & (fm <= size)
+    cell = np.clip(np.floor(fm), 0, size - 1).astype(np.int64)
+    j, i = cell[..., 0], cell[..., 1]
+    # u(t) = pu + qu·t in the piece's cell (constant where the edge clamp holds it); same for v.
+    fa_b = np.broadcast_to(fa[:, None], fm.shape)
+    df_b = np.broadcast_to(df[:, None], fm.shape)
+    pq = np.where(inside, fa_b, np.clip(fm, 0, size)) - cell
+    qq = np.where(inside, df_b, 0.0)
+    pu, pv, qu, qv = pq[..., 0], pq[..., 1], qq[..., 0], qq[..., 1]
+    z00, z10, z01, z11 = z[i, j], z[i, j + 1], z[i + 1, j], z[i + 1, j + 1]
+    au, av, c = z10 - z00, z01 - z00, z11 - z10 - z01 + z00
+    za, dz = a[:, 2:3], (b - a)[:, 2:3]
+    c2 = -c * qu * qv
+    c1 = dz - au * qu - av * qv - c * (pu * qv + pv * qu)
+    c0 = za - z00 - au * pu - av * pv - c * pu * pv
+
+    def clear(t):
+        return c0 + c1 * t + c2 * t * t
+
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tv = np.where(c2 > 0, -c1 / (2.0 * c2), ta)
+    tv = np.where((tv > ta) & (tv < tb), tv, ta)
+    m = np.minimum(np.minimum(clear(ta), clear(tb)), clear(tv))
+    return np.min(np.where(ok, m, np.inf), axis=1)
+
+
+def route_clearances(trajs, terrain) -> np.ndarray:
+    """`route_clearance` of a batch of routes ``[..., S, 3]``; returns ``[...]``."""
+    z = np.asarray(terrain.z, np.float64)
+    g = (float(terrain.x0), float(terrain.y0), float(terrain.dx), float(terrain.dy))
+    p = np.asarray(trajs, np.float64)
+    batch, s = p.shape[:-2], p.shape[-2]
+    p = p.reshape(-1, s, 3)
+    m = _segment_minima(p[:, :-1].reshape(-1, 3), p[:, 1:].reshape(-1, 3), z, *g)
+    return m.reshape(len(p), s - 1).min(axis=1).reshape(batch)
 
 
 def route_clearance(traj, terrain) -> float:
     """Exact lowest height above the terrain along a route flown as straight segments.
 
-    Host-side, float64 (module docstring); tested against dense brute force and against
-    the verifier's independent code.
+    Host-side, float64, vectorised over segments (module docstring); tested against dense
+    brute force and against the verifier's independent code.
     """
-    z = np.asarray(terrain.z, np.float64)
-    g = (float(terrain.x0), float(terrain.y0), float(terrain.dx), float(terrain.dy))
-    p = np.asarray(traj, np.float64)
-    return min(_segment_clearance(p[k], p[k + 1], z, *g) for k in range(len(p) - 1))
+    return float(route_clearances(np.asarray(traj)[None], terrain)[0])
 
 
 def route_turn_deg(control_points) -> float:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.interpolate import RegularGridInterpolator
 
-from fdsjax._routecheck import route_clearance, route_turn_deg
+from fdsjax._routecheck import route_clearance, route_clearances, route_turn_deg
 from fdsjax._verify import TerrainGrid, max_turn_deg, min_clearance
 
 
@@ -20,7 +20,7 @@ class _Grid:
         self.z, self.x0, self.y0, self.dx, self.dy = z, x0, y0, dx, dy
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", range(8))
 def test_route_clearance_is_exact(seed):
     rng = np.random.default_rng(seed)
     ny, nx = rng.integers(2, 9, 2)
@@ -43,6 +43,12 @@ def test_route_clearance_is_exact(seed):
     assert dense - value < 5e-3  # dense sampling misses the exact minimum by O(slope * step)
     ref, _ = min_clearance(pts, TerrainGrid(z, x0, y0, dx, dy))
     assert value == pytest.approx(ref, abs=1e-10)
+    # The batched form: each route of a batch on its own.
+    batch = np.stack([pts, pts[::-1] + [0, 0, 0.5], pts * [1, 1, 0.5]]).reshape(3, 1, 6, 3)
+    got = route_clearances(batch, _Grid(z, x0, y0, dx, dy))
+    assert got.shape == (3, 1)
+    for k in range(3):
+        assert got[k, 0] == pytest.approx(min_clearance(batch[k, 0], TerrainGrid(z, x0, y0, dx, dy))[0], abs=1e-10)
 
 
 def test_route_clearance_of_a_segment_along_a_grid_line_and_a_point_segment():
