@@ -19,11 +19,14 @@ from ._coding import (
 from ._de import (
     ADEA as ADEA,
     DE as DE,
+    MOGA as MOGA,
+    MSFDE as MSFDE,
     AbstractSolver as AbstractSolver,
     Problem as Problem,
     Solution as Solution,
     solve as solve,
 )
+from ._de.select import make_solver as make_solver
 from ._domain import PairDomain as PairDomain, make_domain as make_domain
 from ._contract import load_plan as load_plan
 from ._export import write_outputs as write_outputs

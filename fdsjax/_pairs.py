@@ -20,7 +20,7 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from ._de import Problem, solve
 from ._domain import PairDomain, make_domain, sample_genes
-from ._path_cost import PathReport, PathWeights, path_fitness, path_report
+from ._path_cost import PathReport, PathWeights, path_fitness, path_objectives, path_report
 from ._spline import bspline_matrix
 
 __all__ = ["PairsProblem", "PairsSolution", "solve_pairs", "pair_domains"]
@@ -174,6 +174,13 @@ def _fitness(genes, args):
     return path_fitness(genes, dom, basis, terrain, threats, weights)
 
 
+def _objectives(genes, args):
+    # For multi-objective solvers (MOGA): fitness and [range cost, penalties] in one pass.
+    dom, shared = args
+    basis, terrain, threats, weights = shared
+    return path_objectives(genes, dom, basis, terrain, threats, weights)
+
+
 @functools.lru_cache(maxsize=None)
 def _sampler(n_candidates: int):
     # One function object per candidate count, so the DE's static `sample` field is stable
@@ -211,7 +218,8 @@ def solve_pairs(problem: PairsProblem, solver, *, key: PRNGKeyArray, generations
     keys = jax.vmap(lambda p: jr.fold_in(key, p))(jnp.arange(n * m))
 
     def one(dom, k):
-        prob = Problem(fn=_fitness, lower=lower, upper=upper, args=(dom, shared), sample=sample)
+        prob = Problem(fn=_fitness, lower=lower, upper=upper, args=(dom, shared), sample=sample,
+                       objectives=_objectives)
         sol = solve(solver, prob, key=k, generations=generations)
         rep, kp, traj = path_report(sol.best_x, dom, problem.report_basis, problem.terrain,
                                     problem.threats, problem.weights)

@@ -27,7 +27,8 @@ from jaxtyping import Array, Bool, Float
 from ._contract import ANGLE_TOL_DEG, REL_TOL
 from ._domain import PairDomain, control_points, genes_to_key_points, turn_cosines
 
-__all__ = ["PathWeights", "PathReport", "range_cost", "path_terms", "path_fitness", "path_report"]
+__all__ = ["PathWeights", "PathReport", "range_cost", "path_terms", "path_fitness", "path_objectives",
+           "path_report"]
 
 
 class PathWeights(eqx.Module):
@@ -123,6 +124,17 @@ def path_fitness(genes, dom: PairDomain, basis, terrain, threats, weights: PathW
     kp = genes_to_key_points(dom, genes, terrain)
     f, _, _ = path_terms(dom, kp, basis, terrain, threats, weights)
     return jnp.where(jnp.isnan(f), jnp.inf, f)
+
+
+def path_objectives(genes, dom: PairDomain, basis, terrain, threats, weights: PathWeights):
+    """The path fitness and MOGA's two objectives in one evaluation: ``(fitness, [range cost,
+    penalties])`` where penalties = threat + terrain + ceiling + turn terms (their sum is the
+    fitness). NaN → +inf in both."""
+    kp = genes_to_key_points(dom, genes, terrain)
+    f, _, t = path_terms(dom, kp, basis, terrain, threats, weights)
+    f = jnp.where(jnp.isnan(f), jnp.inf, f)
+    o = jnp.stack([t["range_cost"], f - t["range_cost"]])
+    return f, jnp.where(jnp.isnan(o), jnp.inf, o)
 
 
 def path_report(genes, dom: PairDomain, basis, terrain, threats, weights: PathWeights):

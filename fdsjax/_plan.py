@@ -38,6 +38,7 @@ from ._assign import (
 )
 from ._de import ADEA
 from ._contract import SCHEMA
+from ._de.select import solver_from_planner
 from ._pairs import PairsProblem, PairsSolution, solve_pairs
 from ._routecheck import (
     plan_scale,
@@ -169,7 +170,7 @@ def plan(
     Args:
         scenario: a validated `Scenario`.
         key: PRNG key (default: ``jr.key(scenario.planner.seed)``).
-        solver: the pair solver (default ``ADEA(population, groups)`` from the scenario).
+        solver: the pair solver (default: ``planner.algorithm`` with the planner's settings).
         assignment_solver: the assignment DE (default the same settings).
         generations, assignment_generations: default ``planner.generations``.
         exact: enumerate the optimal assignment (default: when N ≤ 8).
@@ -181,7 +182,7 @@ def plan(
     """
     p = scenario.planner
     key = jr.key(p.seed) if key is None else key
-    solver = solver or ADEA(population=p.population, groups=p.groups)
+    solver = solver or solver_from_planner(p)
     assignment_solver = assignment_solver or ADEA(population=p.population, groups=p.groups)
     gens = generations or p.generations
     agens = assignment_generations or p.generations

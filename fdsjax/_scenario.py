@@ -140,6 +140,7 @@ class PlannerSettings:
     candidates: int = 16
     groups: int = 5
     domain: str = "fds"
+    algorithm: str = "adea"
     min_clearance: float = 0.0
     max_turn_deg: float = 60.0
     threat_margin: float = 0.02
@@ -594,6 +595,8 @@ def _has_cycle(order, m) -> bool:
 
 
 _PLANNER_DEFAULTS = dataclasses.asdict(PlannerSettings())
+#: ``planner.algorithm`` choices: the pair solver (fdsjax._de.select.make_solver).
+ALGORITHMS = ("adea", "de", "msfde", "moga")
 _WEIGHT_KEYS = {"mu": "mu", "lambda": "lam", "tau": "tau", "threat": "threat", "terrain": "terrain",
                 "turn": "turn", "violation": "violation"}
 
@@ -628,6 +631,7 @@ def _planner(pt, err: _Errors) -> PlannerSettings:
     if kw["CR"] is not None and kw["CR"] > 1:
         err.add("planner.CR", f"must be in [0, 1], got {_fmt(kw['CR'])}")
     kw["domain"] = _string(f["domain"], "planner.domain", err, choices=("fds", "full"))
+    kw["algorithm"] = _string(f["algorithm"], "planner.algorithm", err, choices=ALGORITHMS)
     if kw["population"] and kw["groups"] and kw["population"] % kw["groups"]:
         err.add(
             "planner.groups",

@@ -479,3 +479,222 @@ def test_bad_solve_arguments():
     batched = Problem(p.fn, jnp.zeros((2, 5)), jnp.ones((2, 5)), args=p.args)
     with pytest.raises(ValueError, match="vmap"):
         solve(DE(), batched, key=jr.key(0), generations=1)
+
+
+# ---------------------------------------------------------------- MSFDE and MOGA (Experiment 4)
+from fdsjax._de import MOGA, MSFDE  # noqa: E402
+from fdsjax._de.base import State, draw_distinct, random_words  # noqa: E402
+from fdsjax._de.ga import niche_counts, pareto_ranks, sbx  # noqa: E402
+from fdsjax._de.msfde import MSFDEMemory, msfde_mutants  # noqa: E402
+from fdsjax._de.select import SOLVERS, make_solver  # noqa: E402
+
+
+def _rosenbrock2(x):
+    # Rosenbrock on the first two coordinates, a sphere on the rest (minimum 0 at (1, 1, 0, ..)).
+    return rosenbrock(x[:2]) + jnp.sum(x[2:] ** 2)
+
+
+PEER_FUNCTIONS = (*FUNCTIONS, _rosenbrock2)
+
+
+def _bench_small(x, which):
+    return jax.lax.switch(which, PEER_FUNCTIONS, x)
+
+
+# 5-D, NP = 30, 300 generations, 5 seeds: >= 4 seeds meet the tolerance (functions: sphere,
+# Rosenbrock, Rastrigin, Rosenbrock on 2 of the 5 coordinates). MSFDE meets the DE tolerances
+# (all 5 seeds reach f < 1e-15 / 0 / 0 when measured). The GA, which has no difference-vector
+# step adaptation, gets looser ones: measured 2e-5..1e-4 on the sphere; 0.02..0.05 on
+# Rastrigin, inside the global basin (every other local minimum has f >= 0.99); and it is not
+# held to the 5-D Rosenbrock (its narrow valley stops it at f ~ 0.2..2.8, a known weakness of
+# Gaussian-mutation GAs), only to the 2-D one (measured 3e-4..1.2e-2).
+PEER_CASES = {
+    "MSFDE": (MSFDE(population=30), (1e-6, 1e-4, 1e-3, 1e-4)),
+    "MOGA": (MOGA(population=30), (1e-3, np.inf, 0.1, 2e-2)),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(PEER_CASES))
+def test_peers_reach_known_minimum(name):
+    solver, tol = PEER_CASES[name]
+    d = 5
+    boxes = jnp.array((*BOXES, 2.048))
+
+    def run(which, key):
+        box = boxes[which]
+        p = Problem(_bench_small, -box * jnp.ones(d), box * jnp.ones(d), args=which)
+        return solve(solver, p, key=key, generations=300).best_f
+
+    best = np.asarray(jax.vmap(jax.vmap(run, (None, 0)), (0, None))(
+        jnp.arange(4), jr.split(jr.key(7), 5)))
+    for f in range(4):
+        assert np.sum(best[f] < tol[f]) >= 4, (name, f, best[f])
+
+
+@pytest.mark.parametrize("n,k", [(6, 5), (9, 3), (50, 5)])
+def test_draw_distinct(n, k):
+    idx = np.asarray(draw_distinct(random_words(jr.key(n + k), (n, k))))
+    rows = np.concatenate([np.arange(n)[:, None], idx], axis=1)
+    assert idx.min() >= 0 and idx.max() < n
+    assert all(len(set(r)) == k + 1 for r in rows.tolist())
+
+
+def test_draw_distinct_uniform():
+    # n = 6, k = 2: every ordered pair (a, b) of {0..5} \ {i}, a != b, equally likely (20 pairs).
+    n, trials = 6, 20000
+    draw = jax.vmap(lambda k: draw_distinct(random_words(k, (n, 2))))
+    idx = np.asarray(draw(jr.split(jr.key(3), trials)))
+    counts = np.zeros((n, n, n))
+    for i in range(n):
+        np.add.at(counts[i], (idx[:, i, 0], idx[:, i, 1]), 1)
+    obs = counts[0][counts[0] > 0]
+    assert obs.size == 20
+    assert stats.chisquare(obs).pvalue > 1e-3
+
+
+def test_msfde_mutants_match_equations():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(8, 3)).astype(np.float32)
+    best = x[2]
+    idx = np.asarray(draw_distinct(random_words(jr.key(1), (8, 5))))
+    F = rng.uniform(0.2, 1.0, 8).astype(np.float32)
+    K = rng.uniform(size=8).astype(np.float32)
+    for s in range(4):
+        v = np.asarray(msfde_mutants(jnp.asarray(x), jnp.asarray(best), jnp.asarray(idx),
+                                     jnp.full(8, s, jnp.int32), jnp.asarray(F), jnp.asarray(K)))
+        r = [x[idx[:, j]] for j in range(5)]
+        f, k = F[:, None], K[:, None]
+        want = [r[0] + f * (r[1] - r[2]),
+                x + f * (best - x) + f * (r[0] - r[1]) + f * (r[2] - r[3]),
+                r[0] + f * (r[1] - r[2]) + f * (r[3] - r[4]),
+                x + k * (r[0] - x) + f * (r[1] - r[2])][s]
+        np.testing.assert_allclose(v, want, rtol=1e-5, atol=1e-6)
+
+
+def _msfde_state(generation, success, failure, cr_sum, cr_count):
+    lp = success.shape[0]
+    mem = MSFDEMemory(jnp.asarray(success, jnp.int32), jnp.asarray(failure, jnp.int32),
+                      jnp.asarray(cr_sum, jnp.float32), jnp.asarray(cr_count, jnp.int32),
+                      jnp.full(4, 0.25))
+    z = jnp.zeros((6, 2))
+    return State(z, jnp.zeros(6), z[0], jnp.zeros(()), jnp.array(generation, jnp.int32), mem), lp
+
+
+def test_msfde_probabilities_learnt_from_success_rates():
+    rng = np.random.default_rng(1)
+    ns, nf = rng.integers(0, 10, (3, 4)), rng.integers(0, 10, (3, 4))
+    ns[:, 3] = 0
+    nf[:, 3] = 0  # strategy 4 never tried: S = epsilon
+    sv = MSFDE(population=6, learning_period=3)
+    st_, _ = _msfde_state(3, ns, nf, np.zeros((3, 4)), np.zeros((3, 4)))
+    s = ns.sum(0) / np.maximum(ns.sum(0) + nf.sum(0), 1) + 0.01
+    s[3] = 0.01
+    np.testing.assert_allclose(np.asarray(sv.probabilities(st_)), s / s.sum(), rtol=1e-5)
+    early, _ = _msfde_state(2, ns, nf, np.zeros((3, 4)), np.zeros((3, 4)))
+    np.testing.assert_allclose(np.asarray(sv.probabilities(early)), 0.25)
+
+
+def test_msfde_learns_cr_and_counts():
+    p = P5
+    sv = MSFDE(population=20, learning_period=5)
+    sol = solve(sv, p, key=jr.key(2), generations=G)
+    mem = sol.state.extra
+    assert np.all(np.asarray(sol.info.strategy_counts).sum(axis=1) == 20)
+    # CRm is the mean of the successful CRs recorded in the memory (where any were recorded).
+    cnt = np.asarray(mem.cr_count).sum(0)
+    want = np.asarray(mem.cr_sum).sum(0) / np.maximum(cnt, 1)
+    crm = np.asarray(mem.crm)
+    np.testing.assert_allclose(crm[cnt > 0], want[cnt > 0], rtol=1e-5)
+    assert np.all((crm >= 0) & (crm <= 1))
+    assert np.all(np.diff(np.asarray(sol.history)) <= 0)
+
+
+def test_pareto_ranks_and_niches_match_enumeration():
+    rng = np.random.default_rng(3)
+    o = rng.integers(0, 4, (12, 2)).astype(np.float32)  # many ties and dominations
+    o[5] = np.inf
+    r = np.asarray(pareto_ranks(jnp.asarray(o)))
+    want = [1 + sum(np.all(o[j] <= o[i]) and np.any(o[j] < o[i]) for j in range(12))
+            for i in range(12)]
+    np.testing.assert_array_equal(r, want)
+    assert r[5] == r.max()
+    fin = o[np.isfinite(o).all(1)]
+    lo, hi = fin.min(0), fin.max(0)
+    z = np.where(np.isfinite(o), (o - lo) / (hi - lo), 10.0)
+    nc = np.asarray(niche_counts(jnp.asarray(o), jnp.asarray(r), 0.5))
+    for i in range(12):
+        d = np.linalg.norm(z - z[i], axis=1)
+        want_i = np.sum(np.where(r == r[i], np.maximum(0, 1 - d / 0.5), 0))
+        np.testing.assert_allclose(nc[i], want_i, rtol=1e-4, atol=1e-5)
+
+
+def test_sbx_matches_deb_and_keeps_the_mean():
+    rng = np.random.default_rng(4)
+    p1, p2 = rng.normal(size=(2, 100)).astype(np.float32)
+    u = rng.uniform(size=100).astype(np.float32)
+    c1, c2 = (np.asarray(c) for c in sbx(jnp.asarray(p1), jnp.asarray(p2), jnp.asarray(u), 15.0))
+    beta = np.where(u <= 0.5, (2 * u) ** (1 / 16), (1 / (2 * (1 - u))) ** (1 / 16))
+    np.testing.assert_allclose(c1, 0.5 * ((1 + beta) * p1 + (1 - beta) * p2), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(c1 + c2, p1 + p2, rtol=1e-5, atol=1e-5)
+
+
+def test_moga_two_objectives_elitism():
+    # f = f1 + f2 with f1 = |x_a - 0.3|^2, f2 = |x_b + 0.2|^2: the Pareto set is a product and the
+    # scalar minimum (0) lies on it; MOGA ranks on (f1, f2), reports the best scalar f.
+    def fn(x, a):
+        return jnp.sum((x[:2] - 0.3) ** 2) + jnp.sum((x[2:] + 0.2) ** 2)
+
+    def objectives(x, a):
+        o = jnp.stack([jnp.sum((x[:2] - 0.3) ** 2), jnp.sum((x[2:] + 0.2) ** 2)])
+        return jnp.sum(o), o
+
+    p = Problem(fn, -jnp.ones(4), jnp.ones(4), objectives=objectives)
+    sol = solve(MOGA(population=30), p, key=jr.key(5), generations=200)
+    assert sol.state.extra.shape == (30, 2)
+    assert float(sol.best_f) < 1e-3
+    np.testing.assert_allclose(float(sol.best_f), float(fn(sol.best_x, None)), rtol=1e-5)
+    assert np.all(np.diff(np.asarray(sol.history)) <= 0)
+    counts = np.asarray(sol.info.strategy_counts)
+    assert counts.shape == (200, 2) and 0.5 < counts[:, 0].mean() / 30 < 0.9
+
+
+def test_peers_vmap_over_hyperparameters_equals_loop():
+    p = P5
+    run = lambda m: solve(MSFDE(population=10, F_mean=m), p, key=jr.key(4), generations=10)
+    batched = jax.vmap(run)(jnp.array([0.5, 0.8]))
+    np.testing.assert_allclose(batched.history[1], run(0.8).history, rtol=1e-6)
+    run = lambda c, m: solve(MOGA(population=10, crossover=c, mutation=m), p, key=jr.key(4),
+                             generations=10)
+    batched = jax.vmap(run)(jnp.array([0.7, 0.2]), jnp.array([0.3, 0.6]))
+    np.testing.assert_allclose(batched.history[1], run(0.2, 0.6).history, rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "make,match",
+    [
+        (lambda: MSFDE(population=5), "population"),
+        (lambda: MSFDE(CR_init=1.5), "CR_init"),
+        (lambda: MSFDE(learning_period=0), "learning_period"),
+        (lambda: MOGA(population=7), "even"),
+        (lambda: MOGA(elite=50), "elite"),
+        (lambda: MOGA(mutation=-0.1), "mutation"),
+        (lambda: make_solver("pso", population=10), "planner.algorithm"),
+    ],
+)
+def test_peer_bad_configuration(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_make_solver_wires_table8():
+    from fdsjax._scenario import ALGORITHMS
+
+    assert tuple(SOLVERS) == ALGORITHMS
+    m = make_solver("moga", population=50, F=0.3, CR=0.7)
+    assert float(m.mutation) == pytest.approx(0.3) and float(m.crossover) == pytest.approx(0.7)
+    s = make_solver("msfde", population=50, F=0.8, CR=0.25)
+    assert float(s.F_mean) == pytest.approx(0.8) and float(s.CR_init) == pytest.approx(0.25)
+    d = make_solver("de", population=50, F=0.4, CR=0.5)
+    assert d.strategy == "rand1" and float(d.F) == pytest.approx(0.4)
+    assert isinstance(make_solver("adea", population=50, groups=5), ADEA)

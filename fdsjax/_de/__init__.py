@@ -1,7 +1,7 @@
 """The differential-evolution solver family: generic box-constrained minimisers.
 
 ``solve(solver, problem, *, key, generations)`` runs any :class:`AbstractSolver` (``ADEA``,
-``DE``) on a :class:`Problem` in one jit-compiled ``lax.scan``.
+``DE``, ``MSFDE``, ``MOGA``) on a :class:`Problem` in one jit-compiled ``lax.scan``.
 """
 
 from .adaptive import ADEA as ADEA
@@ -13,3 +13,5 @@ from .base import State as State
 from .base import evaluate as evaluate
 from .base import solve as solve
 from .classic import DE as DE
+from .ga import MOGA as MOGA
+from .msfde import MSFDE as MSFDE

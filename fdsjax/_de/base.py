@@ -53,10 +53,12 @@ __all__ = [
     "State",
     "binomial_crossover",
     "de_generation",
+    "draw_distinct",
     "draw_indices",
     "evaluate",
     "greedy_select",
     "init_state",
+    "initial_population",
     "mutate",
     "random_words",
     "reflect",
@@ -186,6 +188,11 @@ class Problem(eqx.Module):
         sample: draws ONE initial individual, ``sample(key, args) -> [D]`` (e.g. the feasible
             domain sampler of Algorithm 3). ``None``: uniform in the box (Eq. 1-2). Samples
             outside the box are reflected into it.
+        objectives: optional, for multi-objective solvers (``MOGA``): ONE evaluation giving
+            both the scalar fitness and the objective vector, ``objectives(x, args) ->
+            (f: scalar, o: [M])``; the scalar must be ``fn(x, args)``. ``None``: a
+            multi-objective solver ranks on ``fn`` alone (``M = 1``). Single-objective
+            solvers ignore it.
     """
 
     fn: Callable[[Float[Array, " D"], PyTree], Float[Array, ""]] = eqx.field(static=True)
@@ -195,8 +202,14 @@ class Problem(eqx.Module):
     sample: Callable[[PRNGKeyArray, PyTree], Float[Array, " D"]] | None = eqx.field(
         static=True, default=None
     )
+    objectives: Callable[[Float[Array, " D"], PyTree], tuple[Array, Array]] | None = eqx.field(
+        static=True, default=None
+    )
 
     def __check_init__(self):
+        if self.objectives is not None and not callable(self.objectives):
+            kind = type(self.objectives).__name__
+            raise ValueError(f"objectives must be callable or None, got {kind}")
         if not callable(self.fn):
             raise ValueError(f"fn must be callable, got {type(self.fn).__name__}")  # noqa: TRY004
         if self.sample is not None and not callable(self.sample):
@@ -227,6 +240,8 @@ class State(eqx.Module):
             Under greedy selection this is also the best individual ever seen.
         best_f: its fitness, a scalar; non-increasing over generations.
         generation: how many generations have been run (0 after ``init``).
+        extra: a solver's own adaptive memory (a pytree of arrays, e.g. MSFDE's success
+            counts); ``None`` for solvers without one.
     """
 
     population: Float[Array, "NP D"]
@@ -234,6 +249,7 @@ class State(eqx.Module):
     best_x: Float[Array, " D"]
     best_f: Float[Array, ""]
     generation: Int[Array, ""]
+    extra: PyTree = None
 
 
 class Info(eqx.Module):
@@ -245,11 +261,13 @@ class Info(eqx.Module):
         strategy_counts: how many individuals used strategy I (DE/rand/1), II (target-to-best)
             and III (DE/best/1) this generation; a classic DE counts all of its population
             under its one strategy (current-to-best/1 under II, see :data:`TARGET_TO_BEST_2`).
+            Solvers with another strategy pool count theirs (``MSFDE``: 4 strategies;
+            ``MOGA``: 2 slots, individuals crossed over and individuals mutated).
     """
 
     best_f: Float[Array, ""]
     mean_f: Float[Array, ""]
-    strategy_counts: Int[Array, " 3"]
+    strategy_counts: Int[Array, " S"]
 
 
 class Solution(eqx.Module):
@@ -378,6 +396,34 @@ def draw_indices(words: UInt32[Array, "NP 3"]) -> Int[Array, "NP 3"]:
     return jnp.stack([r1, r2, r3], axis=1)
 
 
+def draw_distinct(words: UInt32[Array, "NP k"]) -> Int[Array, "NP k"]:
+    """For each individual ``i``, ``k`` mutually distinct indices, all ``!= i``.
+
+    The generalisation of :func:`draw_indices` to any ``k <= NP - 1`` (rand/2 needs five):
+    column ``m`` is drawn from ``NP - 1 - m`` values and stepped past the sorted set of
+    ``i`` and the ``m`` indices already drawn, so each row is uniform over ordered
+    ``k``-tuples (up to the modulo bias of :func:`words_to_int`).
+
+    Args:
+        words: ``[NP, k]`` uniform random 32-bit words.
+
+    Returns:
+        ``[NP, k]`` int32 indices.
+    """
+    n, k = words.shape
+    check_int("population", n, k + 1)
+    taken = jnp.arange(n, dtype=jnp.int32)[:, None]
+    out = []
+    for m in range(k):
+        r = words_to_int(words[:, m], n - 1 - m)
+        excluded = jnp.sort(taken, axis=1)
+        for e in range(m + 1):  # ascending excluded values: step past each in turn
+            r = r + (r >= excluded[:, e])
+        out.append(r)
+        taken = jnp.concatenate([taken, r[:, None]], axis=1)
+    return jnp.stack(out, axis=1)
+
+
 def mutate(
     population: Float[Array, "NP D"],
     best_x: Float[Array, " D"],
@@ -463,16 +509,9 @@ def _with_best(population, fitness, generation) -> State:
     return State(population, fitness, population[i], fitness[i], generation)
 
 
-def init_state(key: PRNGKeyArray, problem: Problem, population: int) -> State:
-    """Generation 0 (Eq. 1-2): ``NP`` individuals, uniform in the box or from ``problem.sample``.
-
-    Args:
-        key: a PRNG key.
-        problem: the problem; ``lower``/``upper`` of shape ``[D]``.
-        population: ``NP``.
-
-    Returns:
-        the initial :class:`State`.
+def initial_population(key: PRNGKeyArray, problem: Problem, population: int) -> Float[Array, "NP D"]:
+    """Generation 0's individuals (Eq. 1-2): uniform in the box or from ``problem.sample``,
+    reflected into the box.
     """
     _check_box(problem)
     lower, upper = problem.lower, problem.upper
@@ -489,7 +528,21 @@ def init_state(key: PRNGKeyArray, problem: Problem, population: int) -> State:
                 f"problem.sample must return one individual of shape ({d},), got {x.shape[1:]}"
             )
         x = x.astype(lower.dtype)
-    x = reflect(x, lower, upper)
+    return reflect(x, lower, upper)
+
+
+def init_state(key: PRNGKeyArray, problem: Problem, population: int) -> State:
+    """Generation 0 (Eq. 1-2): ``NP`` individuals, uniform in the box or from ``problem.sample``.
+
+    Args:
+        key: a PRNG key.
+        problem: the problem; ``lower``/``upper`` of shape ``[D]``.
+        population: ``NP``.
+
+    Returns:
+        the initial :class:`State`.
+    """
+    x = initial_population(key, problem, population)
     return _with_best(x, evaluate(problem, x), jnp.array(0, dtype=jnp.int32))
 
 
@@ -554,7 +607,7 @@ def solve(
     array leaves carry a leading pair axis, over keys, or over solver instances).
 
     Args:
-        solver: an :class:`AbstractSolver` (``ADEA``, ``DE``).
+        solver: an :class:`AbstractSolver` (``ADEA``, ``DE``, ``MSFDE``, ``MOGA``).
         problem: the :class:`Problem`; ``lower``/``upper`` of shape ``[D]``.
         key: a PRNG key.
         generations: number of generations ``G >= 1``.
