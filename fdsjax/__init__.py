@@ -38,7 +38,9 @@ from ._pairs import (
 )
 from ._path_cost import PathReport as PathReport, PathWeights as PathWeights
 from ._plan import Plan as Plan, plan as plan, plan_document as plan_document
+from ._defaults import derived_defaults as derived_defaults
 from ._scenario import (
+    Airspace as Airspace,
     NoFly as NoFly,
     PlannerSettings as PlannerSettings,
     Radar as Radar,

@@ -98,7 +98,7 @@ class PairsProblem(eqx.Module):
             pa=jnp.asarray(p.pa, f32),
             aux_offset=jnp.asarray(p.aux_offset, f32),
             ceiling=jnp.asarray(p.ceiling, f32),
-            min_clearance=jnp.asarray(p.min_clearance, f32),
+            min_clearance=jnp.asarray(scenario.airspace.min_clearance, f32),
             weights=PathWeights(
                 threat=jnp.asarray(w.threat, f32),
                 terrain=jnp.asarray(w.terrain, f32),

@@ -329,6 +329,9 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
     planner = dataclasses.asdict(p)
     planner["weights"]["lambda"] = planner["weights"].pop("lam")
     planner = {k: (list(v) if isinstance(v, tuple) else v) for k, v in planner.items()}
+    # plan/1 readers find the clearance the route is checked against here (a copy of
+    # scenario.airspace.min_clearance).
+    planner["min_clearance"] = scenario.airspace.min_clearance
     routes = []
     speed = np.asarray(a.speed)
     wait = np.asarray(a.wait)
@@ -365,6 +368,7 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
             "targets": [dict(position=list(t.position), payload=t.payload) for t in scenario.targets],
             "order": [list(o) for o in scenario.order],
             "min_separation": scenario.min_separation,
+            "airspace": {k: _num(v) for k, v in dataclasses.asdict(scenario.airspace).items()},
         },
         "planner": planner,
         "assignment": [int(j) for j in perm],

@@ -170,10 +170,15 @@ def route_violations(
 
     Each route's measurements (arrays over UAVs, as `plan()` gathers them) against the
     scenario's limits, with the contract's tolerances: ``terrain_clearance``, ``radar``,
-    ``nofly``, ``turn`` and ``ceiling`` (``planner.ceiling``, Algorithm 3's key-point cap).
+    ``nofly``, ``turn`` and ``ceiling`` (``airspace.ceiling``, and ``planner.ceiling``,
+    Algorithm 3's key-point cap, where it is lower).
     `scale` is the scene's `scene_scale` (float32 rounding slack of length limits).
     """
     p = scenario.planner
+    air = scenario.airspace
+    # The airspace ceiling, and Alg. 3's key-point cap, which the flown B-spline keeps
+    # (its convex hull) unless the key points were placed by hand.
+    ceiling = min(p.ceiling, air.ceiling)
     out = []
 
     def slack(limit):
@@ -182,9 +187,9 @@ def route_violations(
     for i in range(scenario.n_uavs):
         j = int(perm[i])
         c = float(clearance[i])
-        if c < p.min_clearance - slack(p.min_clearance):
+        if c < air.min_clearance - slack(air.min_clearance):
             out.append(dict(constraint="terrain_clearance", uav=i, target=j, value=c,
-                            limit=float(p.min_clearance)))
+                            limit=float(air.min_clearance)))
         for r, radar in enumerate(scenario.radars):
             if radar_distance[i, r] < radar.radius - slack(radar.radius):
                 out.append(dict(constraint="radar", uav=i, target=j,
@@ -198,9 +203,9 @@ def route_violations(
         if turn[i] > p.max_turn_deg + ANGLE_TOL_DEG:
             out.append(dict(constraint="turn", uav=i, target=j, value=float(turn[i]),
                             limit=float(p.max_turn_deg)))
-        if max_z[i] > p.ceiling + slack(p.ceiling):
+        if max_z[i] > ceiling + slack(ceiling):
             out.append(dict(constraint="ceiling", uav=i, target=j, value=float(max_z[i]),
-                            limit=float(p.ceiling)))
+                            limit=float(ceiling)))
     return out
 
 

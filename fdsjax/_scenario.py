@@ -28,6 +28,7 @@ __all__ = [
     "Radar",
     "NoFly",
     "TerrainSpec",
+    "Airspace",
     "Weights",
     "PlannerSettings",
     "Scenario",
@@ -73,7 +74,11 @@ class Target:
 
 @dataclasses.dataclass(frozen=True)
 class Radar:
-    """Radar threat (Eq. 8–9): centre [x, y, z], scan radius R_r, threat degree k."""
+    """Radar threat (Eq. 8–9): centre [x, y, z], scan radius R_r, threat degree k.
+
+    k is a length in the scenario unit: the threat at distance d < R_r is (k/d)^4, so it is
+    1 at d = k. The default k = R_r makes it 1 on the scan edge, growing inward.
+    """
 
     center: tuple[float, float, float]
     radius: float
@@ -108,6 +113,22 @@ class TerrainSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class Airspace:
+    """Where the route may fly, a property of the scenario (``[airspace]``).
+
+    ceiling: highest absolute altitude z anywhere on the route (``math.inf``: none).
+    min_clearance: lowest height above the ground between the endpoints (the endpoints
+    themselves are exempt, so a take-off from the ground is allowed). max_agl: highest
+    height above the ground anywhere on the route (``math.inf``: none). Lengths in the
+    scenario unit. ``planner.ceiling`` is a different thing: Alg. 3's cap on key points.
+    """
+
+    ceiling: float = math.inf
+    min_clearance: float = 0.0
+    max_agl: float = math.inf
+
+
+@dataclasses.dataclass(frozen=True)
 class Weights:
     """Cost weights.
 
@@ -128,20 +149,24 @@ class Weights:
 
 @dataclasses.dataclass(frozen=True)
 class PlannerSettings:
-    """Search settings (Tables 2, 6 and 8), see configs/README.md for each."""
+    """Search settings (Tables 2, 6 and 8), see configs/README.md for each.
+
+    ``pa``, ``ceiling``, ``aux_offset`` and ``samples`` left as None are derived from the
+    scenario when it is loaded with its terrain (``fdsjax._defaults``); ``derived`` names
+    the ones that were.
+    """
 
     population: int = 50
     generations: int = 500
     key_points: int = 5
-    pa: tuple[float, float, float] = (10.0, 10.0, 5.0)
-    ceiling: float = 50.0
-    aux_offset: tuple[float, float, float] = (10.0, 0.0, 5.0)
-    samples: int = 48
+    pa: tuple[float, float, float] | None = None
+    ceiling: float | None = None
+    aux_offset: tuple[float, float, float] | None = None
+    samples: int | None = None
     candidates: int = 16
     groups: int = 5
     domain: str = "fds"
     algorithm: str = "adea"
-    min_clearance: float = 0.0
     max_turn_deg: float = 60.0
     threat_margin: float = 0.02
     polish: int = 8
@@ -149,6 +174,7 @@ class PlannerSettings:
     CR: float = 0.5
     seed: int = 0
     weights: Weights = dataclasses.field(default_factory=Weights)
+    derived: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,9 +190,11 @@ class Scenario:
     order: tuple[tuple[int, int], ...] = ()
     min_separation: float = 0.0
     terrain_spec: TerrainSpec = dataclasses.field(default_factory=TerrainSpec)
+    airspace: Airspace = dataclasses.field(default_factory=Airspace)
     planner: PlannerSettings = dataclasses.field(default_factory=PlannerSettings)
     terrain: Any = dataclasses.field(default=None, compare=False, repr=False)
     source: str | None = None
+    warnings: tuple[str, ...] = dataclasses.field(default=(), compare=False)
 
     # ----------------------------------------------------------------- derived arrays
     @property
@@ -206,6 +234,10 @@ class Scenario:
         d = dataclasses.asdict(self)
         d.pop("terrain", None)
         d.pop("source", None)
+        d.pop("warnings", None)
+        for name in d["planner"].pop("derived"):
+            d["planner"][name] = None  # derived again from the scenario on loading
+        d["airspace"] = {k: (None if v == math.inf else v) for k, v in d["airspace"].items()}
         d["uav"] = d.pop("uavs")
         d["target"] = d.pop("targets")
         d["radar"] = d.pop("radars")
@@ -409,6 +441,7 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
             "target": [],
             "radar": [],
             "nofly": [],
+            "airspace": {},
             "planner": {},
         },
         "",
@@ -425,7 +458,8 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
         f = _take(
             t,
             {
-                "start": _MISSING,
+                "start": None,
+                **_POINT_KEYS,
                 "max_range": _MISSING,
                 "speed": _MISSING,
                 "max_time": _MISSING,
@@ -435,7 +469,7 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
             w,
             err,
         )
-        start = _vector(f["start"], 3, w + "start", err)
+        start = _point(f, "start", w, err)
         rng = _number(f["max_range"], w + "max_range", err, positive=True)
         speed = _range(f["speed"], w + "speed", err, positive=True)
         tmax = _number(f["max_time"], w + "max_time", err, positive=True)
@@ -453,8 +487,8 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
     targets = []
     for j, t in enumerate(_table_list(data, "target", err)):
         w = f"target[{j}]."
-        f = _take(t, {"position": _MISSING, "payload": 1.0}, w, err)
-        pos = _vector(f["position"], 3, w + "position", err)
+        f = _take(t, {"position": None, **_POINT_KEYS, "payload": 1.0}, w, err)
+        pos = _point(f, "position", w, err)
         pay = _number(f["payload"], w + "payload", err, nonneg=True)
         targets.append(Target(pos, pay) if None not in (pos, pay) else None)
     if len(targets) == 0 and "target" not in [e.split(":")[0] for e in err.items]:
@@ -470,17 +504,23 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
     radars = []
     for r, t in enumerate(_table_list(data, "radar", err)):
         w = f"radar[{r}]."
-        f = _take(t, {"center": _MISSING, "radius": _MISSING, "k": _MISSING}, w, err)
-        c = _vector(f["center"], 3, w + "center", err)
+        f = _take(t, {"center": None, **_POINT_KEYS, "radius": _MISSING, "k": None}, w, err)
+        c = _point(f, "center", w, err)
         rad = _number(f["radius"], w + "radius", err, positive=True)
-        k = _number(f["k"], w + "k", err, positive=True)
+        k = rad if f["k"] is None else _number(f["k"], w + "k", err, positive=True)
+        if rad is not None and k is not None and k > _RADAR_MAX_K_RATIO * rad:
+            err.add(w + "k", f"must be at most {_RADAR_MAX_K_RATIO:g} x radius = "
+                    f"{_fmt(_RADAR_MAX_K_RATIO * rad)} (a length: the threat is (k/d)^4, 1 at "
+                    f"distance k), got {_fmt(k)}")
+            k = None
         if None not in (c, rad, k):
             radars.append(Radar(c, rad, k))
     nofly = []
     for z, t in enumerate(_table_list(data, "nofly", err)):
         w = f"nofly[{z}]."
-        f = _take(t, {"center": _MISSING, "radius": _MISSING, "height": _MISSING}, w, err)
-        c = _vector(f["center"], 2, w + "center", err)
+        f = _take(t, {"center": None, **_HORIZONTAL_KEYS, "radius": _MISSING, "height": _MISSING},
+                  w, err)
+        c = _point(f, "center", w, err, vertical=False)
         rad = _number(f["radius"], w + "radius", err, positive=True)
         h = _number(f["height"], w + "height", err, positive=True)
         if None not in (c, rad, h):
@@ -546,9 +586,28 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
         tsrc = str(p)
     tspec = TerrainSpec(tsrc or "builtin", fit_box, hr, th if th is not None else 0.0, nodata or "fill")
 
-    # -- planner
+    # -- airspace and planner
+    airspace = _airspace(top["airspace"], err)
     planner = _planner(top["planner"], err)
 
+    if err.items:
+        raise ScenarioError(err.items, source=source)
+
+    terrain = None
+    if load_terrain:
+        try:
+            terrain = make_terrain(tspec, unit)
+        except ValueError as e:
+            raise ScenarioError([f"terrain.source: {e}"], source=source) from None
+    # Points given in lon/lat, raster CRS or above ground become local [x, y, z] here.
+    uavs = [dataclasses.replace(u, start=_place(u.start, f"uav[{i}].", terrain, err))
+            for i, u in enumerate(uavs)]
+    targets = [dataclasses.replace(g, position=_place(g.position, f"target[{j}].", terrain, err))
+               for j, g in enumerate(targets)]
+    radars = [dataclasses.replace(r, center=_place(r.center, f"radar[{k}].", terrain, err))
+              for k, r in enumerate(radars)]
+    nofly = [dataclasses.replace(z, center=_place(z.center, f"nofly[{k}].", terrain, err))
+             for k, z in enumerate(nofly)]
     if err.items:
         raise ScenarioError(err.items, source=source)
 
@@ -562,19 +621,131 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
         order=tuple(order),
         min_separation=min_sep,
         terrain_spec=tspec,
+        airspace=airspace,
         planner=planner,
         source=source,
     )
-    if load_terrain:
-        try:
-            terrain = make_terrain(tspec, unit)
-        except ValueError as e:
-            raise ScenarioError([f"terrain.source: {e}"], source=source) from None
+    if terrain is not None:
+        from ._defaults import derive_planner, domain_warnings
+
         scen = dataclasses.replace(scen, terrain=terrain)
+        scen = dataclasses.replace(scen, planner=derive_planner(scen))
         geo = _geometry_problems(scen)
         if geo:
             raise ScenarioError(geo, source=source)
+        scen = dataclasses.replace(scen, warnings=tuple(domain_warnings(scen)))
     return scen
+
+
+# --------------------------------------------------------------------------- points
+
+_RADAR_MAX_K_RATIO = 1e3  # = _threats.RADAR_MAX_K_RATIO (asserted in the tests)
+_HORIZONTAL_KEYS = {"xy": None, "lonlat": None, "crs_xy": None}
+_POINT_KEYS = {**_HORIZONTAL_KEYS, "z": None, "agl": None}
+
+
+@dataclasses.dataclass(frozen=True)
+class _PointSpec:
+    """A point as written in the file, before the terrain places it.
+
+    horizontal: ("xy" | "lonlat" | "crs_xy", (a, b)); vertical: ("z" | "agl", h) or None
+    (for the no-fly zones' 2-D centres).
+    """
+
+    horizontal: tuple[str, tuple[float, float]]
+    vertical: tuple[str, float] | None
+
+
+def _point(f: dict, legacy: str, w: str, err: _Errors, *, vertical: bool = True):
+    """Read a point given as ``legacy = [x, y(, z)]`` or as one horizontal and one vertical key.
+
+    Returns a tuple (local coordinates, final), a `_PointSpec` (placed later by `_place`),
+    or None after recording the problem.
+    """
+    dims = 3 if vertical else 2
+    horiz = [k for k in _HORIZONTAL_KEYS if f.get(k) is not None]
+    vert = [k for k in ("z", "agl") if f.get(k) is not None] if vertical else []
+    alts = "xy, lonlat or crs_xy" + (" with z or agl" if vertical else "")
+    if f[legacy] is not None:
+        if horiz or vert:
+            err.add(w + legacy, f"give either {legacy} or {alts}, not both "
+                    f"(also given: {', '.join(horiz + vert)})")
+            return None
+        return _vector(f[legacy], dims, w + legacy, err)
+    if not horiz:
+        err.add(w + legacy, f"missing (required): give {legacy} = [{'x, y, z' if vertical else 'x, y'}] "
+                f"or {alts}")
+        return None
+    if len(horiz) > 1:
+        err.add(w + horiz[1], f"give one of xy, lonlat, crs_xy, not {' and '.join(horiz)}")
+        return None
+    hk = horiz[0]
+    hv = _vector(f[hk], 2, w + hk, err)
+    if hv is None:
+        return None
+    if hk == "lonlat":
+        lon, lat = hv
+        if not -90.0 <= lat <= 90.0:
+            err.add(w + "lonlat", f"latitude must be in [-90, 90], got {_fmt(lat)}")
+            return None
+        from ._terrain import normalise_lon
+
+        hv = (float(normalise_lon(lon)), lat)
+    vspec = None
+    if vertical:
+        if not vert:
+            err.add(w + "z", f"missing (required): give the altitude as z (absolute) or agl "
+                    f"(above ground) with {hk}")
+            return None
+        if len(vert) > 1:
+            err.add(w + "agl", "give z (absolute) or agl (above ground), not both")
+            return None
+        vk = vert[0]
+        vv = _number(f[vk], w + vk, err, nonneg=vk == "agl")
+        if vv is None:
+            return None
+        vspec = (vk, vv)
+    if hk == "xy" and vspec is not None and vspec[0] == "z":
+        return (*hv, vspec[1])
+    if hk == "xy" and not vertical:
+        return hv
+    return _PointSpec((hk, hv), vspec)
+
+
+def _place(pt, w: str, terrain, err: _Errors):
+    """Local coordinates of a point read by `_point` (needs the terrain for geo or agl)."""
+    if not isinstance(pt, _PointSpec):
+        return pt
+    hk, hv = pt.horizontal
+    if terrain is None:
+        err.add(w + (hk if hk != "xy" else pt.vertical[0]),
+                "needs the terrain to place the point (load_terrain=False)")
+        return None
+    xy = np.asarray(hv, dtype=np.float64)
+    if hk in ("lonlat", "crs_xy"):
+        geo = terrain.georef
+        if geo is None or (hk == "lonlat" and not geo.crs_wkt):
+            err.add(w + hk, f"the terrain ({'flat' if geo is None else 'a raster without CRS'}) "
+                    "has no geo-reference: give the point as xy (local frame) instead")
+            return None
+        try:
+            xy = geo.lonlat_to_local(xy) if hk == "lonlat" else geo.crs_xy_to_local(xy)
+        except Exception as e:  # rasterio/PROJ refusing a transform
+            err.add(w + hk, f"cannot map {list(hv)} to the local frame: {e}")
+            return None
+        if not np.all(np.isfinite(xy)):
+            err.add(w + hk, f"{list(hv)} has no place in the terrain's CRS")
+            return None
+    x, y = (float(v) for v in xy)
+    if pt.vertical is None:
+        return (x, y)
+    vk, vv = pt.vertical
+    if vk == "z":
+        return (x, y, vv)
+    import jax.numpy as jnp
+
+    ground = float(terrain.height(jnp.asarray([x, y], dtype=jnp.float32)))
+    return (x, y, ground + vv)
 
 
 def _has_cycle(order, m) -> bool:
@@ -605,23 +776,26 @@ def _planner(pt, err: _Errors) -> PlannerSettings:
     if not isinstance(pt, dict):
         err.add("planner", f"expected a table, got {_describe(pt)}")
         pt = {}
-    allowed = {k: v for k, v in _PLANNER_DEFAULTS.items() if k != "weights"}
+    allowed = {k: v for k, v in _PLANNER_DEFAULTS.items() if k not in ("weights", "derived")}
     allowed["weights"] = {}
+    if "min_clearance" in pt:
+        err.add("planner.min_clearance", "moved: it is a property of the airspace now, "
+                "write it as [airspace] min_clearance")
+        pt = {k: v for k, v in pt.items() if k != "min_clearance"}
     f = _take(pt, allowed, "planner.", err)
     d = PlannerSettings()
     kw = {}
     kw["population"] = _integer(f["population"], "planner.population", err, minimum=6)
     kw["generations"] = _integer(f["generations"], "planner.generations", err, minimum=1)
     kw["key_points"] = _integer(f["key_points"], "planner.key_points", err, minimum=1)
-    kw["samples"] = _integer(f["samples"], "planner.samples", err, minimum=8)
+    kw["samples"] = _optional(f["samples"], lambda v: _integer(v, "planner.samples", err, minimum=8))
     kw["candidates"] = _integer(f["candidates"], "planner.candidates", err, minimum=1)
     kw["groups"] = _integer(f["groups"], "planner.groups", err, minimum=1)
     kw["seed"] = _integer(f["seed"], "planner.seed", err, minimum=0)
     kw["polish"] = _integer(f["polish"], "planner.polish", err, minimum=0)
-    kw["pa"] = _vector(f["pa"], 3, "planner.pa", err, nonneg=True)
-    kw["aux_offset"] = _vector(f["aux_offset"], 3, "planner.aux_offset", err)
-    kw["ceiling"] = _number(f["ceiling"], "planner.ceiling", err)
-    kw["min_clearance"] = _number(f["min_clearance"], "planner.min_clearance", err, nonneg=True)
+    kw["pa"] = _optional(f["pa"], lambda v: _vector(v, 3, "planner.pa", err, nonneg=True))
+    kw["aux_offset"] = _optional(f["aux_offset"], lambda v: _vector(v, 3, "planner.aux_offset", err))
+    kw["ceiling"] = _optional(f["ceiling"], lambda v: _number(v, "planner.ceiling", err))
     kw["max_turn_deg"] = _number(f["max_turn_deg"], "planner.max_turn_deg", err, positive=True)
     kw["threat_margin"] = _number(f["threat_margin"], "planner.threat_margin", err, nonneg=True)
     if kw["max_turn_deg"] is not None and kw["max_turn_deg"] > 180:
@@ -648,8 +822,39 @@ def _planner(pt, err: _Errors) -> PlannerSettings:
     for k, attr in _WEIGHT_KEYS.items():
         wkw[attr] = _number(wf[k], f"planner.weights.{k}", err, nonneg=True)
     if any(v is None for v in kw.values()) or any(v is None for v in wkw.values()):
-        return d
+        return d  # a problem was recorded; the scenario is refused
+    kw = {k: (None if v is _UNSET else v) for k, v in kw.items()}
     return PlannerSettings(weights=Weights(**wkw), **kw)
+
+
+def _optional(v, read):
+    """None when the key was not given (derive it later), else the value `read` returns."""
+    return _UNSET if v is None else read(v)
+
+
+class _Unset:
+    pass
+
+
+_UNSET = _Unset()
+
+
+def _airspace(at, err: _Errors) -> Airspace:
+    if not isinstance(at, dict):
+        err.add("airspace", f"expected a table, got {_describe(at)}")
+        at = {}
+    f = _take(at, {"ceiling": None, "min_clearance": 0.0, "max_agl": None}, "airspace.", err)
+    ceiling = math.inf if f["ceiling"] is None else _number(f["ceiling"], "airspace.ceiling", err)
+    clear = _number(f["min_clearance"], "airspace.min_clearance", err, nonneg=True)
+    agl = math.inf if f["max_agl"] is None else _number(f["max_agl"], "airspace.max_agl", err,
+                                                          positive=True)
+    if None in (ceiling, clear, agl):
+        return Airspace()
+    if clear >= agl:
+        err.add("airspace.max_agl", f"must be above airspace.min_clearance = {_fmt(clear)}, "
+                f"got {_fmt(agl)} (the band [min_clearance, max_agl] above ground is empty)")
+        return Airspace()
+    return Airspace(ceiling=ceiling, min_clearance=clear, max_agl=agl)
 
 
 def make_terrain(spec: TerrainSpec, unit: str):
@@ -668,7 +873,11 @@ def make_terrain(spec: TerrainSpec, unit: str):
 
 
 def _geometry_problems(s: Scenario) -> list[str]:
-    """Points under the terrain, outside the terrain, inside no-fly zones, above the ceiling."""
+    """Points under the terrain, outside it, inside no-fly zones, above a ceiling or the AGL band.
+
+    The endpoints are exempt from ``airspace.min_clearance`` (a take-off from the ground is
+    fine); above ``max_agl`` no route could start or end there, so that is refused.
+    """
     import jax.numpy as jnp
 
     out = []
@@ -690,6 +899,13 @@ def _geometry_problems(s: Scenario) -> list[str]:
             out.append(f"{field}: z = {_fmt(z)} is under the terrain (ground height {g:.4g} there)")
         if z > ceiling:
             out.append(f"{field}: z = {_fmt(z)} is above planner.ceiling = {_fmt(ceiling)}")
+        if z > s.airspace.ceiling:
+            out.append(f"{field}: z = {_fmt(z)} is above airspace.ceiling = "
+                       f"{_fmt(s.airspace.ceiling)}")
+        if z - g > s.airspace.max_agl + tol:
+            out.append(f"{field}: {z - g:.4g} above the ground (z = {_fmt(z)}, ground {g:.4g}) is "
+                       f"above airspace.max_agl = {_fmt(s.airspace.max_agl)}: no route can leave "
+                       "or reach it inside the band")
         for k, zone in enumerate(s.nofly):
             d = math.hypot(x - zone.center[0], y - zone.center[1])
             if d < zone.radius and z <= zone.height:

@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-__all__ = ["EARTH_RADIUS_M", "GeoRef", "Terrain", "TerrainError"]
+__all__ = ["EARTH_RADIUS_M", "GeoRef", "Terrain", "TerrainError", "normalise_lon"]
 
 #: Mean Earth radius (IUGG), metres; the sphere of the equirectangular local frame.
 EARTH_RADIUS_M = 6371008.8
@@ -117,6 +117,11 @@ def _interval(value: Any, name: str, n: int) -> tuple[float, ...]:
 
 
 # ----------------------------------------------------------------------------- GeoRef
+
+
+def normalise_lon(lon: ArrayLike) -> np.ndarray:
+    """Longitudes (degrees) wrapped into [-180, 180)."""
+    return (np.asarray(lon, dtype=np.float64) + 180.0) % 360.0 - 180.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -210,19 +215,26 @@ class GeoRef:
         XY = self.local_to_crs_xy(xy)
         crs = self._crs()
         if self._is_wgs84_lonlat(crs):
-            return XY
-        from rasterio.warp import transform
+            out = XY
+        else:
+            from rasterio.warp import transform
 
-        flat = XY.reshape(-1, 2)
-        lon, lat = transform(crs, "EPSG:4326", flat[:, 0], flat[:, 1])
-        return np.stack([np.asarray(lon), np.asarray(lat)], axis=-1).reshape(XY.shape)
+            flat = XY.reshape(-1, 2)
+            lon, lat = transform(crs, "EPSG:4326", flat[:, 0], flat[:, 1])
+            out = np.stack([np.asarray(lon), np.asarray(lat)], axis=-1).reshape(XY.shape)
+        # A raster in 0..360 longitudes (or crossing the antimeridian) still yields [-180, 180).
+        return np.stack([normalise_lon(out[..., 0]), out[..., 1]], axis=-1)
 
     def lonlat_to_local(self, lonlat: ArrayLike) -> np.ndarray:
         """Inverse of :meth:`local_to_lonlat`: WGS 84 ``(lon, lat)`` ``[..., 2]`` to local."""
         lonlat = np.asarray(lonlat, dtype=np.float64)
         crs = self._crs()
         if self._is_wgs84_lonlat(crs):
-            return self.crs_xy_to_local(lonlat)
+            # The raster may number longitudes 0..360 or past 180: take the turn of each
+            # longitude nearest the frame's origin.
+            lon0 = self.local_to_crs[2]
+            lon = lonlat[..., 0] + 360.0 * np.round((lon0 - lonlat[..., 0]) / 360.0)
+            return self.crs_xy_to_local(np.stack([lon, lonlat[..., 1]], axis=-1))
         from rasterio.warp import transform
 
         flat = lonlat.reshape(-1, 2)

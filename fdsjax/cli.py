@@ -101,10 +101,28 @@ def _load_for_output(args):
         _err(str(e))
         return None
     try:
-        return load_scenario(Path(args.config) if args.config else default_config())
+        scen = load_scenario(Path(args.config) if args.config else default_config())
     except ScenarioError as e:
         _err(str(e))
         return None
+    for w in scen.warnings:
+        print(f"fdsjax: warning: {w}", file=sys.stderr)
+    if scen.planner.derived:
+        print(f"fdsjax: {derived_line(scen)}", file=sys.stderr)
+    return scen
+
+
+def derived_line(scen) -> str:
+    """One line naming the planner settings derived from the scenario, with their values."""
+
+    def fmt(v):
+        if isinstance(v, tuple):
+            return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+    p = scen.planner
+    vals = ", ".join(f"{n} = {fmt(getattr(p, n))}" for n in p.derived)
+    return f"derived from the scenario ({scen.unit}): planner.{vals.replace(', ', ', planner.')}"
 
 
 def _cmd_scenario(args) -> int:

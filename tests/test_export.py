@@ -58,9 +58,9 @@ def _scenario_dict() -> dict:
             "generations": 2,
             "groups": 5,
             "key_points": K,
-            "min_clearance": 1.0,
             "max_turn_deg": 60.0,
         },
+        "airspace": {"min_clearance": 1.0},
     }
 
 
@@ -184,7 +184,7 @@ def _doc(scen, routes, assignment=None) -> dict:
         },
         "planner": {
             "seed": 0,
-            "min_clearance": scen.planner.min_clearance,
+            "min_clearance": scen.airspace.min_clearance,
             "max_turn_deg": scen.planner.max_turn_deg,
             "key_points": scen.planner.key_points,
             "population": 10,
@@ -525,7 +525,7 @@ def geo(tmp_path_factory):
             },
         ],
         "target": [{"position": [27.0, 6.0, 1.8]}, {"position": [26.0, 28.0, 1.5]}],
-        "planner": {"key_points": K, "min_clearance": 0.0, "max_turn_deg": 60.0},
+        "planner": {"key_points": K, "max_turn_deg": 60.0},
     }
     scen = Scenario.from_dict(d)
     routes = [

@@ -102,7 +102,9 @@ BAD = [
     ("uav.0.wait", [3, 1], "uav[0].wait: minimum 3 is above maximum 1"),
     ("target.0.position", [80, 90, float("inf")], "target[0].position[2]: must be finite"),
     ("radar.0.radius", 0, "radar[0].radius: must be > 0, got 0"),
-    ("radar.0.k", _DEL, "radar[0].k: missing (required)"),
+    ("radar.0.k", 10001, "radar[0].k: must be at most 1000 x radius = 10000"),
+    ("radar.0.k", 0, "radar[0].k: must be > 0"),
+    ("radar.0.center", _DEL, "radar[0].center: missing (required): give center = [x, y, z] or xy"),
     ("nofly.0.center", [1, 2, 3], "nofly[0].center: expected 2 numbers, got 3"),
     ("order", [[0, 5]], "order[0]: mission point 5 does not exist"),
     ("order", [[0, 1], [1, 0]], "order: the order constraints form a cycle"),
@@ -124,7 +126,21 @@ BAD = [
     ("uav.0.start", [10, 10, -1], "uav[0].start: z = -1 is under the terrain"),
     ("target.1.position", [30, 70, 5], "target[1].position: inside nofly[0]"),
     ("target.1.position", [300, 70, 5], "target[1].position: (300, 70) is outside the terrain"),
-    ("uav.1.start", [20, 10, 60], "uav[1].start: z = 60 is above planner.ceiling = 50"),
+    ("planner.ceiling", 4, "uav[0].start: z = 5 is above planner.ceiling = 4"),
+    ("airspace.ceiling", 4, "uav[0].start: z = 5 is above airspace.ceiling = 4"),
+    ("airspace.max_agl", 4, "uav[0].start: 5 above the ground (z = 5, ground 0) is above airspace.max_agl"),
+    ("airspace", {"min_clearance": 1, "max_agl": 0.5}, "airspace.max_agl: must be above airspace.min_clearance"),
+    ("airspace.min_clearance", -1, "airspace.min_clearance: must be >= 0"),
+    ("airspace.floor", 1, "airspace.floor: unknown key"),
+    ("planner.min_clearance", 1, "planner.min_clearance: moved: it is a property of the airspace"),
+    # geographic and above-ground points
+    ("uav.0.agl", 1, "uav[0].start: give either start or xy, lonlat or crs_xy with z or agl, not both"),
+    ("target.0", {"xy": [80, 90]}, "target[0].z: missing (required): give the altitude as z"),
+    ("target.0", {"xy": [80, 90], "z": 5, "agl": 5}, "target[0].agl: give z (absolute) or agl"),
+    ("target.0", {"xy": [80, 90], "lonlat": [0, 0], "z": 5}, "target[0].lonlat: give one of xy, lonlat, crs_xy"),
+    ("target.0", {"xy": [80, 90], "agl": -1}, "target[0].agl: must be >= 0"),
+    ("target.0", {"lonlat": [10, 95], "agl": 1}, "target[0].lonlat: latitude must be in [-90, 90]"),
+    ("target.0", {"lonlat": [10, 45], "agl": 1}, "target[0].lonlat: the terrain (flat) has no geo-reference"),
 ]
 
 
@@ -136,6 +152,20 @@ def test_bad_scenarios_name_the_field(path, value, message):
         Scenario.from_dict(d, base_dir=ROOT)
     assert any(p.startswith(message) for p in e.value.problems), e.value.problems
     assert message in str(e.value)
+
+
+def test_radar_k_limit_is_the_threat_model_s():
+    from fdsjax._scenario import _RADAR_MAX_K_RATIO
+    from fdsjax._threats import RADAR_MAX_K_RATIO
+
+    assert _RADAR_MAX_K_RATIO == RADAR_MAX_K_RATIO
+
+
+def test_radar_k_defaults_to_the_radius():
+    d = _base()
+    del d["radar"][0]["k"]
+    s = Scenario.from_dict(d)
+    assert s.radars[0].k == s.radars[0].radius == 10
 
 
 def test_unequal_team_is_refused():

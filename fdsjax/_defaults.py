@@ -1,0 +1,177 @@
+"""Planner defaults that follow the scenario, and the warnings a scenario's geometry earns.
+
+`derive_planner` fills ``planner.pa``, ``aux_offset``, ``ceiling`` (Alg. 3's key-point
+cap) and ``samples`` when a file leaves them out, from the scenario itself: pair
+distances, threat sizes, terrain relief and cell size, all in the scenario's own unit, so
+the same rule serves a paper-style km box and a real DEM in metres. The rule, with the
+paper's values it reproduces, is written once in ``configs/README.md`` ("Derived
+defaults"). `domain_warnings` lists what is valid but will not plan well (a domain
+narrower than a threat it must get past, a radar the search hardly sees); the CLI prints
+them, the library returns them as ``Scenario.warnings`` (never ``warnings.warn``).
+
+Host side only (numpy, float64).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+__all__ = ["DERIVABLE", "derive_planner", "derived_defaults", "domain_warnings"]
+
+DERIVABLE = ("pa", "aux_offset", "ceiling", "samples")
+
+_THREAT_CLEARANCE = 1.25  # Δy reaches 25 % past a threat's edge, so a path fits round it
+_MIN_SAMPLES, _MAX_SAMPLES = 48, 256
+_WEAK_RADAR_K = 0.1  # k/R below this: threat < 1e-4 on the scan edge
+
+
+def _pairs_xy(s):
+    """U_i and T_j as [N, M] broadcast arrays (float64)."""
+    S = s.starts()
+    T = s.target_positions()
+    return S[:, None, :], T[None, :, :]
+
+
+def _segment_distance(c, a, b):
+    """Horizontal distance from point c [2] to segments a→b ([..., 2]); also the parameter u."""
+    ab = b - a
+    den = np.sum(ab * ab, axis=-1)
+    u = np.where(den > 0, np.sum((c - a) * ab, axis=-1) / np.where(den > 0, den, 1.0), 0.0)
+    u = np.clip(u, 0.0, 1.0)
+    q = a + u[..., None] * ab
+    return np.linalg.norm(c - q, axis=-1), u
+
+
+def _threat_discs(s):
+    """(kind, index, centre xy, radius, top z) for every radar and no-fly zone."""
+    out = [("radar", r, np.asarray(t.center[:2], float), t.radius, t.center[2] + t.radius)
+           for r, t in enumerate(s.radars)]
+    out += [("nofly", z, np.asarray(t.center, float), t.radius, t.height)
+            for z, t in enumerate(s.nofly)]
+    return out
+
+
+def _terrain_box(s, grow: float):
+    """Lowest and highest terrain node within the endpoints' bounding box grown by `grow`."""
+    terrain = s.terrain
+    pts = np.concatenate([s.starts(), s.target_positions()])
+    x, y = terrain.xs(), terrain.ys()
+    z = np.asarray(terrain.z, dtype=np.float64)
+    cx = (x >= pts[:, 0].min() - grow) & (x <= pts[:, 0].max() + grow)
+    cy = (y >= pts[:, 1].min() - grow) & (y <= pts[:, 1].max() + grow)
+    sub = z[np.ix_(cy, cx)] if cx.any() and cy.any() else z
+    return float(sub.min()), float(sub.max())
+
+
+def derived_defaults(s, *, pa=None) -> dict:
+    """The derived value of every derivable setting (whether the file gave it or not).
+
+    Args:
+        s: a `Scenario` with its terrain loaded.
+        pa: the Pa the other settings are derived from (default: the derived Pa).
+
+    Returns:
+        ``{"pa": (Δx, Δy, Δz), "aux_offset": (along, 0, up), "ceiling": cap,
+        "samples": n, "spacing": s, "relief": r}`` in the scenario's unit.
+    """
+    terrain = s.terrain
+    K = s.planner.key_points
+    U, T = _pairs_xy(s)
+    L = np.hypot(T[..., 0] - U[..., 0], T[..., 1] - U[..., 1])
+    L3 = np.linalg.norm(T - U, axis=-1)
+    xmin, xmax, ymin, ymax = terrain.extent
+    diag = math.hypot(xmax - xmin, ymax - ymin)
+    # Key-point spacing of the typical pair; a floor keeps a target at its start meaningful.
+    spacing = max(float(np.median(L)), 0.01 * diag) / (K + 1)
+    if pa is None:
+        dx = spacing / 3.0
+        dy = spacing / 3.0
+        a, b = U[..., :2], T[..., :2]
+        a, b = np.broadcast_to(a, L.shape + (2,)), np.broadcast_to(b, L.shape + (2,))
+        for _, _, c, radius, _ in _threat_discs(s):
+            d, _ = _segment_distance(c, a, b)
+            need = np.where(d < radius, _THREAT_CLEARANCE * radius - d, 0.0)
+            dy = max(dy, float(need.max()))
+        dy = min(dy, 0.5 * diag)
+        lo, hi = _terrain_box(s, dy)
+        dz = max(spacing / 6.0, 0.5 * (hi - lo))
+        pa = (dx, dy, dz)
+    dx, dy, dz = (float(v) for v in pa)
+    lo, hi = _terrain_box(s, dy)
+    z_end = float(max(s.starts()[:, 2].max(), s.target_positions()[:, 2].max()))
+    air = s.airspace
+    cap = max(z_end, hi + air.min_clearance) + 2.0 * dz
+    cap = min(cap, air.ceiling, hi + air.max_agl)
+    cap = max(cap, z_end)
+    # About one sample per terrain cell along the longest pair, so that the search sees
+    # the terrain the exact check judges; flat terrain has nothing between samples.
+    cell = min(float(terrain.dx), float(terrain.dy))
+    flat = float(np.ptp(np.asarray(terrain.z))) == 0.0
+    n = _MIN_SAMPLES if flat else math.ceil(float(L3.max()) / cell) + 1
+    samples = int(np.clip(n, _MIN_SAMPLES, _MAX_SAMPLES))
+    return {
+        "pa": (dx, dy, dz),
+        "aux_offset": (dx, 0.0, min(dz, 0.5 * dx)),
+        "ceiling": float(cap),
+        "samples": samples,
+        "spacing": spacing,
+        "relief": hi - lo,
+    }
+
+
+def derive_planner(s):
+    """``s.planner`` with every derivable setting the file left out (None) filled in."""
+    p = s.planner
+    missing = tuple(n for n in DERIVABLE if getattr(p, n) is None)
+    if not missing:
+        return p
+    d = derived_defaults(s, pa=p.pa)
+    return dataclasses.replace(p, **{n: d[n] for n in missing}, derived=missing)
+
+
+def domain_warnings(s) -> list[str]:
+    """What is valid but will not plan well; each line names the setting to change."""
+    p = s.planner
+    out = []
+    unit = s.unit
+    for r, radar in enumerate(s.radars):
+        if radar.k < _WEAK_RADAR_K * radar.radius:
+            out.append(
+                f"radar[{r}].k = {radar.k:g} is {radar.k / radar.radius:.2g} x its radius "
+                f"{radar.radius:g}: k is a length ({unit}), the threat (k/d)^4 is 1 at distance k, "
+                f"so inside this radar it is below {(radar.k / radar.radius) ** 4:.1g} at the edge and "
+                "the search hardly sees it (k defaults to the radius)"
+            )
+    if math.isfinite(s.airspace.ceiling) and p.ceiling > s.airspace.ceiling:
+        out.append(f"planner.ceiling = {p.ceiling:g} (Alg. 3's key-point cap) is above "
+                   f"airspace.ceiling = {s.airspace.ceiling:g}: key points may be placed where "
+                   "the route may not fly")
+    if p.domain == "full":
+        return out
+    dx, dy, dz = p.pa
+    U, T = _pairs_xy(s)
+    shape = (s.n_uavs, s.n_targets)
+    a = np.broadcast_to(U[..., :2], shape + (2,))
+    b = np.broadcast_to(T[..., :2], shape + (2,))
+    za = np.broadcast_to(U[..., 2], shape)
+    zb = np.broadcast_to(T[..., 2], shape)
+    for kind, k, c, radius, top in _threat_discs(s):
+        d, u = _segment_distance(c, a, b)
+        reach_up = np.minimum(za + u * (zb - za) + dz, p.ceiling)
+        blocked = (d < radius) & (radius - d > dy) & (reach_up <= top)
+        if not blocked.any():
+            continue
+        need = np.where(blocked, radius - d, -np.inf)
+        i, j = np.unravel_index(int(np.argmax(need)), shape)
+        pairs = int(blocked.sum())
+        out.append(
+            f"{kind}[{k}] (radius {radius:g} {unit}) blocks {pairs} of {s.n_uavs * s.n_targets} "
+            f"UAV-mission-point pairs (worst: uav {i} -> mission point {j}, {d[i, j]:.4g} {unit} "
+            f"from its straight line): the feasible domain reaches planner.pa[1] = {dy:g} across "
+            f"and not over it, so the path cannot get past it inside its domain "
+            f"(pa[1] >= {_THREAT_CLEARANCE * radius - d[i, j]:.4g} would; leave pa out to derive it)"
+        )
+    return out

@@ -1,0 +1,123 @@
+"""Scenario points in lon/lat, in the raster's CRS or above ground; longitudes normalised.
+
+The reference is the raster itself, read with rasterio: a grid node's lon/lat (or CRS
+coordinates) from the file's own transform, its height from the band. fdsjax's local frame
+puts the south-west pixel centre at (0, 0) with rows south to north, so node (row r, col c)
+of an ny-row raster sits at (c·dx, (ny − 1 − r)·dy).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import rasterio
+from importlib import resources
+from rasterio.transform import Affine
+
+from fdsjax import Scenario, ScenarioError
+from fdsjax._terrain import Terrain, normalise_lon
+
+
+def _builtin_path():
+    return str(resources.files("fdsjax") / "data" / "jacksboro_fault_dem.tif")
+
+
+def _node(path, r, c):
+    """(lon or X, lat or Y), height in metres and raster rows of node (r, c), read by rasterio."""
+    with rasterio.open(path) as src:
+        X, Y = src.xy(r, c)  # pixel centre
+        h = float(src.read(1)[r, c])
+        return (X, Y), h, src.height
+
+
+def _scenario(terrain, uav, target, **extra):
+    d = {
+        "unit": "km",
+        "terrain": terrain,
+        "uav": [{"max_range": 500, "speed": [40, 120], "max_time": 5, "payload": 1, **uav}],
+        "target": [target],
+        **extra,
+    }
+    return Scenario.from_dict(d)
+
+
+@pytest.mark.parametrize("lon_turn", [0.0, 360.0, -360.0])
+def test_lonlat_and_agl_place_points_on_the_builtin_dem(lon_turn):
+    path = _builtin_path()
+    (lon_u, lat_u), h_u, ny = _node(path, 300, 40)
+    (lon_t, lat_t), h_t, _ = _node(path, 20, 310)
+    s = _scenario(
+        {"source": "builtin"},
+        {"lonlat": [lon_u + lon_turn, lat_u], "agl": 0.15},
+        {"lonlat": [lon_t, lat_t], "z": 1.3},
+        radar=[{"lonlat": [lon_t, lat_u], "agl": 0.0, "radius": 2.0}],
+        nofly=[{"lonlat": [lon_u, lat_t], "radius": 1.0, "height": 2.0}],
+    )
+    t = s.terrain
+    xs, ys = t.xs(), t.ys()
+    np.testing.assert_allclose(s.uavs[0].start[:2], [xs[40], ys[ny - 1 - 300]], atol=1e-6)
+    np.testing.assert_allclose(s.uavs[0].start[2], h_u / 1000.0 + 0.15, atol=1e-5)
+    np.testing.assert_allclose(s.targets[0].position, [xs[310], ys[ny - 1 - 20], 1.3], atol=1e-6)
+    np.testing.assert_allclose(s.radars[0].center[:2], [xs[310], ys[ny - 1 - 300]], atol=1e-6)
+    (_, _), h_r, _ = _node(path, 300, 310)
+    np.testing.assert_allclose(s.radars[0].center[2], h_r / 1000.0, atol=1e-5)
+    np.testing.assert_allclose(s.nofly[0].center, [xs[40], ys[ny - 1 - 20]], atol=1e-6)
+    assert s.radars[0].k == 2.0
+
+
+def test_crs_xy_on_a_projected_raster(tmp_path):
+    """UTM raster: crs_xy is in the CRS's metres, the scenario in km."""
+    rng = np.random.default_rng(3)
+    z = rng.uniform(100, 300, size=(30, 40)).astype(np.float32)
+    path = tmp_path / "utm.tif"
+    with rasterio.open(path, "w", driver="GTiff", width=40, height=30, count=1, dtype="float32",
+                       transform=Affine(50.0, 0, 500_000.0, 0, -50.0, 4_000_000.0),
+                       crs="EPSG:32616") as dst:
+        dst.write(z, 1)
+    (X, Y), h, ny = _node(path, 25, 5)
+    (X2, Y2), _, _ = _node(path, 3, 35)
+    s = _scenario({"source": str(path)}, {"crs_xy": [X, Y], "agl": 0.05},
+                  {"crs_xy": [X2, Y2], "agl": 0.1})
+    np.testing.assert_allclose(s.uavs[0].start, [5 * 0.05, (ny - 1 - 25) * 0.05, h / 1000 + 0.05],
+                               atol=1e-6)
+    np.testing.assert_allclose(s.targets[0].position[:2], [35 * 0.05, (ny - 1 - 3) * 0.05], atol=1e-6)
+    # The same raster's points by lon/lat (through PROJ) land on the same local point.
+    ll = s.terrain.georef.local_to_lonlat(np.array(s.uavs[0].start[:2]))
+    s2 = _scenario({"source": str(path)}, {"lonlat": list(ll), "agl": 0.05},
+                   {"crs_xy": [X2, Y2], "agl": 0.1})
+    np.testing.assert_allclose(s2.uavs[0].start, s.uavs[0].start, atol=1e-6)
+
+
+def test_raster_numbered_past_180_degrees(tmp_path):
+    """A geographic raster 179.5..180.5 E: lon −179.8 is inside it, and comes back as −179.8."""
+    z = np.full((11, 11), 50.0, dtype=np.float32)
+    path = tmp_path / "dateline.tif"
+    with rasterio.open(path, "w", driver="GTiff", width=11, height=11, count=1, dtype="float32",
+                       transform=Affine(0.1, 0, 179.45, 0, -0.1, 10.55), crs="EPSG:4326") as dst:
+        dst.write(z, 1)
+    s = _scenario({"source": str(path)}, {"lonlat": [-179.8, 10.0], "agl": 0.1},
+                  {"lonlat": [179.7, 10.2], "agl": 0.1})
+    t = Terrain.from_raster(path, unit="km")
+    xmin, xmax, _, _ = t.extent
+    x = s.uavs[0].start[0]
+    assert xmin <= x <= xmax
+    # 180.2 E is 7/10 of the way from 179.5 to 180.5.
+    np.testing.assert_allclose((x - xmin) / (xmax - xmin), 0.7, atol=1e-9)
+    ll = t.georef.local_to_lonlat(np.array([s.uavs[0].start[:2], s.targets[0].position[:2]]))
+    np.testing.assert_allclose(ll, [[-179.8, 10.0], [179.7, 10.2]], atol=1e-9)
+
+
+def test_normalise_lon():
+    np.testing.assert_allclose(normalise_lon([0, 180, -180, 359.5, -190, 540]),
+                               [0, -180, -180, -0.5, 170, -180])
+
+
+def test_agl_needs_the_terrain_and_a_georef():
+    d = {"unit": "km", "terrain": {"source": "flat", "fit_box": [0, 10, 0, 10]},
+         "uav": [{"xy": [1, 1], "agl": 0.1, "max_range": 50, "speed": [1, 2], "max_time": 5,
+                  "payload": 1}],
+         "target": [{"xy": [9, 9], "agl": 0.1}]}
+    s = Scenario.from_dict(d)
+    assert s.uavs[0].start == (1.0, 1.0, 0.1)
+    with pytest.raises(ScenarioError, match=r"uav\[0\]\.agl: needs the terrain"):
+        Scenario.from_dict(d, load_terrain=False)
