@@ -121,8 +121,8 @@ def derived_line(scen) -> str:
         return f"{v:.4g}" if isinstance(v, float) else str(v)
 
     p = scen.planner
-    vals = ", ".join(f"{n} = {fmt(getattr(p, n))}" for n in p.derived)
-    return f"derived from the scenario ({scen.unit}): planner.{vals.replace(', ', ', planner.')}"
+    vals = "; ".join(f"planner.{n} = {fmt(getattr(p, n))}" for n in p.derived)
+    return f"derived from the scenario ({scen.unit}): {vals}"
 
 
 def _cmd_scenario(args) -> int:

@@ -1,0 +1,139 @@
+"""Every scenario that validates either plans or says why: never a traceback.
+
+`fdsjax run` over a table of valid-but-hard scenarios. Each must exit 0 (a feasible plan) or
+3 (a plan, with its violations listed and the document passing the schema), or 2 with a
+message naming the problem. An exception out of `main` (exit 1 for a user) fails the test.
+
+All cases share one shape (2 UAVs, 1 key point, 16 samples, 1 radar, 1 no-fly zone, one
+generation), so with JAX's persistent compilation cache the table costs one compile.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import jax
+import pytest
+
+from fdsjax._contract import check_plan_document
+from fdsjax.cli import main
+
+BASE = {
+    "name": "hard",
+    "unit": "km",
+    "terrain": {"source": "flat", "fit_box": [0, 50, 0, 50]},
+    "planner": {"population": 10, "generations": 1, "key_points": 1, "samples": 16,
+                "groups": 5, "polish": 0},
+    "uav": [
+        {"start": [5, 5, 1], "max_range": 500, "speed": [20, 30], "max_time": 10, "payload": 1},
+        {"start": [10, 5, 1], "max_range": 500, "speed": [20, 30], "max_time": 10, "payload": 1},
+    ],
+    "target": [{"position": [45, 45, 1]}, {"position": [40, 45, 1]}],
+    "radar": [{"center": [48, 2, 0], "radius": 1}],
+    "nofly": [{"center": [2, 48], "radius": 1, "height": 5}],
+}
+
+
+def _set(d, path, value):
+    keys = path.split(".")
+    for k in keys[:-1]:
+        d = d[int(k)] if k.isdigit() else d.setdefault(k, {})
+    d[int(keys[-1]) if keys[-1].isdigit() else keys[-1]] = value
+
+
+CASES = {
+    # (changes, exits allowed)
+    "one key point, one generation": ({}, {0, 3}),
+    "target at the start": ({"target.0.position": [5, 5, 1]}, {0, 3}),
+    "target straight above the start": ({"target.0.position": [5, 5, 4]}, {0, 3}),
+    "both UAVs at one point": ({"uav.1.start": [5, 5, 1]}, {0, 3}),
+    "zero Pa": ({"planner.pa": [0, 0, 0], "planner.aux_offset": [0, 0, 0]}, {0, 3}),
+    "radar covering every mission point": ({"radar.0": {"center": [25, 25, 0], "radius": 80}}, {3}),
+    "radar far stronger than its radius": ({"radar.0.k": 1000}, {0, 3}),
+    "radar k beyond 1000 R": ({"radar.0.k": 1001}, {2}),
+    "weak radar (k << R)": ({"radar.0": {"center": [25, 25, 0], "radius": 10, "k": 0.01}}, {0, 3}),
+    "mission point inside a no-fly zone": ({"nofly.0": {"center": [45, 45], "radius": 2, "height": 5}}, {2}),
+    "no-fly zone over the whole map": ({"nofly.0": {"center": [25, 25], "radius": 100, "height": 0.5}}, {0, 3}),
+    "separation larger than the map": ({"min_separation": 500}, {0, 3}),
+    "range far too short": ({"uav.0.max_range": 1, "uav.1.max_range": 1}, {3}),
+    "no time to get there": ({"uav.0.max_time": 0.01}, {3}),
+    "no payload": ({"uav.0.payload": 0}, {3}),
+    "take-off from the ground, clearance band": (
+        {"uav.0.start": [5, 5, 0], "airspace": {"min_clearance": 0.5, "max_agl": 2}}, {0, 3}),
+    "endpoint above the AGL band": ({"airspace": {"max_agl": 0.5}}, {2}),
+    "airspace ceiling under the key-point cap": (
+        {"airspace": {"ceiling": 1.5}, "planner.ceiling": 20}, {0, 3}),
+    "key-point cap at the endpoints' height": ({"planner.ceiling": 1}, {0, 3}),
+    "mission point off the map": ({"target.1.position": [60, 45, 1]}, {2}),
+}
+
+
+def _toml(d, prefix=""):
+    """A minimal TOML writer for the scenario dicts above (tables, arrays of tables)."""
+
+    def val(v):
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return repr(v)
+
+    lines, tables = [], []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        elif isinstance(v, list) and v and isinstance(v[0], dict):
+            tables.extend((k, x, True) for x in v)
+        else:
+            lines.append(f"{k} = {val(v)}")
+    for t in tables:
+        name = prefix + t[0]
+        lines.append(f"\n[[{name}]]" if len(t) == 3 else f"\n[{name}]")
+        lines.append(_toml(t[1], name + "."))
+    return "\n".join(lines)
+
+
+@pytest.fixture(scope="module")
+def compile_cache(tmp_path_factory):
+    """One compile for the whole table: JAX's persistent cache, restored afterwards."""
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+             "jax_persistent_cache_min_entry_size_bytes")
+    old = {n: getattr(jax.config, n) for n in names}
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jaxcache")))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    yield
+    for n, v in old.items():
+        jax.config.update(n, v)
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_valid_but_hard_scenarios_plan_or_say_why(case, tmp_path, capsys, compile_cache):
+    changes, allowed = CASES[case]
+    d = copy.deepcopy(BASE)
+    for path, value in changes.items():
+        _set(d, path, value)
+    cfg = tmp_path / "hard.toml"
+    cfg.write_text(_toml(d))
+    out = tmp_path / "out"
+    rc = main(["run", str(cfg), "--out", str(out), "--no-figures", "--quiet"])
+    cap = capsys.readouterr()
+    assert rc in allowed, (rc, cap.out, cap.err)
+    if rc == 2:
+        assert "fdsjax: error:" in cap.err and not out.exists()
+        # The message names a field (``uav[0].start: ...``), not just "invalid".
+        assert any(":" in line.split("error:", 1)[-1] for line in cap.err.splitlines()), cap.err
+        return
+    doc = json.loads((out / "plan.json").read_text())
+    assert check_plan_document(doc) == []
+    assert doc["feasible"] == (rc == 0)
+    assert doc["feasible"] == (not doc["violations"])
+    assert ("INFEASIBLE" in cap.out) == (rc == 3)
+
+
+def test_the_writer_round_trips():
+    import tomllib
+
+    assert tomllib.loads(_toml(BASE)) == BASE
