@@ -37,13 +37,16 @@ from ._assign import (
     solve_assignment,
 )
 from ._de import ADEA
-from ._contract import SCHEMA
+from ._contract import SCHEMA, length_slack
 from ._de.select import solver_from_planner
 from ._pairs import PairsProblem, PairsSolution, solve_pairs
+from ._polish import PolishInfo
+from ._polish import polish as polish_pairs
 from ._routecheck import (
     plan_scale,
     route_checks,
     route_clearance,
+    route_clearances,
     route_turn_deg,
     route_violations,
 )
@@ -89,6 +92,7 @@ class Plan(eqx.Module):
     nofly_distance: Float[Array, "N Z"]
     max_z: Float[Array, " N"]
     perm: Int[Array, " N"]
+    polish: PolishInfo | None = None
 
 
 def _arclen(traj):
@@ -148,6 +152,42 @@ def _check(check_problem: AssignProblem, pairs: PairsSolution, perm, threats):
     return result, traj, t, ctrl, arc[:, -1], rd, nd, zmax
 
 
+def _polish_stage(scenario, problem, pairs, steps):
+    """Gradient polish of every pair, then the exact float64 clearance as the last gate.
+
+    A polished route the JAX checks accepted still goes back to the DE's where its exact
+    lowest clearance between samples (`route_clearances`) is below
+    ``min(min_clearance, the DE route's exact clearance)`` (never worse) by more than the
+    contract's slack. Returns (pairs, PolishInfo with ``accepted`` final, compile_s, run_s).
+    """
+    airspace = getattr(scenario, "airspace", None)
+    max_agl = jnp.float32(getattr(airspace, "max_agl", math.inf))
+    t0 = time.perf_counter()
+    run = polish_pairs.lower(problem, pairs, steps=steps, max_agl=max_agl).compile()
+    t1 = time.perf_counter()
+    new, info = run(problem, pairs, steps=steps, max_agl=max_agl)
+    acc = np.asarray(info.accepted)
+    if acc.any():
+        terrain = scenario.terrain
+        c_new = route_clearances(np.asarray(new.trajectory), terrain)
+        c_old = route_clearances(np.asarray(pairs.trajectory), terrain)
+        need = np.minimum(float(problem.min_clearance), c_old)
+        scale = plan_scale(terrain, np.asarray(new.trajectory), np.asarray(new.control_points))
+        slack = np.vectorize(lambda lim: length_slack(lim, scale))(need)
+        keep = acc & (c_new >= need - slack)
+    else:
+        keep = acc
+    keep_j = jnp.asarray(keep)
+
+    def pick(a, b):
+        return jnp.where(keep_j.reshape(keep_j.shape + (1,) * (a.ndim - 2)), a, b)
+
+    merged = jax.tree_util.tree_map(pick, new, pairs)
+    jax.block_until_ready(merged.length)
+    t2 = time.perf_counter()
+    return merged, eqx.tree_at(lambda i: i.accepted, info, keep_j), t1 - t0, t2 - t1
+
+
 def _say(progress, msg):
     if progress is not None:
         progress(msg)
@@ -164,6 +204,7 @@ def plan(
     exact: bool | None = None,
     progress: Callable[[str], None] | None = None,
     timing: dict | None = None,
+    polish: bool | None = None,
 ) -> Plan:
     """Plan a whole team mission.
 
@@ -176,6 +217,10 @@ def plan(
         exact: enumerate the optimal assignment (default: when N ≤ 8).
         progress: called with one line per stage (e.g. ``print``).
         timing: if a dict is given, ``compile_s`` and ``run_s`` are stored in it.
+        polish: run the gradient polish on every pair after the DE (`fdsjax.polish`; a
+            polished route replaces the DE's only where it passes the checks, the exact
+            float64 terrain clearance included, and is shorter). Default
+            ``planner.gradient_polish``.
 
     Returns:
         the `Plan`.
@@ -205,6 +250,19 @@ def plan(
     nfeas = int(np.asarray(pairs.feasible).sum())
     _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s; "
                    f"{nfeas} of {n * scenario.n_targets} pair paths feasible")
+    polish_info = None
+    if p.gradient_polish if polish is None else polish:
+        t0 = time.perf_counter()
+        pairs, polish_info, c_s, r_s = _polish_stage(scenario, problem, pairs, p.polish_steps)
+        compile_s += c_s
+        run_s += r_s
+        info = polish_info
+        acc = np.asarray(info.accepted)
+        before = float(np.asarray(info.length_before).sum())
+        after = float(np.asarray(pairs.length).sum())
+        _say(progress, f"      gradient polish ({p.polish_steps} steps): {int(acc.sum())} of "
+                       f"{acc.size} pair routes shortened, total pair length {before:.6g} -> "
+                       f"{after:.6g}; compiled in {c_s:.1f} s, ran in {r_s:.2f} s")
 
     aprob = assign_problem(scenario, pairs)
     _say(progress, f"[2/3] assignment: permutation DE, {agens} generations"
@@ -269,6 +327,7 @@ def plan(
         nofly_distance=nd,
         max_z=zmax,
         perm=result.perm,
+        polish=polish_info,
     )
 
 
@@ -394,6 +453,11 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
         "convergence": {
             "pairs": _lst(plan.pairs_history),
             "assignment": _lst(plan.assignment_history),
+        },
+        "polish": None if plan.polish is None else {
+            "pairs_shortened": int(np.asarray(plan.polish.accepted).sum()),
+            "pair_length_before": _lst(plan.polish.length_before),
+            "pair_length_after": _lst(pairs.length),
         },
         "timing": dict(timing or {"compile_s": 0.0, "run_s": 0.0}),
         "versions": {"fdsjax": __version__, "jax": jax.__version__},

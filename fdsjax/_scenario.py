@@ -170,6 +170,8 @@ class PlannerSettings:
     max_turn_deg: float = 60.0
     threat_margin: float = 0.02
     polish: int = 8
+    gradient_polish: bool = True
+    polish_steps: int = 300
     F: float = 0.4
     CR: float = 0.5
     seed: int = 0
@@ -793,6 +795,12 @@ def _planner(pt, err: _Errors) -> PlannerSettings:
     kw["groups"] = _integer(f["groups"], "planner.groups", err, minimum=1)
     kw["seed"] = _integer(f["seed"], "planner.seed", err, minimum=0)
     kw["polish"] = _integer(f["polish"], "planner.polish", err, minimum=0)
+    kw["polish_steps"] = _integer(f["polish_steps"], "planner.polish_steps", err, minimum=1)
+    kw["gradient_polish"] = f["gradient_polish"]
+    if not isinstance(kw["gradient_polish"], bool):
+        err.add("planner.gradient_polish",
+                f"expected true or false, got {_describe(kw['gradient_polish'])}")
+        kw["gradient_polish"] = None
     kw["pa"] = _optional(f["pa"], lambda v: _vector(v, 3, "planner.pa", err, nonneg=True))
     kw["aux_offset"] = _optional(f["aux_offset"], lambda v: _vector(v, 3, "planner.aux_offset", err))
     kw["ceiling"] = _optional(f["ceiling"], lambda v: _number(v, "planner.ceiling", err))

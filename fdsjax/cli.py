@@ -52,6 +52,12 @@ def _parser() -> argparse.ArgumentParser:
     rn.add_argument("--force", action="store_true", help="replace a non-empty output folder")
     rn.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     rn.add_argument("--quiet", action="store_true", help="no progress lines")
+    rn.add_argument(
+        "--polish",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="gradient polish of every pair route after the DE (default: planner.gradient_polish)",
+    )
 
     vf = sub.add_parser(
         "verify",
@@ -175,7 +181,7 @@ def _cmd_run(args) -> int:
         say(f"fdsjax: planning '{scen.name}' ({scen.source}), seed {scen.planner.seed}")
     t0 = time.perf_counter()
     timing: dict = {}
-    result = plan(scen, progress=say, timing=timing)
+    result = plan(scen, progress=say, timing=timing, polish=args.polish)
     doc = plan_document(result, scen, timing=timing)
     with atomic_output_dir(args.out, force=args.force) as tmp:
         write_outputs(doc, scen, tmp, figures=not args.no_figures)

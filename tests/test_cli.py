@@ -109,11 +109,13 @@ def test_run_writes_a_checked_plan(tmp_path, capsys):
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     (out / "stale.txt").write_text("from an older run")
     rc = main(["run", str(cfg), "--out", str(out), "--quiet", "--no-figures", "--force",
-               "--seed", "7"])
+               "--seed", "7", "--no-polish"])
     assert rc in (0, 3)
     assert _outputs(out) == sorted(["plan.json", "trajectories.csv", "terrain.tif",
                                     "uav0.waypoints", "uav1.waypoints"])
-    assert json.loads((out / "plan.json").read_text())["planner"]["seed"] == 7
+    again = json.loads((out / "plan.json").read_text())
+    assert again["planner"]["seed"] == 7
+    assert again["polish"] is None and doc["polish"]["pairs_shortened"] >= 0  # --no-polish
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
 
 

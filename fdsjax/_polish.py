@@ -1,0 +1,268 @@
+"""Gradient polish: after the DE, shorten every pair's flown route with optax, all pairs at once.
+
+The DE (Section 4) searches key points in their feasible boxes on the paper's path cost.
+It ends near a good route, not at the shortest flyable one. `polish` takes each pair's best
+key points and descends, jitted and vmapped over all N·M pairs, on a smooth penalty version
+of the question a plan must answer: *how short can the flown route be while it keeps every
+route constraint?*
+
+    J(k) = L(k) / D + mu(t) · P(k)        (D = |T − U|, dimensionless)
+
+* ``L``: the flown length, the polyline through the trajectory samples of the report basis
+  (exactly the length plan.json states and the assignment's Eq. 11 sums);
+* ``P``: squared violations, each divided by D, with a small safety margin ``m``:
+  radars ``(R(1+m) − d_seg)₊`` for the exact 3-D distance of every trajectory *segment* to
+  the centre (the measure the route checks use); no-fly zones ``min((R(1+m) − dₕ)₊,
+  (h + mD − z_min)₊)`` per segment (horizontal distance to the axis, lowest point: a
+  segment may pass beside or above); terrain ``(c_req + mD − clearance)₊`` at each sample,
+  ``c_req = min(min_clearance, the DE route's own clearance there)`` so that a ground
+  take-off is not penalised; the AGL band's top ``(clearance − max_agl + mD)₊`` when the
+  scenario has one; the ceiling ``(z − ceiling + mD)₊``; the turn limit on the control
+  polygon ``(cos α − cos α_lim + m)₊`` (the soft turn limit);
+* continuation: ``mu`` grows geometrically from ``mu0`` to ``mu1`` over the steps while
+  Adam's learning rate decays, so the penalties tighten toward the exact constraints and
+  the route settles within the margin.
+
+**Never worse.** The polished route of a pair is accepted only where the checks on its
+flown trajectory hold: radar and no-fly distances (exact on the segments, as
+``_routecheck.route_checks``), terrain clearance at the samples, the AGL band, the ceiling,
+the turn limit, all with the plan contract's tolerances, and only where it is shorter than
+the DE's route (or the DE's route failed those checks). Elsewhere the DE's route stands.
+`plan()` adds the exact float64 terrain clearance between samples (``route_clearances``)
+before it uses a polished route.
+
+Pure JAX (no host callbacks): `polish` works under a caller's ``jit`` and ``vmap``, and
+its output is differentiable in the scenario's leaves (threat positions, radii) wherever
+the descent is (the accept test is a ``where``).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optax
+from jaxtyping import Array, Bool, Float
+
+from ._contract import ANGLE_TOL_DEG, REL_TOL
+from ._domain import control_points, turn_cosines
+from ._pairs import PairsProblem, PairsSolution, pair_domains
+from ._path_cost import path_terms
+
+__all__ = ["PolishInfo", "polish"]
+
+
+class PolishInfo(eqx.Module):
+    """What the polish did, per pair [N, M].
+
+    accepted: the polished route replaced the DE's; length_before / length_after: flown
+    length of the DE's route and of the candidate (accepted or not); checks_ok: the
+    candidate passed the checks (module docstring); violation: its largest remaining
+    penalty violation (dimensionless, /D).
+    """
+
+    accepted: Bool[Array, "N M"]
+    length_before: Float[Array, "N M"]
+    length_after: Float[Array, "N M"]
+    checks_ok: Bool[Array, "N M"]
+    violation: Float[Array, "N M"]
+
+
+def _seg_point_dist(c, a, d):
+    """Distance from point c to each segment a + t·d, t in [0, 1] (any dimension)."""
+    dd = jnp.sum(d * d, axis=-1)
+    t = jnp.sum((c - a) * d, axis=-1) / jnp.where(dd > 0, dd, 1.0)
+    t = jnp.clip(jnp.where(dd > 0, t, 0.0), 0.0, 1.0)
+    q = a + t[..., None] * d
+    return jnp.sqrt(jnp.sum((q - c) ** 2, axis=-1) + 1e-20)
+
+
+def _measures(kp, dom, basis, terrain, threats, c_req, max_agl, margin):
+    """Length and the violation measures (all dimensionless: lengths / D) of key points kp."""
+    ctrl = control_points(dom, kp)
+    traj = basis.astype(ctrl.dtype) @ ctrl
+    D = jnp.linalg.norm(dom.target - dom.start) + 1e-6
+    a, d = traj[:-1], traj[1:] - traj[:-1]
+    seg = jnp.sqrt(jnp.sum(d * d, axis=-1) + 1e-20)
+    length = jnp.sum(seg)
+    m = margin
+
+    def radar(c, r):
+        return jnp.maximum(r * (1.0 + m) - _seg_point_dist(c, a, d), 0.0) / D
+
+    def nofly(c, r, h):
+        side = jnp.maximum(r * (1.0 + m) - _seg_point_dist(c, a[:, :2], d[:, :2]), 0.0)
+        zmin = jnp.minimum(traj[:-1, 2], traj[1:, 2])
+        over = jnp.maximum(h + m * D - zmin, 0.0)
+        return jnp.minimum(side, over) / D
+
+    v_radar = jax.vmap(radar)(threats.radar_center, threats.radar_radius)
+    v_nofly = jax.vmap(nofly)(threats.nofly_center, threats.nofly_radius, threats.nofly_height)
+    clear = traj[:, 2] - terrain.height(traj[:, :2])
+    v_low = jnp.maximum(c_req + m * D - clear, 0.0) / D
+    v_agl = jnp.maximum(clear - max_agl + m * D, 0.0) / D
+    v_ceil = jnp.maximum(traj[:, 2] - dom.ceiling + m * D, 0.0) / D
+    return ctrl, traj, length, clear, (v_radar, v_nofly, v_low, v_agl, v_ceil)
+
+
+def _penalty(vs):
+    return sum(jnp.sum(v * v) for v in vs)
+
+
+def _polish_one(kp0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0, mu1, lr0, lr1,
+                margin):
+    _, _, _, clear0, _ = _measures(kp0, dom, basis, terrain, threats, 0.0, jnp.inf, 0.0)
+    c_req = jnp.minimum(dom.min_clearance, clear0)
+    D = jnp.linalg.norm(dom.target - dom.start) + 1e-6
+    sched = optax.exponential_decay(lr0, steps, lr1 / lr0)
+    opt = optax.adam(sched)
+    x0 = (kp0 - dom.start) / D
+
+    def objective(x, mu):
+        kp = dom.start + x * D
+        ctrl, _, length, _, vs = _measures(kp, dom, basis, terrain, threats, c_req, max_agl, margin)
+        turn = jnp.maximum(turn_cosines(ctrl) - cos_lim + margin, 0.0)
+        return length / D + mu * (_penalty(vs) + jnp.sum(turn * turn))
+
+    grad = jax.grad(objective)
+
+    def step(carry, t):
+        x, state = carry
+        mu = mu0 * (mu1 / mu0) ** (t / jnp.maximum(steps - 1, 1))
+        g = grad(x, mu)
+        g = jnp.where(jnp.isfinite(g), g, 0.0)
+        upd, state = opt.update(g, state, x)
+        return (optax.apply_updates(x, upd), state), None
+
+    (x, _), _ = jax.lax.scan(step, (x0, opt.init(x0)), jnp.arange(steps, dtype=x0.dtype))
+    kp = dom.start + x * D
+    return kp, c_req
+
+
+def _checks(kp, dom, basis, terrain, threats, c_req, cos_lim_deg, max_agl):
+    """The accept test of one candidate: every check with the contract's tolerances."""
+    ctrl, traj, length, clear, vs = _measures(kp, dom, basis, terrain, threats, c_req, max_agl, 0.0)
+    D = jnp.linalg.norm(dom.target - dom.start) + 1e-6
+    # Violations are / D; the contract allows REL_TOL·max(1, |limit|) in scenario units.
+    slack = REL_TOL * jnp.maximum(1.0, jnp.abs(threats.radar_radius)) / D
+    ok_radar = jnp.all(vs[0] <= slack[:, None]) if vs[0].size else jnp.bool_(True)
+    slack_z = REL_TOL * jnp.maximum(1.0, jnp.abs(threats.nofly_radius)) / D
+    ok_nofly = jnp.all(vs[1] <= slack_z[:, None]) if vs[1].size else jnp.bool_(True)
+    ok_low = jnp.all(clear >= c_req - REL_TOL * jnp.maximum(1.0, jnp.abs(c_req)))
+    ok_agl = jnp.all(clear <= max_agl + REL_TOL * jnp.maximum(1.0, jnp.abs(max_agl)))
+    ok_ceil = jnp.all(traj[:, 2] <= dom.ceiling + REL_TOL * jnp.maximum(1.0, jnp.abs(dom.ceiling)))
+    cosines = turn_cosines(ctrl)
+    turn = 180.0 - jnp.rad2deg(jnp.arccos(jnp.max(cosines)))
+    ok_turn = turn <= cos_lim_deg + ANGLE_TOL_DEG
+    ok = ok_radar & ok_nofly & ok_low & ok_agl & ok_ceil & ok_turn & jnp.all(jnp.isfinite(traj))
+    worst = jnp.max(jnp.stack([jnp.max(v, initial=0.0) for v in vs]))
+    return ok, length, ctrl, traj, worst
+
+
+@eqx.filter_jit
+def polish(
+    problem: PairsProblem,
+    pairs: PairsSolution,
+    *,
+    steps: int = 300,
+    max_agl=jnp.inf,
+    mu=(1e2, 1e7),
+    lr=(3e-3, 1e-6),
+    margin: float = 2e-5,
+) -> tuple[PairsSolution, PolishInfo]:
+    """Polish every pair's best route (module docstring); pure JAX, jitted, vmapped over pairs.
+
+    Args:
+        problem: the pair problems the DE solved.
+        pairs: the DE's solution (`solve_pairs`).
+        steps: Adam steps per pair (static).
+        max_agl: the top of the AGL band (height above ground a route may not exceed;
+            ``inf`` for none).
+        mu: (first, last) penalty weight of the continuation (pass an array to vary it
+            without recompiling; Python floats are static under ``filter_jit``).
+        lr: (first, last) Adam learning rate, in units of the pair's distance D.
+        margin: safety margin of the penalties, relative (radii, cosines) or in units of D.
+
+    Returns:
+        (the pairs with each accepted route replaced, `PolishInfo`). A replaced pair gets
+        the polished key points, control points, trajectory, length, time and report;
+        its ``genes`` stay the DE's (the polish works on key points, outside the gene box).
+    """
+    n, m = problem.n_uavs, problem.n_targets
+    doms = pair_domains(problem)
+    flat = lambda x: x.reshape((n * m,) + x.shape[2:])
+    fdoms = jax.tree_util.tree_map(flat, doms)
+    kp0 = flat(pairs.key_points)
+    basis = problem.report_basis
+    terrain, threats, w = problem.terrain, problem.threats, problem.weights
+    cos_lim = jnp.cos(jnp.pi - jnp.deg2rad(w.max_turn_deg))
+    max_agl = jnp.asarray(max_agl, kp0.dtype)
+    mu0, mu1 = jnp.asarray(mu[0], kp0.dtype), jnp.asarray(mu[1], kp0.dtype)
+    lr0, lr1 = lr
+
+    def one(k0, dom):
+        kp, c_req = _polish_one(k0, dom, basis, terrain, threats, cos_lim, max_agl, steps,
+                                mu0, mu1, lr0, lr1, margin)
+        ok, length, ctrl, traj, worst = _checks(kp, dom, basis, terrain, threats, c_req,
+                                                w.max_turn_deg, max_agl)
+        ok0, length0, _, _, _ = _checks(k0, dom, basis, terrain, threats, c_req,
+                                        w.max_turn_deg, max_agl)
+        accept = ok & ((length < length0) | ~ok0)
+        return kp, ctrl, traj, length, length0, ok, accept, worst
+
+    kp, ctrl, traj, length, length0, ok, accept, worst = jax.vmap(one)(kp0, fdoms)
+    un = lambda x: x.reshape((n, m) + x.shape[1:])
+    kp, ctrl, traj, length, length0, ok, accept, worst = jax.tree_util.tree_map(
+        un, (kp, ctrl, traj, length, length0, ok, accept, worst)
+    )
+
+    # The polished routes' reports, as solve_pairs reports the DE's (same basis, threats).
+    def report(k, dom):
+        f, tr, t = path_terms(dom, k, basis, terrain, threats, w)
+        return f, t["range_cost"], t["threat"], jnp.min(t["clearance"]), t["cosines"]
+
+    f, rc, thr, mclear, cosines = jax.vmap(report)(flat(kp), fdoms)
+    f, rc, thr, mclear, cosines = (un(x) for x in (f, rc, thr, mclear, cosines))
+    turn = 180.0 - jnp.rad2deg(jnp.arccos(jnp.max(cosines, axis=-1)))
+    r0 = pairs.report
+
+    def pick(new, old):
+        a = accept.reshape(accept.shape + (1,) * (old.ndim - 2))
+        return jnp.where(a, new.astype(old.dtype), old)
+
+    rep = eqx.tree_at(
+        lambda r: (r.length, r.fitness, r.range_cost, r.threat, r.min_clearance,
+                   r.radar_intrusion, r.nofly_intrusion, r.max_turn_deg, r.above_ceiling,
+                   r.feasible),
+        r0,
+        (
+            pick(length, r0.length),
+            pick(jnp.where(jnp.isnan(f), jnp.inf, f), r0.fitness),
+            pick(rc, r0.range_cost),
+            pick(thr, r0.threat),
+            pick(mclear, r0.min_clearance),
+            pick(jnp.zeros_like(accept), r0.radar_intrusion),
+            pick(jnp.zeros_like(accept), r0.nofly_intrusion),
+            pick(turn, r0.max_turn_deg),
+            pick(jnp.zeros_like(accept), r0.above_ceiling),
+            pick(jnp.ones_like(accept), r0.feasible),
+        ),
+    )
+    new = eqx.tree_at(
+        lambda s: (s.key_points, s.control_points, s.trajectory, s.length, s.time_h,
+                   s.fitness, s.feasible, s.report),
+        pairs,
+        (
+            pick(kp, pairs.key_points),
+            pick(ctrl, pairs.control_points),
+            pick(traj, pairs.trajectory),
+            pick(length, pairs.length),
+            pick(length / problem.vmax[:, None], pairs.time_h),
+            rep.fitness,
+            rep.feasible,
+            rep,
+        ),
+    )
+    info = PolishInfo(accepted=accept, length_before=length0, length_after=length,
+                      checks_ok=ok, violation=worst)
+    return new, info
