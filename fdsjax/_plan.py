@@ -162,10 +162,11 @@ def _polish_stage(scenario, problem, pairs, steps):
     """
     airspace = getattr(scenario, "airspace", None)
     max_agl = jnp.float32(getattr(airspace, "max_agl", math.inf))
+    ceiling = jnp.float32(getattr(airspace, "ceiling", math.inf))
     t0 = time.perf_counter()
-    run = polish_pairs.lower(problem, pairs, steps=steps, max_agl=max_agl).compile()
+    run = polish_pairs.lower(problem, pairs, steps=steps, max_agl=max_agl, ceiling=ceiling).compile()
     t1 = time.perf_counter()
-    new, info = run(problem, pairs, steps=steps, max_agl=max_agl)
+    new, info = run(problem, pairs, steps=steps, max_agl=max_agl, ceiling=ceiling)
     acc = np.asarray(info.accepted)
     if acc.any():
         terrain = scenario.terrain

@@ -166,6 +166,7 @@ def polish(
     *,
     steps: int = 300,
     max_agl=jnp.inf,
+    ceiling=jnp.inf,
     mu=(1e2, 1e7),
     lr=(3e-3, 1e-6),
     margin: float = 2e-5,
@@ -178,6 +179,8 @@ def polish(
         steps: Adam steps per pair (static).
         max_agl: the top of the AGL band (height above ground a route may not exceed;
             ``inf`` for none).
+        ceiling: an absolute altitude the route may not exceed (the airspace ceiling), on
+            top of the problem's key-point cap ``problem.ceiling``.
         mu: (first, last) penalty weight of the continuation (pass an array to vary it
             without recompiling; Python floats are static under ``filter_jit``).
         lr: (first, last) Adam learning rate, in units of the pair's distance D.
@@ -192,6 +195,8 @@ def polish(
     doms = pair_domains(problem)
     flat = lambda x: x.reshape((n * m,) + x.shape[2:])
     fdoms = jax.tree_util.tree_map(flat, doms)
+    top = jnp.minimum(fdoms.ceiling, jnp.asarray(ceiling, fdoms.ceiling.dtype))
+    fdoms = eqx.tree_at(lambda d: d.ceiling, fdoms, top)
     kp0 = flat(pairs.key_points)
     basis = problem.report_basis
     terrain, threats, w = problem.terrain, problem.threats, problem.weights
