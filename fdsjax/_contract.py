@@ -69,6 +69,7 @@ PLAN_CONSTRAINTS = (
     "separation",
     "assignment",
     "ceiling",
+    "max_agl",
 )
 
 # --------------------------------------------------------------------------- tolerances
@@ -637,6 +638,27 @@ def _check_routes(c: _Check, routes, n, m, key_points, assignment) -> None:
         ):
             if f in r:
                 c.num(r[f], f"{w}.{f}", **kw)
+        if "mission" in r:
+            _check_mission(c, r["mission"], f"{w}.mission", None if traj is None else len(traj))
+
+
+def _check_mission(c: _Check, ms, w: str, n_samples: int | None) -> None:
+    """``routes[k].mission``: the waypoint samples flown and the legs' worst values."""
+    ms = c.table(ms, w, ("samples", "min_terrain_clearance", "max_agl", "max_z"))
+    if ms is None:
+        return
+    if "samples" in ms:
+        s = ms["samples"]
+        if not isinstance(s, list) or not s or not all(_is_int(v) for v in s):
+            c.add(f"{w}.samples", f"expected a non-empty list of sample indices, got {_kind(s)}")
+        elif any(b <= a for a, b in zip(s, s[1:])) or s[0] < 1:
+            c.add(f"{w}.samples", "must be increasing trajectory indices >= 1 (0 is home)")
+        elif n_samples is not None and s[-1] != n_samples - 1:
+            c.add(f"{w}.samples", f"must end at the last trajectory sample {n_samples - 1}, "
+                  f"got {s[-1]}")
+    for f in ("min_terrain_clearance", "max_agl", "max_z"):
+        if f in ms:
+            c.num(ms[f], f"{w}.{f}")
 
 
 # --------------------------------------------------------------------------- reading

@@ -98,6 +98,9 @@ def derived_defaults(s, *, pa=None) -> dict:
         dy = min(dy, 0.5 * diag)
         lo, hi = _terrain_box(s, dy)
         dz = max(spacing / 6.0, 0.5 * (hi - lo))
+        band = s.airspace.max_agl - s.airspace.min_clearance
+        if math.isfinite(band):
+            dz = min(dz, 0.5 * band)  # the route lives in the AGL band anyway
         pa = (dx, dy, dz)
     dx, dy, dz = (float(v) for v in pa)
     lo, hi = _terrain_box(s, dy)

@@ -36,10 +36,12 @@ autocontinue``):
 * row 1 is MAV_CMD_DO_CHANGE_SPEED (178) in MAV_FRAME_MISSION (2): ``p1 = 1`` (ground speed),
   ``p2`` = the planned speed in m/s, ``p3 = -1`` (throttle unchanged): the deconfliction of
   the plan holds only when each UAV flies its planned speed, so the mission says it;
-* then MAV_CMD_NAV_WAYPOINT rows along the route: the trajectory's samples after the first
-  (which is the start), decimated to at most ``max_waypoints`` (50) evenly spaced sample
-  indices, always including the last sample (the mission point). Every waypoint is exactly
-  one trajectory sample.
+* then MAV_CMD_NAV_WAYPOINT rows along the route: the trajectory samples the plan chose for
+  its mission (``routes[k].mission.samples``, ``fdsjax._waypoints``: at most 50 evenly
+  spaced ones, plus more wherever a straight leg between two would break a limit the route
+  is judged by), always ending at the last sample (the mission point). Without
+  ``mission.samples`` (a plan from another tool), ``max_waypoints`` evenly spaced samples.
+  Every waypoint is exactly one trajectory sample.
 * **Geo-referenced terrain** (a ``georef`` with a CRS): frame MAV_FRAME_GLOBAL (0), ``x`` =
   latitude, ``y`` = longitude (WGS 84 degrees, through ``georef.local_to_lonlat``, which
   composes any ``fit_box``), ``z`` = altitude in metres = scenario z × metres per unit. With
@@ -249,7 +251,11 @@ def mission_rows(
         raise ValueError(f"max_waypoints: must be an integer >= 1, got {max_waypoints!r}")
     k = _UNIT_M[unit]
     traj = np.asarray(route["trajectory"], dtype=np.float64)
-    idx = _waypoint_indices(len(traj), max_waypoints)
+    mission = route.get("mission")
+    if mission is not None and "samples" in mission:
+        idx = np.asarray(mission["samples"], dtype=np.int64)  # legs that keep the limits
+    else:
+        idx = _waypoint_indices(len(traj), max_waypoints)
     pts = np.concatenate([np.asarray(start, dtype=np.float64)[None], traj[idx]], axis=0)
     ll = _lonlat(terrain, pts[:, :2])
     if ll is None:

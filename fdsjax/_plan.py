@@ -36,20 +36,22 @@ from ._assign import (
     list_violations,
     solve_assignment,
 )
-from ._de import ADEA
 from ._contract import SCHEMA, length_slack
+from ._de import ADEA
 from ._de.select import solver_from_planner
 from ._pairs import PairsProblem, PairsSolution, solve_pairs
 from ._polish import PolishInfo
 from ._polish import polish as polish_pairs
 from ._routecheck import (
     plan_scale,
+    route_band,
     route_checks,
     route_clearance,
     route_clearances,
     route_turn_deg,
     route_violations,
 )
+from ._waypoints import choose_waypoints, leg_report
 
 __all__ = ["Plan", "plan", "plan_document"]
 
@@ -350,10 +352,16 @@ def plan_violations(plan: Plan, scenario) -> list[dict]:
     out = [v for v in list_violations(plan.problem, plan.assignment)
            if v["constraint"] != "path"]
     scale = plan_scale(scenario.terrain, plan.trajectory, plan.control_points)
+    air = scenario.airspace
+    band = [route_band(x, scenario.terrain, air.min_clearance, air.max_agl)
+            for x in np.asarray(plan.trajectory)]
     return out + route_violations(
         scenario,
         np.asarray(plan.perm),
-        clearance=np.asarray(plan.min_clearance),
+        clearance=np.array([b["clearance"] for b in band]),
+        clearance_limit=np.array([b["clearance_limit"] for b in band]),
+        agl=np.array([b["agl"] for b in band]),
+        agl_limit=np.array([b["agl_limit"] for b in band]),
         turn=np.asarray(plan.max_turn_deg),
         radar_distance=np.asarray(plan.radar_distance),
         nofly_distance=np.asarray(plan.nofly_distance),
@@ -395,7 +403,21 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
     routes = []
     speed = np.asarray(a.speed)
     wait = np.asarray(a.wait)
+    threats = scenario.threats()
+    scale = plan_scale(scenario.terrain, plan.trajectory, plan.control_points)
     for i in range(scenario.n_uavs):
+        traj = np.asarray(plan.trajectory[i], np.float64)
+        # The mission's waypoints: trajectory samples whose straight legs keep every limit.
+        samples = choose_waypoints(traj, scenario, scale=scale, threats=threats)
+        legs = leg_report(np.concatenate([traj[:1], traj[samples]]), scenario, threats)
+        mission = dict(
+            samples=[int(k) for k in samples],
+            min_terrain_clearance=legs["min_terrain_clearance"],
+            max_agl=legs["max_agl"],
+            max_z=legs["max_z"],
+            radar_distance=[_num(v) for v in legs["radar_distance"]],
+            nofly_distance=[_num(v) for v in legs["nofly_distance"]],
+        )
         routes.append(
             dict(
                 uav=i,
@@ -408,6 +430,7 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
                 wait_h=float(wait[i]),
                 min_terrain_clearance=_f(plan.min_clearance[i]),
                 max_heading_change_deg=_f(plan.max_turn_deg[i]),
+                mission=mission,
             )
         )
     pairs = plan.pairs

@@ -31,8 +31,10 @@ __all__ = [
     "plan_scale",
     "route_checks",
     "route_clearance",
+    "route_band",
     "route_clearances",
     "route_turn_deg",
+    "segment_band",
     "route_violations",
 ]
 
@@ -140,6 +142,59 @@ def route_clearances(trajs, terrain) -> np.ndarray:
     return m.reshape(len(p), s - 1).min(axis=1).reshape(batch)
 
 
+def _grid(terrain):
+    return (np.asarray(terrain.z, np.float64),
+            float(terrain.x0), float(terrain.y0), float(terrain.dx), float(terrain.dy))
+
+
+def segment_band(traj, terrain, min_clearance: float, max_agl: float) -> dict:
+    """The height-above-ground band of one route, per segment, endpoints exempt.
+
+    Exact on the polyline (float64): each segment's lowest clearance and highest height
+    above the bilinear terrain (the latter as the lowest clearance of the route mirrored in
+    z, on the mirrored terrain). The first and last segments only need the clearance of
+    their own endpoint when that is lower than ``min_clearance`` (a take-off from the
+    ground), and may reach that endpoint's height above ground when it is higher than
+    ``max_agl`` (configs/README.md, "[airspace]").
+
+    Returns:
+        ``low``, ``need``: [S-1] each segment's lowest clearance and its required clearance;
+        ``high``, ``top``: [S-1] each segment's highest height above ground and its limit.
+    """
+    p = np.asarray(traj, np.float64)
+    z, x0, y0, dx, dy = _grid(terrain)
+    a, b = p[:-1], p[1:]
+    low = _segment_minima(a, b, z, x0, y0, dx, dy)
+    flip = np.array([1.0, 1.0, -1.0])
+    high = -_segment_minima(a * flip, b * flip, -z, x0, y0, dx, dy)
+    ends = p[[0, -1]]
+    end_clear = _segment_minima(ends, ends, z, x0, y0, dx, dy)  # zero-length: the point itself
+    n = len(low)
+    need = np.full(n, float(min_clearance))
+    top = np.full(n, float(max_agl))
+    need[0] = min(need[0], end_clear[0])
+    need[-1] = min(need[-1], end_clear[1])
+    top[0] = max(top[0], end_clear[0])
+    top[-1] = max(top[-1], end_clear[1])
+    return {"low": low, "need": need, "high": high, "top": top}
+
+
+def route_band(traj, terrain, min_clearance: float, max_agl: float) -> dict:
+    """`segment_band` reduced to each limit's worst segment (what `route_violations` judges).
+
+    Returns:
+        ``clearance``, ``clearance_limit``: the clearance and required clearance of the
+        segment that falls furthest below its requirement; ``agl``, ``agl_limit``: the
+        height above ground and limit of the segment that rises furthest above its limit
+        (with ``max_agl = inf``, the highest segment and inf).
+    """
+    s = segment_band(traj, terrain, min_clearance, max_agl)
+    k = int(np.argmax(s["need"] - s["low"]))
+    h = int(np.argmax(s["high"] - s["top"])) if np.isfinite(max_agl) else int(np.argmax(s["high"]))
+    return {"clearance": float(s["low"][k]), "clearance_limit": float(s["need"][k]),
+            "agl": float(s["high"][h]), "agl_limit": float(s["top"][h])}
+
+
 def route_clearance(traj, terrain) -> float:
     """Exact lowest height above the terrain along a route flown as straight segments.
 
@@ -164,7 +219,8 @@ def route_turn_deg(control_points) -> float:
 
 
 def route_violations(
-    scenario, perm, *, clearance, turn, radar_distance, nofly_distance, max_z, scale
+    scenario, perm, *, clearance, turn, radar_distance, nofly_distance, max_z, scale,
+    clearance_limit=None, agl=None, agl_limit=None,
 ) -> list[dict]:
     """The route-level violations of an assignment (plan.json ``violations`` entries).
 
@@ -173,6 +229,9 @@ def route_violations(
     ``nofly``, ``turn`` and ``ceiling`` (``airspace.ceiling``, and ``planner.ceiling``,
     Algorithm 3's key-point cap, where it is lower).
     `scale` is the scene's `scene_scale` (float32 rounding slack of length limits).
+    With `route_band`'s per-route ``clearance_limit`` (endpoints exempt) the clearance is
+    judged against it instead of ``airspace.min_clearance``; with ``agl``/``agl_limit``
+    the band's top is judged too (``max_agl``).
     """
     p = scenario.planner
     air = scenario.airspace
@@ -187,9 +246,14 @@ def route_violations(
     for i in range(scenario.n_uavs):
         j = int(perm[i])
         c = float(clearance[i])
-        if c < air.min_clearance - slack(air.min_clearance):
+        need = air.min_clearance if clearance_limit is None else float(clearance_limit[i])
+        if c < need - slack(need):
             out.append(dict(constraint="terrain_clearance", uav=i, target=j, value=c,
-                            limit=float(air.min_clearance)))
+                            limit=need))
+        if agl is not None and np.isfinite(agl_limit[i]):
+            h, top = float(agl[i]), float(agl_limit[i])
+            if h > top + slack(top):
+                out.append(dict(constraint="max_agl", uav=i, target=j, value=h, limit=top))
         for r, radar in enumerate(scenario.radars):
             if radar_distance[i, r] < radar.radius - slack(radar.radius):
                 out.append(dict(constraint="radar", uav=i, target=j,

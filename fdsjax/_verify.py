@@ -14,7 +14,14 @@ in time between samples. Every measurement below is **exact on that polyline** (
     (pixel centres are nodes, clamped outside, as ``Terrain.height``). Each segment is split
     where it crosses a grid line; on each piece the clearance is a quadratic in the segment
     parameter, so its minimum is at a piece end or at the quadratic's vertex, all evaluated.
-    value = lowest clearance, limit = ``planner.min_clearance``; violated if value < limit.
+    value = lowest clearance, limit = ``scenario.airspace.min_clearance`` (older plans:
+    ``planner.min_clearance``); violated if value < limit. Endpoints are exempt: on the
+    first and last segment the limit is the lower of min_clearance and that endpoint's own
+    clearance (configs/README.md, ``[airspace]``).
+``max_agl``
+    Highest ``z - h(x, y)`` along every segment (the same exact method on the route and
+    terrain mirrored in z) above ``scenario.airspace.max_agl`` (when set; on the end
+    segments the higher of it and the endpoint's own height above ground).
 ``reported_clearance``
     The same lowest clearance against the route's ``min_terrain_clearance``: the plan
     promises its segments stay within the clearance it reports. violated if value < limit.
@@ -67,7 +74,13 @@ in time between samples. Every measurement below is **exact on that polyline** (
     The plan's top-level ``min_separation`` larger than the smallest distance over all pairs
     by more than 1 % (value = reported, limit = measured).
 ``ceiling``
-    Highest trajectory ``z`` above ``planner.ceiling`` (checked when the plan gives one).
+    Highest trajectory ``z`` above the lower of ``planner.ceiling`` (Alg. 3's key-point cap)
+    and ``scenario.airspace.ceiling`` (each checked when the plan gives it).
+mission legs
+    The straight legs a flight controller flies, home then the trajectory samples
+    ``routes[k].mission.samples`` (what ``uav<i>.waypoints`` holds), get the same terrain,
+    band, radar, no-fly and ceiling checks; their violations carry ``part = "mission legs"``.
+    Their reported ``mission.min_terrain_clearance`` is checked like the route's.
 ``endpoints``
     The trajectory must start at the UAV's start and end at its mission point: value = the
     larger of the two gaps, limit = 0.
@@ -464,10 +477,88 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = REL_TOL) -> li
             f"({n} UAVs, {distinct} distinct mission points)",
         )
 
-    min_c = float(planner["min_clearance"])
+    air = s.get("airspace") or {}
+    min_c = float(air["min_clearance"]) if _is_number(air.get("min_clearance")) \
+        else float(planner["min_clearance"])
+    max_agl = float(air["max_agl"]) if _is_number(air.get("max_agl")) else math.inf
     turn_lim = float(planner["max_turn_deg"])
-    ceiling = planner.get("ceiling")
-    ceiling = float(ceiling) if _is_number(ceiling) else None
+    ceilings = [float(v) for v in (planner.get("ceiling"), air.get("ceiling")) if _is_number(v)]
+    ceiling = min(ceilings) if ceilings else None
+
+    def geometry(p, who, i, j, what):
+        """Terrain band (endpoints exempt), radars, no-fly zones and ceiling of a polyline."""
+        where = {"part": what} if what else {}
+        # An endpoint's height above ground is its clearance; the end segments need only
+        # the lower of min_clearance and it, and may reach the higher of max_agl and it.
+        e0, e1 = min_clearance(p[[0, 0]], grid)[0], min_clearance(p[[-1, -1]], grid)[0]
+        if len(p) == 2:
+            parts = [(p, min(min_c, e0, e1), max(max_agl, e0, e1), True)]
+        else:
+            parts = [(p[:2], min(min_c, e0), max(max_agl, e0), True),
+                     (p[-2:], min(min_c, e1), max(max_agl, e1), True)]
+            if len(p) > 3:
+                parts.append((p[1:-1], min_c, max_agl, False))
+        for part, need, top, end in parts:
+            c, q = min_clearance(part, grid)
+            if c < need - len_slack(need):
+                _viol(out, "terrain_clearance", i, j, c, need,
+                      f"{who}: terrain clearance {_fmt(c)} {unit} at {_where(q)} is below "
+                      f"min_clearance {_fmt(need)}"
+                      + (" (an end segment: the lower of min_clearance and its endpoint's "
+                         "own clearance)" if end else ""), **where)
+            if math.isfinite(top):
+                h, qh = min_clearance(part * [1.0, 1.0, -1.0], mirrored)
+                h = -h
+                if h > top + len_slack(top):
+                    _viol(out, "max_agl", i, j, h, top,
+                          f"{who}: {_fmt(h)} {unit} above the terrain at "
+                          f"{_where(qh * [1.0, 1.0, -1.0])}, above max_agl {_fmt(top)}", **where)
+
+        for k, rad in enumerate(s["radars"]):
+            dist, q = _radar_distance(p, rad["center"])
+            if dist < rad["radius"] - len_slack(rad["radius"]):
+                _viol(
+                    out,
+                    "radar",
+                    i,
+                    j,
+                    dist,
+                    rad["radius"],
+                    f"{who}: inside radar {k}: {_fmt(dist)} {unit} from its centre at "
+                    f"{_where(q)} (radius {_fmt(rad['radius'])})",
+                    radar=k,
+                    **where,
+                )
+        for k, z in enumerate(s["nofly"]):
+            dist, q = _nofly_distance(p, z["center"], float(z["height"]))
+            if dist < z["radius"] - len_slack(z["radius"]):
+                _viol(
+                    out,
+                    "nofly",
+                    i,
+                    j,
+                    dist,
+                    z["radius"],
+                    f"{who}: inside no-fly zone {k}: {_fmt(dist)} {unit} from its axis at "
+                    f"{_where(q)} (radius {_fmt(z['radius'])}, height {_fmt(z['height'])})",
+                    nofly=k,
+                    **where,
+                )
+        if ceiling is not None and p[:, 2].max() > ceiling + len_slack(ceiling):
+            k = int(np.argmax(p[:, 2]))
+            _viol(
+                out,
+                "ceiling",
+                i,
+                j,
+                p[k, 2],
+                ceiling,
+                f"{who}: climbs to z = {_fmt(p[k, 2])} {unit} at {_where(p[k])}, "
+                f"above the ceiling {_fmt(ceiling)}",
+                **where,
+            )
+
+    mirrored = TerrainGrid(-grid.z, grid.x0, grid.y0, grid.dx, grid.dy)
     arrival: dict[int, tuple[int, float]] = {}
     for r in routes:
         i, j = r["uav"], r["target"]
@@ -494,18 +585,8 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = REL_TOL) -> li
                 f"{who}: trajectory ends are {_fmt(gap)} {unit} from the UAV start / mission point",
             )
 
+        geometry(p, who, i, j, "")
         c, q = min_clearance(p, grid)
-        if c < min_c - len_slack(min_c):
-            _viol(
-                out,
-                "terrain_clearance",
-                i,
-                j,
-                c,
-                min_c,
-                f"{who}: terrain clearance {_fmt(c)} {unit} at {_where(q)} is below "
-                f"min_clearance {_fmt(min_c)}",
-            )
         rep_c = float(r["min_terrain_clearance"])
         if c < rep_c - len_slack(rep_c):
             _viol(
@@ -519,47 +600,17 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = REL_TOL) -> li
                 f"{_where(q)}, below the reported min_terrain_clearance {_fmt(rep_c)}",
             )
 
-        for k, rad in enumerate(s["radars"]):
-            dist, q = _radar_distance(p, rad["center"])
-            if dist < rad["radius"] - len_slack(rad["radius"]):
-                _viol(
-                    out,
-                    "radar",
-                    i,
-                    j,
-                    dist,
-                    rad["radius"],
-                    f"{who}: inside radar {k}: {_fmt(dist)} {unit} from its centre at "
-                    f"{_where(q)} (radius {_fmt(rad['radius'])})",
-                    radar=k,
-                )
-        for k, z in enumerate(s["nofly"]):
-            dist, q = _nofly_distance(p, z["center"], float(z["height"]))
-            if dist < z["radius"] - len_slack(z["radius"]):
-                _viol(
-                    out,
-                    "nofly",
-                    i,
-                    j,
-                    dist,
-                    z["radius"],
-                    f"{who}: inside no-fly zone {k}: {_fmt(dist)} {unit} from its axis at "
-                    f"{_where(q)} (radius {_fmt(z['radius'])}, height {_fmt(z['height'])})",
-                    nofly=k,
-                )
-
-        if ceiling is not None and p[:, 2].max() > ceiling + len_slack(ceiling):
-            k = int(np.argmax(p[:, 2]))
-            _viol(
-                out,
-                "ceiling",
-                i,
-                j,
-                p[k, 2],
-                ceiling,
-                f"{who}: the trajectory climbs to z = {_fmt(p[k, 2])} {unit} at {_where(p[k])}, "
-                f"above planner.ceiling {_fmt(ceiling)}",
-            )
+        ms = r.get("mission")
+        if ms is not None and "samples" in ms:
+            # The straight legs between the mission's waypoints are what flies.
+            legs = np.concatenate([p[:1], p[np.asarray(ms["samples"], dtype=np.int64)]])
+            geometry(legs, f"{who} (mission legs)", i, j, "mission legs")
+            rep_m = float(ms["min_terrain_clearance"])
+            cm, qm = min_clearance(legs, grid)
+            if cm < rep_m - len_slack(rep_m):
+                _viol(out, "reported_clearance", i, j, cm, rep_m,
+                      f"{who}: the mission legs drop to {_fmt(cm)} {unit} above the terrain at "
+                      f"{_where(qm)}, below their reported min_terrain_clearance {_fmt(rep_m)}")
 
         turn = max_turn_deg(r["control_points"])
         if turn > turn_lim + ANGLE_TOL_DEG:

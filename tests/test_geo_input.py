@@ -8,10 +8,11 @@ of an ny-row raster sits at (c·dx, (ny − 1 − r)·dy).
 
 from __future__ import annotations
 
+from importlib import resources
+
 import numpy as np
 import pytest
 import rasterio
-from importlib import resources
 from rasterio.transform import Affine
 
 from fdsjax import Scenario, ScenarioError
