@@ -1,0 +1,139 @@
+"""Sweep Pa x (F, CR) x seeds in ONE compiled, vmapped call; the same grid as a Python loop.
+
+    python experiments/sweep.py [--quick] [--algorithm de|adea] [--out results/sweep]
+
+The design's "sweep Pa and F/CR via vmap" as a researcher would use it, on Experiment 1's
+single pair (configs/experiment1.toml): Pa = Table 6's I-IV, F x CR on a grid, several seeds.
+Default solver: classic DE/rand/1/bin, whose F and CR are Table 2's P_c and S_c (0.4, 0.5,
+on the grid). With ``--algorithm adea`` the grid's F and CR are given to all three of ADEA's
+strategies. Writes a heatmap of the mean path cost and of the share of feasible routes per
+Pa, and the time of the vmapped call against the same grid run point by point in a loop of
+one compiled single-run function (compile excluded from both, reported apart).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import sys
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # noqa: E402
+
+import fdsjax  # noqa: E402
+
+PAS = {"I": (10, 10, 5), "II": (10, 15, 5), "III": (15, 15, 5), "IV": (15, 20, 5)}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--algorithm", choices=("de", "adea"), default="de")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    out = Path(args.out or C.ROOT / "results" / ("sweep-quick" if args.quick else "sweep"))
+    s = fdsjax.load_scenario(C.ROOT / "configs" / "experiment1.toml")
+    Fs, CRs, n_seeds = [0.2, 0.4, 0.6, 0.8], [0.1, 0.3, 0.5, 0.9], 4
+    if args.quick:
+        s = dataclasses.replace(s, planner=dataclasses.replace(s.planner, population=10, generations=5))
+        Fs, CRs, n_seeds = [0.4, 0.8], [0.5], 2
+    p, m = s.planner, C.machine()
+    gens = p.generations
+    base = fdsjax.PairsProblem.from_scenario(s)
+
+    def one(pa, F, CR, key):
+        if args.algorithm == "de":
+            solver = fdsjax.DE("rand1", population=p.population, F=F, CR=CR)
+        else:
+            solver = fdsjax.ADEA(population=p.population, groups=p.groups,
+                                 F=jnp.full(3, F), CR=jnp.full(3, CR))
+        prob = eqx.tree_at(lambda q: q.pa, base, pa)
+        sol = fdsjax.solve_pairs(prob, solver, key=key, generations=gens)
+        return sol.fitness[0, 0], sol.feasible[0, 0]
+
+    pas = jnp.asarray(list(PAS.values()), jnp.float32)
+    F, CR = jnp.asarray(Fs, jnp.float32), jnp.asarray(CRs, jnp.float32)
+    seeds = list(range(n_seeds))
+    keys = jr.wrap_key_data(jnp.stack([jr.key_data(jr.key(3000 + k)) for k in seeds]))
+    grid = one
+    for axis in range(4)[::-1]:  # vmap over seeds, then CR, F, Pa (outermost)
+        grid = jax.vmap(grid, tuple(0 if a == axis else None for a in range(4)))
+    grid = eqx.filter_jit(grid)
+    compiled, t_cv = C.compile_aot(grid, pas, F, CR, keys)
+    (cost, feas), t_first = C.timed(compiled, pas, F, CR, keys)
+    _, t_v = C.timed(compiled, pas, F, CR, keys)  # warm: the first call also moves the inputs
+    cost, feas = np.asarray(cost), np.asarray(feas)  # [P, F, CR, S]
+
+    single = eqx.filter_jit(one)
+    c1, t_cl = C.compile_aot(single, pas[0], F[0], CR[0], keys[0])
+    loop_cost = np.zeros_like(cost)
+    t0 = time.perf_counter()
+    for i, j, k, l in itertools.product(*(range(n) for n in cost.shape)):
+        f, _ = c1(pas[i], F[j], CR[k], keys[l])
+        loop_cost[i, j, k, l] = float(f)  # float() waits for the result, as a user's loop would
+    t_l = time.perf_counter() - t0
+    agree = float(np.max(np.abs(loop_cost - cost) / np.maximum(np.abs(cost), 1.0)))
+    n = cost.size
+    figs = figures(out, cost, feas, Fs, CRs, args.algorithm)
+    mean = cost.mean(axis=-1)
+    bi = np.unravel_index(np.argmin(mean), mean.shape)
+    md = ["# Sweep: Pa x (F, CR) x seeds in one compiled call", "",
+          __doc__.split("\n\n", 2)[2].strip(), "",
+          f"Grid: Pa {list(PAS)} x F {Fs} x CR {CRs} x {n_seeds} seeds = {n} runs of "
+          f"{'DE/rand/1/bin' if args.algorithm == 'de' else 'ADEA (one F, CR for all strategies)'}, "
+          f"population {p.population}, {gens} generations.", "",
+          C.md_table(["way", "compile (s)", "run (s)", "per run (ms)"],
+                     [["one vmapped call (second call; first: %.2f s)" % t_first, t_cv, t_v,
+                       1000 * t_v / n],
+                      ["Python loop over one compiled run", t_cl, t_l, 1000 * t_l / n]]), "",
+          f"Speed-up of the vmapped call: {t_l / t_v:.1f}x (same machine, same process, loop "
+          f"right after). The loop reproduces the vmapped costs to a relative {agree:.1e}.", "",
+          f"Lowest mean cost: Pa {list(PAS)[bi[0]]}, F = {Fs[bi[1]]}, CR = {CRs[bi[2]]}: "
+          f"{mean[bi]:.2f}; at Table 2's F = 0.4, CR = 0.5 (where on the grid): "
+          + (", ".join(f"Pa {nm} {mean[i, Fs.index(0.4), CRs.index(0.5)]:.2f}" for i, nm in enumerate(PAS))
+             if 0.4 in Fs and 0.5 in CRs else "not on this grid") + ".", "",
+          C.machine_line(m), "", "Figures: " + ", ".join(f"![{x}]({x})" for x in figs)]
+    data = dict(machine=m, settings=dataclasses.asdict(p), algorithm=args.algorithm, pa=PAS,
+                F=Fs, CR=CRs, seeds=[3000 + k for k in seeds], cost=cost, feasible=feas,
+                loop_cost=loop_cost, time=dict(vmapped_compile_s=t_cv, vmapped_run_s=t_v,
+                                               loop_compile_s=t_cl, loop_run_s=t_l))
+    C.write_results(out, "\n".join(md) + "\n", data)
+    print("\n".join(md))
+
+
+def figures(out: Path, cost, feas, Fs, CRs, algorithm):
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    P = cost.shape[0]
+    fig, axs = plt.subplots(2, P, figsize=(4 * P, 7), squeeze=False)
+    mean, ok = cost.mean(-1), feas.mean(-1)
+    for i, nm in enumerate(PAS):
+        for row, (val, lab, cmap) in enumerate(((mean, "mean cost", "viridis_r"),
+                                                (ok, "feasible share", "RdYlGn"))):
+            ax = axs[row, i]
+            im = ax.imshow(val[i], origin="lower", cmap=cmap, aspect="auto")
+            ax.set_xticks(range(len(CRs)), [str(c) for c in CRs])
+            ax.set_yticks(range(len(Fs)), [str(f) for f in Fs])
+            ax.set_xlabel("CR")
+            ax.set_ylabel("F")
+            ax.set_title(f"Pa {nm}: {lab}")
+            for (a, b), v in np.ndenumerate(val[i]):
+                ax.text(b, a, f"{v:.0f}" if row == 0 else f"{v:.2f}", ha="center", va="center",
+                        fontsize=7, color="w" if row == 0 else "k")
+            fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.suptitle(f"Sweep ({algorithm}): Experiment 1's pair")
+    return [C.savefig(fig, out / "heatmap.png")]
+
+
+if __name__ == "__main__":
+    main()
