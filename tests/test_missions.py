@@ -156,3 +156,31 @@ def test_waypoints_pack_as_mission_item_int_across_the_antimeridian(tmp_path):
         msg.pack(m)  # raises struct.error on an int32 overflow
     assert min(lons) < -179 and max(lons) > 179  # it does cross the antimeridian
     assert len(lons) == 1 + 50  # home, then (no mission.samples here) 50 evenly spaced samples
+
+
+@pytest.mark.slow
+def test_a_users_geographic_scenario_plans_and_verifies(tmp_path, capsys):
+    """configs/geo_example.toml: lon/lat + AGL over the built-in DEM, radars of 2.5-3 km, a
+    no-fly zone, km/h speeds, no planner settings: a feasible plan that verify finds clean."""
+    import json
+    from pathlib import Path
+
+    cfg = Path(__file__).resolve().parents[1] / "configs" / "geo_example.toml"
+    out = tmp_path / "geo"
+    rc = main(["run", str(cfg), "--out", str(out), "--no-figures", "--quiet"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.out + cap.err
+    assert "planner.pa = " in cap.err  # the derived defaults are printed
+    doc = json.loads((out / "plan.json").read_text())
+    assert doc["feasible"] and doc["violations"] == []
+    assert set(doc["planner"]["derived"]) == {"pa", "aux_offset", "ceiling", "samples"}
+    assert verify_plan(out) == []
+    assert main(["verify", str(out)]) == 0
+    for r in doc["routes"]:
+        m = r["mission"]
+        assert m["min_terrain_clearance"] >= -1e-6  # legs above ground (ends on the ground ok)
+        assert m["max_agl"] <= 1.2 + 1e-3
+        # Outside every threat, within the plan contract's tolerance (REL_TOL of the radius).
+        assert all(d is None or d >= 2.0 * (1 - 2e-4) for d in m["nofly_distance"])
+        assert all(d >= rad["radius"] * (1 - 2e-4)
+                   for d, rad in zip(m["radar_distance"], doc["scenario"]["radars"]))
