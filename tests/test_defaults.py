@@ -1,0 +1,96 @@
+"""Planner defaults derived from the scenario, and the warnings a valid scenario earns.
+
+The expected values are worked out by hand from the rule in configs/README.md ("Derived
+defaults") for geometries simple enough to do so.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from fdsjax import Scenario
+
+
+def _d(unit="km", s=1.0, **planner):
+    """One UAV 120 km east of its mission point, a radar 5 km off the line; s scales lengths."""
+    return {
+        "unit": unit,
+        "terrain": {"source": "flat", "fit_box": [0, 200 * s, 0, 100 * s]},
+        "uav": [{"start": [10 * s, 50 * s, 5 * s], "max_range": 1000 * s, "speed": [20 * s, 40 * s],
+                 "max_time": 50, "payload": 1}],
+        "target": [{"position": [130 * s, 50 * s, 5 * s]}],
+        "radar": [{"center": [70 * s, 55 * s, 0], "radius": 10 * s}],
+        "planner": {"key_points": 5, **planner},
+    }
+
+
+def test_the_rule_by_hand():
+    s = Scenario.from_dict(_d())
+    p = s.planner
+    # spacing 120 / 6 = 20; dx = 20/3; dy = max(20/3, 1.25*10 - 5); dz = 20/6 (flat: no relief)
+    np.testing.assert_allclose(p.pa, [20 / 3, 7.5, 20 / 6])
+    np.testing.assert_allclose(p.aux_offset, [20 / 3, 0, 20 / 6])
+    np.testing.assert_allclose(p.ceiling, 5 + 2 * 20 / 6)
+    assert p.samples == 48  # flat terrain
+    assert p.derived == ("pa", "aux_offset", "ceiling", "samples")
+    assert s.warnings == ()
+
+
+def test_the_rule_follows_the_unit():
+    km = Scenario.from_dict(_d()).planner
+    m = Scenario.from_dict(_d(unit="m", s=1000.0)).planner
+    np.testing.assert_allclose(m.pa, np.array(km.pa) * 1000, rtol=1e-9)
+    np.testing.assert_allclose(m.aux_offset, np.array(km.aux_offset) * 1000, rtol=1e-9)
+    np.testing.assert_allclose(m.ceiling, km.ceiling * 1000, rtol=1e-9)
+
+
+def test_given_values_are_kept_and_only_the_rest_derived():
+    s = Scenario.from_dict(_d(pa=[3, 30, 2], samples=64))
+    assert s.planner.pa == (3, 30, 2) and s.planner.samples == 64
+    assert s.planner.derived == ("aux_offset", "ceiling")
+    np.testing.assert_allclose(s.planner.aux_offset, [3, 0, 1.5])  # from the given Pa
+    np.testing.assert_allclose(s.planner.ceiling, 5 + 2 * 2)
+
+
+def test_the_airspace_caps_the_key_points():
+    d = _d()
+    d["airspace"] = {"ceiling": 9.0, "max_agl": 6.0}
+    p = Scenario.from_dict(d).planner
+    assert p.pa[2] == pytest.approx(3.0)  # half the AGL band
+    assert p.ceiling == pytest.approx(6.0)  # terrain 0 + max_agl, below the airspace ceiling
+
+
+def test_samples_follow_the_terrain_cell():
+    d = _d()
+    d["terrain"] = {"source": "builtin", "fit_box": [0, 200, 0, 100], "height_range": [0, 1]}
+    s = Scenario.from_dict(d)
+    cell = min(float(s.terrain.dx), float(s.terrain.dy))
+    assert s.planner.samples == min(256, int(np.ceil(120 / cell)) + 1)
+
+
+def test_round_trip_derives_again():
+    s = Scenario.from_dict(_d(pa=[3, 30, 2]))
+    again = Scenario.from_dict(s.to_dict())
+    assert again == s
+
+
+def test_a_domain_narrower_than_a_threat_warns():
+    s = Scenario.from_dict(_d(pa=[6, 2, 1]))
+    (w,) = s.warnings
+    assert w.startswith("radar[0] (radius 10 km) blocks 1 of 1 UAV-mission-point pairs")
+    assert "pa[1] >= 7.5 would" in w
+    # Over the radar's top (z 10) the domain can get past it: no warning.
+    d = _d(pa=[6, 2, 20], ceiling=40)
+    assert Scenario.from_dict(d).warnings == ()
+    # A full-space domain is not bounded by Pa.
+    assert Scenario.from_dict(_d(pa=[6, 2, 1], domain="full")).warnings == ()
+
+
+def test_a_weak_radar_warns():
+    d = copy.deepcopy(_d())
+    d["radar"][0]["k"] = 0.5
+    (w,) = Scenario.from_dict(d).warnings
+    assert w.startswith("radar[0].k = 0.5 is 0.05 x its radius 10")
