@@ -76,6 +76,9 @@ in time between samples. Every measurement below is **exact on that polyline** (
 ``ceiling``
     Highest trajectory ``z`` above the lower of ``planner.ceiling`` (Alg. 3's key-point cap)
     and ``scenario.airspace.ceiling`` (each checked when the plan gives it).
+``reported_mission``
+    ``uav<i>.waypoints`` does not fly the checked legs: its NAV_WAYPOINT rows after home are
+    not the samples ``mission.samples`` names (count, altitude; x and y in a local frame).
 mission legs
     The straight legs a flight controller flies, home then the trajectory samples
     ``routes[k].mission.samples`` (what ``uav<i>.waypoints`` holds), get the same terrain,
@@ -140,6 +143,7 @@ __all__ = [
 
 #: Checks of the plan against itself (its reports, its trajectory ends): no plan reports them.
 REPORT_CHECKS = (
+    "reported_mission",
     "reported_clearance",
     "reported_heading",
     "reported_length",
@@ -825,7 +829,50 @@ def verify_plan(out_dir: str | os.PathLike, *, tol: float = REL_TOL) -> list[dic
         raise PlanError([f"{folder}: not a folder"], source=str(folder))
     doc = load_plan(folder / "plan.json")
     grid = read_terrain(folder / doc["scenario"]["terrain"], unit=doc["units"]["length"])
-    return verify_document(doc, grid, tol=tol)
+    return verify_document(doc, grid, tol=tol) + _mission_files(folder, doc)
+
+
+_UNIT_M = {"km": 1000.0, "m": 1.0}
+
+
+def _mission_files(folder: Path, doc: dict) -> list[dict]:
+    """Each ``uav<i>.waypoints`` flies the legs that were checked: ``reported_mission``.
+
+    The NAV_WAYPOINT rows after home must be the trajectory samples ``mission.samples``
+    names, one row each, at their altitude (metres); in a local frame their x and y too
+    (a global frame's latitude and longitude are not re-derived here).
+    """
+    out: list[dict] = []
+    k = _UNIT_M.get(doc["units"]["length"], 1.0)
+    for r in doc["routes"]:
+        i, j = r["uav"], r["target"]
+        path = folder / f"uav{i}.waypoints"
+        ms = r.get("mission")
+        if not path.exists() or ms is None or "samples" not in ms:
+            continue
+        rows = [line.split("\t") for line in path.read_text(encoding="utf-8").splitlines()[1:]]
+        try:
+            nav = [(int(q[2]), float(q[8]), float(q[9]), float(q[10]))
+                   for q in rows if len(q) == 12 and int(q[3]) == 16][1:]  # after home
+        except ValueError:
+            nav = None
+        want = np.asarray(r["trajectory"], dtype=np.float64)[np.asarray(ms["samples"])] * k
+        if nav is None or len(nav) != len(want):
+            _viol(out, "reported_mission", i, j, -1 if nav is None else len(nav), len(want),
+                  f"UAV {i} -> mission point {j}: {path.name} has "
+                  f"{'unreadable' if nav is None else len(nav)} waypoint rows after home, the "
+                  f"plan's mission has {len(want)}")
+            continue
+        got = np.array([[x, y, z] for _, x, y, z in nav])
+        local = np.array([f == 4 for f, *_ in nav])
+        err = np.abs(got[:, 2] - want[:, 2])
+        err = np.where(local, np.maximum(err, np.abs(got[:, :2] - want[:, :2]).max(axis=1)), err)
+        worst = int(np.argmax(err))
+        if err[worst] > 1e-6 * max(1.0, float(np.abs(want).max())):
+            _viol(out, "reported_mission", i, j, float(err[worst]), 0.0,
+                  f"UAV {i} -> mission point {j}: {path.name} waypoint {worst + 1} is "
+                  f"{_fmt(err[worst])} m from the trajectory sample the plan's mission names")
+    return out
 
 
 def compare_with_reported(found: list[dict], reported: list[dict]) -> list[dict]:

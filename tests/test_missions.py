@@ -71,8 +71,17 @@ def test_chosen_waypoints_keep_the_legs_out_of_the_zone(tmp_path, initial):
     folder = _write(doc, scen, tmp_path / "ok")
     assert verify_plan(folder) == []
     # The mission file flies exactly those samples (home, speed, then one row each).
-    rows = (folder / "uav0.waypoints").read_text().splitlines()[1:]
-    assert len(rows) == 2 + len(s)
+    path = folder / "uav0.waypoints"
+    rows = path.read_text().splitlines()
+    assert len(rows) == 1 + 2 + len(s)
+    # A mission file that does not fly the checked legs is found: a row dropped, a row moved.
+    path.write_text("\n".join(rows[:5] + rows[6:]) + "\n")
+    assert [v["constraint"] for v in verify_plan(folder)] == ["reported_mission"]
+    moved = rows[5].split("\t")
+    moved[10] = str(float(moved[10]) - 300.0)
+    path.write_text("\n".join(rows[:5] + ["\t".join(moved)] + rows[6:]) + "\n")
+    (v,) = verify_plan(folder)
+    assert v["constraint"] == "reported_mission" and v["value"] == pytest.approx(300.0)
 
 
 def test_a_corner_cutting_thinning_is_found_by_verify(tmp_path, capsys):
