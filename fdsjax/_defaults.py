@@ -176,5 +176,7 @@ def domain_warnings(s) -> list[str]:
             f"from its straight line): the feasible domain reaches planner.pa[1] = {dy:g} across "
             f"and not over it, so the path cannot get past it inside its domain "
             f"(pa[1] >= {_THREAT_CLEARANCE * radius - d[i, j]:.4g} would; leave pa out to derive it)"
+            + ("; planner.domain_growth may still find a path in a wider domain"
+               if getattr(p, "domain_growth", False) else "")
         )
     return out
