@@ -138,13 +138,23 @@ def routes_call(base, solver, generations: int, uav, tgt):
     return eqx.filter_jit(jax.vmap(jax.vmap(per_seed, (None, 0)), (0, None)))
 
 
+#: --quick: the smallest sizes that still run every code path (compile time dominates).
+QUICK = dict(population=10, generations=5, key_points=2, candidates=2, samples=8)
+
+
+def quick_scenario(s):
+    """``s`` with the planner shrunk to :data:`QUICK`."""
+    import dataclasses
+
+    return dataclasses.replace(s, planner=dataclasses.replace(s.planner, **QUICK))
+
+
 def start(doc: str, name: str, argv=None, *, seeds: int | None = None, quick_seeds: int = 2,
           config: str | None = None):
     """Parse the common options (--quick, --out, and --seeds when ``seeds`` is given) and load
     ``configs/<config or name>.toml``; --quick shrinks the planner to population 10, 5
-    generations. Returns (args, out folder, scenario)."""
+    generations (:data:`QUICK`). Returns (args, out folder, scenario)."""
     import argparse
-    import dataclasses
 
     ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes (the test's smoke run)")
@@ -155,7 +165,7 @@ def start(doc: str, name: str, argv=None, *, seeds: int | None = None, quick_see
     out = Path(args.out or ROOT / "results" / (f"{name}-quick" if args.quick else name))
     s = fdsjax.load_scenario(ROOT / "configs" / f"{config or name}.toml")
     if args.quick:
-        s = dataclasses.replace(s, planner=dataclasses.replace(s.planner, population=10, generations=5))
+        s = quick_scenario(s)
         if seeds is not None:
             args.seeds = quick_seeds
     return args, out, s

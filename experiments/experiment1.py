@@ -129,7 +129,7 @@ def main(argv=None) -> None:
     s = fdsjax.load_scenario(C.ROOT / "configs" / "experiment1.toml")
     m = C.machine()
     if args.quick:
-        s = dataclasses.replace(s, planner=dataclasses.replace(s.planner, population=10, generations=10))
+        s = C.quick_scenario(s)
         res, reps = (2,), 2
     else:
         res, reps = tuple(PAPER), 20
@@ -165,11 +165,17 @@ def main(argv=None) -> None:
            f"penalties) on the paper's nominal km; the paper's are ~600. Across Re our average "
            f"cost varies by {spread:.2f} (paper: 7.83); per-copy time is "
            + ", ".join(f"{1000 * v:.1f} ms (Re = {k})" for k, v in tpc.items())
-           + ", i.e. the batch time grows with Re as in the paper, but far below its seconds.",
+           + "; the run time grows with Re as in the paper ("
+           + ", ".join(f"{float(np.mean(v['run_s'])):.2f} s" for v in first.values())
+           + " here against " + ", ".join(f"{PAPER[int(k)][0]} s" for k in first if int(k) in PAPER)
+           + " there).",
            "- The paper's optimal-solution rate falls from 91% to 76% with Re; ours is computed "
            "per solution, so it has no reason to depend on Re (the copies are independent).",
            "- Feasibility as flown and by the key-point test differ when the spline between "
-           "feasible key points cuts a threat or the terrain.", "",
+           "feasible key points cuts a threat or the terrain: with the paper's Pa = [10, 10, 5] "
+           "every box lies along the straight U1 -> T1 line; the key points can sit outside every "
+           "threat while the spline between them still cuts one (issue 5's domain growth widens "
+           "the boxes where that happens).", "",
            C.machine_line(m), ""]
     out.mkdir(parents=True, exist_ok=True)
     md += ["Figures: " + ", ".join(f"![{n}]({n})" for n in figures(s, out, raw))]

@@ -20,7 +20,6 @@ configs/README.md; none were tuned towards the paper's numbers.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -53,11 +52,13 @@ def main(argv=None) -> None:
 
     s = fdsjax.load_scenario(ROOT / "configs" / "experiment2.toml")
     if args.quick:
-        s = dataclasses.replace(s, planner=dataclasses.replace(s.planner, population=10, generations=5))
+        s = C.quick_scenario(s)
     m = C.machine()
     timing: dict = {}
     t0 = time.perf_counter()
-    p = fdsjax.plan(s, key=fdsjax_key(args.seed), progress=print, timing=timing)
+    # --quick skips the exact enumeration of the 8! assignments (one compile less).
+    p = fdsjax.plan(s, key=fdsjax_key(args.seed), progress=print, timing=timing,
+                    exact=not args.quick)
     doc = fdsjax.plan_document(p, s, timing=timing)
     wall = time.perf_counter() - t0
     perm = np.asarray(p.perm)
@@ -73,7 +74,8 @@ def main(argv=None) -> None:
     text = "\n".join(rows) + (
         f"\n\nOur Eq. (11) objective {o['total']:.2f} (distance {o['distance']:.2f} km, "
         f"time {o['time']:.3f} h, penalty {o['penalty']:.0f}); exact optimum "
-        f"{o['exact_optimum']:.2f}; feasible: {doc['feasible']}, "
+        f"{o['exact_optimum'] if o['exact_optimum'] is None else round(o['exact_optimum'], 2)}; "
+        f"feasible: {doc['feasible']}, "
         f"{len(doc['violations'])} violations; {nfeas} of 64 pair paths feasible as flown.\n\n"
         f"Planning time: paper {PAPER_TIME_S} s (MATLAB R2016a); ours {wall:.1f} s wall = "
         f"compile {timing['compile_s']:.1f} s + run {timing['run_s']:.1f} s (seed {args.seed}).\n"

@@ -46,6 +46,8 @@ PAPER = {
     "FS-ADEA": ([315.66, 650.21, 953.43, 766.61, 562.86, 679.52, 483.57, 397.81], 343.93),
 }
 ALGOS = ("FDS-ADEA", "FS-ADEA", "MSFDE", "MOGA", "DE/rand/1")
+# --quick (the smoke test) runs two: ADEA's code path and the multi-objective one.
+QUICK_ALGOS = ("FDS-ADEA", "MOGA")
 
 
 def solver_for(name, p):
@@ -65,12 +67,13 @@ def effect(a, b):
 
 def main(argv=None) -> None:
     args, out, s = C.start(__doc__, "experiment4", argv, seeds=30, quick_seeds=3)
+    algos = QUICK_ALGOS if args.quick else ALGOS
     p, m = s.planner, C.machine()
     uav, tgt = C.table5_routes(s)
     seeds = list(range(args.seeds))
     keys = jnp.stack([jr.key_data(jr.key(1000 + k)) for k in seeds])
     res = {}
-    for name in ALGOS:
+    for name in algos:
         solver, domain = solver_for(name, p)
         base = fdsjax.PairsProblem.from_scenario(s, domain=domain)
         call = C.routes_call(base, solver, p.generations, uav, tgt)
@@ -86,22 +89,22 @@ def main(argv=None) -> None:
         print(f"{name}: total {r['cost'].sum(1).mean():.2f} +- {r['cost'].sum(1).std():.2f}, "
               f"{t:.1f} s for {len(seeds)} seeds (compile {t_c:.1f} s)")
     order = np.argsort(tgt)  # route index of mission point 0..7
-    header = ["mission point"] + [f"{a} ours" for a in ALGOS] + [f"{a} paper" for a in PAPER]
+    header = ["mission point"] + [f"{a} ours" for a in algos] + [f"{a} paper" for a in PAPER]
     rows = []
     for j in range(8):
-        rows.append([f"T{j + 1}"] + [float(res[a]["cost"][:, order[j]].mean()) for a in ALGOS]
+        rows.append([f"T{j + 1}"] + [float(res[a]["cost"][:, order[j]].mean()) for a in algos]
                     + [PAPER[a][0][j] for a in PAPER])
-    rows.append(["total (mean of run totals)"] + [float(res[a]["cost"].sum(1).mean()) for a in ALGOS]
+    rows.append(["total (mean of run totals)"] + [float(res[a]["cost"].sum(1).mean()) for a in algos]
                 + [float(np.sum(PAPER[a][0])) for a in PAPER])
-    rows.append(["total, std over seeds"] + [float(res[a]["cost"].sum(1).std(ddof=1)) if len(seeds) > 1 else 0.0 for a in ALGOS]
+    rows.append(["total, std over seeds"] + [float(res[a]["cost"].sum(1).std(ddof=1)) if len(seeds) > 1 else 0.0 for a in algos]
                 + ["-"] * len(PAPER))
-    rows.append(["routes feasible as flown"] + [f"{100 * res[a]['feasible'].mean():.0f}%" for a in ALGOS]
+    rows.append(["routes feasible as flown"] + [f"{100 * res[a]['feasible'].mean():.0f}%" for a in algos]
                 + ["-"] * len(PAPER))
-    rows.append(["time per seed (s)"] + [res[a]["per_seed_s"] for a in ALGOS] + [PAPER[a][1] for a in PAPER])
-    rows.append(["compile (s)"] + [res[a]["compile_s"] for a in ALGOS] + ["-"] * len(PAPER))
+    rows.append(["time per seed (s)"] + [res[a]["per_seed_s"] for a in algos] + [PAPER[a][1] for a in PAPER])
+    rows.append(["compile (s)"] + [res[a]["compile_s"] for a in algos] + ["-"] * len(PAPER))
     fds = res["FDS-ADEA"]["cost"].sum(1)
     trows, tests = [], {}
-    for a in ALGOS[1:]:
+    for a in algos[1:]:
         other = res[a]["cost"].sum(1)
         z, pv = stats.ranksums(fds, other)
         a12 = effect(fds, other)
@@ -111,14 +114,28 @@ def main(argv=None) -> None:
     ttable = C.md_table(["comparison", "FDS-ADEA mean total", "peer mean total", "rank-sum z",
                          "p-value", "effect r = z/sqrt(n)", "A12 = P(FDS-ADEA lower)"], trows)
     figs = figures(s, out, res, uav, tgt)
-    best = min(ALGOS, key=lambda a: res[a]["cost"].sum(1).mean())
-    t_ratio = res["FDS-ADEA"]["per_seed_s"] / res["FS-ADEA"]["per_seed_s"]
-    claim1 = (bool(fds.mean() < res["FS-ADEA"]["cost"].sum(1).mean() and tests["FS-ADEA"]["p"] < 0.05),
-              bool(t_ratio < 0.9))
-    beats = {a: bool(fds.mean() < res[a]["cost"].sum(1).mean() and tests[a]["p"] < 0.05)
-             for a in ("MSFDE", "MOGA")}
-    claim2 = all(beats.values())
-    feas = {a: 100 * float(res[a]["feasible"].mean()) for a in ALGOS}
+    best = min(algos, key=lambda a: res[a]["cost"].sum(1).mean())
+    mean = {a: float(res[a]["cost"].sum(1).mean()) for a in algos}
+    fs = "FS-ADEA" in res
+    t_ratio = res["FDS-ADEA"]["per_seed_s"] / res["FS-ADEA"]["per_seed_s"] if fs else float("nan")
+    claim1 = (bool(fs and fds.mean() < mean["FS-ADEA"] and tests["FS-ADEA"]["p"] < 0.05),
+              bool(fs and t_ratio < 0.9))
+    beats = {a: bool(fds.mean() < mean[a] and tests[a]["p"] < 0.05)
+             for a in ("MSFDE", "MOGA") if a in res}
+    claim2 = len(beats) == 2 and all(beats.values())
+    feas = {a: 100 * float(res[a]["feasible"].mean()) for a in algos}
+    fs_line = (f"- Claim 1 (the feasible domain beats the full space), in cost (lower mean total, "
+               f"p < 0.05): {'confirmed' if claim1[0] else 'not confirmed'} ({fds.mean():.2f} vs "
+               f"{mean['FS-ADEA']:.2f}; routes feasible as flown "
+               f"{feas['FDS-ADEA']:.0f}% vs {feas['FS-ADEA']:.0f}%); in time (at least 10% faster): "
+               f"{'confirmed' if claim1[1] else 'not confirmed'} ({res['FDS-ADEA']['per_seed_s']:.2f} s vs "
+               f"{res['FS-ADEA']['per_seed_s']:.2f} s per seed, ratio {t_ratio:.2f}: both do the same "
+               "number of evaluations, so time can differ only through the cost of one evaluation)."
+               ) if fs else "- Claim 1: FS-ADEA not run (--quick)."
+    c2_line = (f"- Claim 2 (ADEA beats MSFDE and MOGA at equal budget: lower mean total, p < 0.05): "
+               f"{'confirmed' if claim2 else 'not confirmed'}: "
+               + ", ".join(f"vs {a} {'yes' if v else 'no'} (p = {tests[a]['p']:.2g})"
+                           for a, v in beats.items()) + ".")
     md = ["# Experiment 4: FDS-ADEA against FS-ADEA, MSFDE, MOGA and DE/rand/1 (Figure 16)", "",
           __doc__.split("\n\n", 2)[2].strip(), "",
           f"Settings: population {p.population}, {p.generations} generations, {len(seeds)} seeds "
@@ -129,22 +146,16 @@ def main(argv=None) -> None:
           "## Wilcoxon rank-sum test of the run totals (scipy.stats.ranksums)", "", ttable, "",
           "## Differences, in words", "",
           f"- Lowest mean total here: {best}. The paper's order is FDS-ADEA < MSFDE < MOGA < FS-ADEA.",
-          f"- Claim 1 (the feasible domain beats the full space), in cost (lower mean total, "
-          f"p < 0.05): {'confirmed' if claim1[0] else 'not confirmed'} ({fds.mean():.2f} vs "
-          f"{res['FS-ADEA']['cost'].sum(1).mean():.2f}; routes feasible as flown "
-          f"{feas['FDS-ADEA']:.0f}% vs {feas['FS-ADEA']:.0f}%); in time (at least 10% faster): "
-          f"{'confirmed' if claim1[1] else 'not confirmed'} ({res['FDS-ADEA']['per_seed_s']:.2f} s vs "
-          f"{res['FS-ADEA']['per_seed_s']:.2f} s per seed, ratio {t_ratio:.2f}: both do the same "
-          "number of evaluations, so time can differ only through the cost of one evaluation).",
-          f"- Claim 2 (ADEA beats MSFDE and MOGA at equal budget: lower mean total, p < 0.05): "
-          f"{'confirmed' if claim2 else 'not confirmed'}: vs MSFDE "
-          f"{'yes' if beats['MSFDE'] else 'no'} (p = {tests['MSFDE']['p']:.2g}), vs MOGA "
-          f"{'yes' if beats['MOGA'] else 'no'} (p = {tests['MOGA']['p']:.2g}).",
+          fs_line,
+          c2_line,
           "- Where a route cannot be feasible inside its domain (radar or no-fly zone across the "
           "straight line with Pa too small to go round), every DE ends at the same penalised "
           "optimum, which is why the DE variants agree to within a few units per route.",
           "- The paper's times (15 to 344 s) differ by more than 20x between solvers at an equal "
-          "budget; here every solver does the same number of evaluations and the times are close.",
+          "budget; here every solver does the same number of evaluations and the slowest takes "
+          f"{max(r['per_seed_s'] for r in res.values()) / min(r['per_seed_s'] for r in res.values()):.1f}x "
+          "the time of the fastest (MOGA's Pareto ranking and niche counts are O(NP^2) per "
+          "generation).",
           "", C.machine_line(m), "",
           "Figures: " + ", ".join(f"![{n}]({n})" for n in figs)]
     data = dict(machine=m, settings=dataclasses.asdict(p), seeds=[1000 + k for k in seeds],
@@ -183,7 +194,7 @@ def figures(s, out: Path, res, uav, tgt):
     ax.set_ylabel("run total (8 routes)")
     ax.set_title("Run totals over seeds")
     names.append(C.savefig(fig, out / "totals_boxplot.png"))
-    for a in ("FDS-ADEA", "FS-ADEA"):
+    for a in [a for a in ("FDS-ADEA", "FS-ADEA") if a in res]:
         routes = [(int(i), int(j), t) for i, j, t in zip(uav, tgt, res[a]["trajectory"])]
         ax = fdsjax.plot.scenario_3d(s, routes, title=f"{a}: seed 0 routes")
         names.append(C.savefig(ax.figure, out / f"routes_{a.lower()}.png"))

@@ -44,7 +44,7 @@ def main(argv=None) -> None:
     s = fdsjax.load_scenario(C.ROOT / "configs" / "experiment1.toml")
     Fs, CRs, n_seeds = [0.2, 0.4, 0.6, 0.8], [0.1, 0.3, 0.5, 0.9], 4
     if args.quick:
-        s = dataclasses.replace(s, planner=dataclasses.replace(s.planner, population=10, generations=5))
+        s = C.quick_scenario(s)
         Fs, CRs, n_seeds = [0.4, 0.8], [0.5], 2
     p, m = s.planner, C.machine()
     gens = p.generations

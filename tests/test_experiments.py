@@ -1,14 +1,15 @@
 """The experiment scripts run end to end in their --quick mode (tiny sizes) and write their
-results: results.md with our table and the paper's, results.json without NaN/inf, PNG figures.
+results: results.md with our table and the paper's, results.json without NaN/inf, PNG figures
+linked from results.md.
 
-Slow (each script compiles its solvers: ~1-5 min together on a 2-core machine), so marked
-slow; CI still runs it, which keeps the scripts working.
+All five run in this one process (their ``main(argv)``), so jax is imported once; compile
+time dominates, so --quick shrinks the planner to population 10, 5 generations, 2 key points,
+8 samples (experiments/_common.py QUICK) and Experiment 4 runs two of its five solvers.
 """
 
+import importlib
 import json
 import math
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -33,20 +34,22 @@ def _finite(x):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", list(SCRIPTS))
-def test_quick_mode_writes_results(name, tmp_path):
-    out = tmp_path / name
-    env = dict(os.environ, PYTHONPATH=str(ROOT), MPLBACKEND="Agg")
-    r = subprocess.run([sys.executable, str(ROOT / "experiments" / f"{name}.py"), "--quick",
-                        "--out", str(out)], capture_output=True, text=True, env=env, timeout=900)
-    assert r.returncode == 0, r.stderr[-3000:]
-    md = (out / "results.md").read_text()
-    for needle in SCRIPTS[name]:
-        assert needle in md, (name, needle)
-    assert "shared" in md  # times carry the machine note
-    data = json.loads((out / "results.json").read_text())
-    assert _finite(data) and data["machine"]["cores"] >= 1
-    pngs = sorted(out.glob("*.png"))
-    assert pngs and all(p.stat().st_size > 1000 for p in pngs)
-    for p in pngs:  # every figure is linked from results.md
-        assert p.name in md, p.name
+def test_quick_modes_write_results(tmp_path, monkeypatch, capsys):
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    for name, needles in SCRIPTS.items():
+        out = tmp_path / name
+        module = importlib.import_module(name)
+        module.main(["--quick", "--out", str(out)])
+        md = (out / "results.md").read_text()
+        for needle in needles:
+            assert needle in md, (name, needle)
+        assert "shared" in md  # times carry the machine note
+        data = json.loads((out / "results.json").read_text())
+        assert _finite(data) and data["machine"]["cores"] >= 1
+        pngs = sorted(out.glob("*.png"))
+        assert pngs and all(p.stat().st_size > 1000 for p in pngs), name
+        for p in pngs:  # every figure is linked from results.md
+            assert p.name in md, (name, p.name)
+    capsys.readouterr()
+    for name in SCRIPTS:
+        sys.modules.pop(name, None)
