@@ -34,6 +34,7 @@ from ._outdir import atomic_output_dir as atomic_output_dir
 from ._pairs import (
     PairsProblem as PairsProblem,
     PairsSolution as PairsSolution,
+    check_pairs as check_pairs,
     solve_pairs as solve_pairs,
 )
 from ._path_cost import PathReport as PathReport, PathWeights as PathWeights
@@ -54,6 +55,7 @@ from ._scenario import (
     load_scenario as load_scenario,
 )
 from ._spline import bspline_eval as bspline_eval, bspline_matrix as bspline_matrix
+from ._bound import TerrainBound as TerrainBound
 from ._terrain import GeoRef as GeoRef, Terrain as Terrain, TerrainError as TerrainError
 from ._threats import Threats as Threats
 from ._verify import verify_plan as verify_plan

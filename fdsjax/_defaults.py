@@ -2,7 +2,7 @@
 
 `derive_planner` fills ``planner.pa``, ``aux_offset``, ``ceiling`` (Alg. 3's key-point
 cap) and ``samples`` when a file leaves them out, from the scenario itself: pair
-distances, threat sizes, terrain relief and cell size, all in the scenario's own unit, so
+distances, threat sizes and terrain relief (samples: a fixed 48), all in the scenario's own unit, so
 the same rule serves a paper-style km box and a real DEM in metres. The rule, with the
 paper's values it reproduces, is written once in ``configs/README.md`` ("Derived
 defaults"). `domain_warnings` lists what is valid but will not plan well (a domain
@@ -24,7 +24,7 @@ __all__ = ["DERIVABLE", "derive_planner", "derived_defaults", "domain_warnings"]
 DERIVABLE = ("pa", "aux_offset", "ceiling", "samples")
 
 _THREAT_CLEARANCE = 1.25  # Δy reaches 25 % past a threat's edge, so a path fits round it
-_MIN_SAMPLES, _MAX_SAMPLES = 48, 256
+_SEARCH_SAMPLES = 48
 _WEAK_RADAR_K = 0.1  # k/R below this: threat < 1e-4 on the scan edge
 
 
@@ -81,7 +81,6 @@ def derived_defaults(s, *, pa=None) -> dict:
     K = s.planner.key_points
     U, T = _pairs_xy(s)
     L = np.hypot(T[..., 0] - U[..., 0], T[..., 1] - U[..., 1])
-    L3 = np.linalg.norm(T - U, axis=-1)
     xmin, xmax, ymin, ymax = terrain.extent
     diag = math.hypot(xmax - xmin, ymax - ymin)
     # Key-point spacing of the typical pair; a floor keeps a target at its start meaningful.
@@ -109,12 +108,11 @@ def derived_defaults(s, *, pa=None) -> dict:
     cap = max(z_end, hi + air.min_clearance) + 2.0 * dz
     cap = min(cap, air.ceiling, hi + air.max_agl)
     cap = max(cap, z_end)
-    # About one sample per terrain cell along the longest pair, so that the search sees
-    # the terrain the exact check judges; flat terrain has nothing between samples.
-    cell = min(float(terrain.dx), float(terrain.dy))
-    flat = float(np.ptp(np.asarray(terrain.z))) == 0.0
-    n = _MIN_SAMPLES if flat else math.ceil(float(L3.max()) / cell) + 1
-    samples = int(np.clip(n, _MIN_SAMPLES, _MAX_SAMPLES))
+    # The search judges every segment between samples by a sound bound (configs/README.md,
+    # reading 21), so samples only tighten it: measured (benchmarks/bench_samples.py), the
+    # demo keeps 9/9 feasible pairs and the same lengths at 48, 96, 128 and 256 samples and
+    # Experiment 2 52/64 at 48 and 96, while the search costs ~1.1-2x more per doubling.
+    samples = _SEARCH_SAMPLES
     return {
         "pa": (dx, dy, dz),
         "aux_offset": (dx, 0.0, min(dz, 0.5 * dx)),

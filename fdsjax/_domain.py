@@ -14,7 +14,8 @@ reflect genes into [0, 1] after mutation, so every individual stays inside its d
 
 * key points are sorted by their along-track coordinate, so that overlapping boxes
   (Δx > half the box spacing) never make the route double back;
-* z is capped at the altitude ceiling (Alg. 3, line 8: ``if C(3) > 50, C(3) = 50``);
+* z is capped at the altitude ceiling (Alg. 3, line 8: ``if C(3) > 50, C(3) = 50``) and
+  at ``ground + max_agl`` (the scenario's height band; inf by default);
 * z is lifted to at least ``ground + min_clearance`` (the terrain-following correction:
   a key point is never placed under the mountain it is meant to hug).
 
@@ -52,7 +53,8 @@ class PairDomain(eqx.Module):
     frame: [3, 3] columns are the box axes (along, cross, up for the FDS domain).
     half: [3] half-widths of the box along the frame axes.
     along: [3] the horizontal unit vector U→T (for ordering the key points).
-    ceiling, min_clearance: scalars.
+    ceiling, min_clearance, max_agl: scalars (the key-point cap, and the height band above
+    the terrain the route keeps: ``max_agl`` is inf when the scenario has no upper band).
     """
 
     start: Float[Array, "3"]
@@ -64,6 +66,7 @@ class PairDomain(eqx.Module):
     along: Float[Array, "3"]
     ceiling: Float[Array, ""]
     min_clearance: Float[Array, ""]
+    max_agl: Float[Array, ""]
 
 
 def _section_frame(start, target):
@@ -88,6 +91,7 @@ def make_domain(
     min_clearance,
     n_key: int,
     full_box: Float[Array, "2 3"] | None = None,
+    max_agl=jnp.inf,
 ) -> PairDomain:
     """Build the feasible domain of one pair (Alg. 3).
 
@@ -97,6 +101,7 @@ def make_domain(
         aux_offset: [along, cross, up] offset of the auxiliary point from U.
         ceiling: altitude cap of key points (Alg. 3, line 8).
         min_clearance: key points are lifted to at least this height above the ground.
+        max_agl: key points are capped at this height above the ground (before the lift).
         n_key: K, the number of key points (static).
         full_box: when given ([[xmin, ymin, zmin], [xmax, ymax, zmax]]), full-space mode:
             every key point ranges over this whole box (FS-ADEA).
@@ -127,6 +132,7 @@ def make_domain(
         along=e_along,
         ceiling=jnp.asarray(ceiling, start.dtype),
         min_clearance=jnp.asarray(min_clearance, start.dtype),
+        max_agl=jnp.asarray(max_agl, start.dtype),
     )
 
 
@@ -134,8 +140,8 @@ def _place(dom: PairDomain, g: Float[Array, "K 3"], terrain) -> Float[Array, "K 
     """Unit-cube genes → points, ceiling cap and terrain lift (no ordering)."""
     local = (2.0 * g - 1.0) * dom.half
     pts = dom.centers + local @ dom.frame.T
-    z = jnp.minimum(pts[:, 2], dom.ceiling)
     ground = terrain.height(pts[:, :2])
+    z = jnp.minimum(jnp.minimum(pts[:, 2], dom.ceiling), ground + dom.max_agl)
     z = jnp.maximum(z, ground + dom.min_clearance)
     return pts.at[:, 2].set(z)
 

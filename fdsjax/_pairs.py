@@ -1,29 +1,54 @@
 """Plan every UAV–mission-point pair at once: one ``[pairs, population, genes]`` search.
 
 `PairsProblem` holds everything the search needs as array leaves (starts, targets, Pa,
-cost weights, terrain, threats, the B-spline bases); only sizes and the domain mode are
-static. `solve_pairs` vmaps one pair's DE (`fdsjax._de.solve`, a `lax.scan` over
-generations) over all N·M pairs; it is compiled once per shape, and `jax.vmap` over
-seeds, Pa, F/CR or weights works on it directly.
+cost weights, terrain and its range tables, threats, the B-spline bases, the growth
+ladder); only sizes and modes are static. `solve_pairs` vmaps one pair's DE
+(`fdsjax._de.solve`, a `lax.scan` over generations) over all N·M pairs; it is compiled
+once per shape, and `jax.vmap` over seeds, Pa, F/CR or weights works on it directly.
+
+**Domain growth** (``planner.domain_growth``, not in the paper): after the first search,
+when some pair's best path is infeasible, the `growth_batch` infeasible pairs of lowest
+fitness are searched again in every rung of a ladder of wider domains (Pa times each row
+of `GROWTH_LADDER`: the cross-track and vertical half-widths grow), all rungs of all those
+pairs in one vmapped DE; each keeps the cheapest feasible path among its rungs' (the
+shortest: Eq. 11 charges a pair its length). Shapes are static (the batch and the ladder
+are fixed per scenario shape); both stages run the same DE inside one `lax.while_loop` (traced
+and compiled once), and the growth stage is skipped at run time when every pair is feasible.
+
+`check_pairs` gives every pair the exact verdict of the plan's route checks (host side).
 """
 
 from __future__ import annotations
 
 import functools
+import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
-from jaxtyping import Array, Bool, Float, PRNGKeyArray
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
+from ._bound import TerrainBound
 from ._de import Problem, solve
 from ._domain import PairDomain, make_domain, sample_genes
-from ._path_cost import PathReport, PathWeights, path_fitness, path_objectives, path_report
+from ._path_cost import (
+    PathReport,
+    PathWeights,
+    SearchGeometry,
+    path_fitness,
+    path_objectives,
+    path_report,
+    search_geometry,
+)
 from ._spline import bspline_matrix
 
-__all__ = ["PairsProblem", "PairsSolution", "solve_pairs", "pair_domains"]
+__all__ = ["PairsProblem", "PairsSolution", "solve_pairs", "pair_domains", "check_pairs",
+           "GROWTH_LADDER"]
+
+#: Domain growth: each row multiplies Pa = [along, across, up] for one wider rung.
+GROWTH_LADDER = ((1.0, 1.5, 2.0), (1.0, 2.5, 3.0), (1.0, 4.0, 4.0))
 
 
 class PairsProblem(eqx.Module):
@@ -31,14 +56,19 @@ class PairsProblem(eqx.Module):
 
     starts: [N, 3] UAV departure points; targets: [M, 3] mission points; vmax: [N] top
     speeds (the pair flight time is length / vmax, the fastest the UAV may fly);
-    pa: [3] the feasible-domain half-widths; aux_offset: [3]; ceiling, min_clearance:
-    scalars; weights: path-cost weights; terrain, threats: the environment;
+    pa: [3] the feasible-domain half-widths; aux_offset: [3]; ceiling (the lower of
+    planner.ceiling and the airspace ceiling), min_clearance,
+    max_agl: scalars (key-point cap; the height band above the terrain, max_agl inf when
+    unbounded); weights: path-cost weights; terrain, threats: the environment;
+    geom: the terrain's range tables and the curve-vs-chord margin of the search samples
+    (`SearchGeometry`: the search penalises conservative bounds between samples);
+    growth: [G, 3] Pa multipliers of the growth ladder;
     search_threats: the threats the search sees, radii grown by ``planner.threat_margin``
     (the reports and feasibility flags always use the true ``threats``);
     full_box: [2, 3] the scenario box (used in full-space mode); basis: [S, C] B-spline
     basis used during the search; report_basis: [S_r, C] the denser basis of the reported
     trajectories. Static: n_key (K), n_candidates (Alg. 3 candidates per key point),
-    full_space (FS-ADEA when True).
+    full_space (FS-ADEA when True), domain_growth, growth_batch (pairs re-searched).
     """
 
     starts: Float[Array, "N 3"]
@@ -48,6 +78,7 @@ class PairsProblem(eqx.Module):
     aux_offset: Float[Array, "3"]
     ceiling: Float[Array, ""]
     min_clearance: Float[Array, ""]
+    max_agl: Float[Array, ""]
     weights: PathWeights
     terrain: eqx.Module
     threats: eqx.Module
@@ -55,9 +86,13 @@ class PairsProblem(eqx.Module):
     full_box: Float[Array, "2 3"]
     basis: Float[Array, "S C"]
     report_basis: Float[Array, "R C"]
+    geom: SearchGeometry
+    growth: Float[Array, "G 3"]
     n_key: int = eqx.field(static=True)
     n_candidates: int = eqx.field(static=True)
     full_space: bool = eqx.field(static=True)
+    domain_growth: bool = eqx.field(static=True, default=False)
+    growth_batch: int = eqx.field(static=True, default=0)
 
     @classmethod
     def from_scenario(
@@ -67,6 +102,7 @@ class PairsProblem(eqx.Module):
         domain: str | None = None,
         samples: int | None = None,
         report_samples: int | None = None,
+        domain_growth: bool | None = None,
     ) -> "PairsProblem":
         """Build the pair problems of a validated `Scenario`.
 
@@ -75,8 +111,8 @@ class PairsProblem(eqx.Module):
                 scenario's ``planner.domain``.
             samples: trajectory samples per path during the search (default
                 ``planner.samples``).
-            report_samples: samples of the reported trajectories (default: enough that
-                consecutive samples are at most ~0.5 % of the path apart, at least 200).
+            report_samples: samples of the reported trajectories (default 200).
+            domain_growth: default ``planner.domain_growth``.
         """
         p = scenario.planner
         domain = domain or p.domain
@@ -91,14 +127,19 @@ class PairsProblem(eqx.Module):
         zmin = float(np.min(np.asarray(terrain.z)))
         f32 = jnp.float32
         w = p.weights
+        max_agl = float(scenario.airspace.max_agl)
+        min_clear = float(scenario.airspace.min_clearance)
+        growth = p.domain_growth if domain_growth is None else domain_growth
+        n_pairs = scenario.n_uavs * scenario.n_targets
         return cls(
             starts=jnp.asarray(scenario.starts(), f32),
             targets=jnp.asarray(scenario.target_positions(), f32),
             vmax=jnp.asarray([u.speed[1] for u in scenario.uavs], f32),
             pa=jnp.asarray(p.pa, f32),
             aux_offset=jnp.asarray(p.aux_offset, f32),
-            ceiling=jnp.asarray(p.ceiling, f32),
-            min_clearance=jnp.asarray(scenario.airspace.min_clearance, f32),
+            ceiling=jnp.asarray(min(p.ceiling, scenario.airspace.ceiling), f32),
+            min_clearance=jnp.asarray(min_clear, f32),
+            max_agl=jnp.asarray(max_agl, f32),
             weights=PathWeights(
                 threat=jnp.asarray(w.threat, f32),
                 terrain=jnp.asarray(w.terrain, f32),
@@ -111,9 +152,14 @@ class PairsProblem(eqx.Module):
             full_box=jnp.asarray([[xmin, ymin, zmin], [xmax, ymax, p.ceiling]], f32),
             basis=jnp.asarray(bspline_matrix(n_ctrl, s), f32),
             report_basis=jnp.asarray(bspline_matrix(n_ctrl, r), f32),
+            geom=search_geometry(terrain, n_ctrl, s, r, bound=TerrainBound.from_terrain(terrain),
+                                 band=math.isfinite(max_agl)),
+            growth=jnp.asarray(GROWTH_LADDER, f32),
             n_key=k,
             n_candidates=p.candidates,
             full_space=domain == "full",
+            domain_growth=bool(growth) and domain != "full",
+            growth_batch=min(n_pairs, max(4, n_pairs // 4)),
         )
 
     @property
@@ -135,7 +181,9 @@ class PairsSolution(eqx.Module):
     genes: [N, M, 3K] best genes; key_points: [N, M, K, 3]; control_points: [N, M, K+3, 3]
     (U, A, k_1..k_K, T); trajectory: [N, M, S_r, 3] the flown cubic B-spline; length,
     time_h (at the UAV's top speed), fitness: [N, M]; feasible: [N, M]; report: the full
-    `PathReport` per pair; history: [N, M, G] best fitness after each generation.
+    `PathReport` per pair; history: [N, M, G] best fitness after each generation;
+    rung: [N, M] the domain the path comes from (0: its own, g: growth rung g, Pa times
+    ``GROWTH_LADDER[g - 1]``).
     """
 
     genes: Float[Array, "N M G3"]
@@ -148,37 +196,40 @@ class PairsSolution(eqx.Module):
     feasible: Bool[Array, "N M"]
     report: PathReport
     history: Float[Array, "N M gens"]
+    rung: Int[Array, "N M"]
+
+
+def _domain(problem: PairsProblem, u, t, pa):
+    return make_domain(
+        u,
+        t,
+        pa=pa,
+        aux_offset=problem.aux_offset,
+        ceiling=problem.ceiling,
+        min_clearance=problem.min_clearance,
+        max_agl=problem.max_agl,
+        n_key=problem.n_key,
+        full_box=problem.full_box if problem.full_space else None,
+    )
 
 
 def pair_domains(problem: PairsProblem) -> PairDomain:
     """The feasible domain of every pair, batched with leading axes [N, M]."""
-
-    def one(u, t):
-        return make_domain(
-            u,
-            t,
-            pa=problem.pa,
-            aux_offset=problem.aux_offset,
-            ceiling=problem.ceiling,
-            min_clearance=problem.min_clearance,
-            n_key=problem.n_key,
-            full_box=problem.full_box if problem.full_space else None,
-        )
-
+    one = lambda u, t: _domain(problem, u, t, problem.pa)
     return jax.vmap(lambda u: jax.vmap(lambda t: one(u, t))(problem.targets))(problem.starts)
 
 
 def _fitness(genes, args):
     dom, shared = args
-    basis, terrain, threats, weights = shared
-    return path_fitness(genes, dom, basis, terrain, threats, weights)
+    basis, terrain, threats, weights, geom = shared
+    return path_fitness(genes, dom, basis, terrain, threats, weights, geom)
 
 
 def _objectives(genes, args):
     # For multi-objective solvers (MOGA): fitness and [range cost, penalties] in one pass.
     dom, shared = args
-    basis, terrain, threats, weights = shared
-    return path_objectives(genes, dom, basis, terrain, threats, weights)
+    basis, terrain, threats, weights, geom = shared
+    return path_objectives(genes, dom, basis, terrain, threats, weights, geom)
 
 
 @functools.lru_cache(maxsize=None)
@@ -187,11 +238,106 @@ def _sampler(n_candidates: int):
     # across calls and nothing recompiles.
     def sample(key, args):
         dom, shared = args
-        _, terrain, threats, weights = shared
+        _, terrain, threats, weights, _ = shared
         return sample_genes(key, dom, terrain, threats, n_candidates=n_candidates,
                             max_turn_deg=weights.max_turn_deg)
 
     return sample
+
+
+def _search(problem: PairsProblem, solver, flat: PairDomain, keys, generations: int):
+    """One DE per domain of `flat` (leading axis), then its report on the dense basis."""
+    shared = (problem.basis, problem.terrain, problem.search_threats, problem.weights, problem.geom)
+    report_geom = eqx.tree_at(lambda g: g.margin, problem.geom, jnp.zeros_like(problem.geom.margin))
+    d = problem.n_genes
+    lower = jnp.zeros((d,), problem.starts.dtype)
+    upper = jnp.ones((d,), problem.starts.dtype)
+    sample = _sampler(problem.n_candidates)
+
+    def one(dom, k):
+        prob = Problem(fn=_fitness, lower=lower, upper=upper, args=(dom, shared), sample=sample,
+                       objectives=_objectives)
+        sol = solve(solver, prob, key=k, generations=generations)
+        rep, kp, traj = path_report(sol.best_x, dom, problem.report_basis, problem.terrain,
+                                    problem.threats, problem.weights, report_geom)
+        return sol.best_x, sol.history, rep, kp, traj
+
+    return jax.vmap(one)(flat, keys)
+
+
+def _take(tree, idx):
+    return jax.tree_util.tree_map(lambda x: x[idx], tree)
+
+
+def _growth_slots(problem: PairsProblem) -> tuple[int, int]:
+    """(DE problems per stage, pairs re-searched per growth stage), both static."""
+    p, g = problem.n_uavs * problem.n_targets, problem.growth.shape[0]
+    slots = max(p, g)
+    return slots, max(1, min(p, slots // g, problem.growth_batch))
+
+
+def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generations: int):
+    """Stage 0: every pair in its own domain; stage 1 (only if a pair is infeasible): the
+    `growth_batch` infeasible pairs of lowest fitness in every rung of the ladder.
+
+    Both stages run the same vmapped DE over the same number of slots inside one
+    `lax.while_loop`, so the DE is traced and compiled once; the loop stops after stage 0
+    when every pair is feasible. Each re-searched pair keeps the shortest feasible path
+    among its rungs' (its own when none is feasible): a pair costs the plan (Eq. 11) its
+    length and its length / speed, while the search's fitness (Algorithm 1 on key points)
+    can favour a wider rung's longer route.
+    """
+    p = flat.start.shape[0]
+    g = problem.growth.shape[0]
+    slots, b = _growth_slots(problem)
+    pad = jnp.minimum(jnp.arange(slots), p - 1)
+    doms0 = _take(flat, pad)
+    owner0 = jnp.where(jnp.arange(slots) < p, jnp.arange(slots), -1)
+    keys0 = jax.vmap(lambda i: jr.fold_in(key, i))(jnp.arange(slots))
+    gkey = jr.fold_in(key, p)
+    keys1 = jax.vmap(lambda i: jr.fold_in(gkey, i))(jnp.arange(slots))
+    shape = jax.eval_shape(lambda: _search(problem, solver, doms0, keys0, generations))
+    best = jax.tree_util.tree_map(lambda x: jnp.zeros((p,) + x.shape[1:], x.dtype), shape)
+    rung0 = jnp.zeros((slots,), jnp.int32)
+
+    def body(carry):
+        stage, doms, owner, rung_of, best, rung = carry
+        res = _search(problem, solver, doms, jnp.where(stage == 0, keys0, keys1), generations)
+        rep = res[2]
+        # Among rungs, the shortest feasible path: the pair enters Eq. (11) by its length.
+        score = jnp.where(rep.feasible, rep.length, jnp.inf)
+        # Stage 0: slot q < p is pair q. Stage 1: the shortest feasible rung of each pair.
+        mine = owner[None, :] == jnp.arange(p)[:, None]  # [p, slots]
+        pick = jnp.argmin(jnp.where(mine, score[None, :], jnp.inf), axis=1)
+        cand = score[pick]
+        cur = jnp.where(best[2].feasible, best[2].length, jnp.inf)
+        better = jnp.any(mine, axis=1) & (cand < cur) & ~best[2].feasible
+        take = jnp.where(stage == 0, jnp.arange(p), pick)
+        use = (stage == 0) | better
+        new = _take(res, take)
+        best = jax.tree_util.tree_map(
+            lambda o, n: jnp.where(use.reshape((p,) + (1,) * (o.ndim - 1)), n, o), best, new)
+        rung = jnp.where(use, rung_of[take], rung)
+        # The next stage: rungs of the b infeasible pairs of lowest fitness.
+        sel = jnp.argsort(jnp.where(best[2].feasible, jnp.inf, best[2].fitness))[:b]
+        rd = jax.vmap(lambda u, t: jax.vmap(lambda m: _domain(problem, u, t, problem.pa * m))(
+            problem.growth))(flat.start[sel], flat.target[sel])
+        rd = jax.tree_util.tree_map(lambda x: x.reshape((b * g,) + x.shape[2:]), rd)
+        fill = jnp.minimum(jnp.arange(slots), b * g - 1)
+        doms = _take(rd, fill)
+        q = jnp.arange(slots)
+        owner = jnp.where(q < b * g, sel[jnp.minimum(q // g, b - 1)], -1)
+        owner = jnp.where(best[2].feasible[jnp.maximum(owner, 0)], -1, owner)
+        rung_of = (q % g + 1).astype(jnp.int32)
+        return stage + 1, doms, owner, rung_of, best, rung
+
+    def cond(carry):
+        stage, best = carry[0], carry[4]
+        return (stage == 0) | ((stage == 1) & ~jnp.all(best[2].feasible))
+
+    init = (jnp.int32(0), doms0, owner0, rung0, best, jnp.zeros((p,), jnp.int32))
+    *_, best, rung = jax.lax.while_loop(cond, body, init)
+    return best + (rung,)
 
 
 @eqx.filter_jit
@@ -205,29 +351,19 @@ def solve_pairs(problem: PairsProblem, solver, *, key: PRNGKeyArray, generations
         generations: number of generations (static).
 
     Returns:
-        A `PairsSolution` indexed [UAV, mission point].
+        A `PairsSolution` indexed [UAV, mission point]. Its ``feasible`` is the device-side
+        conservative verdict (`path_report`); `check_pairs` replaces it by the exact one.
     """
     n, m = problem.n_uavs, problem.n_targets
     doms = pair_domains(problem)
     flat = jax.tree_util.tree_map(lambda x: x.reshape((n * m,) + x.shape[2:]), doms)
-    shared = (problem.basis, problem.terrain, problem.search_threats, problem.weights)
-    d = problem.n_genes
-    lower = jnp.zeros((d,), problem.starts.dtype)
-    upper = jnp.ones((d,), problem.starts.dtype)
-    sample = _sampler(problem.n_candidates)
     keys = jax.vmap(lambda p: jr.fold_in(key, p))(jnp.arange(n * m))
-
-    def one(dom, k):
-        prob = Problem(fn=_fitness, lower=lower, upper=upper, args=(dom, shared), sample=sample,
-                       objectives=_objectives)
-        sol = solve(solver, prob, key=k, generations=generations)
-        rep, kp, traj = path_report(sol.best_x, dom, problem.report_basis, problem.terrain,
-                                    problem.threats, problem.weights)
-        return sol.best_x, sol.history, rep, kp, traj
-
-    best_x, hist, rep, kp, traj = jax.vmap(one)(flat, keys)
+    if problem.domain_growth and problem.growth.shape[0] > 0:
+        out = _solve_growing(problem, solver, flat, key, generations)
+    else:
+        out = _search(problem, solver, flat, keys, generations) + (jnp.zeros((n * m,), jnp.int32),)
     unflat = lambda x: x.reshape((n, m) + x.shape[1:])
-    best_x, hist, rep, kp, traj = jax.tree_util.tree_map(unflat, (best_x, hist, rep, kp, traj))
+    best_x, hist, rep, kp, traj, rung = jax.tree_util.tree_map(unflat, out)
     ctrl = jnp.concatenate(
         [doms.start[:, :, None], doms.aux[:, :, None], kp, doms.target[:, :, None]], axis=2
     )
@@ -242,4 +378,45 @@ def solve_pairs(problem: PairsProblem, solver, *, key: PRNGKeyArray, generations
         feasible=rep.feasible,
         report=rep,
         history=hist,
+        rung=rung,
     )
+
+
+@eqx.filter_jit
+def _pair_route_checks(traj, threats):
+    from ._routecheck import route_checks
+
+    return jax.vmap(jax.vmap(lambda x: route_checks(x, threats)))(traj)
+
+
+def check_pairs(scenario, pairs: PairsSolution) -> PairsSolution:
+    """Every pair judged by the plan's own final route checks; returns `pairs` with that verdict.
+
+    The same functions and tolerances as `plan()`'s check of the assigned routes
+    (`fdsjax._routecheck`: exact threat distances and height band (`route_band`, endpoints
+    exempt) on the reported polyline, float64 turns of the control polygon,
+    `route_violations` with the scale of every pair's route), so no pair is called feasible that the plan then rejects, and none rejected that
+    it would accept. Host side; ~50 ms for 64 pairs.
+    """
+    from ._routecheck import plan_scale, route_band, route_turn_deg, route_violations
+
+    n, m = pairs.length.shape
+    traj = np.asarray(pairs.trajectory)
+    ctrl = np.asarray(pairs.control_points)
+    rd, nd, zmax = (np.asarray(a) for a in _pair_route_checks(pairs.trajectory, scenario.threats()))
+    air = scenario.airspace
+    band = [[route_band(traj[i, j], scenario.terrain, air.min_clearance, air.max_agl)
+             for j in range(m)] for i in range(n)]
+    bv = {k: np.array([[band[i][j][k] for j in range(m)] for i in range(n)])
+          for k in ("clearance", "clearance_limit", "agl", "agl_limit")}
+    turn = np.array([[route_turn_deg(ctrl[i, j]) for j in range(m)] for i in range(n)]).reshape(n, m)
+    scale = plan_scale(scenario.terrain, traj, ctrl)
+    ok = np.ones((n, m), bool)
+    for j in range(m):
+        for v in route_violations(scenario, np.full(n, j), clearance=bv["clearance"][:, j],
+                                  clearance_limit=bv["clearance_limit"][:, j], agl=bv["agl"][:, j],
+                                  agl_limit=bv["agl_limit"][:, j], turn=turn[:, j],
+                                  radar_distance=rd[:, j], nofly_distance=nd[:, j],
+                                  max_z=zmax[:, j], scale=scale):
+            ok[v["uav"], j] = False
+    return eqx.tree_at(lambda s: s.feasible, pairs, jnp.asarray(ok))

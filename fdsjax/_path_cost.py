@@ -22,13 +22,16 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from ._bound import TerrainBound, polyline_clearance
 from ._contract import ANGLE_TOL_DEG, REL_TOL
 from ._domain import PairDomain, control_points, genes_to_key_points, turn_cosines
+from ._spline import _basis, _clamped_knots
 
-__all__ = ["PathWeights", "PathReport", "range_cost", "path_terms", "path_fitness", "path_objectives",
-           "path_report"]
+__all__ = ["PathWeights", "PathReport", "SearchGeometry", "search_geometry", "segment_terms",
+           "range_cost", "path_terms", "path_fitness", "path_objectives", "path_report"]
 
 
 class PathWeights(eqx.Module):
@@ -45,11 +48,15 @@ class PathReport(eqx.Module):
 
     length: flown length of the trajectory polyline (length unit); fitness: the path cost;
     range_cost: Algorithm 1's value; threat: ∫ threat ds; min_clearance: smallest height
-    above the terrain along the trajectory; radar_intrusion / nofly_intrusion: any
-    trajectory sample inside a radar / no-fly zone; max_turn_deg: largest turn (180° − α)
-    at the control polygon's vertices; above_ceiling: the trajectory exceeds the ceiling;
-    feasible: no intrusion, clearance ≥ min_clearance, turns within the limit, under the
-    ceiling.
+    above the terrain along the trajectory's straight segments (`polyline_clearance`:
+    exact up to float32, a sound bound on segments crossing many cells); clearance_bound: the
+    clearance along its segments (the terrain's max over each segment's box; endpoint
+    segments excluded; what the search sees); radar_intrusion / nofly_intrusion: a segment
+    enters a radar ball / a no-fly cylinder (exact segment distances); max_turn_deg: largest turn (180° − α) at the control
+    polygon's vertices; above_ceiling: the trajectory exceeds the ceiling; above_agl: a
+    segment may be higher than ``max_agl`` above the terrain (a bound); feasible: none of
+    these, clearance >= min_clearance (`fdsjax._pairs.check_pairs` gives the host verdict
+    of the plan's own route checks, which `plan()` uses).
     """
 
     length: Float[Array, ""]
@@ -57,10 +64,12 @@ class PathReport(eqx.Module):
     range_cost: Float[Array, ""]
     threat: Float[Array, ""]
     min_clearance: Float[Array, ""]
+    clearance_bound: Float[Array, ""]
     radar_intrusion: Bool[Array, ""]
     nofly_intrusion: Bool[Array, ""]
     max_turn_deg: Float[Array, ""]
     above_ceiling: Bool[Array, ""]
+    above_agl: Bool[Array, ""]
     feasible: Bool[Array, ""]
 
 
@@ -78,14 +87,140 @@ def range_cost(start, aux, key_points, target) -> Float[Array, ""]:
     return 0.15 * dist1 + 0.15 * dist2 + 0.2 * dist3 + 0.5 * dist4
 
 
-def path_terms(dom: PairDomain, key_points, basis, terrain, threats, weights: PathWeights):
+#: Segments at each end of a trajectory judged at their samples, not by the terrain bound.
+_END_SEGMENTS = 2
+
+
+class SearchGeometry(eqx.Module):
+    """What the path cost needs to bound a trajectory *between* its samples.
+
+    bound: the terrain's range tables (`TerrainBound`); curvature: [n_knots, C] the B-spline's
+    second derivative at its knots (C'' is piecewise linear between knots, so its largest
+    magnitude per axis is at a knot); margin: ``(h² + h_r²) / 8`` with ``h``, ``h_r`` the
+    parameter steps of the samples and of the reported polyline (0 for a polyline judged as
+    flown).
+    """
+
+    bound: TerrainBound
+    curvature: Float[Array, "nk C"]
+    margin: Float[Array, ""]
+    band: bool = eqx.field(static=True, default=True)
+
+
+def search_geometry(terrain, n_control: int, samples: int, report_samples: int | None,
+                    *, bound: TerrainBound | None = None, band: bool = True) -> SearchGeometry:
+    """The `SearchGeometry` of a curve with `n_control` control points sampled `samples` times.
+
+    ``report_samples=None`` means the samples themselves are the flown polyline (margin 0).
+    """
+    knots = np.unique(_clamped_knots(n_control))
+    curv = _basis(_clamped_knots(n_control), knots, 3, 2)
+    if report_samples is None:
+        margin = 0.0
+    else:
+        margin = (1.0 / (samples - 1) ** 2 + 1.0 / (report_samples - 1) ** 2) / 8.0
+    dtype = jnp.asarray(terrain.z).dtype
+    return SearchGeometry(
+        bound=TerrainBound.from_terrain(terrain) if bound is None else bound,
+        curvature=jnp.asarray(curv, dtype),
+        margin=jnp.asarray(margin, dtype),
+        band=band,
+    )
+
+
+def _seg_point_dist(xa, ya, za, dx, dy, dz, c):
+    """Distance from the point c to each segment (xa, ya, za) + t·(dx, dy, dz), t in [0, 1]."""
+    dd = dx * dx + dy * dy + dz * dz
+    t = ((c[0] - xa) * dx + (c[1] - ya) * dy + (c[2] - za) * dz) / jnp.maximum(dd, 1e-30)
+    t = jnp.clip(t, 0.0, 1.0)
+    qx, qy, qz = xa + t * dx - c[0], ya + t * dy - c[1], za + t * dz - c[2]
+    return jnp.sqrt(qx * qx + qy * qy + qz * qz)
+
+
+def segment_terms(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, threats,
+                  band: bool = True):
+    """Conservative per-segment violations of the curve through the samples (x, y, z) [S].
+
+    The curve between samples k and k+1 lies in the segment's box grown by ``err = (ex, ey,
+    ez)`` (its distance from the chord; 0 for a polyline). For each segment, each value is 0
+    when every point of the box satisfies the constraint, and otherwise how far the worst
+    point may be past it (length units): ``deficit`` (clearance below the required
+    ``min_clearance``, from the terrain's max over the box), ``over`` (above ``ceiling``),
+    ``agl`` (above ``max_agl`` over the terrain's min; only when `band`, static),
+    ``intrusion`` (inside a radar ball or
+    a no-fly cylinder, by segment-to-centre distance). The `_END_SEGMENTS` segments at each
+    end (climb-out from U, approach to T) are exempt from the clearance bound: an endpoint
+    on the ground must not make ``min_clearance`` impossible, and near the ground the box
+    bound of a climbing segment is far below its true clearance (Experiment 1's take-off:
+    bound −1.5, exact +0.4); their interior samples must keep
+    ``min(min_clearance, endpoint clearance)``, and the exact route check judges them.
+
+    Returns (deficit, over, agl, radar, nofly) violations, each [S-1], and the lowest
+    clearance bound over the segments that do not touch an endpoint.
+    """
+    ex, ey, ez = err[0], err[1], err[2]
+    xa, ya, za = x[:-1], y[:-1], z[:-1]
+    dx, dy, dz = x[1:] - xa, y[1:] - ya, z[1:] - za
+    xlo, xhi = jnp.minimum(xa, x[1:]) - ex, jnp.maximum(xa, x[1:]) + ex
+    ylo, yhi = jnp.minimum(ya, y[1:]) - ey, jnp.maximum(ya, y[1:]) + ey
+    zlo, zhi = jnp.minimum(za, z[1:]) - ez, jnp.maximum(za, z[1:]) + ez
+    hmax = bound.max_over(xlo, xhi, ylo, yhi)
+    clear_lb = zlo - hmax
+    n = x.shape[0] - 1
+    e = min(_END_SEGMENTS, n // 2)
+    ends = (jnp.arange(n) < e) | (jnp.arange(n) >= n - e)
+    # Climb-out and approach: the clearance of the interior samples 1..e and S-1-e..S-2.
+    idx = jnp.concatenate([jnp.arange(0, e + 1), jnp.arange(n - e, n + 1)])
+    c = z[idx] - terrain.height(jnp.stack([x[idx], y[idx]], axis=-1))
+    req_u = jnp.minimum(dom.min_clearance, c[0])
+    req_t = jnp.minimum(dom.min_clearance, c[-1])
+    deficit = jnp.maximum(dom.min_clearance - clear_lb, 0.0)
+    deficit = jnp.where(ends, 0.0, deficit)
+    deficit = deficit.at[:e].add(jnp.maximum(req_u - c[1:e + 1], 0.0))
+    deficit = deficit.at[n - e:].add(jnp.maximum(req_t - c[e + 1:-1], 0.0))
+    over = jnp.maximum(zhi - dom.ceiling, 0.0)
+    if band:
+        agl = jnp.maximum(zhi - bound.min_over(xlo, xhi, ylo, yhi) - dom.max_agl, 0.0)
+    else:
+        agl = jnp.zeros_like(zhi)
+    e3 = jnp.sqrt(ex * ex + ey * ey + ez * ez)
+    e2 = jnp.sqrt(ex * ex + ey * ey)
+    radar = jnp.zeros_like(xa)
+    for r in range(threats.n_radars):
+        d = _seg_point_dist(xa, ya, za, dx, dy, dz, threats.radar_center[r])
+        radar = radar + jnp.maximum(threats.radar_radius[r] - (d - e3), 0.0)
+    zero = jnp.zeros_like(xa)
+    nofly = jnp.zeros_like(xa)
+    for k in range(threats.n_nofly):
+        c = threats.nofly_center[k]
+        # The part of the chord with z - ez <= top (z is linear along it): [t0, t1].
+        top = threats.nofly_height[k] + ez
+        tz = (top - za) / jnp.where(dz == 0, 1.0, dz)
+        t0 = jnp.where(dz < 0, jnp.clip(tz, 0.0, 1.0), 0.0)
+        t1 = jnp.where(dz > 0, jnp.clip(tz, 0.0, 1.0), 1.0)
+        below = jnp.where(dz == 0, za <= top, (t0 <= t1) & (jnp.minimum(za, z[1:]) <= top))
+        d = _seg_point_dist(xa + t0 * dx, ya + t0 * dy, zero, (t1 - t0) * dx, (t1 - t0) * dy, zero,
+                            jnp.stack([c[0], c[1], jnp.zeros_like(c[0])]))
+        nofly = nofly + jnp.where(below, jnp.maximum(threats.nofly_radius[k] - (d - e2), 0.0), 0.0)
+    clear_lb = jnp.where(ends, jnp.inf, clear_lb)
+    return deficit, over, agl, radar, nofly, jnp.min(clear_lb)
+
+
+def path_terms(dom: PairDomain, key_points, basis, terrain, threats, weights: PathWeights,
+               geom: SearchGeometry | None = None):
     """All terms of one path; returns (fitness, trajectory [S, 3], dict of terms).
 
     The trajectory is computed as ``[3, S]`` rows x, y, z (``ctrl.T @ B.T``): with the
     long sample axis contiguous, XLA vectorises the per-sample threat, terrain and length
     terms; the ``[S, 3]`` layout made the same arithmetic ~2x slower on CPU.
+
+    `geom` (default: built here, with the reported polyline of 200 samples) bounds the
+    curve between samples (`segment_terms`); its violations enter the fitness as
+    ``w_terrain · Σ_segments length · (deficit + over + agl + radar + nofly)``.
     """
     ctrl = control_points(dom, key_points)
+    if geom is None:
+        geom = search_geometry(terrain, ctrl.shape[0], basis.shape[0], 200)
     x, y, z = ctrl.T @ basis.astype(ctrl.dtype).T
     seg = jnp.sqrt((x[1:] - x[:-1]) ** 2 + (y[1:] - y[:-1]) ** 2 + (z[1:] - z[:-1]) ** 2 + 1e-12)
     # Trapezoidal weights: each sample carries half of each adjacent segment.
@@ -93,8 +228,12 @@ def path_terms(dom: PairDomain, key_points, basis, terrain, threats, weights: Pa
     traj = jnp.stack([x, y, z], axis=-1)
     threat_s = threats.costs(traj)
     clearance = z - terrain.height(jnp.stack([x, y], axis=-1))
-    deficit = jnp.maximum(dom.min_clearance - clearance, 0.0)
-    over = jnp.maximum(z - dom.ceiling, 0.0)
+    # Distance of the curve from its chords: h²/8 · max |C''| per axis (+ the same for the
+    # reported polyline's chords of the curve).
+    c2 = geom.curvature.astype(ctrl.dtype) @ ctrl
+    err = geom.margin * jnp.max(jnp.abs(c2), axis=0)
+    deficit, over, agl, radar, nofly, clear_lb = segment_terms(x, y, z, err, dom, terrain,
+                                                               geom.bound, threats, geom.band)
     cosines = turn_cosines(ctrl)
     cos_lim = jnp.cos(jnp.pi - jnp.deg2rad(weights.max_turn_deg))
     turn_excess = jnp.maximum(cosines - cos_lim, 0.0)
@@ -103,7 +242,7 @@ def path_terms(dom: PairDomain, key_points, basis, terrain, threats, weights: Pa
     fitness = (
         rc
         + weights.threat * threat
-        + weights.terrain * jnp.sum((deficit + over) * ds)
+        + weights.terrain * jnp.sum((deficit + over + agl + radar + nofly) * seg)
         + weights.turn * jnp.sum(turn_excess)
     )
     terms = dict(
@@ -112,46 +251,62 @@ def path_terms(dom: PairDomain, key_points, basis, terrain, threats, weights: Pa
         range_cost=rc,
         threat=threat,
         clearance=clearance,
+        clearance_bound=clear_lb,
         cosines=cosines,
         turn_excess=turn_excess,
+        deficit=deficit,
         over=over,
+        agl=agl,
+        radar=radar,
+        nofly=nofly,
     )
     return fitness, traj, terms
 
 
-def path_fitness(genes, dom: PairDomain, basis, terrain, threats, weights: PathWeights):
+def path_fitness(genes, dom: PairDomain, basis, terrain, threats, weights: PathWeights,
+                 geom: SearchGeometry | None = None):
     """Fitness of one individual (genes in [0, 1]^{3K}) of one pair; NaN is mapped to +inf."""
     kp = genes_to_key_points(dom, genes, terrain)
-    f, _, _ = path_terms(dom, kp, basis, terrain, threats, weights)
+    f, _, _ = path_terms(dom, kp, basis, terrain, threats, weights, geom)
     return jnp.where(jnp.isnan(f), jnp.inf, f)
 
 
-def path_objectives(genes, dom: PairDomain, basis, terrain, threats, weights: PathWeights):
+def path_objectives(genes, dom: PairDomain, basis, terrain, threats, weights: PathWeights,
+                    geom: SearchGeometry | None = None):
     """The path fitness and MOGA's two objectives in one evaluation: ``(fitness, [range cost,
-    penalties])`` where penalties = threat + terrain + ceiling + turn terms (their sum is the
-    fitness). NaN → +inf in both."""
+    penalties])`` where penalties = threat + terrain/ceiling/band/intrusion + turn terms (their
+    sum is the fitness). NaN → +inf in both."""
     kp = genes_to_key_points(dom, genes, terrain)
-    f, _, t = path_terms(dom, kp, basis, terrain, threats, weights)
+    f, _, t = path_terms(dom, kp, basis, terrain, threats, weights, geom)
     f = jnp.where(jnp.isnan(f), jnp.inf, f)
     o = jnp.stack([t["range_cost"], f - t["range_cost"]])
     return f, jnp.where(jnp.isnan(o), jnp.inf, o)
 
 
-def path_report(genes, dom: PairDomain, basis, terrain, threats, weights: PathWeights):
-    """Evaluate one individual on the (dense) basis; returns (PathReport, key points, trajectory)."""
+def path_report(genes, dom: PairDomain, basis, terrain, threats, weights: PathWeights,
+                geom: SearchGeometry | None = None):
+    """Evaluate one individual on the (dense) basis; returns (PathReport, key points, trajectory).
+
+    The reported trajectory is judged as the polyline through its samples (as the route
+    checks fly it): `geom` defaults to margin 0 (no curve between samples). Its flags are
+    the conservative segment bounds of `segment_terms` (a pair flagged feasible here is
+    feasible for the exact route checks; `fdsjax._pairs.check_pairs` gives the exact verdict).
+    """
     kp = genes_to_key_points(dom, genes, terrain)
-    f, traj, t = path_terms(dom, kp, basis, terrain, threats, weights)
-    radar_s, nofly_s = threats.inside_any(traj)
-    radar_in, nofly_in = jnp.any(radar_s), jnp.any(nofly_s)
+    if geom is None:
+        geom = search_geometry(terrain, dom.centers.shape[0] + 3, basis.shape[0], None)
+    f, traj, t = path_terms(dom, kp, basis, terrain, threats, weights, geom)
+    radar_in, nofly_in = jnp.any(t["radar"] > 0), jnp.any(t["nofly"] > 0)
     # 180° − α with α = arccos(cos α); the largest turn is at the largest cosine.
     max_turn = 180.0 - jnp.rad2deg(jnp.arccos(jnp.max(t["cosines"])))
-    min_clear = jnp.min(t["clearance"])
+    min_clear = jnp.min(polyline_clearance(traj, terrain, geom.bound))
     above = jnp.any(t["over"] > 0)
     feasible = (
         ~radar_in
         & ~nofly_in
         # The plan contract's tolerances (_contract), as the route checks and the verifier.
         & (min_clear >= dom.min_clearance - REL_TOL * jnp.maximum(1.0, jnp.abs(dom.min_clearance)))
+        & ~jnp.any(t["agl"] > 0)
         & (max_turn <= weights.max_turn_deg + ANGLE_TOL_DEG)
         & ~above
     )
@@ -161,10 +316,12 @@ def path_report(genes, dom: PairDomain, basis, terrain, threats, weights: PathWe
         range_cost=t["range_cost"],
         threat=t["threat"],
         min_clearance=min_clear,
+        clearance_bound=t["clearance_bound"],
         radar_intrusion=radar_in,
         nofly_intrusion=nofly_in,
         max_turn_deg=max_turn,
         above_ceiling=above,
+        above_agl=jnp.any(t["agl"] > 0),
         feasible=feasible,
     )
     return rep, kp, traj

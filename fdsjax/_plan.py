@@ -39,7 +39,7 @@ from ._assign import (
 from ._contract import SCHEMA, length_slack
 from ._de import ADEA
 from ._de.select import solver_from_planner
-from ._pairs import PairsProblem, PairsSolution, solve_pairs
+from ._pairs import PairsProblem, PairsSolution, check_pairs, solve_pairs
 from ._polish import PolishInfo
 from ._polish import polish as polish_pairs
 from ._routecheck import (
@@ -250,9 +250,9 @@ def plan(
     t2 = time.perf_counter()
     compile_s += t1 - t0
     run_s += t2 - t1
-    nfeas = int(np.asarray(pairs.feasible).sum())
-    _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s; "
-                   f"{nfeas} of {n * scenario.n_targets} pair paths feasible")
+    grown = int(np.count_nonzero(np.asarray(pairs.rung)))
+    _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s"
+                   + (f"; {grown} pair paths from a grown domain" if grown else ""))
     polish_info = None
     if p.gradient_polish if polish is None else polish:
         t0 = time.perf_counter()
@@ -266,6 +266,13 @@ def plan(
         _say(progress, f"      gradient polish ({p.polish_steps} steps): {int(acc.sum())} of "
                        f"{acc.size} pair routes shortened, total pair length {before:.6g} -> "
                        f"{after:.6g}; compiled in {c_s:.1f} s, ran in {r_s:.2f} s")
+
+    # Pair feasibility is the final route check itself, run on every pair.
+    t0 = time.perf_counter()
+    pairs = check_pairs(scenario, pairs)
+    run_s += time.perf_counter() - t0
+    nfeas = int(np.asarray(pairs.feasible).sum())
+    _say(progress, f"      {nfeas} of {n * scenario.n_targets} pair paths feasible (final route checks)")
 
     aprob = assign_problem(scenario, pairs)
     _say(progress, f"[2/3] assignment: permutation DE, {agens} generations"
@@ -351,7 +358,8 @@ def plan_violations(plan: Plan, scenario) -> list[dict]:
     """
     out = [v for v in list_violations(plan.problem, plan.assignment)
            if v["constraint"] != "path"]
-    scale = plan_scale(scenario.terrain, plan.trajectory, plan.control_points)
+    # The scale of every pair's route, as `check_pairs` judged the pairs: same slack, same verdict.
+    scale = plan_scale(scenario.terrain, plan.pairs.trajectory, plan.pairs.control_points)
     air = scenario.airspace
     band = [route_band(x, scenario.terrain, air.min_clearance, air.max_agl)
             for x in np.asarray(plan.trajectory)]

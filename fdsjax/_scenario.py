@@ -167,6 +167,7 @@ class PlannerSettings:
     groups: int = 5
     domain: str = "fds"
     algorithm: str = "adea"
+    domain_growth: bool = True
     max_turn_deg: float = 60.0
     threat_margin: float = 0.02
     polish: int = 8
@@ -814,6 +815,10 @@ def _planner(pt, err: _Errors) -> PlannerSettings:
         err.add("planner.CR", f"must be in [0, 1], got {_fmt(kw['CR'])}")
     kw["domain"] = _string(f["domain"], "planner.domain", err, choices=("fds", "full"))
     kw["algorithm"] = _string(f["algorithm"], "planner.algorithm", err, choices=ALGORITHMS)
+    kw["domain_growth"] = f["domain_growth"]
+    if not isinstance(kw["domain_growth"], bool):
+        err.add("planner.domain_growth", f"expected true or false, got {_describe(kw['domain_growth'])}")
+        kw["domain_growth"] = None
     if kw["population"] and kw["groups"] and kw["population"] % kw["groups"]:
         err.add(
             "planner.groups",

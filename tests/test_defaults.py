@@ -63,12 +63,13 @@ def test_the_airspace_caps_the_key_points():
     assert p.ceiling == pytest.approx(6.0)  # terrain 0 + max_agl, below the airspace ceiling
 
 
-def test_samples_follow_the_terrain_cell():
+def test_samples_stay_48_on_rough_terrain_too():
+    # The search bounds the curve between samples soundly (configs/README.md, reading 21);
+    # measured, more samples bought no feasible pair on the demo or Experiment 2.
     d = _d()
     d["terrain"] = {"source": "builtin", "fit_box": [0, 200, 0, 100], "height_range": [0, 1]}
     s = Scenario.from_dict(d)
-    cell = min(float(s.terrain.dx), float(s.terrain.dy))
-    assert s.planner.samples == min(256, int(np.ceil(120 / cell)) + 1)
+    assert s.planner.samples == 48 and "samples" in s.planner.derived
 
 
 def test_round_trip_derives_again():

@@ -1,0 +1,114 @@
+"""The search's view between samples: terrain range tables, exact polyline clearance, and
+the per-segment bounds of the path cost, against float64 numpy brute force."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fdsjax._bound import TerrainBound, polyline_clearance
+from fdsjax._domain import make_domain
+from fdsjax._path_cost import search_geometry, segment_terms
+from fdsjax._routecheck import route_clearances
+from fdsjax._spline import bspline_matrix
+from fdsjax._terrain import Terrain
+from fdsjax._threats import Threats
+
+
+def rough(seed=0, n=(57, 83), d=(0.25, 0.35)):
+    """A synthetic rough DEM: cells much finer than the search's sample spacing."""
+    rng = np.random.default_rng(seed)
+    z = 0.3 * rng.standard_normal(n).cumsum(0) / np.sqrt(n[0]) + 0.2 * rng.standard_normal(n)
+    return Terrain.from_array(z.astype(np.float32), x0=-1.0, y0=2.0, dx=d[0], dy=d[1])
+
+
+def _brute_box(t, xlo, xhi, ylo, yhi, n=41):
+    xs, ys = np.linspace(xlo, xhi, n), np.linspace(ylo, yhi, n)
+    X, Y = np.meshgrid(xs, ys)
+    h = np.asarray(t.height(np.stack([X.ravel(), Y.ravel()], -1)), np.float64)
+    return h.min(), h.max()
+
+
+def test_range_table_bounds_hold_and_are_tight_on_node_blocks():
+    t = rough()
+    z = np.asarray(t.z, np.float64)
+    rng = np.random.default_rng(1)
+    for max_el in (1 << 23, 2 * z.size, z.size):  # all levels, 2 levels, 1 level (global fallback)
+        b = TerrainBound.from_terrain(t, max_elements=max_el)
+        c = rng.uniform([-3, 0], [22, 33], size=(300, 2))
+        w = rng.exponential(1.0, size=(300, 2)) * rng.integers(0, 2, size=(300, 1))
+        lo, hi = jax.jit(lambda b, *a: (b.min_over(*a), b.max_over(*a)))(
+            b, c[:, 0] - w[:, 0], c[:, 0] + w[:, 0], c[:, 1] - w[:, 1], c[:, 1] + w[:, 1])
+        lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+        for k in range(len(c)):
+            bl, bh = _brute_box(t, c[k, 0] - w[k, 0], c[k, 0] + w[k, 0], c[k, 1] - w[k, 1], c[k, 1] + w[k, 1])
+            assert bh <= hi[k] + 1e-5 and bl >= lo[k] - 1e-5, (k, bl, bh, lo[k], hi[k])
+    # A box exactly one grid cell wide reads that cell's 4 corners: the bound is attained.
+    b = TerrainBound.from_terrain(t)
+    x0, y0 = float(t.x0) + 10 * 0.25, float(t.y0) + 20 * 0.35
+    h = float(b.max_over(jnp.float32(x0), jnp.float32(x0 + 0.25), jnp.float32(y0), jnp.float32(y0 + 0.35)))
+    assert h == np.float32(z[20:22, 10:12].max())
+
+
+def test_polyline_clearance_is_the_exact_route_check_or_a_lower_bound():
+    t = rough(2)
+    b = TerrainBound.from_terrain(t)
+    rng = np.random.default_rng(3)
+    f = jax.jit(lambda p: polyline_clearance(p, t, b))
+    exact_cases = 0
+    for step in (0.4, 0.4, 0.4, 3.0):  # short segments: exact; long ones (> 8 lines): bound
+        pts = (np.cumsum(rng.normal(size=(40, 3)) * [step, step, 0.3], 0) + [10, 15, 1.0]).astype(np.float32)
+        mine = np.asarray(f(jnp.asarray(pts)), np.float64)
+        ref = route_clearances(pts[None], t)[0]
+        assert mine.min() <= ref + 1e-4
+        if step < 1:
+            np.testing.assert_allclose(mine.min(), ref, atol=2e-5)
+            exact_cases += 1
+    assert exact_cases == 3
+
+
+def _curve_case(seed, t, samples):
+    rng = np.random.default_rng(seed)
+    k = 4
+    ctrl = np.zeros((k + 3, 3))
+    ctrl[:, 0] = np.linspace(1, 19, k + 3) + rng.normal(0, 0.8, k + 3)
+    ctrl[:, 1] = 18 + rng.normal(0, 4, k + 3)
+    ctrl[:, 2] = 1.0 + rng.normal(0, 0.4, k + 3)
+    return jnp.asarray(ctrl, jnp.float32)
+
+
+def test_segment_bounds_cover_the_whole_curve_not_only_the_samples():
+    """Zero search penalty ⇒ the flown curve (dense float64) clears the terrain and the threats."""
+    t = rough(4)
+    s = 24  # samples ~0.8 km apart over 0.25-0.35 km cells: the samples alone miss terrain
+    basis = jnp.asarray(bspline_matrix(7, s), jnp.float32)
+    geom = search_geometry(t, 7, s, 200)
+    thr = Threats.create(radars=[((9.0, 17.0, 0.5), 2.0, 2.0)], nofly=[((14.0, 20.0), 1.5, 2.0)])
+    dense = bspline_matrix(7, 4001)
+    missed = 0
+    for seed in range(60):
+        ctrl = _curve_case(seed, t, s)
+        dom = make_domain(ctrl[0], ctrl[-1], pa=jnp.ones(3), aux_offset=jnp.zeros(3), ceiling=1.6,
+                          min_clearance=0.05, n_key=4)
+        x, y, z = ctrl.T @ basis.T
+        err = geom.margin * jnp.max(jnp.abs(geom.curvature @ ctrl), axis=0)
+        deficit, over, _, radar, nofly, clear_lb = segment_terms(x, y, z, err, dom, t, geom.bound, thr, False)
+        curve = dense @ np.asarray(ctrl, np.float64)
+        # the part of the curve the bound covers: between samples 2 and S-3 (end segments exempt)
+        mid = curve[int(4000 * 2 / (s - 1)) + 1: int(4000 * (s - 3) / (s - 1))]
+        ref = route_clearances(mid[None], t)[0]
+        assert float(clear_lb) <= ref + 1e-4, (seed, float(clear_lb), ref)
+        mid_def = np.asarray(deficit)[2:-2]
+        if np.all(mid_def <= 0):
+            assert ref >= 0.05 - 1e-4
+        # sampled clearance alone would have passed some of these curves that the bound fails
+        samp = np.asarray(z) - np.asarray(t.height(jnp.stack([x, y], -1)))
+        missed += bool(samp[2:-2].min() >= 0.05 and ref < 0.05)
+        if not np.any(np.asarray(over) > 0):
+            assert curve[:, 2].max() <= 1.6 + 1e-4
+        if not np.any(np.asarray(radar) > 0):
+            assert np.linalg.norm(curve - [9.0, 17.0, 0.5], axis=1).min() >= 2.0 - 1e-4
+        if not np.any(np.asarray(nofly) > 0):
+            below = curve[:, 2] <= 2.0
+            d = np.linalg.norm(curve[below, :2] - [14.0, 20.0], axis=1)
+            assert d.size == 0 or d.min() >= 1.5 - 1e-4
+    assert missed > 0, "the rough DEM must hide terrain between samples (else the test proves nothing)"

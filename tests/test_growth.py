@@ -1,0 +1,167 @@
+"""Pair feasibility is the final route check; domains grow where a pair is infeasible."""
+
+from pathlib import Path
+
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import pytest
+
+import fdsjax
+from fdsjax import Scenario
+from fdsjax._de import ADEA
+from fdsjax._pairs import GROWTH_LADDER, PairsProblem, check_pairs, solve_pairs
+from fdsjax._plan import plan, plan_violations
+from fdsjax._routecheck import route_checks
+from fdsjax._verify import (
+    TerrainGrid,
+    _nofly_distance,
+    _radar_distance,
+    max_turn_deg,
+    min_clearance,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _rough_tif(tmp_path, seed=0):
+    """A synthetic rough DEM (metres, 60 m cells, ridges every ~300 m) as a GeoTIFF."""
+    import rasterio
+    from rasterio.transform import Affine
+
+    rng = np.random.default_rng(seed)
+    n = 161
+    xs = np.arange(n) * 60.0
+    X, Y = np.meshgrid(xs, xs)
+    z = 300 + 60 * np.sin(X / 47.0) * np.cos(Y / 53.0) + 25 * rng.standard_normal((n, n))
+    path = tmp_path / f"rough{seed}.tif"
+    with rasterio.open(path, "w", driver="GTiff", width=n, height=n, count=1, dtype="float32",
+                       transform=Affine(60.0, 0.0, 0.0, 0.0, -60.0, n * 60.0)) as f:
+        f.write(z[::-1].astype(np.float32), 1)
+    return path
+
+
+def _random_scenario(rng, terrain: dict, box, z_lo, z_hi, scale):
+    x0, x1, y0, y1 = box
+
+    def xy():
+        return [float(rng.uniform(x0 + 0.1 * (x1 - x0), x1 - 0.1 * (x1 - x0))),
+                float(rng.uniform(y0 + 0.1 * (y1 - y0), y1 - 0.1 * (y1 - y0)))]
+
+    def above():  # a point 2-10 % of the scene's size above the ground
+        return {"xy": xy(), "agl": float(rng.uniform(0.002, 0.01) * scale)}
+
+    radars = [{"center": xy() + [float(rng.uniform(z_lo, z_hi))],
+               "radius": float(rng.uniform(0.05, 0.12) * scale)} for _ in range(2)]
+    return Scenario.from_dict({
+        "name": "random", "unit": "km",
+        "terrain": terrain,
+        "uav": [{**above(), "max_range": 1e4, "speed": [50, 100], "max_time": 1e3, "payload": 1}
+                for _ in range(2)],
+        "target": [above() for _ in range(2)],
+        "radar": radars,
+        "nofly": [{"center": xy(), "radius": float(0.06 * scale), "height": z_hi}],
+        "airspace": {"min_clearance": 0.002 * scale},
+        "planner": {"population": 10, "generations": 15, "key_points": 3, "groups": 5, "samples": 24,
+                    "pa": [0.1 * scale, 0.2 * scale, 0.5 * (z_hi - z_lo) + 0.01 * scale],
+                    "aux_offset": [0.02 * scale, 0, 0.005 * scale], "ceiling": z_hi + 0.05 * scale},
+    })
+
+
+def _independent_verdict(s, sol, i, j):
+    """Every route-level check of pair (i, j) by the verifier's own numpy code (float64)."""
+    t = s.terrain
+    grid = TerrainGrid(z=np.asarray(t.z, np.float64), x0=float(t.x0), y0=float(t.y0),
+                       dx=float(t.dx), dy=float(t.dy))
+    traj = np.asarray(sol.trajectory[i, j], np.float64)
+    ctrl = np.asarray(sol.control_points[i, j], np.float64)
+    mc = s.airspace.min_clearance
+    # Endpoints exempt (configs/README.md, [airspace]): the first and last segment need
+    # min(min_clearance, that endpoint's own clearance).
+    c_u = traj[0, 2] - grid.height(traj[0, 0], traj[0, 1])
+    c_t = traj[-1, 2] - grid.height(traj[-1, 0], traj[-1, 1])
+    margins = [min_clearance(traj[1:-1], grid)[0] - mc,
+               min_clearance(traj[:2], grid)[0] - min(mc, c_u),
+               min_clearance(traj[-2:], grid)[0] - min(mc, c_t),
+               min(s.planner.ceiling, s.airspace.ceiling) - traj[:, 2].max(),
+               (s.planner.max_turn_deg - max_turn_deg(ctrl)) / 100.0]
+    margins += [_radar_distance(traj, r.center)[0] - r.radius for r in s.radars]
+    margins += [_nofly_distance(traj, z.center, z.height)[0] - z.radius for z in s.nofly]
+    return min(margins)
+
+
+@pytest.mark.slow
+def test_pair_and_final_verdicts_agree_on_random_scenarios(tmp_path):
+    """Built-in DEM and a rough DEM with cells far finer than the search samples: the pair
+    stage's verdict is the final route check's for 100 % of pairs (and the independent
+    verifier's, wherever a pair is not within rounding of a limit)."""
+    rng = np.random.default_rng(7)
+    rough = _rough_tif(tmp_path)
+    cases = [({"source": "builtin"}, (0, 29.9, 0, 31.8), 0.3, 1.2, 30.0)] * 3
+    cases += [({"source": str(rough)}, (0, 9.6, 0, 9.6), 0.2, 0.45, 9.6)] * 3
+    solver = ADEA(population=10, groups=5)
+    pairs_seen = infeasible = 0
+    for terrain, box, zlo, zhi, scale in cases:
+        s = _random_scenario(rng, terrain, box, zlo, zhi, scale)
+        prob = PairsProblem.from_scenario(s)
+        sol = check_pairs(s, solve_pairs(prob, solver, key=jr.key(int(rng.integers(1 << 30))), generations=15))
+        ok = np.asarray(sol.feasible)
+        for i in range(2):
+            for j in range(2):
+                m = _independent_verdict(s, sol, i, j)
+                if abs(m) > 1e-3:
+                    assert ok[i, j] == (m >= 0), (terrain, i, j, m)
+                pairs_seen += 1
+                infeasible += not ok[i, j]
+    assert pairs_seen == 24 and 0 < infeasible < 24  # both verdicts occur
+
+
+@pytest.mark.slow
+def test_plan_rejects_no_pair_the_pair_stage_accepted():
+    s = fdsjax.load_scenario(ROOT / "configs" / "demo.toml")
+    p = plan(s, generations=20, assignment_generations=20)
+    viol = plan_violations(p, s)
+    route = {"terrain_clearance", "radar", "nofly", "turn", "ceiling"}
+    perm = np.asarray(p.perm)
+    for i in range(s.n_uavs):
+        rejected = any(v["uav"] == i and v["constraint"] in route for v in viol)
+        assert bool(p.pairs.feasible[i, perm[i]]) == (not rejected)
+
+
+@pytest.mark.slow
+def test_experiment1_plans_feasibly_with_growth_and_grazes_radar_2_without():
+    s = fdsjax.load_scenario(ROOT / "configs" / "experiment1.toml")
+    assert tuple(s.planner.pa) == (10, 10, 5)
+    solver = ADEA(population=s.planner.population, groups=s.planner.groups)
+    out = {}
+    for growth in (False, True):
+        prob = PairsProblem.from_scenario(s, samples=48, domain_growth=growth)
+        out[growth] = check_pairs(s, solve_pairs(prob, solver, key=jr.key(0), generations=s.planner.generations))
+    off, on = out[False], out[True]
+    # Growth off: the paper's reading, the domain centred on U→T cannot get round radar 2.
+    assert not bool(off.feasible[0, 0]) and int(off.rung[0, 0]) == 0
+    rd, _, _ = route_checks(off.trajectory[0, 0], s.threats())
+    assert float(rd[1]) < s.radars[1].radius
+    # Growth on: a wider rung gets round it; close to the shortest path round its ball (230.76 km).
+    assert bool(on.feasible[0, 0]) and 1 <= int(on.rung[0, 0]) <= len(GROWTH_LADDER)
+    assert 230.7 <= float(on.length[0, 0]) <= 236.0
+    rd, _, _ = route_checks(on.trajectory[0, 0], s.threats())
+    assert np.all(np.asarray(rd) >= np.asarray([r.radius for r in s.radars]))
+
+
+def test_growth_leaves_feasible_pairs_alone_and_keeps_shapes():
+    d = {
+        "name": "easy", "unit": "km", "terrain": {"source": "flat", "fit_box": [0, 100, 0, 100]},
+        "uav": [{"start": [10, 10, 5], "max_range": 500, "speed": [20, 30], "max_time": 10, "payload": 1}],
+        "target": [{"position": [90, 80, 6]}],
+        "planner": {"population": 10, "generations": 6, "key_points": 3, "groups": 5, "samples": 16},
+    }
+    s = Scenario.from_dict(d)
+    solver = ADEA(population=10, groups=5)
+    on = solve_pairs(PairsProblem.from_scenario(s), solver, key=jr.key(0), generations=6)
+    off = solve_pairs(PairsProblem.from_scenario(s, domain_growth=False), solver, key=jr.key(0), generations=6)
+    # Nothing in the way: stage 0 is today's search, bit for bit, and no rung is used.
+    assert bool(on.feasible[0, 0]) and int(on.rung[0, 0]) == 0
+    np.testing.assert_array_equal(np.asarray(on.genes), np.asarray(off.genes))
+    assert on.trajectory.shape == off.trajectory.shape == (1, 1, 200, 3)
+    assert jnp.asarray(GROWTH_LADDER).shape[1] == 3
