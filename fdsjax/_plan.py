@@ -460,6 +460,7 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
             "order": [list(o) for o in scenario.order],
             "min_separation": scenario.min_separation,
             "airspace": {k: _num(v) for k, v in dataclasses.asdict(scenario.airspace).items()},
+            "warnings": list(scenario.warnings),
         },
         "planner": planner,
         "assignment": [int(j) for j in perm],

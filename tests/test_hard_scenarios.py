@@ -130,6 +130,9 @@ def test_valid_but_hard_scenarios_plan_or_say_why(case, tmp_path, capsys, compil
     assert doc["feasible"] == (rc == 0)
     assert doc["feasible"] == (not doc["violations"])
     assert ("INFEASIBLE" in cap.out) == (rc == 3)
+    # What the CLI warned about is in the plan too.
+    warned = [line.split("warning: ", 1)[1] for line in cap.err.splitlines() if "warning: " in line]
+    assert doc["scenario"]["warnings"] == warned
 
 
 def test_the_writer_round_trips():

@@ -183,6 +183,8 @@ def test_a_users_geographic_scenario_plans_and_verifies(tmp_path, capsys):
     doc = json.loads((out / "plan.json").read_text())
     assert doc["feasible"] and doc["violations"] == []
     assert set(doc["planner"]["derived"]) == {"pa", "aux_offset", "ceiling", "samples"}
+    assert doc["scenario"]["warnings"] == []
+    assert doc["scenario"]["airspace"] == {"ceiling": None, "min_clearance": 0.1, "max_agl": 1.2}
     assert verify_plan(out) == []
     assert main(["verify", str(out)]) == 0
     for r in doc["routes"]:
