@@ -12,6 +12,7 @@ from fdsjax._routecheck import route_clearances
 from fdsjax._spline import bspline_matrix
 from fdsjax._terrain import Terrain
 from fdsjax._threats import Threats
+from fdsjax._verify import TerrainGrid
 
 
 def rough(seed=0, n=(57, 83), d=(0.25, 0.35)):
@@ -21,15 +22,21 @@ def rough(seed=0, n=(57, 83), d=(0.25, 0.35)):
     return Terrain.from_array(z.astype(np.float32), x0=-1.0, y0=2.0, dx=d[0], dy=d[1])
 
 
-def _brute_box(t, xlo, xhi, ylo, yhi, n=41):
-    xs, ys = np.linspace(xlo, xhi, n), np.linspace(ylo, yhi, n)
-    X, Y = np.meshgrid(xs, ys)
-    h = np.asarray(t.height(np.stack([X.ravel(), Y.ravel()], -1)), np.float64)
+def _grid(t):
+    return TerrainGrid(z=np.asarray(t.z, np.float64), x0=float(t.x0), y0=float(t.y0),
+                       dx=float(t.dx), dy=float(t.dy))
+
+
+def _brute_box(g, xlo, xhi, ylo, yhi, n=41):
+    """Dense float64 bilinear heights over the box (the verifier's own interpolation)."""
+    X, Y = np.meshgrid(np.linspace(xlo, xhi, n), np.linspace(ylo, yhi, n))
+    h = g.height(X.ravel(), Y.ravel())
     return h.min(), h.max()
 
 
 def test_range_table_bounds_hold_and_are_tight_on_node_blocks():
     t = rough()
+    g = _grid(t)
     z = np.asarray(t.z, np.float64)
     rng = np.random.default_rng(1)
     for max_el in (1 << 23, 2 * z.size, z.size):  # all levels, 2 levels, 1 level (global fallback)
@@ -40,7 +47,7 @@ def test_range_table_bounds_hold_and_are_tight_on_node_blocks():
             b, c[:, 0] - w[:, 0], c[:, 0] + w[:, 0], c[:, 1] - w[:, 1], c[:, 1] + w[:, 1])
         lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
         for k in range(len(c)):
-            bl, bh = _brute_box(t, c[k, 0] - w[k, 0], c[k, 0] + w[k, 0], c[k, 1] - w[k, 1], c[k, 1] + w[k, 1])
+            bl, bh = _brute_box(g, c[k, 0] - w[k, 0], c[k, 0] + w[k, 0], c[k, 1] - w[k, 1], c[k, 1] + w[k, 1])
             assert bh <= hi[k] + 1e-5 and bl >= lo[k] - 1e-5, (k, bl, bh, lo[k], hi[k])
     # A box exactly one grid cell wide reads that cell's 4 corners: the bound is attained.
     b = TerrainBound.from_terrain(t)
@@ -85,13 +92,18 @@ def test_segment_bounds_cover_the_whole_curve_not_only_the_samples():
     thr = Threats.create(radars=[((9.0, 17.0, 0.5), 2.0, 2.0)], nofly=[((14.0, 20.0), 1.5, 2.0)])
     dense = bspline_matrix(7, 4001)
     missed = 0
-    for seed in range(60):
-        ctrl = _curve_case(seed, t, s)
+    @jax.jit
+    def terms(ctrl):
         dom = make_domain(ctrl[0], ctrl[-1], pa=jnp.ones(3), aux_offset=jnp.zeros(3), ceiling=1.6,
                           min_clearance=0.05, n_key=4)
         x, y, z = ctrl.T @ basis.T
         err = geom.margin * jnp.max(jnp.abs(geom.curvature @ ctrl), axis=0)
-        deficit, over, _, radar, nofly, clear_lb = segment_terms(x, y, z, err, dom, t, geom.bound, thr, False)
+        out = segment_terms(x, y, z, err, dom, t, geom.bound, thr, False)
+        return out, z - t.height(jnp.stack([x, y], -1))
+
+    for seed in range(60):
+        ctrl = _curve_case(seed, t, s)
+        (deficit, over, _, radar, nofly, clear_lb), samp = terms(ctrl)
         curve = dense @ np.asarray(ctrl, np.float64)
         # the part of the curve the bound covers: between samples 2 and S-3 (end segments exempt)
         mid = curve[int(4000 * 2 / (s - 1)) + 1: int(4000 * (s - 3) / (s - 1))]
@@ -101,7 +113,7 @@ def test_segment_bounds_cover_the_whole_curve_not_only_the_samples():
         if np.all(mid_def <= 0):
             assert ref >= 0.05 - 1e-4
         # sampled clearance alone would have passed some of these curves that the bound fails
-        samp = np.asarray(z) - np.asarray(t.height(jnp.stack([x, y], -1)))
+        samp = np.asarray(samp)
         missed += bool(samp[2:-2].min() >= 0.05 and ref < 0.05)
         if not np.any(np.asarray(over) > 0):
             assert curve[:, 2].max() <= 1.6 + 1e-4
