@@ -45,14 +45,15 @@ Readings of the paper fixed here (listed in ``configs/README.md``):
   ``c_l``): a UAV is airborne from its departure ``w_i`` to its arrival, inclusive; on the
   ground before departure it does not count, and after its strike it is gone. A UAV covers
   the fraction ``(tau - w_i) / t_i`` of its trajectory's arc length by time ``tau`` (constant
-  speed). Positions are taken at ``n_time`` instants spanning ``[min_i w_i, max_i
-  arrival_i]`` plus every departure and arrival instant (so "airborne" is constant between
-  two instants); between two instants the relative motion of a pair is taken as linear and
-  its closest point of approach is found exactly. This is exact while both fly straight
-  between two instants; it can miss a dip of the distance caused by a turn inside one
-  interval (error ~ turn curvature x step^2). An overlap of zero duration (one UAV striking
-  at the very instant another departs) counts: both are airborne at that instant. One
-  violation per UAV pair.
+  speed). Each UAV pair is checked on its own grid: ``n_time`` instants spanning the interval
+  when both are airborne, ``[max(w_i, w_j), min(arrival_i, arrival_j)]``; between two
+  instants the relative motion is taken as linear and its closest point of approach is found
+  exactly. This is exact while both fly straight between two instants; it can miss a dip of
+  the distance caused by a turn inside one interval (error ~ turn curvature x step^2). An
+  overlap of zero duration (one UAV striking at the very instant another departs) counts:
+  both are airborne at that instant. One violation per UAV pair. A pair's result depends on
+  the two UAVs alone, so a move of two or three UAVs changes only their rows of the
+  separation matrix (:func:`improve_assignment` re-scores moves that way).
 """
 
 from __future__ import annotations
@@ -64,12 +65,13 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import jax.random as jr
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from ._coding import codes_from_permutation, correct_permutation
 from ._de import Problem, solve
-from ._de.base import AbstractSolver, Info, State
+from ._de.base import AbstractSolver, Info, State, evaluate
 
 __all__ = [
     "EXACT_MAX_N",
@@ -77,6 +79,9 @@ __all__ = [
     "AssignProblem",
     "AssignResult",
     "Schedule",
+    "assignment_seed",
+    "decode",
+    "improve_assignment",
     "Violations",
     "code_bounds",
     "evaluate_assignment",
@@ -423,38 +428,72 @@ def _point_at(s, arc, pts):
     return pts[k] + f * (pts[k + 1] - pts[k])
 
 
-def _separation(problem: AssignProblem, perm, sched: Schedule):
-    """C8: pairwise closest approach of airborne UAVs (see the module docstring)."""
+#: Pair-instants evaluated at once by :func:`_pairs_cpa` (bounds the memory of big teams).
+_PAIR_BLOCK = 1 << 18
+
+
+def _pairs_cpa(problem: AssignProblem, perm, sched: Schedule, ia, ib):
+    """Closest approach of UAV pairs ``(ia[k], ib[k])`` while both airborne (C8).
+
+    Each pair has its own grid: ``n_time`` instants spanning the interval when both are
+    airborne, ``[max(w_a, w_b), min(arrival_a, arrival_b)]``; between two instants the
+    relative motion is taken as linear and its closest point of approach found exactly. A
+    pair never airborne together (empty interval), and ``ia[k] == ib[k]``, give ``+inf``. The
+    result of a pair depends only on the two UAVs' routes and timings (not on the rest of
+    the team), which is what lets a move be re-scored on the moved UAVs' rows only; it is
+    symmetric bit for bit (``(a, b)`` and ``(b, a)`` give the same distance).
+
+    Returns:
+        ``(dist, time)``, the shape of ``ia``.
+    """
     p = problem
-    n = p.n
-    rows = jnp.arange(n)
-    arc = p.arclen[rows, perm]  # [N, S]
-    pts = p.traj[rows, perm]  # [N, S, 3]
-    uniform = jnp.linspace(jnp.min(sched.wait), jnp.max(sched.arrival), p.n_time)
-    # With every departure and arrival on the grid, "airborne" is constant between instants.
-    grid = jnp.sort(jnp.concatenate([uniform, sched.wait, sched.arrival]))  # [T]
-    ft = sched.flight_time
-    frac = (grid[:, None] - sched.wait) / jnp.where(ft > 0, ft, 1)  # [T, N]
-    frac = jnp.clip(jnp.where(ft > 0, frac, 1), 0, 1)
-    pos = jax.vmap(jax.vmap(_point_at), in_axes=(0, None, None))(frac * arc[:, -1], arc, pts)
-    airborne = (grid[:, None] >= sched.wait) & (grid[:, None] <= sched.arrival)  # [T, N]
-    both = airborne[:, :, None] & airborne[:, None, :] & ~jnp.eye(n, dtype=bool)  # [T, N, N]
-    both = both[:-1] & both[1:]  # both airborne over the whole interval
-    # Coordinate-major layout ([3, T, N, N]): several times faster on CPU than [..., 3].
-    xyz = jnp.moveaxis(pos, -1, 0)
-    r = xyz[:, :, :, None] - xyz[:, :, None, :]  # relative positions
-    # Between two instants the relative motion is taken as linear (exact on straight legs):
-    # the closest point of approach of r0 + s dr, s in [0, 1].
-    r0, dr = r[:, :-1], r[:, 1:] - r[:, :-1]
-    dd = jnp.sum(dr * dr, axis=0)
-    s = jnp.clip(-jnp.sum(r0 * dr, axis=0) / jnp.where(dd > 0, dd, 1), 0, 1)
-    gap = r0 + s * dr
-    sq = jnp.where(both, jnp.sum(gap * gap, axis=0), jnp.inf)  # [T - 1, N, N]
-    k = jnp.argmin(sq, axis=0)
-    dist = jnp.sqrt(jnp.take_along_axis(sq, k[None], 0)[0])
-    when = grid[:-1, None, None] + s * (grid[1:] - grid[:-1])[:, None, None]
-    time = jnp.take_along_axis(when, k[None], 0)[0]
-    return dist < p.min_sep, dist, time
+    shape = ia.shape
+    ia, ib = ia.reshape(-1), ib.reshape(-1)
+    n_t = p.n_time
+    u = jnp.linspace(0.0, 1.0, n_t, dtype=p.length.dtype)
+
+    def one(a, b):
+        lo = jnp.maximum(sched.wait[a], sched.wait[b])
+        hi = jnp.minimum(sched.arrival[a], sched.arrival[b])
+        tau = lo + (hi - lo) * u  # [T]
+
+        def at(i):
+            ft = sched.flight_time[i]
+            frac = (tau - sched.wait[i]) / jnp.where(ft > 0, ft, 1)
+            frac = jnp.clip(jnp.where(ft > 0, frac, 1), 0, 1)
+            arc, pts = p.arclen[i, perm[i]], p.traj[i, perm[i]]
+            return jax.vmap(_point_at, in_axes=(0, None, None))(frac * arc[-1], arc, pts)
+
+        r = (at(a) - at(b)).T  # [3, T]
+        r0, dr = r[:, :-1], r[:, 1:] - r[:, :-1]
+        dd = jnp.sum(dr * dr, axis=0)
+        s = jnp.clip(-jnp.sum(r0 * dr, axis=0) / jnp.where(dd > 0, dd, 1), 0, 1)
+        gap = r0 + s * dr
+        sq = jnp.sum(gap * gap, axis=0)  # [T - 1]
+        k = jnp.argmin(sq)
+        never = (lo > hi) | (a == b)
+        dist = jnp.where(never, jnp.inf, jnp.sqrt(sq[k]))
+        return dist, tau[k] + s[k] * (tau[k + 1] - tau[k])
+
+    if ia.shape[0] == 0:
+        z = jnp.zeros(shape, p.length.dtype)
+        return z, z
+    batch = max(1, _PAIR_BLOCK // n_t)
+    if ia.shape[0] <= batch:
+        dist, time = jax.vmap(one)(ia, ib)
+    else:
+        dist, time = jax.lax.map(lambda ab: one(*ab), (ia, ib), batch_size=batch)
+    return dist.reshape(shape), time.reshape(shape)
+
+
+def _separation(problem: AssignProblem, perm, sched: Schedule):
+    """C8 over every UAV pair: ``(violated, distance, time)``, each ``[N, N]``."""
+    n = problem.n
+    ia, ib = (jnp.asarray(x, jnp.int32) for x in np.triu_indices(n, 1))
+    d, t = _pairs_cpa(problem, perm, sched, ia, ib)
+    dist = jnp.full((n, n), jnp.inf, problem.length.dtype).at[ia, ib].set(d).at[ib, ia].set(d)
+    time = jnp.zeros((n, n), problem.length.dtype).at[ia, ib].set(t).at[ib, ia].set(t)
+    return dist < problem.min_sep, dist, time
 
 
 def _given_timing(problem: AssignProblem, perm, speed, wait) -> Schedule:
@@ -463,29 +502,27 @@ def _given_timing(problem: AssignProblem, perm, speed, wait) -> Schedule:
     return Schedule(speed=speed, wait=wait, flight_time=ft, arrival=wait + ft)
 
 
-def _evaluate(
-    problem: AssignProblem, perm: Int[Array, " N"], speed=None, wait=None
-) -> AssignResult:
-    p = problem
+class _Base(eqx.Module):
+    """Everything of an evaluation but separation (per-UAV and order constraints)."""
+
+    d: Array
+    value: Array
+    lower: Array
+    upper: Array
+    uav_violated: Array
+    before: Array
+    after: Array
+    count: Array  # violations without separation
+
+
+def _base(p: AssignProblem, perm, sched: Schedule) -> _Base:
     n = p.n
-    perm = jnp.asarray(perm, jnp.int32)
     rows = jnp.arange(n)
-    if speed is None:
-        sched = schedule(p, perm)
-    else:
-        sched = _given_timing(p, perm, _float(speed), _float(wait))
     d = p.length[rows, perm]
-    need = p.need[perm]
     zeros = jnp.zeros_like(d)
     value = jnp.stack(
-        [
-            d,
-            sched.speed,
-            sched.flight_time,
-            need,
-            sched.wait,
-            (~p.path_ok[rows, perm]).astype(d.dtype),
-        ]
+        [d, sched.speed, sched.flight_time, p.need[perm], sched.wait,
+         (~p.path_ok[rows, perm]).astype(d.dtype)]
     )
     lower = jnp.stack([zeros, p.vmin, zeros, zeros, p.wmin, zeros])
     upper = jnp.stack([p.max_range, p.vmax, p.max_time, p.capacity, p.wmax, zeros])
@@ -499,33 +536,58 @@ def _evaluate(
         after = sched.arrival[owner[p.order[:, 1]]]
     else:
         before = after = jnp.zeros((0,), d.dtype)
+    count = jnp.sum(uav_violated, dtype=jnp.int32) + jnp.sum(before >= after, dtype=jnp.int32)
+    return _Base(d, value, lower, upper, uav_violated, before, after, count)
+
+
+def _total(p: AssignProblem, base: _Base, sched: Schedule, count):
+    # One expression for every caller, so a bound and a total agree bit for bit.
+    return (p.mu * jnp.sum(base.d) + p.lam * jnp.max(sched.flight_time)
+            + p.tau * (p.violation * count))
+
+
+def _bound(p: AssignProblem, perm) -> Array:
+    """Eq. (11) without the separation violations: a lower bound of the total of ``perm``
+    (equal to it when no UAV pair conflicts)."""
+    sched = schedule(p, perm)
+    base = _base(p, perm, sched)
+    return _total(p, base, sched, base.count)
+
+
+def _evaluate(
+    problem: AssignProblem, perm: Int[Array, " N"], speed=None, wait=None
+) -> AssignResult:
+    p = problem
+    perm = jnp.asarray(perm, jnp.int32)
+    if speed is None:
+        sched = schedule(p, perm)
+    else:
+        sched = _given_timing(p, perm, _float(speed), _float(wait))
+    base = _base(p, perm, sched)
     pair_violated, pair_distance, pair_time = _separation(p, perm, sched)
     viol = Violations(
-        uav_violated=uav_violated,
-        uav_value=value,
-        uav_lower=lower,
-        uav_upper=upper,
-        order_violated=before >= after,  # Eq. (22): strict order
-        order_before=before,
-        order_after=after,
+        uav_violated=base.uav_violated,
+        uav_value=base.value,
+        uav_lower=base.lower,
+        uav_upper=base.upper,
+        order_violated=base.before >= base.after,  # Eq. (22): strict order
+        order_before=base.before,
+        order_after=base.after,
         pair_violated=pair_violated,
         pair_distance=pair_distance,
         pair_time=pair_time,
     )
-    count = viol.count()
-    distance = jnp.sum(d)
-    time = jnp.max(sched.flight_time)
-    penalty = p.violation * count
+    count = base.count + jnp.sum(jnp.triu(pair_violated, 1), dtype=jnp.int32)
     return AssignResult(
         perm=perm,
         speed=sched.speed,
         wait=sched.wait,
         flight_time=sched.flight_time,
         arrival=sched.arrival,
-        total=p.mu * distance + p.lam * time + p.tau * penalty,
-        distance=distance,
-        time=time,
-        penalty=penalty,
+        total=_total(p, base, sched, count),
+        distance=jnp.sum(base.d),
+        time=jnp.max(sched.flight_time),
+        penalty=p.violation * count,
         n_violations=count,
         violations=viol,
         min_separation=jnp.min(pair_distance),
@@ -599,14 +661,29 @@ def code_bounds(n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.full(n, -0.5), np.full(n, n - 0.5)
 
 
+def decode(codes: Float[Array, " N"], n: int) -> Int[Array, " N"]:
+    """The permutation of a DE individual's codes (Rule 1 with the Figure 8 reading).
+
+    After Rule 2 every stored gene is an integer, so a non-integer code is a gene the
+    mutation has just changed: those genes keep their value, and a gene that held the same
+    value gives it up (:func:`~fdsjax._coding.correct_permutation` with ``prefer``). A
+    mutated gene that happens to land on an integer (a zero difference) counts as unchanged.
+    """
+    return correct_permutation(codes, n, prefer=codes != jnp.round(codes))
+
+
 def _fitness(x, problem: AssignProblem):
     # Module-level so that Problem.fn keeps its identity between calls (no recompiling).
-    return _evaluate(problem, correct_permutation(x, problem.n)).total
+    return _evaluate(problem, decode(x, problem.n)).total
+
+
+def _codes(perm, dtype) -> Array:
+    return codes_from_permutation(perm).astype(dtype)
 
 
 def _write_back(state: State, n: int) -> State:
     """Rule 2: replace every individual's codes by the codes of its corrected permutation."""
-    fix = jax.vmap(lambda x: codes_from_permutation(correct_permutation(x, n)).astype(x.dtype))
+    fix = jax.vmap(lambda x: _codes(decode(x, n), x.dtype))
     return eqx.tree_at(
         lambda s: (s.population, s.best_x),
         state,
@@ -614,8 +691,33 @@ def _write_back(state: State, n: int) -> State:
     )
 
 
+def _redraw(key, state: State, problem: Problem, n: int, most: int) -> State:
+    """Diversity: up to ``most`` individuals that repeat an earlier one's permutation are
+    replaced by random permutations (evaluated; the best is kept)."""
+    pop, fit = state.population, state.fitness
+    same = jnp.all(pop[:, None, :] == pop[None, :, :], axis=-1)
+    dup = jnp.any(jnp.triu(same, 1), axis=0)  # b repeats some a < b
+    idx = jnp.argsort(~dup, stable=True)[:most]
+    new = jax.vmap(lambda k: jr.permutation(k, n))(jr.split(key, most))
+    new = new.astype(pop.dtype)
+    new_f = evaluate(problem, new)
+    take = dup[idx]
+    pop = pop.at[idx].set(jnp.where(take[:, None], new, pop[idx]))
+    fit = fit.at[idx].set(jnp.where(take, new_f, fit[idx]))
+    i = jnp.argmin(fit)
+    better = fit[i] < state.best_f
+    return State(
+        population=pop,
+        fitness=fit,
+        best_x=jnp.where(better, pop[i], state.best_x),
+        best_f=jnp.where(better, fit[i], state.best_f),
+        generation=state.generation,
+    )
+
+
 class _RuleTwo(AbstractSolver):
-    """Wraps a solver so that the corrected codes are written back after every generation.
+    """Wraps a solver: corrected codes written back after every generation (Rule 2),
+    duplicated permutations redrawn (diversity), an optional seed individual.
 
     The fitness of an individual depends only on its corrected permutation, and correcting a
     corrected individual gives the same permutation, so the stored fitness stays exact.
@@ -623,69 +725,191 @@ class _RuleTwo(AbstractSolver):
 
     inner: AbstractSolver
     n: int = eqx.field(static=True)
+    redraw: int = eqx.field(static=True)
+    seed: Array | None = None
 
     @property
     def population(self) -> int:
         return self.inner.population
 
     def init(self, key: PRNGKeyArray, problem: Problem) -> State:
-        return _write_back(self.inner.init(key, problem), self.n)
+        state = _write_back(self.inner.init(key, problem), self.n)
+        if self.seed is None:
+            return state
+        x = _codes(self.seed, state.population.dtype)
+        f = evaluate(problem, x[None])[0]
+        pop = state.population.at[0].set(x)
+        fit = state.fitness.at[0].set(f)
+        i = jnp.argmin(fit)
+        return State(pop, fit, pop[i], fit[i], state.generation)
 
     def step(self, key: PRNGKeyArray, state: State, problem: Problem) -> tuple[State, Info]:
-        state, info = self.inner.step(key, state, problem)
-        return _write_back(state, self.n), info
+        k_step, k_redraw = jr.split(key)
+        state, info = self.inner.step(k_step, state, problem)
+        state = _write_back(state, self.n)
+        if self.redraw:
+            state = _redraw(k_redraw, state, problem, self.n, self.redraw)
+            info = eqx.tree_at(lambda i: i.best_f, info, state.best_f)
+        return state, info
+
+
+# --------------------------------------------------------------------------- local search
 
 
 @functools.cache
 def _moves(n: int) -> np.ndarray:
     """Index maps of every swap of two positions and every rotation of three, ``[K, n]``.
 
-    A move ``sigma`` turns ``perm`` into ``perm[sigma]``. ``K = C(n, 2) + 2 C(n, 3)``.
+    A move ``sigma`` turns ``perm`` into ``perm[sigma]``. ``K = C(n, 2) + 2 C(n, 3)``; built
+    with numpy (no Python loop over the moves).
     """
-    moves = []
-    for i, j in itertools.combinations(range(n), 2):
-        s = list(range(n))
-        s[i], s[j] = j, i
-        moves.append(s)
-    for i, j, k in itertools.combinations(range(n), 3):
-        for a, b, c in ((j, k, i), (k, i, j)):
-            s = list(range(n))
-            s[i], s[j], s[k] = a, b, c
-            moves.append(s)
-    table = np.array(moves, dtype=np.int32).reshape(-1, n)
+    i, j = np.triu_indices(n, 1)
+    swaps = np.tile(np.arange(n, dtype=np.int32), (i.size, 1))
+    r = np.arange(i.size)
+    swaps[r, i], swaps[r, j] = j, i
+    a, b, c = np.nonzero(
+        (np.arange(n)[:, None, None] < np.arange(n)[None, :, None])
+        & (np.arange(n)[None, :, None] < np.arange(n)[None, None, :])
+    )
+    rots = np.tile(np.arange(n, dtype=np.int32), (2 * a.size, 1))
+    r = np.arange(a.size)
+    rots[r, a], rots[r, b], rots[r, c] = b, c, a
+    r2 = r + a.size
+    rots[r2, a], rots[r2, b], rots[r2, c] = c, a, b
+    table = np.concatenate([swaps, rots]).astype(np.int32)
     table.setflags(write=False)
     return table
 
 
-def _polish(problem: AssignProblem, perm, rounds: int, chunk: int = 128):
-    """Best-improvement local search over swaps and 3-rotations, at most ``rounds`` moves."""
-    moves = jnp.asarray(_moves(problem.n))
+def _rows_total(p: AssignProblem, cand, perm, sched: Schedule, dist, kmax: int):
+    """Exact Eq. (11) total of ``cand`` given the pair distances ``dist`` of ``perm``.
 
-    def total(q):
-        return _evaluate(problem, q).total
+    Only the rows of the UAVs whose route or timing differ between ``perm`` and ``cand`` are
+    recomputed (at most ``kmax``: the moved UAVs plus those the order constraints delay).
+    """
+    s = schedule(p, cand)
+    base = _base(p, cand, s)
+    changed = (cand != perm) | (s.wait != sched.wait) | (s.flight_time != sched.flight_time)
+    idx = jnp.argsort(~changed, stable=True)[:kmax]
+    ia = jnp.broadcast_to(idx[:, None], (kmax, p.n))
+    ib = jnp.broadcast_to(jnp.arange(p.n)[None], (kmax, p.n))
+    rows, _ = _pairs_cpa(p, cand, s, ia, ib)
+    d2 = dist.at[idx].set(rows).at[:, idx].set(rows.T)
+    n_sep = jnp.sum(jnp.triu(d2 < p.min_sep, 1), dtype=jnp.int32)
+    return _total(p, base, s, base.count + n_sep)
+
+
+def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int):
+    """Score candidates in increasing order of their lower bound ``lb``, a chunk at a time,
+    until the next bound exceeds the best score found (or ``max_chunks`` chunks).
+
+    ``score(ids) -> [chunk]`` totals of the candidates ``ids``. Ties between equal totals go
+    to the smaller candidate index. Returns ``(best_f, best_i, chunks_scored)``.
+    """
+    k = lb.shape[0]
+    n_chunks = -(-k // chunk)
+    order = jnp.argsort(lb, stable=True)
+    pad = n_chunks * chunk - k
+    order = jnp.concatenate([order, jnp.zeros(pad, order.dtype)])
+    lb_sorted = jnp.concatenate([lb[order[:k]], jnp.full(pad, jnp.inf, lb.dtype)])
+    real = jnp.arange(n_chunks * chunk) < k
 
     def cond(c):
-        k, _, _, improved = c
-        return (k < rounds) & improved
+        i, f, _ = c
+        nxt = lb_sorted[jnp.minimum(i * chunk, n_chunks * chunk - 1)]
+        return (i < min(n_chunks, max_chunks)) & (nxt <= f)
 
     def body(c):
-        k, q, f, _ = c
-        cand = q[moves]
-        totals = jax.lax.map(total, cand, batch_size=min(chunk, moves.shape[0]))
-        i = jnp.argmin(totals)
-        better = totals[i] < f
-        return k + 1, jnp.where(better, cand[i], q), jnp.where(better, totals[i], f), better
+        i, f, b = c
+        ids = jax.lax.dynamic_slice(order, (i * chunk,), (chunk,))
+        ok = jax.lax.dynamic_slice(real, (i * chunk,), (chunk,))
+        tot = jnp.where(ok, score(ids), jnp.inf)
+        m = jnp.min(tot)
+        j = jnp.min(jnp.where(tot == m, ids, k))
+        take = (m < f) | ((m == f) & (j < b))
+        return i + 1, jnp.where(take, m, f), jnp.where(take, j, b)
 
-    init = (jnp.array(0), perm, total(perm), jnp.array(True))
-    return jax.lax.while_loop(cond, body, init)[1]
+    i, f, b = jax.lax.while_loop(cond, body, (jnp.array(0), best_f, best_i))
+    return f, b, i
+
+
+def _local_search(problem: AssignProblem, perm, rounds: int, chunk: int = 64,
+                  max_candidates: int = 4096):
+    """Best-improvement local search over swaps and 3-rotations, at most ``rounds`` moves.
+
+    Each round bounds every move by Eq. (11) without separation (:func:`_bound`, cheap and
+    vectorised), then scores moves exactly in increasing order of that bound, re-computing
+    only the moved UAVs' separation rows (:func:`_rows_total`), until the bound exceeds the
+    best total found or ``max_candidates`` moves were scored. The best move is re-scored in
+    full and taken if it lowers the total. Returns ``(result, moves_taken)``.
+    """
+    p = problem
+    n = p.n
+    if n < 2 or rounds == 0:
+        return _evaluate(p, perm), jnp.array(0)
+    moves = jnp.asarray(_moves(n))
+    k = moves.shape[0]
+    kmax = min(n, 3 + p.order.shape[0])
+    chunk = min(chunk, k)
+    max_chunks = max(1, max_candidates // chunk)
+    bound = jax.vmap(lambda q: _bound(p, q))
+
+    def cond(c):
+        r, _, improved = c
+        return (r < rounds) & improved
+
+    def body(c):
+        r, res, _ = c
+        q = res.perm
+        cands = q[moves]
+        if k > 8192:  # bound memory: K x N x 6 values per candidate
+            lb = jax.lax.map(lambda x: _bound(p, x), cands, batch_size=2048)
+        else:
+            lb = bound(cands)
+        sched = Schedule(res.speed, res.wait, res.flight_time, res.arrival)
+        dist = res.violations.pair_distance
+
+        def score(ids):
+            return jax.vmap(lambda x: _rows_total(p, x, q, sched, dist, kmax))(cands[ids])
+
+        f, b, _ = _branch_and_bound(lb, score, res.total, jnp.array(k), chunk, max_chunks)
+        new = _evaluate(p, cands[jnp.minimum(b, k - 1)])
+        better = (b < k) & (new.total < res.total)
+        res = jax.tree_util.tree_map(lambda a, o: jnp.where(better, a, o), new, res)
+        return r + better.astype(r.dtype), res, better
+
+    r, res, _ = jax.lax.while_loop(cond, body, (jnp.array(0), _evaluate(p, perm), jnp.array(True)))
+    return res, r
+
+
+def improve_assignment(
+    problem: AssignProblem, perm: Int[Array, " N"], *, rounds: int = 32
+) -> AssignResult:
+    """Improve an assignment by local search (swaps of two UAVs' mission points, rotations
+    of three), up to ``rounds`` improving moves; stops at a local optimum.
+
+    Moves are scored exactly by Eq. (11), incrementally (a move re-computes only the
+    separation rows of the UAVs it changes), in increasing order of a cheap lower bound, so
+    most of the ``C(N, 2) + 2 C(N, 3)`` moves of a round are never scored in full. The result
+    is never worse than ``perm``.
+    """
+    if not isinstance(problem, AssignProblem):
+        raise ValueError(f"problem must be an AssignProblem, got {type(problem).__name__}")
+    _check_perm(perm, problem.n)
+    if isinstance(rounds, bool) or not isinstance(rounds, (int, np.integer)) or rounds < 0:
+        raise ValueError(f"rounds must be an int >= 0, got {rounds!r}")
+    return _improve_jit(problem, jnp.asarray(perm, jnp.int32), int(rounds))
+
+
+@eqx.filter_jit
+def _improve_jit(problem, perm, rounds: int):
+    return _local_search(problem, perm, rounds)[0]
 
 
 @functools.partial(eqx.filter_jit)
 def _finish(problem: AssignProblem, best_x, polish: int):
-    perm = correct_permutation(best_x, problem.n)
-    if polish:
-        perm = _polish(problem, perm, polish)
-    return _evaluate(problem, perm)
+    perm = decode(best_x, problem.n)
+    return _local_search(problem, perm, polish)[0]
 
 
 def solve_assignment(
@@ -696,21 +920,25 @@ def solve_assignment(
     generations: int,
     write_back: bool = True,
     polish: int = 0,
+    seed: Int[Array, " N"] | None = None,
+    redraw: bool = True,
 ) -> tuple[AssignResult, Float[Array, " G"]]:
     """Search the assignment with a DE solver over real codes (Section 4.2, Rules 1-2).
 
     Each individual is ``N`` real codes in ``[-0.5, N - 0.5]`` (:func:`code_bounds`); its
-    fitness is Eq. (11) of the permutation ``correct_permutation(codes)`` (Rule 1). With
-    ``write_back`` (Rule 2), after initialisation and after every generation the
-    population's codes are replaced by the codes of their corrected permutations, so invalid
-    codes no longer take part in the mutation (the DE API has no write-back hook; a thin
-    solver wrapper does it between generations). The best individual, decoded, is the result.
+    fitness is Eq. (11) of the permutation :func:`decode` gives (Rule 1, the mutated gene
+    keeping its value). With ``write_back`` (Rule 2), after initialisation and after every
+    generation the population's codes are replaced by the codes of their corrected
+    permutations, so invalid codes no longer take part in the mutation (the DE API has no
+    write-back hook; a thin solver wrapper does it between generations). With ``redraw``
+    (not in the paper) the wrapper then replaces individuals that repeat an earlier one's
+    permutation by random permutations (at most a fifth of the population per generation,
+    each evaluated), so the population does not collapse onto one permutation. ``seed``
+    (e.g. :func:`assignment_seed`'s) replaces the first initial individual. The best
+    individual, decoded, is the result.
 
-    ``polish > 0`` (not in the paper) then improves that permutation by local search: up to
-    ``polish`` best-improvement moves, each over every swap of two UAVs' mission points and
-    every rotation of three (``C(N, 2) + 2 C(N, 3)`` evaluations per move), stopping when no
-    move improves Eq. (11). On random constrained 8 x 8 instances this takes ADEA (NP 40,
-    100 generations) from about 86 % to about 99 % of runs reaching the enumerated optimum.
+    ``polish > 0`` (not in the paper) then improves that permutation by local search
+    (:func:`improve_assignment`, at most ``polish`` moves).
 
     ``jax.vmap`` over ``key`` (or over solver hyperparameters, or problems) runs several
     searches at once.
@@ -721,8 +949,9 @@ def solve_assignment(
         key: a PRNG key.
         generations: number of generations ``G >= 1``.
         write_back: apply Rule 2 (default ``True``).
-        polish: maximum number of local-search moves after the DE (default 0: the paper's
-            method alone).
+        polish: maximum number of local-search moves after the DE (default 0: the DE alone).
+        seed: ``[N]`` a permutation put into the initial population, or ``None``.
+        redraw: redraw duplicated permutations (default ``True``; ``False``: the paper's DE).
 
     Returns:
         ``(result, history)``: the :class:`AssignResult` of the best permutation found and
@@ -736,6 +965,9 @@ def solve_assignment(
     if isinstance(polish, bool) or not isinstance(polish, (int, np.integer)) or polish < 0:
         raise ValueError(f"polish must be an int >= 0, got {polish!r}")
     n = problem.n
+    if seed is not None:
+        _check_perm(seed, n)
+        seed = jnp.asarray(seed, jnp.int32)
     if n < 2:  # one UAV, one mission point: nothing to search
         if (
             isinstance(generations, bool)
@@ -747,9 +979,62 @@ def solve_assignment(
         return result, jnp.full(int(generations), result.total)
     lower, upper = code_bounds(n)
     de_problem = Problem(_fitness, lower, upper, problem)
-    run = _RuleTwo(solver, n) if write_back else solver
+    if write_back:
+        most = max(1, solver.population // 5) if redraw else 0
+        run = _RuleTwo(solver, n, most, seed)
+    else:
+        if seed is not None or redraw:
+            raise ValueError("seed and redraw need write_back=True (they act on corrected codes)")
+        run = solver
     sol = solve(run, de_problem, key=key, generations=generations)
     return _finish(problem, sol.best_x, int(polish)), sol.history
+
+
+# --------------------------------------------------------------------------- seed and bound
+
+
+def _pair_penalty_counts(problem: AssignProblem) -> np.ndarray:
+    """``[N, M]`` constraints pair (i, j) breaks whatever the rest of the team does: range
+    (C1), payload (C4), path (C7), and flight time when even the top speed breaks it (C3)."""
+    d = np.asarray(problem.length, np.float64)
+    c = (d > np.asarray(problem.max_range)[:, None]).astype(np.int64)
+    c += np.asarray(problem.need)[None, :] > np.asarray(problem.capacity)[:, None]
+    c += ~np.asarray(problem.path_ok)
+    c += d / np.asarray(problem.vmax)[:, None] > np.asarray(problem.max_time)[:, None]
+    return c
+
+
+def assignment_seed(problem: AssignProblem) -> dict:
+    """The optimal assignment of the pair-separable part of Eq. (11), and lower bounds.
+
+    Host-side (scipy's ``linear_sum_assignment``, exact, ``O(N^3)``) on the cost
+    ``mu d(i, j) + tau violation c(i, j)``, where ``c`` counts the constraints a pair breaks
+    on its own (:func:`_pair_penalty_counts`). Since the remaining terms (the time term,
+    order and separation violations) are >= 0, ``lower_bound`` = that optimum + ``lam`` x
+    the smallest possible ``max_i t_i`` (every UAV flies at least ``min_j d(i, j) / vmax_i``)
+    is a lower bound of Eq. (11); ``distance_lower_bound`` (the assignment minimising the
+    summed distance alone) bounds the distance term.
+
+    Returns:
+        dict with ``perm`` (``[N]`` int numpy array, the seed), ``lower_bound``,
+        ``distance_lower_bound``.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    p = problem
+    d = np.asarray(p.length, np.float64)
+    mu, lam = float(p.mu), float(p.lam)
+    pen = float(p.tau) * float(p.violation) * _pair_penalty_counts(p)
+    rows, perm = linear_sum_assignment(mu * d + pen)
+    sep_part = float(np.sum((mu * d + pen)[rows, perm]))
+    t_min = d / np.asarray(p.vmax, np.float64)[:, None]
+    time_lb = max(float(np.max(np.min(t_min, axis=1))), 0.0)
+    r2, c2 = linear_sum_assignment(d)
+    return {
+        "perm": perm.astype(np.int32),
+        "lower_bound": sep_part + lam * time_lb,
+        "distance_lower_bound": float(np.sum(d[r2, c2])),
+    }
 
 
 # --------------------------------------------------------------------------- enumeration
@@ -762,22 +1047,34 @@ def _permutation_table(n: int) -> np.ndarray:
     return table
 
 
-@functools.partial(eqx.filter_jit)
-def _exact(problem: AssignProblem, table, chunk: int):
-    totals = jax.lax.map(lambda q: _evaluate(problem, q).total, table, batch_size=chunk)
-    return _evaluate(problem, table[jnp.argmin(totals)])
+def _exact(problem: AssignProblem, chunk: int):
+    table = jnp.asarray(_permutation_table(problem.n))
+    k = table.shape[0]
+    lb = jax.lax.map(lambda q: _bound(problem, q), table, batch_size=min(k, 8192))
+    score = jax.vmap(lambda q: _evaluate(problem, q).total)
+    f, b, _ = _branch_and_bound(
+        lb, lambda ids: score(table[ids]), jnp.array(jnp.inf, lb.dtype), jnp.array(k),
+        min(chunk, k), -(-k // min(chunk, k))
+    )
+    return _evaluate(problem, table[jnp.minimum(b, k - 1)])
 
 
-def exact_assignment(problem: AssignProblem, *, chunk: int = 128) -> AssignResult:
-    """The optimal assignment by enumerating all ``N!`` permutations (``N <= 8``).
+_exact_jit = eqx.filter_jit(_exact)
 
-    Every permutation is scored by :func:`evaluate_assignment`'s rules in one jit-compiled,
-    chunked batch (``lax.map`` over chunks of ``chunk`` permutations, to bound memory); ties
-    go to the first permutation in lexicographic order.
+
+def exact_assignment(problem: AssignProblem, *, chunk: int = 256) -> AssignResult:
+    """The optimal assignment over all ``N!`` permutations (``N <= 8``), exactly.
+
+    Branch and bound: every permutation gets the cheap bound Eq. (11) without separation
+    (schedule, per-UAV and order constraints; vectorised over the ``N!`` table); then
+    permutations are scored in full in increasing order of that bound, ``chunk`` at a time,
+    until the next bound exceeds the best total found. Since separation only adds to the
+    total, no permutation left out can beat the result; ties go to the first permutation in
+    lexicographic order.
 
     Args:
         problem: the :class:`AssignProblem`, ``N <= 8``.
-        chunk: permutations evaluated at once (memory ~ ``chunk * n_time * N^2`` floats).
+        chunk: permutations scored in full at once (memory ~ ``chunk * N^2 * n_time``).
 
     Returns:
         the :class:`AssignResult` of the optimal permutation.
@@ -795,8 +1092,7 @@ def exact_assignment(problem: AssignProblem, *, chunk: int = 128) -> AssignResul
         )
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"chunk must be an int >= 1, got {chunk!r}")
-    table = jnp.asarray(_permutation_table(n))
-    return _exact(problem, table, int(min(chunk, table.shape[0])))
+    return _exact_jit(problem, int(chunk))
 
 
 # --------------------------------------------------------------------------- reporting
@@ -862,20 +1158,17 @@ def list_violations(problem: AssignProblem, result: AssignResult) -> list[dict]:
             }
         )
     min_sep = float(problem.min_sep)
-    n = perm.shape[0]
-    for i in range(n):
-        for j in range(i + 1, n):
-            if v.pair_violated[i, j]:
-                out.append(
-                    {
-                        "constraint": "separation",
-                        "uav": i,
-                        "target": int(perm[i]),
-                        "value": float(v.pair_distance[i, j]),
-                        "limit": min_sep,
-                        "other_uav": j,
-                        "other_target": int(perm[j]),
-                        "time": float(v.pair_time[i, j]),
-                    }
-                )
+    for i, j in np.argwhere(np.triu(v.pair_violated, 1)):
+        out.append(
+            {
+                "constraint": "separation",
+                "uav": int(i),
+                "target": int(perm[i]),
+                "value": float(v.pair_distance[i, j]),
+                "limit": min_sep,
+                "other_uav": int(j),
+                "other_target": int(perm[j]),
+                "time": float(v.pair_time[i, j]),
+            }
+        )
     return out

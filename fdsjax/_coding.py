@@ -7,15 +7,21 @@ distinct values in ``[0, n_values)``:
 
 1. **Rounding.** Each code is rounded to the nearest integer (half to even) and clipped into
    ``[0, n_values - 1]``; a NaN code has no value and is *invalid*.
-2. **Rule 1, mapping uniqueness.** Walking the positions in order, a position keeps its
-   value if no earlier position kept the same value. Every other position (a repeated or
-   invalid value) is given a free value (one kept by no position); these positions take the
-   free values in ascending order, left to right ("the other values are mapped in turn").
+2. **Rule 1, mapping uniqueness.** A value held by several positions is kept by one of
+   them: a *preferred* position first (``prefer``; in the assignment DE, the genes the
+   mutation just changed), then the leftmost. Figure 8 reads "when differential individual
+   1 is selected as the gene mapping of a newly added individual, the position ... in which
+   the original ... 1 is located must be deleted": the mutated gene keeps its value and the
+   gene that held it before gives it up. Every other position (a repeated or invalid
+   value) is given a free value (one kept by no position); these positions take the free
+   values in ascending order, left to right ("the other values are mapped in turn").
+   Without ``prefer`` the leftmost copy wins (which, in a DE, undoes about half of all
+   single-gene changes: the unchanged copy to the left wins back the value).
 3. **Rule 2, mapping validity.** The invalid values are not kept in the individual: the
    corrected sequence is written back as its genes (:func:`codes_from_permutation`), so later
    mutations start from a valid code.
 
-Figure 8's example cannot be recovered from the text beyond "the invalid sequence individuals
+Figure 8's example (without ``prefer``) cannot be recovered from the text beyond "the invalid sequence individuals
 are 0, 9, 5". With ``n = n_values = 8`` (values ``0..7``)::
 
     codes      3.2  0.4  9.0  5.0  5.4  1.0  6.6  2.0
@@ -32,12 +38,16 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int, Real
+from jaxtyping import Array, Bool, Float, Int, Real
 
 __all__ = ["codes_from_permutation", "correct_permutation"]
 
 
-def correct_permutation(codes: Real[Array, " n"], n_values: int | None = None) -> Int[Array, " n"]:
+def correct_permutation(
+    codes: Real[Array, " n"],
+    n_values: int | None = None,
+    prefer: Bool[Array, " n"] | None = None,
+) -> Int[Array, " n"]:
     """Map a real code vector to ``n`` distinct integers in ``[0, n_values)`` (Rule 1).
 
     See the module docstring for the exact rule and a worked example. A code vector that is
@@ -48,6 +58,8 @@ def correct_permutation(codes: Real[Array, " n"], n_values: int | None = None) -
             the ends of the range).
         n_values: the number of admissible values (mission points), ``>= n``; ``None`` means
             ``n`` (the result is a permutation of ``0..n-1``).
+        prefer: ``[n]`` bool, optional: positions that win a repeated value before the
+            others (the leftmost preferred one; then the leftmost other one).
 
     Returns:
         ``[n]`` int32 distinct values in ``[0, n_values)``.
@@ -73,10 +85,17 @@ def correct_permutation(codes: Real[Array, " n"], n_values: int | None = None) -
         valid = jnp.ones(n, bool)
         value = jnp.clip(codes, 0, m - 1).astype(jnp.int32)
     pos = jnp.arange(n, dtype=jnp.int32)
-    # first[v] = the first position holding value v (n if none); invalid positions are dropped.
-    first = jnp.full(m, n, jnp.int32).at[jnp.where(valid, value, m)].min(pos, mode="drop")
-    keep = valid & (first[value] == pos)
-    used = first < n
+    if prefer is not None:
+        prefer = jnp.asarray(prefer, bool)
+        if prefer.shape != (n,):
+            raise ValueError(f"prefer must have shape [{n}], got {prefer.shape}")
+        rank = jnp.where(prefer, pos, pos + n)  # preferred positions first, then left to right
+    else:
+        rank = pos
+    # first[v] = the winning rank holding value v (2n if none); invalid positions are dropped.
+    first = jnp.full(m, 2 * n, jnp.int32).at[jnp.where(valid, value, m)].min(rank, mode="drop")
+    keep = valid & (first[value] == rank)
+    used = first < 2 * n
     # free_list[k] = the k-th smallest value nobody kept.
     free_rank = jnp.cumsum(~used) - 1
     free_list = (

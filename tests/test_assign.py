@@ -164,18 +164,19 @@ def ref_positions(d: dict, perm, sched: dict, times) -> np.ndarray:
 
 
 def ref_separation_grid(d: dict, perm, sched: dict) -> np.ndarray:
-    """[N, N] closest approach by the documented grid rule (uniform + departures/arrivals)."""
+    """[N, N] closest approach by the documented rule: each pair on its own n_time-instant
+    grid over the interval when both are airborne, linear relative motion between instants."""
     n = len(perm)
     w, arr = sched["wait"], sched["arrival"]
-    grid = np.sort(np.r_[np.linspace(w.min(), arr.max(), d["n_time"]), w, arr])
-    pos = ref_positions(d, perm, sched, grid)
     out = np.full((n, n), np.inf)
     for i in range(n):
         for j in range(i + 1, n):
+            lo, hi = max(w[i], w[j]), min(arr[i], arr[j])
+            if lo > hi:
+                continue
+            grid = np.linspace(lo, hi, d["n_time"])
+            pos = ref_positions(d, perm, sched, grid)
             for k in range(len(grid) - 1):
-                lo, hi = grid[k], grid[k + 1]
-                if not (w[i] <= lo and hi <= arr[i] and w[j] <= lo and hi <= arr[j]):
-                    continue
                 r0 = pos[k, i] - pos[k, j]
                 dr = (pos[k + 1, i] - pos[k + 1, j]) - r0
                 s = 0.0 if dr @ dr == 0 else min(max(-(r0 @ dr) / (dr @ dr), 0.0), 1.0)

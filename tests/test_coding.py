@@ -125,3 +125,41 @@ def test_batched_random_codes_match_reference(n, n_values):
     got = np.asarray(jax.jit(jax.vmap(lambda c: correct_permutation(c, n_values)))(codes))
     for row_codes, row in zip(codes, got):
         assert row.tolist() == reference(row_codes.tolist(), n_values)
+
+
+def reference_prefer(codes, prefer, n_values=None):
+    """Pure-Python Rule 1 with preferred positions: they pick first (left to right), then
+    the others (left to right); the rest take the free values in ascending order."""
+    n = len(codes)
+    m = n if n_values is None else n_values
+    out, taken = [None] * n, set()
+    for i in [i for i in range(n) if prefer[i]] + [i for i in range(n) if not prefer[i]]:
+        c = float(np.float32(codes[i]))
+        if math.isnan(c):
+            continue
+        v = round(min(max(c, 0.0), m - 1.0))
+        if v not in taken:
+            taken.add(v)
+            out[i] = v
+    free = iter(sorted(set(range(m)) - taken))
+    return [next(free) if v is None else v for v in out]
+
+
+def test_prefer_mutated_gene_keeps_its_value():
+    # Parent (2, 0, 1, 3); the mutation changed gene 3 to 0.4 (rounds to 0): under Figure 8's
+    # reading gene 3 keeps 0 and gene 1, which held 0, gives it up for the free value 3.
+    codes = jnp.array([2.0, 0.0, 1.0, 0.4])
+    assert correct_permutation(codes).tolist() == [2, 0, 1, 3]  # leftmost wins: change undone
+    prefer = codes != jnp.round(codes)
+    assert correct_permutation(codes, prefer=prefer).tolist() == [2, 3, 1, 0]
+
+
+@settings(max_examples=60, deadline=None)
+@given(codes_lists, st.data())
+def test_prefer_matches_reference(codes, data):
+    n = len(codes)
+    prefer = data.draw(st.lists(st.booleans(), min_size=n, max_size=n))
+    got = correct_permutation(jnp.asarray(codes, jnp.float32), prefer=jnp.asarray(prefer))
+    assert got.tolist() == reference_prefer(codes, prefer)
+    with pytest.raises(ValueError, match="prefer must have shape"):
+        correct_permutation(jnp.asarray(codes, jnp.float32), prefer=jnp.ones(n + 1, bool))
