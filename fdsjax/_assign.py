@@ -140,7 +140,7 @@ class AssignProblem(eqx.Module):
         mu, lam, tau: Eq. (11) weights of distance, time and penalty.
         violation: the penalty of one violated constraint (1000 in Eq. 14-24).
         order_margin: the schedule's safety margin for a strict order constraint, hours.
-        n_time: instants of the separation grid (static).
+        n_time: instants of the separation lattice (static), see :func:`_lattice`.
     """
 
     length: Float[Array, "N M"] = eqx.field(converter=_float)
@@ -428,71 +428,118 @@ def _point_at(s, arc, pts):
     return pts[k] + f * (pts[k + 1] - pts[k])
 
 
-#: Pair-instants evaluated at once by :func:`_pairs_cpa` (bounds the memory of big teams).
-_PAIR_BLOCK = 1 << 18
+#: Pair-instants scored at once (bounds the memory of big teams).
+_PAIR_BLOCK = 1 << 20
 
 
-def _pairs_cpa(problem: AssignProblem, perm, sched: Schedule, ia, ib):
-    """Closest approach of UAV pairs ``(ia[k], ib[k])`` while both airborne (C8).
+def _lattice(problem: AssignProblem, sched: Schedule) -> Array:
+    """``[n_time]`` instants evenly spanning every time a UAV can be airborne.
 
-    Each pair has its own grid: ``n_time`` instants spanning the interval when both are
-    airborne, ``[max(w_a, w_b), min(arrival_a, arrival_b)]``; between two instants the
-    relative motion is taken as linear and its closest point of approach found exactly. A
-    pair never airborne together (empty interval), and ``ia[k] == ib[k]``, give ``+inf``. The
-    result of a pair depends only on the two UAVs' routes and timings (not on the rest of
-    the team), which is what lets a move be re-scored on the moved UAVs' rows only; it is
-    symmetric bit for bit (``(a, b)`` and ``(b, a)`` give the same distance).
+    From the earliest allowed departure ``min wmin`` to the latest arrival any assignment can
+    get from :func:`schedule`, ``max_i (wmax_i + max_j t_cap(i, j))``; so it depends on the
+    problem only, not on the assignment (an explicit timing beyond it widens it).
+    """
+    p = problem
+    d = p.length
+    t_cap = jnp.maximum(d / p.vmax[:, None], jnp.minimum(d / p.vmin[:, None], p.max_time[:, None]))
+    lo = jnp.minimum(jnp.min(p.wmin), jnp.min(sched.wait))
+    hi = jnp.maximum(jnp.max(p.wmax + jnp.max(t_cap, axis=1)), jnp.max(sched.arrival))
+    return jnp.linspace(lo, hi, p.n_time)
+
+
+def _uav_at(problem: AssignProblem, perm, sched: Schedule, i, t):
+    """``[..., 3]`` position of UAV ``i`` at times ``t`` (on the ground before departure, at
+    its mission point after arrival)."""
+    ft = sched.flight_time[i]
+    frac = (t - sched.wait[i]) / jnp.where(ft > 0, ft, 1)
+    frac = jnp.clip(jnp.where(ft > 0, frac, 1), 0, 1)
+    arc, pts = problem.arclen[i, perm[i]], problem.traj[i, perm[i]]
+    flat = jax.vmap(_point_at, in_axes=(0, None, None))(jnp.ravel(frac * arc[-1]), arc, pts)
+    return flat.reshape(jnp.shape(t) + (3,))
+
+
+def _positions(problem: AssignProblem, perm, sched: Schedule, times, idx):
+    """``[3, k, T]`` positions of UAVs ``idx`` at the instants ``times``."""
+    pos = jax.vmap(lambda i: _uav_at(problem, perm, sched, i, times))(idx)  # [k, T, 3]
+    return jnp.moveaxis(pos, -1, 0)
+
+
+def _pairs_cpa(problem: AssignProblem, perm, sched: Schedule, times, pos, ia, ib):
+    """Closest approach of the UAV pairs ``(ia, ib)`` (same shape) while both airborne (C8).
+
+    ``pos``: ``[3, N, T]`` every UAV's position at the lattice ``times``. A pair (i, j) is
+    airborne together over ``[lo, hi] = [max(w_i, w_j), min(arrival_i, arrival_j)]``; its
+    relative position is taken at the lattice instants inside that interval and at its two
+    ends (exactly), linear in between, and the closest point of approach of each piece is
+    found exactly. The result of a pair depends on the two UAVs alone (the lattice is the
+    problem's); it is symmetric bit for bit. A pair never airborne together, and ``i == j``,
+    give ``+inf``.
 
     Returns:
         ``(dist, time)``, the shape of ``ia``.
     """
     p = problem
-    shape = ia.shape
-    ia, ib = ia.reshape(-1), ib.reshape(-1)
-    n_t = p.n_time
-    u = jnp.linspace(0.0, 1.0, n_t, dtype=p.length.dtype)
+    w, arr = sched.wait, sched.arrival
+    lo = jnp.maximum(w[ia], w[ib])
+    hi = jnp.minimum(arr[ia], arr[ib])
 
-    def one(a, b):
-        lo = jnp.maximum(sched.wait[a], sched.wait[b])
-        hi = jnp.minimum(sched.arrival[a], sched.arrival[b])
-        tau = lo + (hi - lo) * u  # [T]
+    def rel(t):  # exact relative positions at per-pair times -> [3, *shape]
+        at = jax.vmap(lambda i, tt: _uav_at(p, perm, sched, i, tt))
+        d = at(ia.ravel(), t.ravel()) - at(ib.ravel(), t.ravel())  # [P, 3]
+        return jnp.moveaxis(d, -1, 0).reshape((3,) + ia.shape)
 
-        def at(i):
-            ft = sched.flight_time[i]
-            frac = (tau - sched.wait[i]) / jnp.where(ft > 0, ft, 1)
-            frac = jnp.clip(jnp.where(ft > 0, frac, 1), 0, 1)
-            arc, pts = p.arclen[i, perm[i]], p.traj[i, perm[i]]
-            return jax.vmap(_point_at, in_axes=(0, None, None))(frac * arc[-1], arc, pts)
+    r_lo, r_hi = rel(lo), rel(hi)
+    below = times < lo[..., None]  # [*shape, T]
+    above = times > hi[..., None]
+    r = pos[:, ia] - pos[:, ib]  # [3, *shape, T]
+    r = jnp.where(below, r_lo[..., None], jnp.where(above, r_hi[..., None], r))
+    tau = jnp.clip(times, lo[..., None], hi[..., None])
+    r0, dr = r[..., :-1], r[..., 1:] - r[..., :-1]
+    dd = jnp.sum(dr * dr, axis=0)
+    s = jnp.clip(-jnp.sum(r0 * dr, axis=0) / jnp.where(dd > 0, dd, 1), 0, 1)
+    gap = r0 + s * dr
+    sq = jnp.sum(gap * gap, axis=0)  # [*shape, T - 1]
+    kk = jnp.argmin(sq, axis=-1)[..., None]
+    best = jnp.take_along_axis(sq, kk, -1)[..., 0]
+    t0 = jnp.take_along_axis(tau[..., :-1], kk, -1)[..., 0]
+    t1 = jnp.take_along_axis(tau[..., 1:], kk, -1)[..., 0]
+    sk = jnp.take_along_axis(s, kk, -1)[..., 0]
+    never = (lo > hi) | (ia == ib)
+    dist = jnp.where(never, jnp.inf, jnp.sqrt(best))
+    return dist, t0 + sk * (t1 - t0)
 
-        r = (at(a) - at(b)).T  # [3, T]
-        r0, dr = r[:, :-1], r[:, 1:] - r[:, :-1]
-        dd = jnp.sum(dr * dr, axis=0)
-        s = jnp.clip(-jnp.sum(r0 * dr, axis=0) / jnp.where(dd > 0, dd, 1), 0, 1)
-        gap = r0 + s * dr
-        sq = jnp.sum(gap * gap, axis=0)  # [T - 1]
-        k = jnp.argmin(sq)
-        never = (lo > hi) | (a == b)
-        dist = jnp.where(never, jnp.inf, jnp.sqrt(sq[k]))
-        return dist, tau[k] + s[k] * (tau[k + 1] - tau[k])
 
-    if ia.shape[0] == 0:
-        z = jnp.zeros(shape, p.length.dtype)
-        return z, z
-    batch = max(1, _PAIR_BLOCK // n_t)
-    if ia.shape[0] <= batch:
-        dist, time = jax.vmap(one)(ia, ib)
-    else:
-        dist, time = jax.lax.map(lambda ab: one(*ab), (ia, ib), batch_size=batch)
-    return dist.reshape(shape), time.reshape(shape)
+def _rows_cpa(problem: AssignProblem, perm, sched: Schedule, times, pos, idx):
+    """:func:`_pairs_cpa` of UAVs ``idx`` ([k]) with every UAV: ``[k, N]``."""
+    n = problem.n
+    ia = jnp.broadcast_to(idx[:, None], (idx.shape[0], n))
+    ib = jnp.broadcast_to(jnp.arange(n)[None], (idx.shape[0], n))
+    return _pairs_cpa(problem, perm, sched, times, pos, ia, ib)
 
 
 def _separation(problem: AssignProblem, perm, sched: Schedule):
     """C8 over every UAV pair: ``(violated, distance, time)``, each ``[N, N]``."""
     n = problem.n
-    ia, ib = (jnp.asarray(x, jnp.int32) for x in np.triu_indices(n, 1))
-    d, t = _pairs_cpa(problem, perm, sched, ia, ib)
-    dist = jnp.full((n, n), jnp.inf, problem.length.dtype).at[ia, ib].set(d).at[ib, ia].set(d)
-    time = jnp.zeros((n, n), problem.length.dtype).at[ia, ib].set(t).at[ib, ia].set(t)
+    dtype = problem.length.dtype
+    times = _lattice(problem, sched)
+    pos = _positions(problem, perm, sched, times, jnp.arange(n))
+    iu, ju = np.triu_indices(n, 1)
+    n_pairs = iu.size
+    if n_pairs == 0:
+        return jnp.zeros((n, n), bool), jnp.full((n, n), jnp.inf, dtype), jnp.zeros((n, n), dtype)
+    block = max(1, _PAIR_BLOCK // problem.n_time)
+    if n_pairs <= block:
+        d, t = _pairs_cpa(problem, perm, sched, times, pos, jnp.asarray(iu), jnp.asarray(ju))
+    else:
+        n_blocks = -(-n_pairs // block)
+        pad = n_blocks * block - n_pairs
+        ia = jnp.asarray(np.r_[iu, np.zeros(pad, iu.dtype)]).reshape(n_blocks, block)
+        ib = jnp.asarray(np.r_[ju, np.zeros(pad, ju.dtype)]).reshape(n_blocks, block)
+        d, t = jax.lax.map(lambda ab: _pairs_cpa(problem, perm, sched, times, pos, *ab), (ia, ib))
+        d, t = d.reshape(-1)[:n_pairs], t.reshape(-1)[:n_pairs]
+    iu, ju = jnp.asarray(iu), jnp.asarray(ju)
+    dist = jnp.full((n, n), jnp.inf, dtype).at[iu, ju].set(d).at[ju, iu].set(d)
+    time = jnp.zeros((n, n), dtype).at[iu, ju].set(t).at[ju, iu].set(t)
     return dist < problem.min_sep, dist, time
 
 
@@ -781,7 +828,7 @@ def _moves(n: int) -> np.ndarray:
     return table
 
 
-def _rows_total(p: AssignProblem, cand, perm, sched: Schedule, dist, kmax: int):
+def _rows_total(p: AssignProblem, cand, perm, sched: Schedule, dist, pos, kmax: int):
     """Exact Eq. (11) total of ``cand`` given the pair distances ``dist`` of ``perm``.
 
     Only the rows of the UAVs whose route or timing differ between ``perm`` and ``cand`` are
@@ -791,9 +838,9 @@ def _rows_total(p: AssignProblem, cand, perm, sched: Schedule, dist, kmax: int):
     base = _base(p, cand, s)
     changed = (cand != perm) | (s.wait != sched.wait) | (s.flight_time != sched.flight_time)
     idx = jnp.argsort(~changed, stable=True)[:kmax]
-    ia = jnp.broadcast_to(idx[:, None], (kmax, p.n))
-    ib = jnp.broadcast_to(jnp.arange(p.n)[None], (kmax, p.n))
-    rows, _ = _pairs_cpa(p, cand, s, ia, ib)
+    times = _lattice(p, s)
+    pos = pos.at[:, idx].set(_positions(p, cand, s, times, idx))
+    rows, _ = _rows_cpa(p, cand, s, times, pos, idx)
     d2 = dist.at[idx].set(rows).at[:, idx].set(rows.T)
     n_sep = jnp.sum(jnp.triu(d2 < p.min_sep, 1), dtype=jnp.int32)
     return _total(p, base, s, base.count + n_sep)
@@ -847,7 +894,7 @@ def _local_search(problem: AssignProblem, perm, rounds: int, chunk: int = 64,
     n = p.n
     if n < 2 or rounds == 0:
         return _evaluate(p, perm), jnp.array(0)
-    moves = jnp.asarray(_moves(n))
+    moves = jax.lax.optimization_barrier(jnp.asarray(_moves(n)))
     k = moves.shape[0]
     kmax = min(n, 3 + p.order.shape[0])
     chunk = min(chunk, k)
@@ -868,9 +915,10 @@ def _local_search(problem: AssignProblem, perm, rounds: int, chunk: int = 64,
             lb = bound(cands)
         sched = Schedule(res.speed, res.wait, res.flight_time, res.arrival)
         dist = res.violations.pair_distance
+        pos = _positions(p, q, sched, _lattice(p, sched), jnp.arange(n))
 
         def score(ids):
-            return jax.vmap(lambda x: _rows_total(p, x, q, sched, dist, kmax))(cands[ids])
+            return jax.vmap(lambda x: _rows_total(p, x, q, sched, dist, pos, kmax))(cands[ids])
 
         f, b, _ = _branch_and_bound(lb, score, res.total, jnp.array(k), chunk, max_chunks)
         new = _evaluate(p, cands[jnp.minimum(b, k - 1)])
@@ -878,7 +926,8 @@ def _local_search(problem: AssignProblem, perm, rounds: int, chunk: int = 64,
         res = jax.tree_util.tree_map(lambda a, o: jnp.where(better, a, o), new, res)
         return r + better.astype(r.dtype), res, better
 
-    r, res, _ = jax.lax.while_loop(cond, body, (jnp.array(0), _evaluate(p, perm), jnp.array(True)))
+    init = (jnp.array(0), _evaluate(p, perm), jnp.array(True))
+    r, res, _ = jax.lax.while_loop(cond, body, init)
     return res, r
 
 
@@ -1047,8 +1096,10 @@ def _permutation_table(n: int) -> np.ndarray:
     return table
 
 
-def _exact(problem: AssignProblem, chunk: int):
-    table = jnp.asarray(_permutation_table(problem.n))
+def _exact(problem: AssignProblem, table, chunk: int):
+    # Not a foldable constant even when this runs inside a caller's jit: XLA would otherwise
+    # spend minutes constant-folding the N! table's argsorts.
+    table = jax.lax.optimization_barrier(table)
     k = table.shape[0]
     lb = jax.lax.map(lambda q: _bound(problem, q), table, batch_size=min(k, 8192))
     score = jax.vmap(lambda q: _evaluate(problem, q).total)
@@ -1092,7 +1143,7 @@ def exact_assignment(problem: AssignProblem, *, chunk: int = 256) -> AssignResul
         )
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"chunk must be an int >= 1, got {chunk!r}")
-    return _exact_jit(problem, int(chunk))
+    return _exact_jit(problem, jnp.asarray(_permutation_table(n)), int(chunk))
 
 
 # --------------------------------------------------------------------------- reporting

@@ -163,25 +163,37 @@ def ref_positions(d: dict, perm, sched: dict, times) -> np.ndarray:
     return out
 
 
+def ref_lattice(d: dict, sched: dict) -> np.ndarray:
+    """The documented lattice: n_time instants from min wmin to the latest possible arrival."""
+    dist = np.asarray(d["length"], float)
+    t_cap = np.maximum(dist / d["vmax"][:, None],
+                       np.minimum(dist / d["vmin"][:, None], d["max_time"][:, None]))
+    lo = min(d["wmin"].min(), sched["wait"].min())
+    hi = max((d["wmax"] + t_cap.max(axis=1)).max(), sched["arrival"].max())
+    return np.linspace(lo, hi, d["n_time"])
+
+
 def ref_separation_grid(d: dict, perm, sched: dict) -> np.ndarray:
-    """[N, N] closest approach by the documented rule: each pair on its own n_time-instant
-    grid over the interval when both are airborne, linear relative motion between instants."""
+    """[N, N] closest approach by the documented rule: each pair on the lattice instants
+    inside the interval when both are airborne plus that interval's ends, linear between."""
     n = len(perm)
     w, arr = sched["wait"], sched["arrival"]
+    lattice = ref_lattice(d, sched)
     out = np.full((n, n), np.inf)
     for i in range(n):
         for j in range(i + 1, n):
             lo, hi = max(w[i], w[j]), min(arr[i], arr[j])
             if lo > hi:
                 continue
-            grid = np.linspace(lo, hi, d["n_time"])
+            grid = np.r_[lo, lattice[(lattice > lo) & (lattice < hi)], hi]
             pos = ref_positions(d, perm, sched, grid)
+            best = float(np.linalg.norm(pos[0, i] - pos[0, j]))
             for k in range(len(grid) - 1):
                 r0 = pos[k, i] - pos[k, j]
                 dr = (pos[k + 1, i] - pos[k + 1, j]) - r0
                 s = 0.0 if dr @ dr == 0 else min(max(-(r0 @ dr) / (dr @ dr), 0.0), 1.0)
-                out[i, j] = min(out[i, j], float(np.linalg.norm(r0 + s * dr)))
-            out[j, i] = out[i, j]
+                best = min(best, float(np.linalg.norm(r0 + s * dr)))
+            out[i, j] = out[j, i] = best
     return out
 
 
