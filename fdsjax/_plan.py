@@ -31,8 +31,10 @@ from ._assign import (
     EXACT_MAX_N,
     AssignProblem,
     AssignResult,
+    assignment_seed,
     evaluate_assignment,
     exact_assignment,
+    improve_assignment,
     list_violations,
     solve_assignment,
 )
@@ -67,7 +69,9 @@ class Plan(eqx.Module):
     problem built from them, on the fine check grid (`AssignProblem`); assignment: the
     chosen assignment, its timing and its Eq. (11) score re-checked on that grid
     (`AssignResult`; its separation is the reported one); exact: the enumerated optimum (N ≤ 8) or
-    None; assignment_history: [G] best Eq. (11) total per generation; pairs_history: [G]
+    None; methods: ``chosen`` (the method whose assignment won), ``methods`` (each method's
+    `AssignResult` on the search grid: seed, local_search, de, exact), ``lower_bound`` and
+    ``distance_lower_bound`` (floats, `assignment_seed`); assignment_history: [G] best Eq. (11) total per generation; pairs_history: [G]
     the sum over pairs of the best path cost per generation; trajectory: [N, S, 3] each
     UAV's flown route; time_h: [N, S] the clock at each sample (wait + arc length / speed);
     control_points: [N, K+3, 3]; length: [N]; min_clearance: [N] the smallest height
@@ -82,6 +86,7 @@ class Plan(eqx.Module):
     problem: AssignProblem
     assignment: AssignResult
     exact: AssignResult | None
+    methods: dict
     assignment_history: Float[Array, " G"]
     pairs_history: Float[Array, " G"]
     trajectory: Float[Array, "N S 3"]
@@ -129,14 +134,34 @@ def assign_problem(scenario, pairs: PairsSolution, *, n_time: int = 128) -> Assi
     )
 
 
-@eqx.filter_jit
-def _assign_de(aprob, solver, key, generations: int, polish: int):
-    return solve_assignment(aprob, solver, key=key, generations=generations, polish=polish)
+#: The assignment methods `plan()` runs, in the order that wins ties.
+METHODS = ("exact", "de_local_search", "local_search", "de", "seed")
 
 
 @eqx.filter_jit
-def _exact(aprob):
-    return exact_assignment(aprob)
+def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact: bool):
+    """Every assignment method in one compiled stage; the best total wins.
+
+    seed: the LSA seed as is; de: the permutation DE seeded with it; local_search and
+    de_local_search: local search from the seed and from the DE's best (one vmapped search,
+    so it is compiled once); exact: branch-and-bound enumeration (N <= 8).
+    """
+    de, hist = solve_assignment(aprob, solver, key=key, generations=generations, seed=seed)
+    starts = jnp.stack([seed, de.perm])
+    ls = jax.vmap(lambda q: improve_assignment(aprob, q, rounds=max(polish, 1)))(starts)
+    res = {
+        "seed": evaluate_assignment(aprob, seed),
+        "de": de,
+        "local_search": jax.tree_util.tree_map(lambda x: x[0], ls),
+        "de_local_search": jax.tree_util.tree_map(lambda x: x[1], ls),
+    }
+    if exact:
+        res["exact"] = exact_assignment(aprob)
+    names = [m for m in METHODS if m in res]
+    totals = jnp.stack([res[m].total for m in names])
+    best = jnp.argmin(totals)  # first minimum: the earlier method in METHODS wins ties
+    perm = jnp.stack([res[m].perm for m in names])[best]
+    return perm, best, res, hist
 
 
 @eqx.filter_jit
@@ -275,41 +300,44 @@ def plan(
     _say(progress, f"      {nfeas} of {n * scenario.n_targets} pair paths feasible (final route checks)")
 
     aprob = assign_problem(scenario, pairs)
-    _say(progress, f"[2/3] assignment: permutation DE, {agens} generations"
-                   + (f", then up to {p.polish} swap/rotation moves" if p.polish else "")
-                   + (f" + exact enumeration of {math.factorial(n)} assignments" if exact and n > 1 else ""))
-    # Each stage is compiled ahead of time, so compilation and run are timed apart.
+    seeded = assignment_seed(aprob)
+    _say(progress, f"[2/3] assignment: optimal pair-cost assignment (scipy LSA) as seed, local "
+                   f"search, permutation DE, {agens} generations, then up to {p.polish} "
+                   f"swap/rotation moves" + (" + exact enumeration of "
+                   f"{math.factorial(n)} assignments (branch and bound)" if exact and n > 1 else ""))
+    # Compiled ahead of time, so compilation and run are timed apart.
+    seed = jnp.asarray(seeded["perm"])
     t0 = time.perf_counter()
-    de_run = _assign_de.lower(aprob, assignment_solver, k_assign, agens, p.polish).compile()
+    stage = _assign_stage.lower(aprob, assignment_solver, k_assign, agens, p.polish, seed,
+                                bool(exact and n > 1)).compile()
     t1 = time.perf_counter()
-    result, ahist = de_run(aprob, assignment_solver, k_assign, agens, p.polish)
-    jax.block_until_ready(result.total)
+    perm, best_i, methods, ahist = stage(aprob, assignment_solver, k_assign, agens, p.polish,
+                                         seed, bool(exact and n > 1))
+    jax.block_until_ready(perm)
     t2 = time.perf_counter()
     compile_s += t1 - t0
     run_s += t2 - t1
-    msg = f"      DE total {float(result.total):.4g}: compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s"
-    best = None
-    if exact and n > 1:
-        t0 = time.perf_counter()
-        ex_run = _exact.lower(aprob).compile()
-        t1 = time.perf_counter()
-        best = ex_run(aprob)
-        jax.block_until_ready(best.total)
-        t2 = time.perf_counter()
-        compile_s += t1 - t0
-        run_s += t2 - t1
-        msg += (f"; exact optimum {float(best.total):.4g}: compiled in {t1 - t0:.1f} s, "
-                f"ran in {t2 - t1:.2f} s")
-    _say(progress, msg)
+    names = [m for m in METHODS if m in methods]
+    chosen = names[int(best_i)]
+    best = methods.get("exact")
+    summary = ", ".join(f"{m} {float(methods[m].total):.6g}" for m in names)
+    _say(progress, f"      {summary}; chosen: {chosen}; lower bound {seeded['lower_bound']:.6g}: "
+                   f"compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s")
+    assignment_info = {
+        "chosen": chosen,
+        "methods": {m: methods[m] for m in names},
+        "lower_bound": seeded["lower_bound"],
+        "distance_lower_bound": seeded["distance_lower_bound"],
+    }
 
     _say(progress, "[3/3] route checks")
     threats = scenario.threats()
     # The search scored separation on a coarse grid; the plan reports the fine one.
     check_problem = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
     t0 = time.perf_counter()
-    check = _check.lower(check_problem, pairs, result.perm, threats).compile()
+    check = _check.lower(check_problem, pairs, perm, threats).compile()
     t1 = time.perf_counter()
-    result, traj, t, ctrl, length, rd, nd, zmax = check(check_problem, pairs, result.perm, threats)
+    result, traj, t, ctrl, length, rd, nd, zmax = check(check_problem, pairs, perm, threats)
     clear = jnp.asarray([route_clearance(x, scenario.terrain) for x in np.asarray(traj)])
     turn = jnp.asarray([route_turn_deg(c) for c in np.asarray(ctrl)])
     t2 = time.perf_counter()
@@ -325,6 +353,7 @@ def plan(
         problem=check_problem,
         assignment=result,
         exact=best,
+        methods=assignment_info,
         assignment_history=ahist,
         pairs_history=hist_pairs,
         trajectory=traj,
@@ -474,6 +503,15 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
             "exact_optimum": None if plan.exact is None else _f(plan.exact.total),
             "gap_to_exact": None if plan.exact is None else _f(a.total) - _f(plan.exact.total),
             "exact_assignment": None if plan.exact is None else [int(j) for j in np.asarray(plan.exact.perm)],
+            "lower_bound": float(plan.methods["lower_bound"]),
+            "distance_lower_bound": float(plan.methods["distance_lower_bound"]),
+            "gap_to_lower_bound": _f(a.total) - float(plan.methods["lower_bound"]),
+            "chosen_method": plan.methods["chosen"],
+            "methods": {
+                m: {"total": _f(r.total), "assignment": [int(j) for j in np.asarray(r.perm)],
+                    "n_violations": int(np.asarray(r.n_violations))}
+                for m, r in plan.methods["methods"].items()
+            },
         },
         "routes": routes,
         "pairs": {

@@ -58,6 +58,13 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="gradient polish of every pair route after the DE (default: planner.gradient_polish)",
     )
+    rn.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="do not use the persistent compilation cache (also: FDSJAX_NO_CACHE=1); by "
+        "default compiled stages are kept in $XDG_CACHE_HOME/fdsjax/jax (~/.cache/fdsjax/jax) "
+        "so a second run of a scenario with the same shapes skips most compilation",
+    )
 
     vf = sub.add_parser(
         "verify",
@@ -177,8 +184,12 @@ def _cmd_run(args) -> int:
     from ._plan import plan, plan_document
 
     say = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    from ._cache import enable_compile_cache
+
+    cache = None if args.no_cache else enable_compile_cache()
     if say:
         say(f"fdsjax: planning '{scen.name}' ({scen.source}), seed {scen.planner.seed}")
+        say("fdsjax: compilation cache " + (f"in {cache}" if cache else "off"))
     t0 = time.perf_counter()
     timing: dict = {}
     result = plan(scen, progress=say, timing=timing, polish=args.polish)

@@ -1,0 +1,64 @@
+"""The persistent compilation cache of `fdsjax run`: where it lives, that it is written and
+reused, and that the flag and the environment variable turn it off. Each check runs in a
+subprocess with its own temporary cache folder (never the user's)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from fdsjax.cli import _parser
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SNIPPET = """
+import json, time
+from fdsjax._cache import enable_compile_cache
+folder = enable_compile_cache()
+import jax, jax.numpy as jnp
+f = jax.jit(lambda x: jnp.sin(x) @ jnp.cos(x).T + 1)
+t0 = time.perf_counter()
+f.lower(jnp.ones((64, 64))).compile()
+print(json.dumps({"folder": None if folder is None else str(folder),
+                  "compile_s": time.perf_counter() - t0}))
+"""
+
+
+def _run(env_extra: dict, tmp_path: Path) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("FDSJAX_NO_CACHE", "FDSJAX_CACHE_DIR")}
+    env.update(XDG_CACHE_HOME=str(tmp_path / "xdg"), PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
+    env.update(env_extra)
+    out = subprocess.run([sys.executable, "-c", SNIPPET], env=env, capture_output=True,
+                         text=True, check=True, timeout=300)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_cache_in_xdg_folder_written_and_reused(tmp_path):
+    first = _run({}, tmp_path)
+    folder = tmp_path / "xdg" / "fdsjax" / "jax"
+    assert first["folder"] == str(folder)
+    entries = sorted(p.name for p in folder.iterdir())
+    assert entries, "nothing was written to the cache"
+    second = _run({}, tmp_path)
+    assert sorted(p.name for p in folder.iterdir()) == entries  # reused, not rewritten
+
+
+def test_env_var_turns_cache_off(tmp_path):
+    got = _run({"FDSJAX_NO_CACHE": "1"}, tmp_path)
+    assert got["folder"] is None
+    assert not (tmp_path / "xdg").exists()
+
+
+def test_explicit_cache_dir(tmp_path):
+    got = _run({"FDSJAX_CACHE_DIR": str(tmp_path / "mine")}, tmp_path)
+    assert got["folder"] == str(tmp_path / "mine")
+    assert any((tmp_path / "mine").iterdir())
+
+
+def test_no_cache_flag_parses():
+    args = _parser().parse_args(["run", "--out", "x", "--no-cache"])
+    assert args.no_cache
+    assert not _parser().parse_args(["run", "--out", "x"]).no_cache
