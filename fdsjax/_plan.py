@@ -142,19 +142,21 @@ METHODS = ("exact", "de_local_search", "local_search", "de", "seed")
 def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact: bool):
     """Every assignment method in one compiled stage; the best total wins.
 
-    seed: the LSA seed as is; de: the permutation DE seeded with it; local_search and
-    de_local_search: local search from the seed and from the DE's best (one vmapped search,
-    so it is compiled once); exact: branch-and-bound enumeration (N <= 8).
+    With ``polish > 0``: seed (the LSA seed as is), de (the permutation DE seeded with it),
+    local_search and de_local_search (local search from the seed and from the DE's best; one
+    vmapped search, so it is compiled once). With ``polish == 0``, the paper's search alone:
+    de unseeded, nothing else. exact: branch-and-bound enumeration (N <= 8), either way.
     """
-    de, hist = solve_assignment(aprob, solver, key=key, generations=generations, seed=seed)
-    starts = jnp.stack([seed, de.perm])
-    ls = jax.vmap(lambda q: improve_assignment(aprob, q, rounds=max(polish, 1)))(starts)
-    res = {
-        "seed": evaluate_assignment(aprob, seed),
-        "de": de,
-        "local_search": jax.tree_util.tree_map(lambda x: x[0], ls),
-        "de_local_search": jax.tree_util.tree_map(lambda x: x[1], ls),
-    }
+    local = polish > 0
+    de, hist = solve_assignment(aprob, solver, key=key, generations=generations,
+                                seed=seed if local else None)
+    res = {"de": de}
+    if local:
+        starts = jnp.stack([seed, de.perm])
+        ls = jax.vmap(lambda q: improve_assignment(aprob, q, rounds=polish))(starts)
+        res["seed"] = evaluate_assignment(aprob, seed)
+        res["local_search"] = jax.tree_util.tree_map(lambda x: x[0], ls)
+        res["de_local_search"] = jax.tree_util.tree_map(lambda x: x[1], ls)
     if exact:
         res["exact"] = exact_assignment(aprob)
     names = [m for m in METHODS if m in res]
@@ -301,9 +303,11 @@ def plan(
 
     aprob = assign_problem(scenario, pairs)
     seeded = assignment_seed(aprob)
-    _say(progress, f"[2/3] assignment: optimal pair-cost assignment (scipy LSA) as seed, local "
-                   f"search, permutation DE, {agens} generations, then up to {p.polish} "
-                   f"swap/rotation moves" + (" + exact enumeration of "
+    _say(progress, "[2/3] assignment: " + (
+                   f"optimal pair-cost assignment (scipy LSA) as seed, local search, seeded "
+                   f"permutation DE, {agens} generations, then up to {p.polish} swap/rotation "
+                   f"moves" if p.polish else f"permutation DE, {agens} generations")
+                   + (" + exact enumeration of "
                    f"{math.factorial(n)} assignments (branch and bound)" if exact and n > 1 else ""))
     # Compiled ahead of time, so compilation and run are timed apart.
     seed = jnp.asarray(seeded["perm"])
