@@ -483,12 +483,12 @@ def _pairs_cpa(problem: AssignProblem, perm, sched: Schedule, times, pos, ia, ib
     lo = jnp.maximum(w[ia], w[ib])
     hi = jnp.minimum(arr[ia], arr[ib])
 
-    def rel(t):  # exact relative positions at per-pair times -> [3, *shape]
-        at = jax.vmap(lambda i, tt: _uav_at(p, perm, sched, i, tt))
-        d = at(ia.ravel(), t.ravel()) - at(ib.ravel(), t.ravel())  # [P, 3]
-        return jnp.moveaxis(d, -1, 0).reshape((3,) + ia.shape)
-
-    r_lo, r_hi = rel(lo), rel(hi)
+    # The four exact end positions of every pair in one batched lookup.
+    who = jnp.concatenate([ia.ravel(), ia.ravel(), ib.ravel(), ib.ravel()])
+    when = jnp.concatenate([lo.ravel(), hi.ravel(), lo.ravel(), hi.ravel()])
+    ends = jax.vmap(lambda i, t: _uav_at(p, perm, sched, i, t))(who, when).reshape(4, -1, 3)
+    r_lo = jnp.moveaxis(ends[0] - ends[2], -1, 0).reshape((3,) + ia.shape)
+    r_hi = jnp.moveaxis(ends[1] - ends[3], -1, 0).reshape((3,) + ia.shape)
     below = times < lo[..., None]  # [*shape, T]
     above = times > hi[..., None]
     r = pos[:, ia] - pos[:, ib]  # [3, *shape, T]
