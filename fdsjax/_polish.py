@@ -1,8 +1,9 @@
-"""Gradient polish: after the DE, shorten every pair's flown route with optax, all pairs at once.
+"""Gradient polish: after the DE, shorten every pair's flown route with optax, all pairs in one call.
 
 The DE (Section 4) searches key points in their feasible boxes on the paper's path cost.
 It ends near a good route, not at the shortest flyable one. `polish` takes each pair's best
-key points and descends, jitted and vmapped over all N·M pairs, on a smooth penalty version
+key points and descends, jitted, over all N·M pairs in one call (and several starts per
+pair), on a smooth penalty version
 of the question a plan must answer: *how short can the flown route be while it keeps every
 route constraint?*
 
@@ -109,13 +110,19 @@ def _penalty(vs):
     return sum(jnp.sum(v * v) for v in vs)
 
 
-def _polish_one(kp0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0, mu1, lr0, lr1,
-                margin):
+#: Cross-track offsets (in units of D) of the straight-line starts after the DE's own.
+_OFFSETS = (0.0, 0.25, -0.25, 0.5, -0.5, 0.1, -0.1)
+
+
+def _c_req(kp0, dom, basis, terrain, threats):
+    """Required clearance at each sample: min_clearance, or the DE route's own where lower."""
     _, _, _, clear0, _ = _measures(kp0, dom, basis, terrain, threats, 0.0, jnp.inf, 0.0)
-    c_req = jnp.minimum(dom.min_clearance, clear0)
+    return jnp.minimum(dom.min_clearance, clear0)
+
+
+def _polish_one(kp0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0, mu1, lr0, lr1,
+                margin, method, stages, c_req):
     D = jnp.linalg.norm(dom.target - dom.start) + 1e-6
-    sched = optax.exponential_decay(lr0, steps, lr1 / lr0)
-    opt = optax.adam(sched)
     x0 = (kp0 - dom.start) / D
 
     def objective(x, mu):
@@ -124,19 +131,42 @@ def _polish_one(kp0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0,
         turn = jnp.maximum(turn_cosines(ctrl) - cos_lim + margin, 0.0)
         return length / D + mu * (_penalty(vs) + jnp.sum(turn * turn))
 
-    grad = jax.grad(objective)
+    if method == "adam":
+        sched = optax.exponential_decay(lr0, steps, lr1 / lr0)
+        opt = optax.adam(sched)
+        grad = jax.grad(objective)
 
-    def step(carry, t):
-        x, state = carry
-        mu = mu0 * (mu1 / mu0) ** (t / jnp.maximum(steps - 1, 1))
-        g = grad(x, mu)
-        g = jnp.where(jnp.isfinite(g), g, 0.0)
-        upd, state = opt.update(g, state, x)
-        return (optax.apply_updates(x, upd), state), None
+        def step(carry, t):
+            x, state = carry
+            mu = mu0 * (mu1 / mu0) ** (t / jnp.maximum(steps - 1, 1))
+            g = grad(x, mu)
+            g = jnp.where(jnp.isfinite(g), g, 0.0)
+            upd, state = opt.update(g, state, x)
+            return (optax.apply_updates(x, upd), state), None
 
-    (x, _), _ = jax.lax.scan(step, (x0, opt.init(x0)), jnp.arange(steps, dtype=x0.dtype))
-    kp = dom.start + x * D
-    return kp, c_req
+        (x, _), _ = jax.lax.scan(step, (x0, opt.init(x0)), jnp.arange(steps, dtype=x0.dtype))
+    else:  # L-BFGS with a zoom line search, restarted at each penalty level
+        opt = optax.lbfgs(memory_size=10)
+        per = max(steps // stages, 1)
+
+        def stage(x, mu):
+            f = lambda y: objective(y, mu)
+            vg = optax.value_and_grad_from_state(f)
+
+            def step(carry, _):
+                x, state = carry
+                v, g = vg(x, state=state)
+                upd, state = opt.update(g, state, x, value=v, grad=g, value_fn=f)
+                x_new = optax.apply_updates(x, upd)
+                x_new = jnp.where(jnp.all(jnp.isfinite(x_new)), x_new, x)
+                return (x_new, state), None
+
+            (x, _), _ = jax.lax.scan(step, (x, opt.init(x)), None, length=per)
+            return x, None
+
+        mus = mu0 * (mu1 / mu0) ** (jnp.arange(stages, dtype=x0.dtype) / max(stages - 1, 1))
+        x, _ = jax.lax.scan(stage, x0, mus)
+    return dom.start + x * D
 
 
 def _checks(kp, dom, basis, terrain, threats, c_req, cos_lim_deg, max_agl):
@@ -170,6 +200,9 @@ def polish(
     mu=(1e2, 1e7),
     lr=(3e-3, 1e-6),
     margin: float = 2e-5,
+    method: str = "lbfgs",
+    stages: int = 6,
+    starts: int = 4,
 ) -> tuple[PairsSolution, PolishInfo]:
     """Polish every pair's best route (module docstring); pure JAX, jitted, vmapped over pairs.
 
@@ -185,6 +218,15 @@ def polish(
             without recompiling; Python floats are static under ``filter_jit``).
         lr: (first, last) Adam learning rate, in units of the pair's distance D.
         margin: safety margin of the penalties, relative (radii, cosines) or in units of D.
+        method: ``"lbfgs"`` (optax L-BFGS with a zoom line search, restarted at each of
+            `stages` penalty levels, ``steps // stages`` iterations each) or ``"adam"``
+            (Adam, learning rate decaying from ``lr[0]`` to ``lr[1]`` while the penalty grows
+            continuously).
+        stages: penalty levels of the L-BFGS continuation (static).
+        starts: descents per pair (static, 1 to 8): from the DE's key points, then from the
+            straight line A → T shifted across the track by 0, ±0.25 D, ±0.5 D, ±0.1 D (a
+            descent keeps the side of each obstacle it starts on); the shortest candidate that
+            passes the checks is the pair's.
 
     Returns:
         (the pairs with each accepted route replaced, `PolishInfo`). A replaced pair gets
@@ -205,17 +247,40 @@ def polish(
     mu0, mu1 = jnp.asarray(mu[0], kp0.dtype), jnp.asarray(mu[1], kp0.dtype)
     lr0, lr1 = lr
 
+    # L-BFGS's zoom line search is a while loop: batched by vmap, every member runs as long
+    # as the slowest and both branches of each step are evaluated (measured ~50x slower on
+    # CPU), so starts and pairs run one after the other (lax.map); Adam is vmapped.
+    def over(f, xs):
+        return jax.vmap(f)(xs) if method == "adam" else jax.lax.map(f, xs)
+
     def one(k0, dom):
-        kp, c_req = _polish_one(k0, dom, basis, terrain, threats, cos_lim, max_agl, steps,
-                                mu0, mu1, lr0, lr1, margin)
-        ok, length, ctrl, traj, worst = _checks(kp, dom, basis, terrain, threats, c_req,
-                                                w.max_turn_deg, max_agl)
+        # Starts: the DE's key points, then straight lines A -> T shifted across the track
+        # (other sides of the obstacles: the descent keeps the side it starts on).
+        D = jnp.linalg.norm(dom.target - dom.start)
+        cross = jnp.cross(jnp.array([0.0, 0.0, 1.0], k0.dtype), dom.along)
+        frac = jnp.arange(1, k0.shape[0] + 1, dtype=k0.dtype) / (k0.shape[0] + 1)
+        line = dom.aux + frac[:, None] * (dom.target - dom.aux)
+        offs = jnp.asarray(_OFFSETS[: max(starts - 1, 0)], k0.dtype)
+        cands = jnp.concatenate([k0[None], line[None] + offs[:, None, None] * D * cross], axis=0)
+
+        # The clearance floor is the DE route's (never worse than it where it is low).
+        c_req = _c_req(k0, dom, basis, terrain, threats)
+        kps = over(
+            lambda c: _polish_one(c, dom, basis, terrain, threats, cos_lim, max_agl, steps,
+                                  mu0, mu1, lr0, lr1, margin, method, stages, c_req),
+            cands,
+        )
+        oks, lengths, ctrls, trajs, worsts = jax.vmap(
+            lambda k: _checks(k, dom, basis, terrain, threats, c_req, w.max_turn_deg, max_agl)
+        )(kps)
+        b = jnp.argmin(jnp.where(oks, lengths, jnp.inf))
+        kp, ctrl, traj, length, ok, worst = kps[b], ctrls[b], trajs[b], lengths[b], oks[b], worsts[b]
         ok0, length0, _, _, _ = _checks(k0, dom, basis, terrain, threats, c_req,
                                         w.max_turn_deg, max_agl)
         accept = ok & ((length < length0) | ~ok0)
         return kp, ctrl, traj, length, length0, ok, accept, worst
 
-    kp, ctrl, traj, length, length0, ok, accept, worst = jax.vmap(one)(kp0, fdoms)
+    kp, ctrl, traj, length, length0, ok, accept, worst = over(lambda a: one(*a), (kp0, fdoms))
     un = lambda x: x.reshape((n, m) + x.shape[1:])
     kp, ctrl, traj, length, length0, ok, accept, worst = jax.tree_util.tree_map(
         un, (kp, ctrl, traj, length, length0, ok, accept, worst)
