@@ -1,0 +1,147 @@
+"""fdsjax (DE + gradient polish) against OMPL on single-UAV routes between cylinders.
+
+    pip install -e .[bench]        # the ompl wheel
+    python benchmarks/bench_ompl.py [--seeds 5] [--time 1.0] [--json out.json]
+
+Scenarios: one UAV over flat ground, start (5, 30) to goal (95, 30) km at 1 km height, tall
+no-fly cylinders (above the ceiling, so the height band never binds and every route's length
+is at least the 2D shortest path around the discs: the floor, `tests/oracle.py`). fdsjax:
+`solve_pairs` (ADEA, population 30, 100 generations, 6 key points) then `polish` (defaults);
+search time = warm wall time of both (compiled first). OMPL 2.0.1: Informed RRT* in the plane,
+the same discs as invalid states (a state is valid when it lies outside every disc), motion
+checks every 0.05 % of the space extent, `--time` seconds of planning, then the path
+simplifier. Lengths of both are checked against the floor; medians over seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.random as jr
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+from oracle import shortest_path_around_discs  # noqa: E402
+
+from fdsjax import ADEA, PairsProblem, Scenario, polish, solve_pairs  # noqa: E402
+
+LAYOUTS = {
+    "one": [(50, 30.5, 10)],
+    "gate": [(40, 38, 7), (40, 20, 7), (70, 30, 9)],
+    "three": [(30, 32, 8), (55, 24, 7), (75, 35, 6)],
+}
+START, GOAL, BOX = (5.0, 30.0), (95.0, 30.0), (0.0, 100.0, 0.0, 60.0)
+
+
+def scenario(discs) -> Scenario:
+    return Scenario.from_dict({
+        "name": "cylinders", "unit": "km",
+        "terrain": {"source": "flat", "height": 0.0, "fit_box": list(BOX)},
+        "uav": [{"start": [*START, 1], "max_range": 500, "speed": [20, 30], "max_time": 10,
+                 "payload": 1}],
+        "target": [{"position": [*GOAL, 1]}],
+        "nofly": [{"center": [x, y], "radius": r, "height": 100} for x, y, r in discs],
+        "planner": {"population": 30, "generations": 100, "key_points": 6, "groups": 5,
+                    "pa": [10, 15, 2], "aux_offset": [1, 0, 0], "ceiling": 50},
+    })
+
+
+def fdsjax_runs(discs, seeds):
+    s = scenario(discs)
+    prob = PairsProblem.from_scenario(s)
+    solver = ADEA(population=30, groups=5)
+    run = jax.jit(lambda k: polish(prob, solve_pairs(prob, solver, key=k, generations=100))[0].length)
+    jax.block_until_ready(run(jr.key(0)))  # compile
+    out = []
+    for seed in seeds:
+        t0 = time.perf_counter()
+        L = float(jax.block_until_ready(run(jr.key(seed)))[0, 0])
+        out.append((L, time.perf_counter() - t0))
+    return out
+
+
+def ompl_runs(discs, seeds, budget):
+    from ompl import base as ob
+    from ompl import geometric as og
+    from ompl import util as ou
+
+    ou.setLogLevel(ou.LOG_NONE)
+    out = []
+    for seed in seeds:
+        ou.RNG.setSeed(seed + 1)
+        space = ob.RealVectorStateSpace(2)
+        b = ob.RealVectorBounds(2)
+        b.setLow(0, BOX[0]); b.setHigh(0, BOX[1]); b.setLow(1, BOX[2]); b.setHigh(1, BOX[3])
+        space.setBounds(b)
+        ss = og.SimpleSetup(space)
+        ss.setStateValidityChecker(lambda st: all(
+            math.hypot(st[0] - x, st[1] - y) >= r for x, y, r in discs))
+        ss.getSpaceInformation().setStateValidityCheckingResolution(0.0005)
+        start, goal = space.allocState(), space.allocState()
+        start[0], start[1] = START
+        goal[0], goal[1] = GOAL
+        ss.setStartAndGoalStates(start, goal)
+        si = ss.getSpaceInformation()
+        planner = og.InformedRRTstar(si)
+        ss.setPlanner(planner)
+        obj = ob.PathLengthOptimizationObjective(si)
+        ss.getProblemDefinition().setOptimizationObjective(obj)
+        t0 = time.perf_counter()
+        solved = ss.solve(budget)
+        ss.simplifySolution()
+        dt = time.perf_counter() - t0
+        if not solved:
+            out.append((math.inf, dt))
+            continue
+        path = ss.getSolutionPath()
+        pts = np.array([[path.getState(k)[0], path.getState(k)[1]] for k in range(path.getStateCount())])
+        out.append((float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()), dt))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--time", type=float, default=1.0)
+    ap.add_argument("--no-ompl", action="store_true")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    seeds = list(range(args.seeds))
+    rows = []
+    print("layout  floor_km  fdsjax_median_km (gap %, worst gap %, median search s)  "
+          "ompl_median_km (gap %, median s)")
+    for name, discs in LAYOUTS.items():
+        floor = shortest_path_around_discs(START, GOAL, discs)
+        f = fdsjax_runs(discs, seeds)
+        o = [] if args.no_ompl else ompl_runs(discs, seeds, args.time)
+        fl = [x for x, _ in f]
+        row = {"layout": name, "floor": floor, "fdsjax_lengths": fl, "fdsjax_times": [t for _, t in f],
+               "fdsjax_median": statistics.median(fl),
+               "fdsjax_worst_gap_pct": 100 * (max(fl) / floor - 1),
+               "fdsjax_median_s": statistics.median(t for _, t in f)}
+        if o:
+            ol = [x for x, _ in o]
+            row |= {"ompl_lengths": ol, "ompl_times": [t for _, t in o],
+                    "ompl_median": statistics.median(ol),
+                    "ompl_median_s": statistics.median(t for _, t in o)}
+        rows.append(row)
+        gap = lambda x: 100 * (x / floor - 1)
+        line = (f"{name:6s}  {floor:8.4f}  {row['fdsjax_median']:.4f} ({gap(row['fdsjax_median']):.4f} %, "
+                f"{row['fdsjax_worst_gap_pct']:.4f} %, {row['fdsjax_median_s']:.2f} s)")
+        if o:
+            line += f"  {row['ompl_median']:.4f} ({gap(row['ompl_median']):.4f} %, {row['ompl_median_s']:.2f} s)"
+        print(line, flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
