@@ -72,7 +72,7 @@ def main() -> None:
             "feasible_before": a["feasible"], "feasible_after": b["feasible"],
             "assignment_before": a["assignment"], "assignment_after": b["assignment"],
             "routes_shorter": sum(rb["length"] < ra["length"] for ra, rb in zip(a["routes"], b["routes"])),
-            "pairs_shortened": b["polish"]["pairs_shortened"],
+            "pairs_replaced": b["polish"]["pairs_replaced"],
             "pair_length_sum_before": float(np.sum(b["polish"]["pair_length_before"])),
             "pair_length_sum_after": float(np.sum(b["polish"]["pair_length_after"])),
             "run_s_before": a["timing"]["run_s"], "run_s_after": b["timing"]["run_s"],

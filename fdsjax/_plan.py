@@ -291,7 +291,8 @@ def plan(
         before = float(np.asarray(info.length_before).sum())
         after = float(np.asarray(pairs.length).sum())
         _say(progress, f"      gradient polish ({p.polish_steps} steps): {int(acc.sum())} of "
-                       f"{acc.size} pair routes shortened, total pair length {before:.6g} -> "
+                       f"{acc.size} pair routes replaced (shorter, or feasible where the DE's "
+                       f"was not), total pair length {before:.6g} -> "
                        f"{after:.6g}; compiled in {c_s:.1f} s, ran in {r_s:.2f} s")
 
     # Pair feasibility is the final route check itself, run on every pair.
@@ -530,7 +531,7 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
             "assignment": _lst(plan.assignment_history),
         },
         "polish": None if plan.polish is None else {
-            "pairs_shortened": int(np.asarray(plan.polish.accepted).sum()),
+            "pairs_replaced": int(np.asarray(plan.polish.accepted).sum()),
             "pair_length_before": _lst(plan.polish.length_before),
             "pair_length_after": _lst(pairs.length),
         },

@@ -115,7 +115,7 @@ def test_run_writes_a_checked_plan(tmp_path, capsys):
                                     "uav0.waypoints", "uav1.waypoints"])
     again = json.loads((out / "plan.json").read_text())
     assert again["planner"]["seed"] == 7
-    assert again["polish"] is None and doc["polish"]["pairs_shortened"] >= 0  # --no-polish
+    assert again["polish"] is None and doc["polish"]["pairs_replaced"] >= 0  # --no-polish
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
 
 
