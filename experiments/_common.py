@@ -72,7 +72,7 @@ def write_results(out: Path, markdown: str, data: dict) -> None:
     """Write ``results.md`` and ``results.json`` into ``out`` (created)."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.md").write_text(markdown)
-    (out / "results.json").write_text(json.dumps(_plain(data), indent=1) + "\n")
+    (out / "results.json").write_text(json.dumps(_plain(data), separators=(",", ":")) + "\n")
 
 
 def md_table(header: list[str], rows: list[list]) -> str:

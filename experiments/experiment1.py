@@ -87,8 +87,10 @@ def run_way(s, res, reps, gens, solver, label):
                             length=np.stack(lengths), feasible_flown=np.stack(flown),
                             feasible_keypoints=np.stack(kpt), run_s=times, compile_s=t_compile,
                             mean_history=np.stack(hist).mean(axis=0),
-                            example_key_points=np.asarray(last.key_points)[:, 0],
-                            example_trajectory=np.asarray(last.trajectory)[:, 0])
+                            # the last run's routes, for the figures (smallest Re only)
+                            **(dict(example_key_points=np.asarray(last.key_points)[:, 0],
+                                    example_trajectory=np.asarray(last.trajectory)[:, 0])
+                               if re == min(res) else {}))
     return label, rows, raw
 
 
