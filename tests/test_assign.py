@@ -760,6 +760,61 @@ def test_de_reaches_enumerated_optimum_8x8():
     assert np.all(hits >= hits_de)  # polishing never loses the optimum the DE found
 
 
+# --------------------------------------------------------------------------- seed, local search
+
+
+def test_incremental_move_scores_equal_full_evaluation():
+    """A move re-scored on the changed UAVs' rows only gives the full evaluation's total,
+    with order constraints delaying other UAVs (so more than the moved rows change)."""
+    from fdsjax._assign import _evaluate, _lattice, _moves, _positions, _rows_total
+
+    d = random_problem(3, 6, n_order=3, n_time=24)
+    p = problem(d)
+    q = jnp.asarray(np.random.default_rng(0).permutation(6), jnp.int32)
+    res = _evaluate(p, q)
+    sched = schedule(p, q)
+    pos = _positions(p, q, sched, _lattice(p, sched), jnp.arange(6))
+    cands = q[jnp.asarray(_moves(6))]
+    inc = jax.jit(jax.vmap(lambda c: _rows_total(p, c, q, sched, res.violations.pair_distance,
+                                                 pos, 6)))(cands)
+    full = jax.jit(jax.vmap(lambda c: _evaluate(p, c).total))(cands)
+    np.testing.assert_allclose(inc, full, rtol=1e-6)
+    assert len(set(np.round(np.asarray(full), 3).tolist())) > 10  # the moves differ
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_seed_lower_bound_and_local_search(seed):
+    from fdsjax._assign import _moves, assignment_seed, improve_assignment
+
+    d = random_problem(seed, 5, n_order=2, n_time=16)
+    p = problem(d)
+    best = exact_assignment(p)
+    info = assignment_seed(p)
+    assert sorted(info["perm"].tolist()) == list(range(5))
+    assert info["lower_bound"] <= float(best.total) + 1e-3
+    dist = np.asarray(d["length"])
+    assert info["distance_lower_bound"] == pytest.approx(dist[linear_sum_assignment(dist)].sum())
+    start = evaluate_assignment(p, info["perm"])
+    got = improve_assignment(p, info["perm"], rounds=50)
+    assert float(got.total) <= float(start.total) + 1e-6
+    # A local optimum: no swap or rotation of the result improves it (checked in full).
+    cands = np.asarray(got.perm)[_moves(5)]
+    totals = [float(evaluate_assignment(p, c).total) for c in cands]
+    assert min(totals) >= float(got.total) - 1e-3
+
+
+def test_seed_is_optimal_without_team_constraints():
+    from fdsjax._assign import assignment_seed
+
+    rng = np.random.default_rng(4)
+    d = polyline_problem(rng.uniform(0, 100, (6, 3)), rng.uniform(0, 100, (6, 3)), lam=0.0)
+    p = problem(d)
+    info = assignment_seed(p)
+    best = exact_assignment(p)
+    assert float(evaluate_assignment(p, info["perm"]).total) == pytest.approx(float(best.total))
+    assert info["lower_bound"] == pytest.approx(float(best.total), rel=1e-5)
+
+
 # --------------------------------------------------------------------------- input checks
 
 

@@ -1,0 +1,538 @@
+"""fdsjax benchmarks: compile time, run time, evaluations/s and memory, against peers.
+
+    python benchmarks/bench.py            # full run (about 10 min on an idle 2-core CPU)
+    python benchmarks/bench.py --quick    # tiny budgets, seconds; what the test runs
+
+Prints one table and writes it, with the machine it ran on, to ``benchmarks/results.md`` and
+``benchmarks/results.json`` (``--out DIR`` elsewhere). Every time is a median with its min-max
+over ``--repeats`` runs (default 5): compile times are measured after ``jax.clear_caches()``,
+run times on the compiled program (the first call, which also moves the inputs, not counted).
+
+Cases:
+
+- ``pairs_exp2``: ``solve_pairs`` on Experiment 2 (64 pairs, population 50, 500 generations);
+- ``pairs_exp1_re52``: Experiment 1's one pair, 52 copies in one call (Table 3's Re = 52);
+- ``plan_exp2``: ``plan()`` on Experiment 2 (pairs, assignment, checks);
+- ``plan_rowN``: N UAVs in a row flying to N mission points in a row across the built-in DEM
+  (the demo's threats, population 30, 150 generations), N = 8, 16, 32 (and 64 with ``--n64``):
+  feasible?, total against the straight assignment (UAV i -> mission point i), gap to the
+  assignment lower bound.
+
+Peers, on the identical objective (fdsjax's jitted path cost of one pair) and budget (the
+same population and generations): scipy's ``differential_evolution`` (vectorised, one pair at
+a time as a scipy user would call it; timed on ``--scipy-pairs`` pairs and scaled to all) and
+evosax's ``DifferentialEvolution`` (the ``bench`` extra; vmapped over the pairs, clipped to the
+box after ``ask``). Ratios: fdsjax / peer time per generation and evaluations/s.
+
+Floor: XLA's cost analysis of one path-cost evaluation (flops, bytes) against this machine's
+measured ceilings (an f32 matmul's flop rate, a large array update's memory bandwidth):
+``floor = evaluations x max(flops / flop_rate, bytes / bandwidth)``; the table gives measured
+time / floor. Peak memory: the case's process high-water RSS (each case runs in its own
+process, except with ``--in-process``) and XLA's own estimate of the compiled program
+(arguments + outputs + temporaries).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # runs from a clean checkout, installed or not
+    sys.path.insert(0, str(ROOT))
+
+FULL_CASES = ("pairs_exp2", "pairs_exp1_re52", "plan_exp2", "plan_row8", "plan_row16",
+              "plan_row32")
+
+
+def _stats(xs) -> dict:
+    xs = [float(x) for x in xs]
+    return {"median": statistics.median(xs), "min": min(xs), "max": max(xs), "n": len(xs)}
+
+
+def _rss_mib() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    return r / 1024 if sys.platform != "darwin" else r / 2**20
+
+
+def machine() -> dict:
+    import jax
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    dev = jax.devices()[0]
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "device": getattr(dev, "device_kind", str(dev)),
+        "devices": jax.device_count(),
+        "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
+    }
+
+
+def _timed(fn, repeats: int) -> list[float]:
+    import jax
+
+    jax.block_until_ready(fn(-1))  # moves the inputs; not counted
+    out = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(r))
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def ceilings(quick: bool) -> dict:
+    """This machine's f32 matmul flop rate and memory bandwidth (medians of 5)."""
+    import jax
+    import jax.numpy as jnp
+
+    n = 512 if quick else 1536
+    a = jnp.ones((n, n), jnp.float32)
+    mm = jax.jit(lambda x: x @ x)
+    t = statistics.median(_timed(lambda r: mm(a), 5))
+    size = (1 << 22) if quick else (1 << 25)
+    x = jnp.ones(size, jnp.float32)
+    up = jax.jit(lambda v: v * 1.0001 + 1.0)
+    tb = statistics.median(_timed(lambda r: up(x), 5))
+    return {"flops_per_s": 2 * n**3 / t, "bytes_per_s": 2 * 4 * size / tb}
+
+
+# --------------------------------------------------------------------------- scenarios
+
+
+def _scenario(name: str, quick: bool, gens: int | None = None):
+    import fdsjax
+
+    s = fdsjax.load_scenario(ROOT / "configs" / f"{name}.toml")
+    if quick:
+        s = s.replace(planner=dataclasses.replace(s.planner, population=10, generations=4))
+    elif gens:
+        s = s.replace(planner=dataclasses.replace(s.planner, generations=gens))
+    return s
+
+
+def row_scenario(n: int, *, quick: bool = False):
+    """N UAVs in a row (y = 2 km) flying to N mission points in a row (y = 29 km) across the
+    built-in DEM, with the demo's radars and no-fly zone; population 30, 150 generations."""
+    import fdsjax
+
+    xs = [2 + 26 * i / max(n - 1, 1) for i in range(n)]
+    data = {
+        "name": f"row{n}",
+        "unit": "km",
+        "min_separation": 0.2,
+        "terrain": {"source": "builtin"},
+        "airspace": {"min_clearance": 0.05},
+        "planner": {
+            "population": 10 if quick else 30,
+            "generations": 4 if quick else 150,
+            "key_points": 4,
+            "pa": [2.0, 6.0, 0.3],
+            "ceiling": 2.0,
+            "aux_offset": [1.0, 0.0, 0.1],
+            "samples": 48,
+            "gradient_polish": False,
+            "seed": 0,
+        },
+        "uav": [
+            {"start": [x, 2.0, 1.3], "max_range": 80, "speed": [90, 150], "max_time": 1.0,
+             "payload": 1, "wait": [0, 0.2]}
+            for x in xs
+        ],
+        "target": [{"position": [x, 29.0, 1.15], "payload": 1} for x in xs],
+        "radar": [
+            {"center": [10, 15, 0.83], "radius": 4.0, "k": 4.0},
+            {"center": [21, 17, 0.34], "radius": 4.5, "k": 4.5},
+        ],
+        "nofly": [{"center": [15, 10], "radius": 2.0, "height": 2.0}],
+    }
+    return fdsjax.Scenario.from_dict(data, base_dir=ROOT / "configs", source=f"row{n}")
+
+
+# --------------------------------------------------------------------------- the objective
+
+
+def _pair_objective(problem):
+    """fdsjax's path cost of one pair, ``fn(genes [D], args)``, and the args of every pair
+    (leading axis = pair), exactly as `solve_pairs` builds them."""
+    import jax
+
+    from fdsjax import _pairs
+
+    n, m = problem.n_uavs, problem.n_targets
+    doms = _pairs.pair_domains(problem)
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((n * m,) + x.shape[2:]), doms)
+    shared = (problem.basis, problem.terrain, problem.search_threats, problem.weights)
+    if hasattr(problem, "geom"):  # the search's between-sample geometry (issue 7)
+        shared = shared + (problem.geom,)
+    return _pairs._fitness, flat, shared
+
+
+def _floor_per_eval(problem, ceil: dict) -> dict:
+    """XLA's flops and bytes of one evaluation, and the time floor they imply here."""
+    import jax
+    import jax.numpy as jnp
+
+    fn, flat, shared = _pair_objective(problem)
+    dom0 = jax.tree_util.tree_map(lambda x: x[0], flat)
+    g = jnp.full((problem.n_genes,), 0.5, jnp.float32)
+    ca = jax.jit(lambda x: fn(x, (dom0, shared))).lower(g).compile().cost_analysis()
+    if isinstance(ca, list):  # older jax
+        ca = ca[0]
+    flops = float(ca.get("flops", 0.0))
+    nbytes = float(ca.get("bytes accessed", 0.0))
+    t = max(flops / ceil["flops_per_s"], nbytes / ceil["bytes_per_s"])
+    return {"flops": flops, "bytes": nbytes, "seconds": t}
+
+
+def _memory(compiled) -> float | None:
+    try:
+        m = compiled.memory_analysis()
+        return (m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes) / 2**20
+    except Exception:  # noqa: BLE001 (not every backend reports it)
+        return None
+
+
+# --------------------------------------------------------------------------- peers
+
+
+def scipy_peer(problem, pop: int, gens: int, n_pairs: int) -> dict:
+    """scipy DE on the first ``n_pairs`` pairs, one call per pair, vectorised objective."""
+    import jax
+    import numpy as np
+    from scipy.optimize import differential_evolution
+
+    fn, flat, shared = _pair_objective(problem)
+    batch = jax.jit(jax.vmap(fn, in_axes=(0, None)))
+    d = problem.n_genes
+    times, nfev, nit, best = [], 0, 0, []
+    for p in range(n_pairs):
+        args = (jax.tree_util.tree_map(lambda x: x[p], flat), shared)
+
+        def objective(x, args=args):  # scipy: x is [D, S]
+            return np.asarray(batch(np.ascontiguousarray(x.T, np.float32), args), np.float64)
+
+        rng = np.random.default_rng(p)
+        objective(rng.random((d, pop)))  # compiles; not timed
+        t0 = time.perf_counter()
+        r = differential_evolution(objective, [(0.0, 1.0)] * d, maxiter=gens, tol=0, atol=0,
+                                   polish=False, init=rng.random((pop, d)), vectorized=True,
+                                   updating="deferred", seed=p, mutation=(0.5, 1.0),
+                                   recombination=0.7)
+        times.append(time.perf_counter() - t0)
+        nfev += r.nfev
+        nit += r.nit
+        best.append(float(r.fun))
+    total = sum(times)
+    return {"pairs": n_pairs, "seconds": total, "evals": nfev, "evals_per_s": nfev / total,
+            "seconds_per_generation_all_pairs": total / nit * (problem.n_uavs * problem.n_targets),
+            "best": best}
+
+
+def evosax_peer(problem, pop: int, gens: int, repeats: int) -> dict | None:
+    """evosax DE vmapped over every pair, clipped to the box after ``ask``."""
+    try:
+        from evosax.algorithms import DifferentialEvolution
+    except ImportError:
+        return None
+    import jax
+    import jax.numpy as jnp
+    import jax.random as jr
+
+    fn, flat, shared = _pair_objective(problem)
+    d = problem.n_genes
+    es = DifferentialEvolution(population_size=pop, solution=jnp.zeros(d, jnp.float32))
+    params = es.default_params
+    n_pairs = problem.n_uavs * problem.n_targets
+
+    def one(key, dom):
+        k0, k1 = jr.split(key)
+        x0 = jr.uniform(k0, (pop, d))
+        f0 = jax.vmap(fn, in_axes=(0, None))(x0, (dom, shared))
+        state = es.init(k1, x0, f0, params)
+
+        def step(state, k):
+            ka, kt = jr.split(k)
+            x, state = es.ask(ka, state, params)
+            x = jnp.clip(x, 0.0, 1.0)
+            f = jax.vmap(fn, in_axes=(0, None))(x, (dom, shared))
+            state, _ = es.tell(kt, x, f, state, params)
+            return state, None
+
+        state, _ = jax.lax.scan(step, state, jr.split(key, gens))
+        return state.best_fitness
+
+    run = jax.jit(lambda key: jax.vmap(one)(jr.split(key, n_pairs), flat))
+    t0 = time.perf_counter()
+    run.lower(jr.key(0)).compile()
+    compile_s = time.perf_counter() - t0
+    best = []
+    times = _timed(lambda r: best.append(run(jr.key(r + 1))) or best[-1], repeats)
+    evals = n_pairs * pop * (gens + 1)
+    med = statistics.median(times)
+    return {"compile_s": compile_s, "run_s": _stats(times), "evals_per_s": evals / med,
+            "seconds_per_generation": med / gens,
+            "mean_best": float(jnp.mean(jnp.where(jnp.isfinite(best[-1]), best[-1], jnp.nan)))}
+
+
+# --------------------------------------------------------------------------- cases
+
+
+def _pairs_case(problem, pop: int, groups: int, gens: int, args, ceil) -> dict:
+    import jax
+    import jax.random as jr
+    import numpy as np
+
+    from fdsjax import ADEA, solve_pairs
+
+    solver = ADEA(population=pop, groups=groups)
+    comp = []
+    compiled = None
+    for _ in range(args.repeats):
+        jax.clear_caches()
+        t0 = time.perf_counter()
+        compiled = solve_pairs.lower(problem, solver, key=jr.key(0), generations=gens).compile()
+        comp.append(time.perf_counter() - t0)
+    sols = []
+
+    def call(r):
+        sols.append(compiled(problem, solver, key=jr.key(r + 1), generations=gens))
+        return sols[-1].fitness
+
+    runs = _timed(call, args.repeats)
+    n_pairs = problem.n_uavs * problem.n_targets
+    evals = n_pairs * pop * (gens + 1)
+    med = statistics.median(runs)
+    floor = _floor_per_eval(problem, ceil)
+    fit = np.asarray(sols[-1].fitness)
+    out = {
+        "pairs": n_pairs, "population": pop, "generations": gens, "evals": evals,
+        "compile_s": _stats(comp), "run_s": _stats(runs),
+        "evals_per_s": _stats([evals / t for t in runs]),
+        "seconds_per_generation": med / gens,
+        "floor_s": evals * floor["seconds"], "eval_cost": floor,
+        "over_floor": med / (evals * floor["seconds"]) if floor["seconds"] > 0 else None,
+        "xla_memory_mib": _memory(compiled),
+        "mean_best": float(np.mean(fit[np.isfinite(fit)])) if np.isfinite(fit).any() else None,
+        "feasible_pairs": int(np.asarray(sols[-1].feasible).sum()),
+    }
+    if args.peers:
+        k = min(args.scipy_pairs, n_pairs)
+        sp = scipy_peer(problem, pop, gens, k)
+        sp["fdsjax_best_same_pairs"] = [float(x) for x in fit.reshape(-1)[:k]]
+        out["scipy"] = sp
+        out["evals_per_s_over_scipy"] = (evals / med) / sp["evals_per_s"]
+        ev = evosax_peer(problem, pop, gens, args.repeats)
+        if ev is not None:
+            out["evosax"] = ev
+            out["time_per_gen_over_evosax"] = (med / gens) / ev["seconds_per_generation"]
+            out["evals_per_s_over_evosax"] = (evals / med) / ev["evals_per_s"]
+    return out
+
+
+def case_pairs_exp2(args, ceil) -> dict:
+    from fdsjax import PairsProblem
+
+    s = _scenario("experiment2", args.quick)
+    p = s.planner
+    return _pairs_case(PairsProblem.from_scenario(s), p.population, p.groups, p.generations,
+                       args, ceil)
+
+
+def case_pairs_exp1_re52(args, ceil) -> dict:
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from fdsjax import PairsProblem
+
+    s = _scenario("experiment1", args.quick)
+    p = s.planner
+    prob = PairsProblem.from_scenario(s)
+    re = 4 if args.quick else 52
+    prob = eqx.tree_at(lambda q: (q.starts, q.vmax), prob,
+                       (jnp.tile(prob.starts, (re, 1)), jnp.tile(prob.vmax, re)))
+    return _pairs_case(prob, p.population, p.groups, p.generations, args, ceil)
+
+
+def _plan_case(s, args, *, straight: bool) -> dict:
+    import jax
+    import numpy as np
+
+    from fdsjax import plan, plan_document
+    from fdsjax._assign import evaluate_assignment
+
+    comp, runs, warm = [], [], []
+    doc = None
+    for r in range(args.repeats):
+        jax.clear_caches()
+        timing: dict = {}
+        result = plan(s, timing=timing)
+        comp.append(timing["compile_s"])
+        runs.append(timing["run_s"])
+        t0 = time.perf_counter()
+        timing2: dict = {}
+        result = plan(s, timing=timing2)
+        warm.append(time.perf_counter() - t0)
+        doc = plan_document(result, s, timing=timing2)
+    o = doc["objective"]
+    out = {
+        "uavs": s.n_uavs, "population": s.planner.population, "generations": s.planner.generations,
+        "compile_s": _stats(comp), "run_s": _stats(runs), "warm_wall_s": _stats(warm),
+        "feasible": doc["feasible"], "n_violations": len(doc["violations"]),
+        "total": o["total"], "lower_bound": o.get("lower_bound"),
+        "gap_to_lower_bound": o.get("gap_to_lower_bound"), "chosen": o.get("chosen_method"),
+        "methods": {m: v["total"] for m, v in (o.get("methods") or {}).items()},
+        "exact_optimum": o.get("exact_optimum"),
+    }
+    if straight:
+        ident = np.arange(s.n_uavs, dtype=np.int32)
+        out["straight_total"] = float(evaluate_assignment(result.problem, ident).total)
+        out["at_least_straight"] = out["total"] <= out["straight_total"] + 1e-6
+    return out
+
+
+def case_plan_exp2(args, ceil) -> dict:
+    return _plan_case(_scenario("experiment2", args.quick), args, straight=False)
+
+
+def _row(n):
+    def case(args, ceil):
+        return _plan_case(row_scenario(n, quick=args.quick), args, straight=True)
+
+    return case
+
+
+CASES = {
+    "pairs_exp2": case_pairs_exp2,
+    "pairs_exp1_re52": case_pairs_exp1_re52,
+    "plan_exp2": case_plan_exp2,
+    "plan_row8": _row(8),
+    "plan_row16": _row(16),
+    "plan_row32": _row(32),
+    "plan_row64": _row(64),
+}
+
+
+# --------------------------------------------------------------------------- table
+
+
+def _fmt(st, unit="s", scale=1.0) -> str:
+    if not isinstance(st, dict):
+        return "-"
+    return f"{st['median'] * scale:.3g} ({st['min'] * scale:.3g}-{st['max'] * scale:.3g}) {unit}"
+
+
+def table(results: dict) -> str:
+    head = ("| case | compile | run | evals/s | peak RSS / XLA | vs scipy (evals/s) | "
+            "vs evosax (time/gen) | over floor | result |")
+    rows = [head, "|" + "---|" * 9]
+    for name, r in results["cases"].items():
+        if "error" in r:
+            rows.append(f"| {name} | error: {r['error']} |" + " |" * 7)
+            continue
+        mem = f"{r.get('peak_rss_mib', 0):.0f} MiB"
+        if r.get("xla_memory_mib") is not None:
+            mem += f" / {r['xla_memory_mib']:.0f} MiB"
+        if name.startswith("pairs"):
+            res = f"{r['feasible_pairs']}/{r['pairs']} feasible, mean best {r['mean_best']:.4g}"
+            sc = f"{r['evals_per_s_over_scipy']:.3g}x" if "scipy" in r else "-"
+            ev = f"{r['time_per_gen_over_evosax']:.3g}x" if "evosax" in r else "-"
+            of = f"{r['over_floor']:.3g}x" if r.get("over_floor") else "-"
+            rows.append(f"| {name} | {_fmt(r['compile_s'])} | {_fmt(r['run_s'])} | "
+                        f"{_fmt(r['evals_per_s'], 'M', 1e-6)} | {mem} | {sc} | {ev} | {of} | {res} |")
+        else:
+            res = (f"{'feasible' if r['feasible'] else 'INFEASIBLE'}, total {r['total']:.6g}"
+                   f" ({r['chosen']})")
+            if r.get("straight_total") is not None:
+                res += f", straight {r['straight_total']:.6g}"
+            if r.get("gap_to_lower_bound") is not None:
+                res += f", gap to LB {r['gap_to_lower_bound']:.4g}"
+            rows.append(f"| {name} | {_fmt(r['compile_s'])} | {_fmt(r['run_s'])}; warm wall "
+                        f"{_fmt(r['warm_wall_s'])} | - | {mem} | - | - | - | {res} |")
+    return "\n".join(rows)
+
+
+def _run_case(name: str, args, ceil) -> dict:
+    if args.in_process:
+        out = CASES[name](args, ceil)
+        out["peak_rss_mib"] = _rss_mib()
+        out["rss_note"] = "in-process: the high-water mark so far"
+        return out
+    cmd = [sys.executable, __file__, "--case", name, "--repeats", str(args.repeats),
+           "--scipy-pairs", str(args.scipy_pairs), "--ceil", json.dumps(ceil)]
+    cmd += ["--quick"] if args.quick else []
+    cmd += [] if args.peers else ["--no-peers"]
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if p.returncode != 0:
+        return {"error": (p.stderr.strip().splitlines() or ["?"])[-1][:200]}
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="tiny budgets (seconds), for the test")
+    ap.add_argument("--repeats", type=int, default=None, help="runs per figure (default 5; 2 quick)")
+    ap.add_argument("--cases", nargs="*", default=None, help=f"subset of {list(CASES)}")
+    ap.add_argument("--n64", action="store_true", help="also the N = 64 row scenario")
+    ap.add_argument("--no-peers", dest="peers", action="store_false", help="skip scipy/evosax")
+    ap.add_argument("--scipy-pairs", type=int, default=2, help="pairs scipy is timed on")
+    ap.add_argument("--in-process", action="store_true", help="no subprocess per case")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks"), help="folder for results.*")
+    ap.add_argument("--case", help=argparse.SUPPRESS)
+    ap.add_argument("--ceil", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.repeats is None:
+        args.repeats = 2 if args.quick else 5
+    if args.case:  # child process: one case, JSON on stdout
+        out = CASES[args.case](args, json.loads(args.ceil))
+        out["peak_rss_mib"] = _rss_mib()
+        print(json.dumps(out))
+        return out
+    names = args.cases or (["pairs_exp2", "plan_exp2", "plan_row8"] if args.quick
+                           else list(FULL_CASES) + (["plan_row64"] if args.n64 else []))
+    t_all = time.perf_counter()
+    ceil = ceilings(args.quick)
+    results = {"machine": machine(), "ceilings": ceil, "quick": args.quick,
+               "repeats": args.repeats, "cases": {}}
+    for name in names:
+        print(f"[bench] {name} ...", file=sys.stderr, flush=True)
+        results["cases"][name] = _run_case(name, args, ceil)
+    results["wall_s"] = time.perf_counter() - t_all
+    tab = table(results)
+    m = results["machine"]
+    header = (f"fdsjax bench ({'quick' if args.quick else 'full'}, {args.repeats} runs per "
+              f"figure, median (min-max)) on {m['cpu']}, {m['cores']} cores, {m['backend']} "
+              f"({m['device']}), jax {m['jax']}, load average {m['load_average']}; ceilings "
+              f"{ceil['flops_per_s'] / 1e9:.3g} GFLOP/s, {ceil['bytes_per_s'] / 1e9:.3g} GB/s; "
+              f"wall {results['wall_s']:.0f} s")
+    print(header)
+    print(tab)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.md").write_text(f"# Benchmark results\n\n{header}\n\n{tab}\n")
+    (out / "results.json").write_text(json.dumps(results, indent=1, default=str) + "\n")
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,40 @@
+"""benchmarks/bench.py --quick runs end to end and writes its table and JSON."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("fdsjax_bench", ROOT / "benchmarks" / "bench.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.slow
+def test_quick_bench_writes_table_and_json(tmp_path):
+    pytest.importorskip("evosax")
+    bench = _bench()
+    res = bench.main(["--quick", "--in-process", "--repeats", "2", "--scipy-pairs", "1",
+                      "--cases", "pairs_exp1_re52", "plan_row8", "--out", str(tmp_path)])
+    doc = json.loads((tmp_path / "results.json").read_text())
+    assert doc["machine"]["cores"] >= 1 and doc["ceilings"]["flops_per_s"] > 0
+    pairs = doc["cases"]["pairs_exp1_re52"]
+    assert pairs["pairs"] == 4 and pairs["run_s"]["n"] == 2 and pairs["compile_s"]["n"] == 2
+    assert pairs["run_s"]["min"] <= pairs["run_s"]["median"] <= pairs["run_s"]["max"]
+    assert pairs["evals"] == 4 * 10 * 5  # pairs x population x (generations + 1)
+    assert pairs["scipy"]["evals"] > 0 and pairs["evals_per_s_over_scipy"] > 0
+    assert pairs["evosax"]["seconds_per_generation"] > 0 and pairs["over_floor"] > 0
+    row = doc["cases"]["plan_row8"]
+    assert row["uavs"] == 8 and row["total"] >= row["lower_bound"] - 1e-6
+    assert set(row["methods"]) >= {"de", "seed", "local_search", "de_local_search"}
+    md = (tmp_path / "results.md").read_text()
+    assert "| pairs_exp1_re52 |" in md and "| plan_row8 |" in md and "cores" in md
+    assert res["cases"].keys() == doc["cases"].keys()
