@@ -227,7 +227,7 @@ def scipy_peer(problem, pop: int, gens: int, n_pairs: int) -> dict:
     d = problem.n_genes
     times, nfev, nit, best = [], 0, 0, []
     for p in range(n_pairs):
-        args = (jax.tree_util.tree_map(lambda x: x[p], flat), shared)
+        args = (jax.tree_util.tree_map(lambda x, p=p: x[p], flat), shared)
 
         def objective(x, args=args):  # scipy: x is [D, S]
             return np.asarray(batch(np.ascontiguousarray(x.T, np.float32), args), np.float64)
@@ -482,7 +482,7 @@ def _run_case(name: str, args, ceil) -> dict:
            "--scipy-pairs", str(args.scipy_pairs), "--ceil", json.dumps(ceil)]
     cmd += ["--quick"] if args.quick else []
     cmd += [] if args.peers else ["--no-peers"]
-    p = subprocess.run(cmd, capture_output=True, text=True)
+    p = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if p.returncode != 0:
         return {"error": (p.stderr.strip().splitlines() or ["?"])[-1][:200]}
     return json.loads(p.stdout.strip().splitlines()[-1])

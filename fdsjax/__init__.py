@@ -8,8 +8,10 @@ import importlib.metadata as _metadata
 from ._assign import (
     AssignProblem as AssignProblem,
     AssignResult as AssignResult,
+    assignment_seed as assignment_seed,
     evaluate_assignment as evaluate_assignment,
     exact_assignment as exact_assignment,
+    improve_assignment as improve_assignment,
     solve_assignment as solve_assignment,
 )
 from ._coding import (

@@ -79,13 +79,13 @@ __all__ = [
     "AssignProblem",
     "AssignResult",
     "Schedule",
-    "assignment_seed",
-    "decode",
-    "improve_assignment",
     "Violations",
+    "assignment_seed",
     "code_bounds",
+    "decode",
     "evaluate_assignment",
     "exact_assignment",
+    "improve_assignment",
     "list_violations",
     "schedule",
     "solve_assignment",
@@ -920,7 +920,7 @@ def _local_search(problem: AssignProblem, perm, rounds: int, chunk: int = 64,
         def score(ids):
             return jax.vmap(lambda x: _rows_total(p, x, q, sched, dist, pos, kmax))(cands[ids])
 
-        f, b, _ = _branch_and_bound(lb, score, res.total, jnp.array(k), chunk, max_chunks)
+        _, b, _ = _branch_and_bound(lb, score, res.total, jnp.array(k), chunk, max_chunks)
         new = _evaluate(p, cands[jnp.minimum(b, k - 1)])
         better = (b < k) & (new.total < res.total)
         res = jax.tree_util.tree_map(lambda a, o: jnp.where(better, a, o), new, res)
@@ -1103,7 +1103,7 @@ def _exact(problem: AssignProblem, table, chunk: int):
     k = table.shape[0]
     lb = jax.lax.map(lambda q: _bound(problem, q), table, batch_size=min(k, 8192))
     score = jax.vmap(lambda q: _evaluate(problem, q).total)
-    f, b, _ = _branch_and_bound(
+    _, b, _ = _branch_and_bound(
         lb, lambda ids: score(table[ids]), jnp.array(jnp.inf, lb.dtype), jnp.array(k),
         min(chunk, k), -(-k // min(chunk, k))
     )

@@ -42,7 +42,7 @@ def test_cache_in_xdg_folder_written_and_reused(tmp_path):
     assert first["folder"] == str(folder)
     entries = sorted(p.name for p in folder.iterdir())
     assert entries, "nothing was written to the cache"
-    second = _run({}, tmp_path)
+    _run({}, tmp_path)
     assert sorted(p.name for p in folder.iterdir()) == entries  # reused, not rewritten
 
 

@@ -43,7 +43,7 @@ def test_sharded_equals_unsharded_on_8_cpu_devices():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8",
                JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
     p = subprocess.run([sys.executable, "-c", SNIPPET], cwd=ROOT, env=env, capture_output=True,
-                       text=True, timeout=900)
+                       text=True, timeout=900, check=False)
     assert p.returncode == 0, p.stderr[-3000:]
     got = json.loads(p.stdout.strip().splitlines()[-1])
     assert got == {"devices_used": 8, "pairs_equal": True, "seeds_equal": True,
