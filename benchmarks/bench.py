@@ -188,21 +188,29 @@ def _pair_objective(problem):
     return _pairs._fitness, flat, shared
 
 
-def _floor_per_eval(problem, ceil: dict) -> dict:
-    """XLA's flops and bytes of one evaluation, and the time floor they imply here."""
+def _floor_per_eval(problem, ceil: dict, pop: int) -> dict:
+    """XLA's flops and bytes per evaluation, from one batched evaluation of a whole
+    generation (every pair x ``pop`` individuals, so shared tables count once per batch as
+    they do in the search), and the time floor they imply on this machine."""
     import jax
     import jax.numpy as jnp
 
     fn, flat, shared = _pair_objective(problem)
-    dom0 = jax.tree_util.tree_map(lambda x: x[0], flat)
-    g = jnp.full((problem.n_genes,), 0.5, jnp.float32)
-    ca = jax.jit(lambda x: fn(x, (dom0, shared))).lower(g).compile().cost_analysis()
+    n_pairs = problem.n_uavs * problem.n_targets
+    g = jnp.full((n_pairs, pop, problem.n_genes), 0.5, jnp.float32)
+    per_pair = jax.vmap(lambda x, dom: fn(x, (dom, shared)), in_axes=(0, None))
+    batch = jax.jit(jax.vmap(per_pair, in_axes=(0, 0)))
+    ca = batch.lower(g, flat).compile().cost_analysis()
     if isinstance(ca, list):  # older jax
         ca = ca[0]
-    flops = float(ca.get("flops", 0.0))
-    nbytes = float(ca.get("bytes accessed", 0.0))
-    t = max(flops / ceil["flops_per_s"], nbytes / ceil["bytes_per_s"])
-    return {"flops": flops, "bytes": nbytes, "seconds": t}
+    k = n_pairs * pop
+    flops = float(ca.get("flops", 0.0)) / k
+    nbytes = float(ca.get("bytes accessed", 0.0)) / k
+    t_f, t_b = flops / ceil["flops_per_s"], nbytes / ceil["bytes_per_s"]
+    # XLA's "bytes accessed" counts every operand of every op as if nothing stayed in cache,
+    # so the bytes floor is an upper estimate; both are kept.
+    return {"flops": flops, "bytes": nbytes, "seconds": max(t_f, t_b), "seconds_flops": t_f,
+            "seconds_bytes": t_b}
 
 
 def _memory(compiled) -> float | None:
@@ -323,7 +331,7 @@ def _pairs_case(problem, pop: int, groups: int, gens: int, args, ceil) -> dict:
     n_pairs = problem.n_uavs * problem.n_targets
     evals = n_pairs * pop * (gens + 1)
     med = statistics.median(runs)
-    floor = _floor_per_eval(problem, ceil)
+    floor = _floor_per_eval(problem, ceil, pop)
     fit = np.asarray(sols[-1].fitness)
     out = {
         "pairs": n_pairs, "population": pop, "generations": gens, "evals": evals,
@@ -332,6 +340,8 @@ def _pairs_case(problem, pop: int, groups: int, gens: int, args, ceil) -> dict:
         "seconds_per_generation": med / gens,
         "floor_s": evals * floor["seconds"], "eval_cost": floor,
         "over_floor": med / (evals * floor["seconds"]) if floor["seconds"] > 0 else None,
+        "over_flops_floor": (med / (evals * floor["seconds_flops"])
+                             if floor["seconds_flops"] > 0 else None),
         "xla_memory_mib": _memory(compiled),
         "mean_best": float(np.mean(fit[np.isfinite(fit)])) if np.isfinite(fit).any() else None,
         "feasible_pairs": int(np.asarray(sols[-1].feasible).sum()),
