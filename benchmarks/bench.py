@@ -237,18 +237,22 @@ def scipy_peer(problem, pop: int, gens: int, n_pairs: int) -> dict:
     for p in range(n_pairs):
         args = (jax.tree_util.tree_map(lambda x, p=p: x[p], flat), shared)
 
-        def objective(x, args=args):  # scipy: x is [D, S]
+        count = [0]
+
+        def objective(x, args=args, count=count):  # scipy: x is [D, S]
+            count[0] += x.shape[1]  # scipy's nfev counts calls, not evaluations
             return np.asarray(batch(np.ascontiguousarray(x.T, np.float32), args), np.float64)
 
         rng = np.random.default_rng(p)
         objective(rng.random((d, pop)))  # compiles; not timed
+        count[0] = 0
         t0 = time.perf_counter()
         r = differential_evolution(objective, [(0.0, 1.0)] * d, maxiter=gens, tol=0, atol=0,
                                    polish=False, init=rng.random((pop, d)), vectorized=True,
                                    updating="deferred", seed=p, mutation=(0.5, 1.0),
                                    recombination=0.7)
         times.append(time.perf_counter() - t0)
-        nfev += r.nfev
+        nfev += count[0]
         nit += r.nit
         best.append(float(r.fun))
     total = sum(times)
