@@ -56,6 +56,12 @@ from ._scenario import (
     Weights as Weights,
     load_scenario as load_scenario,
 )
+from ._shard import (
+    device_mesh as device_mesh,
+    shard_pairs_problem as shard_pairs_problem,
+    solve_pairs_seeds as solve_pairs_seeds,
+    solve_pairs_sharded as solve_pairs_sharded,
+)
 from ._spline import bspline_eval as bspline_eval, bspline_matrix as bspline_matrix
 from ._bound import TerrainBound as TerrainBound
 from ._terrain import GeoRef as GeoRef, Terrain as Terrain, TerrainError as TerrainError
