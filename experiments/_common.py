@@ -18,9 +18,26 @@ import fdsjax
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def source_commit() -> str:
+    """The git commit of the code that produced the results ("+dirty" with local changes;
+    "unknown" outside a git checkout)."""
+    import subprocess
+
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, check=True,
+                             capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--",
+                                "fdsjax", "experiments", "configs"], cwd=ROOT, check=True,
+                               capture_output=True, text=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return rev + ("+dirty" if dirty else "")
+
+
 def machine() -> dict:
-    """Where the numbers were taken (the shared 2-core machine, as a dict for results.json)."""
-    return dict(
+    """Where the numbers were taken (the shared 2-core machine, as a dict for results.json),
+    and from which commit."""
+    return dict(commit=source_commit(),
         platform=platform.platform(), machine=platform.machine(), cores=os.cpu_count(),
         backend=jax.default_backend(), jax=jax.__version__, fdsjax=fdsjax.__version__,
         date_utc=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M"),
@@ -29,11 +46,14 @@ def machine() -> dict:
 
 
 def machine_line(m: dict) -> str:
+    load = m["load_avg_1min"]
+    busy = (f"the machine was shared with other jobs (1-min load average {load:.1f} at the "
+            "start), so times are noisy: ratios in the same run are more telling than absolute "
+            "seconds" if load > 1.5 else
+            f"the machine was otherwise idle (1-min load average {load:.1f} at the start)")
     return (f"Times: {m['cores']} CPU cores ({m['machine']}, jax {m['jax']} on {m['backend']}), "
-            f"{m['date_utc']} UTC, 1-min load average {m['load_avg_1min']:.1f} at the start: the "
-            "machine was shared with other jobs, so times are noisy (ratios in the same run are "
-            "more telling than absolute seconds). The paper's times are MATLAB R2016a on its "
-            "machine.")
+            f"{m['date_utc']} UTC, code at commit {m.get('commit', 'unknown')}; {busy}. The "
+            "paper's times are MATLAB R2016a on its machine.")
 
 
 def compile_aot(fn, *args, **kwargs):

@@ -2,7 +2,7 @@
 results: results.md with our table and the paper's, results.json without NaN/inf, PNG figures
 linked from results.md.
 
-All five run in this one process (their ``main(argv)``), so jax is imported once; compile
+All five run in this one process (their ``main(argv)``, one test each), so jax is imported once; compile
 time dominates, so --quick shrinks the planner to population 10, 5 generations, 2 key points,
 8 samples (experiments/_common.py QUICK) and Experiment 4 runs two of its five solvers.
 """
@@ -33,23 +33,30 @@ def _finite(x):
     return not isinstance(x, float) or math.isfinite(x)
 
 
-@pytest.mark.slow
-def test_quick_modes_write_results(tmp_path, monkeypatch, capsys):
-    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
-    for name, needles in SCRIPTS.items():
-        out = tmp_path / name
-        module = importlib.import_module(name)
-        module.main(["--quick", "--out", str(out)])
-        md = (out / "results.md").read_text()
-        for needle in needles:
-            assert needle in md, (name, needle)
-        assert "shared" in md  # times carry the machine note
-        data = json.loads((out / "results.json").read_text())
-        assert _finite(data) and data["machine"]["cores"] >= 1
-        pngs = sorted(out.glob("*.png"))
-        assert pngs and all(p.stat().st_size > 1000 for p in pngs), name
-        for p in pngs:  # every figure is linked from results.md
-            assert p.name in md, (name, p.name)
-    capsys.readouterr()
+@pytest.fixture(scope="module")
+def scripts_on_path():
+    sys.path.insert(0, str(ROOT / "experiments"))
+    yield
+    sys.path.remove(str(ROOT / "experiments"))
     for name in SCRIPTS:
         sys.modules.pop(name, None)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(SCRIPTS))
+def test_quick_mode_writes_results(name, tmp_path, capsys, scripts_on_path):
+    needles = SCRIPTS[name]
+    out = tmp_path / name
+    module = importlib.import_module(name)
+    module.main(["--quick", "--out", str(out)])
+    capsys.readouterr()
+    md = (out / "results.md").read_text()
+    for needle in needles:
+        assert needle in md, (name, needle)
+    assert "load average" in md and "commit" in md  # times carry the machine note
+    data = json.loads((out / "results.json").read_text())
+    assert _finite(data) and data["machine"]["cores"] >= 1 and data["machine"]["commit"]
+    pngs = sorted(out.glob("*.png"))
+    assert pngs and all(p.stat().st_size > 1000 for p in pngs), name
+    for p in pngs:  # every figure is linked from results.md
+        assert p.name in md, (name, p.name)

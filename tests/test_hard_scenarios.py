@@ -5,7 +5,8 @@
 message naming the problem. An exception out of `main` (exit 1 for a user) fails the test.
 
 All cases share one shape (2 UAVs, 1 key point, 16 samples, 1 radar, 1 no-fly zone, one
-generation), so with JAX's persistent compilation cache the table costs one compile.
+generation), so with the session's persistent compilation cache (tests/conftest.py) the table
+costs one compile.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ from __future__ import annotations
 import copy
 import json
 
-import jax
 import pytest
 
 from fdsjax._contract import check_plan_document
@@ -94,22 +94,8 @@ def _toml(d, prefix=""):
     return "\n".join(lines)
 
 
-@pytest.fixture(scope="module")
-def compile_cache(tmp_path_factory):
-    """One compile for the whole table: JAX's persistent cache, restored afterwards."""
-    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-             "jax_persistent_cache_min_entry_size_bytes")
-    old = {n: getattr(jax.config, n) for n in names}
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jaxcache")))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    yield
-    for n, v in old.items():
-        jax.config.update(n, v)
-
-
 @pytest.mark.parametrize("case", list(CASES))
-def test_valid_but_hard_scenarios_plan_or_say_why(case, tmp_path, capsys, compile_cache):
+def test_valid_but_hard_scenarios_plan_or_say_why(case, tmp_path, capsys):
     changes, allowed = CASES[case]
     d = copy.deepcopy(BASE)
     for path, value in changes.items():

@@ -46,7 +46,7 @@ class _CompileCounter:
             self.n += 1
 
 
-def test_plan_does_not_recompile_for_new_values_of_the_same_shapes(scenario):
+def test_plan_does_not_recompile_for_new_values_of_the_same_shapes(scenario, no_compile_cache):
     counter = _CompileCounter()
     plan(scenario)
     counter.on = True
