@@ -27,6 +27,7 @@ import jax.random as jr
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from ._cache import compile_stage
 from ._assign import (
     EXACT_MAX_N,
     AssignProblem,
@@ -193,7 +194,7 @@ def _polish_stage(scenario, problem, pairs, steps):
     max_agl = jnp.float32(getattr(airspace, "max_agl", math.inf))
     ceiling = jnp.float32(getattr(airspace, "ceiling", math.inf))
     t0 = time.perf_counter()
-    run = polish_pairs.lower(problem, pairs, steps=steps, max_agl=max_agl, ceiling=ceiling).compile()
+    run = compile_stage(polish_pairs, problem, pairs, steps=steps, max_agl=max_agl, ceiling=ceiling)
     t1 = time.perf_counter()
     new, info = run(problem, pairs, steps=steps, max_agl=max_agl, ceiling=ceiling)
     acc = np.asarray(info.accepted)
@@ -270,7 +271,7 @@ def plan(
     _say(progress, f"[1/3] pair planning: {n} x {scenario.n_targets} pairs, population "
                    f"{solver.population}, {gens} generations")
     t0 = time.perf_counter()
-    compiled = solve_pairs.lower(problem, solver, key=k_pairs, generations=gens).compile()
+    compiled = compile_stage(solve_pairs, problem, solver, key=k_pairs, generations=gens)
     t1 = time.perf_counter()
     pairs = compiled(problem, solver, key=k_pairs, generations=gens)
     jax.block_until_ready(pairs.fitness)
@@ -313,8 +314,8 @@ def plan(
     # Compiled ahead of time, so compilation and run are timed apart.
     seed = jnp.asarray(seeded["perm"])
     t0 = time.perf_counter()
-    stage = _assign_stage.lower(aprob, assignment_solver, k_assign, agens, p.polish, seed,
-                                bool(exact and n > 1)).compile()
+    stage = compile_stage(_assign_stage, aprob, assignment_solver, k_assign, agens, p.polish,
+                          seed, bool(exact and n > 1))
     t1 = time.perf_counter()
     perm, best_i, methods, ahist = stage(aprob, assignment_solver, k_assign, agens, p.polish,
                                          seed, bool(exact and n > 1))
@@ -340,7 +341,7 @@ def plan(
     # The search scored separation on a coarse grid; the plan reports the fine one.
     check_problem = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
     t0 = time.perf_counter()
-    check = _check.lower(check_problem, pairs, perm, threats).compile()
+    check = compile_stage(_check, check_problem, pairs, perm, threats)
     t1 = time.perf_counter()
     result, traj, t, ctrl, length, rd, nd, zmax = check(check_problem, pairs, perm, threats)
     clear = jnp.asarray([route_clearance(x, scenario.terrain) for x in np.asarray(traj)])

@@ -62,3 +62,52 @@ def test_no_cache_flag_parses():
     args = _parser().parse_args(["run", "--out", "x", "--no-cache"])
     assert args.no_cache
     assert not _parser().parse_args(["run", "--out", "x"]).no_cache
+
+
+STAGE_SNIPPET = """
+import json, sys
+import equinox as eqx, jax, jax.numpy as jnp, jax.random as jr
+from fdsjax._cache import STAGE_ERRORS, compile_stage, enable_compile_cache
+enable_compile_cache()
+traced = []
+
+class M(eqx.Module):
+    a: jax.Array
+    k: int = eqx.field(static=True)
+
+@eqx.filter_jit
+def f(m, key, n: int, flag: bool):
+    traced.append(1)
+    x = m.a * m.k + jr.normal(key, m.a.shape) + n
+    return {"x": x if flag else -x, "n": n, "m": M(x.sum(), m.k)}
+
+args = (M(jnp.arange(3.0), 2), jr.key(0), 5, True)
+c = compile_stage(f, *args)
+out = c(*args)
+n_traced = len(traced)
+ref = f(*args)
+print(json.dumps({"traced": n_traced, "errors": STAGE_ERRORS, "n": out["n"], "k": out["m"].k,
+                  "same": bool((out["x"] == ref["x"]).all() and out["m"].a == ref["m"].a)}))
+"""
+
+
+def test_stage_cache_skips_tracing_on_a_second_run(tmp_path):
+    """`compile_stage` exports a stage's lowered program; a second process with the same
+    arguments runs it without tracing the function, with the same results (arrays, static
+    outputs, a PRNG key argument)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("FDSJAX_NO_CACHE", "FDSJAX_CACHE_DIR")}
+    env.update(XDG_CACHE_HOME=str(tmp_path / "xdg"), PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
+
+    def run():
+        out = subprocess.run([sys.executable, "-c", STAGE_SNIPPET], env=env, capture_output=True,
+                             text=True, check=True, timeout=300)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    first = run()
+    assert first["errors"] == {} and first["same"] and first["n"] == 5 and first["k"] == 2
+    assert first["traced"] == 1  # traced to export it
+    stages = list((tmp_path / "xdg" / "fdsjax" / "jax" / "stages").iterdir())
+    assert len(stages) == 1
+    second = run()
+    assert second["same"] and second["n"] == 5 and second["k"] == 2
+    assert second["traced"] == 0  # read from the stage cache: never traced
