@@ -109,21 +109,27 @@ class TerrainBound(eqx.Module):
         return (jnp.floor(fx0).astype(jnp.int32), jnp.ceil(fx1).astype(jnp.int32),
                 jnp.floor(fy0).astype(jnp.int32), jnp.ceil(fy1).astype(jnp.int32))
 
+    def _index(self, xlo, xhi, ylo, yhi):
+        # The flat index of entry [lvl, i0, j0] of the raveled tables (a 1-D gather is
+        # several times cheaper on CPU than a 3-D one; the same entry).
+        j0, j1, i0, i1 = self._nodes(xlo, xhi, ylo, yhi)
+        lvl, big = self._level(j0, j1, i0, i1)
+        _, ny, nx = self.hi.shape
+        return (lvl * ny + i0) * nx + j0, big
+
     def max_over(self, xlo, xhi, ylo, yhi):
         """Upper bound of the terrain height over the boxes ``[xlo, xhi] x [ylo, yhi]`` (any batch).
 
         Sound: every bilinear height at a point of a box is at most this. One table lookup
         per box: the block of level ``ceil(log2(nodes))`` starting at the box's first node.
         """
-        j0, j1, i0, i1 = self._nodes(xlo, xhi, ylo, yhi)
-        lvl, big = self._level(j0, j1, i0, i1)
-        return jnp.where(big, self.zmax, self.hi[lvl, i0, j0])
+        k, big = self._index(xlo, xhi, ylo, yhi)
+        return jnp.where(big, self.zmax, self.hi.reshape(-1)[k])
 
     def min_over(self, xlo, xhi, ylo, yhi):
         """Lower bound of the terrain height over the boxes (as `max_over`)."""
-        j0, j1, i0, i1 = self._nodes(xlo, xhi, ylo, yhi)
-        lvl, big = self._level(j0, j1, i0, i1)
-        return jnp.where(big, self.zmin, self.lo[lvl, i0, j0])
+        k, big = self._index(xlo, xhi, ylo, yhi)
+        return jnp.where(big, self.zmin, self.lo.reshape(-1)[k])
 
 
 def polyline_clearance(traj, terrain, bound: TerrainBound, *, max_cross: int = 8):

@@ -151,7 +151,22 @@ def genes_to_key_points(dom: PairDomain, genes: Float[Array, " G"], terrain) -> 
     k = dom.centers.shape[0]
     pts = _place(dom, genes.reshape(k, 3), terrain)
     s = (pts - dom.start) @ dom.along
-    return pts[jnp.argsort(s)]
+    return _sort_rows(s, pts)
+
+
+def _sort_rows(s: Float[Array, " K"], pts: Float[Array, "K 3"]) -> Float[Array, "K 3"]:
+    """``pts[jnp.argsort(s, stable=True)]``, the same values, without a sort.
+
+    K is a handful: the stable rank of each row is a K x K comparison count, and row r of the
+    result is the one row whose rank is r (a one-hot select; its sum adds exact zeros). On
+    CPU an XLA sort of many short rows costs several times more. ``s`` must not be NaN.
+    """
+    k = s.shape[0]
+    i = jnp.arange(k)
+    before = (s[None, :] < s[:, None]) | ((s[None, :] == s[:, None]) & (i[None, :] < i[:, None]))
+    rank = jnp.sum(before, axis=1)
+    onehot = rank[None, :] == i[:, None]  # [r, j]: row j goes to place r
+    return jnp.sum(jnp.where(onehot[:, :, None], pts[None, :, :], 0.0), axis=1)
 
 
 def control_points(dom: PairDomain, key_points: Float[Array, "K 3"]) -> Float[Array, "C 3"]:

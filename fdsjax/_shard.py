@@ -18,6 +18,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._pairs import PairsProblem, PairsSolution, solve_pairs
+from ._xla import filter_jit
 
 __all__ = ["device_mesh", "shard_pairs_problem", "solve_pairs_seeds", "solve_pairs_sharded"]
 
@@ -56,7 +57,7 @@ def solve_pairs_sharded(problem: PairsProblem, solver, *, key, generations: int,
                        generations=generations)
 
 
-@eqx.filter_jit
+@filter_jit
 def _seeds(problem, solver, keys, generations: int):
     return jax.vmap(lambda k: solve_pairs(problem, solver, key=k, generations=generations))(keys)
 

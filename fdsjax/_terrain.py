@@ -307,10 +307,14 @@ class Terrain(eqx.Module):
         i0 = jnp.clip(jnp.floor(fy), 0, ny - 2).astype(jnp.int32)
         tx = fx - j0
         ty = fy - i0
-        z00 = self.z[i0, j0]
-        z01 = self.z[i0, j0 + 1]
-        z10 = self.z[i0 + 1, j0]
-        z11 = self.z[i0 + 1, j0 + 1]
+        # One flat index into the raveled grid: four 1-D gathers are several times cheaper
+        # on CPU than 2-D ones (XLA emits a plain indexed load per element), same values.
+        flat = self.z.reshape(-1)
+        k = i0 * nx + j0
+        z00 = flat[k]
+        z01 = flat[k + 1]
+        z10 = flat[k + nx]
+        z11 = flat[k + nx + 1]
         south = z00 + tx * (z01 - z00)
         north = z10 + tx * (z11 - z10)
         return south + ty * (north - south)

@@ -7,7 +7,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fdsjax._domain import _place, control_points, genes_to_key_points, make_domain, sample_genes, turn_cosines
+from fdsjax._domain import _place, _sort_rows, control_points, genes_to_key_points, make_domain, sample_genes, turn_cosines
 from fdsjax._path_cost import PathWeights, path_fitness, path_report, range_cost
 from fdsjax._spline import bspline_matrix
 from fdsjax._terrain import Terrain
@@ -64,6 +64,18 @@ def test_key_points_sorted_along_track_and_lifted_above_terrain():
     assert np.all(kp[..., 2] >= ground + 0.5 - 1e-4)
     assert np.all(kp[..., 2] <= 20.0 + 1e-5)
 
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), k=st.integers(1, 7), ties=st.booleans())
+def test_sort_rows_is_a_stable_argsort(seed, k, ties):
+    # The sort-free row order used for key points: the same rows as numpy's stable argsort,
+    # bit for bit, ties (equal along-track coordinates) kept in their original order.
+    rng = np.random.default_rng(seed)
+    s = rng.integers(0, 3, k).astype(np.float32) if ties else rng.normal(size=k).astype(np.float32)
+    pts = rng.normal(size=(k, 3)).astype(np.float32)
+    got = np.asarray(jax.jit(_sort_rows)(jnp.asarray(s), jnp.asarray(pts)))
+    np.testing.assert_array_equal(got, pts[np.argsort(s, kind="stable")])
 
 THREATS = Threats.create(radars=[((70.0, 50.0, 3.0), 12.0, 12.0)], nofly=[((40.0, 35.0), 5.0, 30.0)])
 

@@ -1,0 +1,94 @@
+"""XLA compile options for fdsjax's compiled stages (`solve_pairs` first of all).
+
+On CPU, jaxlib 0.8+ hands reductions and small matmuls to YNNPACK fusions by default. The
+pair search is thousands of tiny reductions (sums over 47 segments, maxima over 3 axes,
+ranks over 5 key points) and one ``[pairs·pop·3, C] @ [C, S]`` product; as YNNPACK calls
+they cost more than XLA's own fused loops: turning the YNNPACK fusions off
+(``xla_cpu_experimental_ynn_fusion_type=""``, the value TensorFlow's own AOT compiler
+passes) made `solve_pairs` on Experiment 2 ~1.5x faster (measured A/B in one process,
+benchmarks/bench.py). Results change only by float rounding (summation order).
+
+The options are passed per compilation (``jax.jit(..., compiler_options=...)``), so a user's
+own programs keep XLA's defaults. JAX accepts them only on a top-level jit: called inside
+a caller's jit/vmap, a stage is traced into the caller's program and compiled with the
+caller's options. They are checked once per process by compiling a trivial function (a
+jaxlib that does not know the option gets none), only on the CPU backend, and
+``FDSJAX_XLA_DEFAULTS=1`` turns them off.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+__all__ = ["CPU_OPTIONS", "compiler_options", "filter_jit"]
+
+#: The options fdsjax's stages compile with on CPU.
+CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+@functools.cache
+def compiler_options() -> dict:
+    """`CPU_OPTIONS` where they apply (CPU backend, a jaxlib that accepts them), else ``{}``."""
+    if os.environ.get("FDSJAX_XLA_DEFAULTS", "") not in ("", "0"):
+        return {}
+    try:
+        if jax.default_backend() != "cpu":
+            return {}
+        jax.jit(lambda x: x + 1, compiler_options=CPU_OPTIONS).lower(jnp.float32(0)).compile()
+    except Exception:  # noqa: BLE001 (an unknown option or an old jax: compile with defaults)
+        return {}
+    return dict(CPU_OPTIONS)
+
+
+def _traced(args, kwargs) -> bool:
+    # Inside a caller's jit/vmap/grad: JAX accepts compiler options only on a top-level jit.
+    try:
+        from jax._src.core import trace_state_clean
+
+        if not trace_state_clean():
+            return True
+    except ImportError:  # pragma: no cover (older/newer jax: the leaves tell)
+        pass
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((args, kwargs)))
+
+
+class _LazyJit:
+    # eqx.filter_jit with `compiler_options()` for top-level calls, built at the first use
+    # (not at import: the check compiles, and the backend must not be chosen at import
+    # time); a plain eqx.filter_jit when called inside a caller's trace.
+    def __init__(self, fn, kwargs):
+        self._fn = fn
+        self._kwargs = kwargs
+        self._jit = None
+        self._nested = eqx.filter_jit(fn, **kwargs)
+        functools.update_wrapper(self, fn)
+
+    def _get(self):
+        if self._jit is None:
+            opts = compiler_options()
+            self._jit = (eqx.filter_jit(self._fn, **self._kwargs, compiler_options=opts)
+                         if opts else self._nested)
+        return self._jit
+
+    def __call__(self, *args, **kwargs):
+        if _traced(args, kwargs):
+            return self._nested(*args, **kwargs)
+        return self._get()(*args, **kwargs)
+
+    def __getattr__(self, name):  # .lower, ._cached, ...
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self._get(), name)
+
+
+def filter_jit(fn=None, **kwargs):
+    """`equinox.filter_jit` compiled with `compiler_options()` (decorator, with or without
+    keyword arguments for ``filter_jit``)."""
+    if fn is None:
+        return lambda f: _LazyJit(f, kwargs)
+    return _LazyJit(fn, kwargs)
