@@ -179,7 +179,9 @@ def compile_stage(fn, *args, **kwargs):
             tmp.replace(path)
         except OSError:
             pass
-    compiled = jax.jit(exported.call).lower(*flat_in).compile()
+    # The stage's own XLA options (fdsjax._xla.filter_jit), which an export does not carry.
+    compiled = jax.jit(exported.call).lower(*flat_in).compile(
+        getattr(fn, "xla_options", None) or None)
 
     def run(*a, **kw):
         d, _ = eqx.partition((a, kw), eqx.is_array)

@@ -75,6 +75,11 @@ class _LazyJit:
                          if opts else self._nested)
         return self._jit
 
+    @property
+    def xla_options(self) -> dict:
+        """The compile options of top-level calls (for a caller that compiles an export)."""
+        return compiler_options()
+
     def __call__(self, *args, **kwargs):
         if _traced(args, kwargs):
             return self._nested(*args, **kwargs)
