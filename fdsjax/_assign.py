@@ -418,18 +418,15 @@ def schedule(problem: AssignProblem, perm: Int[Array, " N"]) -> Schedule:
 # --------------------------------------------------------------------------- evaluation
 
 
-def _point_at(s, arc, pts):
-    """Linear interpolation of the polyline ``pts`` ([S, 3]) at arc length ``s``."""
+def _route_points(arc, pts, s):
+    """One polyline: ``arc`` [S] cumulative arc length, ``pts`` [S, 3]; the points at arc
+    lengths ``s`` [Q] by linear interpolation, [Q, 3]."""
     n_s = arc.shape[0]
     k = jnp.clip(jnp.searchsorted(arc, s, side="right") - 1, 0, n_s - 2)
     x0, x1 = arc[k], arc[k + 1]
     gap = x1 - x0
     f = jnp.where(gap > 0, jnp.clip((s - x0) / jnp.where(gap > 0, gap, 1), 0, 1), 0)
-    return pts[k] + f * (pts[k + 1] - pts[k])
-
-
-#: Pair-instants scored at once (bounds the memory of big teams).
-_PAIR_BLOCK = 1 << 20
+    return pts[k] + f[:, None] * (pts[k + 1] - pts[k])
 
 
 def _lattice(problem: AssignProblem, sched: Schedule) -> Array:
@@ -447,100 +444,103 @@ def _lattice(problem: AssignProblem, sched: Schedule) -> Array:
     return jnp.linspace(lo, hi, p.n_time)
 
 
-def _uav_at(problem: AssignProblem, perm, sched: Schedule, i, t):
-    """``[..., 3]`` position of UAV ``i`` at times ``t`` (on the ground before departure, at
-    its mission point after arrival)."""
-    ft = sched.flight_time[i]
-    frac = (t - sched.wait[i]) / jnp.where(ft > 0, ft, 1)
+def _uav_points(problem: AssignProblem, perm, sched: Schedule, idx, t):
+    """``[k, Q, 3]`` positions of UAVs ``idx`` ([k]) at times ``t`` ([k, Q], one row per UAV;
+    on the ground before departure, at its mission point after arrival)."""
+    ft = sched.flight_time[idx][:, None]
+    frac = (t - sched.wait[idx][:, None]) / jnp.where(ft > 0, ft, 1)
     frac = jnp.clip(jnp.where(ft > 0, frac, 1), 0, 1)
-    arc, pts = problem.arclen[i, perm[i]], problem.traj[i, perm[i]]
-    flat = jax.vmap(_point_at, in_axes=(0, None, None))(jnp.ravel(frac * arc[-1]), arc, pts)
-    return flat.reshape(jnp.shape(t) + (3,))
+    arc = problem.arclen[idx, perm[idx]]  # [k, S]
+    pts = problem.traj[idx, perm[idx]]  # [k, S, 3]
+    return jax.vmap(_route_points)(arc, pts, frac * arc[:, -1:])
 
 
 def _positions(problem: AssignProblem, perm, sched: Schedule, times, idx):
-    """``[3, k, T]`` positions of UAVs ``idx`` at the instants ``times``."""
-    pos = jax.vmap(lambda i: _uav_at(problem, perm, sched, i, times))(idx)  # [k, T, 3]
-    return jnp.moveaxis(pos, -1, 0)
+    """``[T, 3, k]`` positions of UAVs ``idx`` ([k]) at the instants ``times`` ([T])."""
+    t = jnp.broadcast_to(times, (idx.shape[0], times.shape[0]))
+    return jnp.transpose(_uav_points(problem, perm, sched, idx, t), (1, 2, 0))
 
 
-def _pairs_cpa(problem: AssignProblem, perm, sched: Schedule, times, pos, ia, ib):
-    """Closest approach of the UAV pairs ``(ia, ib)`` (same shape) while both airborne (C8).
+def _cpa(times, pos_a, pos_b, r_lo, r_hi, lo, hi, with_time: bool):
+    """Closest approach of UAV pairs (a, b), a in a set A, b in a set B, while both airborne.
 
-    ``pos``: ``[3, N, T]`` every UAV's position at the lattice ``times``. A pair (i, j) is
-    airborne together over ``[lo, hi] = [max(w_i, w_j), min(arrival_i, arrival_j)]``; its
-    relative position is taken at the lattice instants inside that interval and at its two
-    ends (exactly), linear in between, and the closest point of approach of each piece is
-    found exactly. The result of a pair depends on the two UAVs alone (the lattice is the
-    problem's); it is symmetric bit for bit. A pair never airborne together, and ``i == j``,
-    give ``+inf``.
+    ``pos_a`` [T, 3, A], ``pos_b`` [T, 3, B]: positions at the lattice ``times`` [T];
+    ``lo``, ``hi`` [A, B]: the interval both are airborne; ``r_lo``, ``r_hi`` [3, A, B]: their
+    exact relative position (a - b) at ``lo`` and ``hi``. The relative position is taken at the
+    lattice instants inside ``[lo, hi]`` and at its two ends, linear in between (an instant
+    before ``lo`` counts as ``lo``, after ``hi`` as ``hi``), and the closest point of approach of
+    each piece is found exactly. One ``lax.scan`` over the instants on ``[A, B]`` arrays (the
+    fastest form on CPU: a running minimum, no ``[A, B, T]`` intermediates).
 
-    Returns:
-        ``(dist, time)``, the shape of ``ia``.
+    Returns ``(squared distance [A, B], time [A, B] or None)``; the first minimum wins.
     """
-    p = problem
+    def rel(t, pa, pb):
+        r = pa[:, :, None] - pb[:, None, :]  # [3, A, B]
+        return jnp.where(t < lo, r_lo, jnp.where(t > hi, r_hi, r))
+
+    def step(carry, x):
+        best, when, r0, t0 = carry
+        t1, pa, pb = x
+        r1 = rel(t1, pa, pb)
+        dr = r1 - r0
+        dd = jnp.sum(dr * dr, axis=0)
+        s = jnp.clip(-jnp.sum(r0 * dr, axis=0) / jnp.where(dd > 0, dd, 1), 0, 1)
+        gap = r0 + s * dr
+        sq = jnp.sum(gap * gap, axis=0)
+        better = sq < best
+        best = jnp.where(better, sq, best)
+        if with_time:
+            a0, a1 = jnp.clip(t0, lo, hi), jnp.clip(t1, lo, hi)
+            when = jnp.where(better, a0 + s * (a1 - a0), when)
+        return (best, when, r1, t1), None
+
+    r0 = rel(times[0], pos_a[0], pos_b[0])
+    init = (jnp.full(lo.shape, jnp.inf, r0.dtype), jnp.zeros(lo.shape, r0.dtype) if with_time
+            else None, r0, times[0])
+    (best, when, _, _), _ = jax.lax.scan(step, init, (times[1:], pos_a[1:], pos_b[1:]))
+    return best, when
+
+
+def _ends(problem: AssignProblem, perm, sched: Schedule, ia, ib):
+    """For UAV sets ``ia`` [A] and ``ib`` [B]: ``lo``, ``hi`` [A, B] (the interval both are
+    airborne) and ``r_lo``, ``r_hi`` [3, A, B] (relative positions a - b there, exact)."""
     w, arr = sched.wait, sched.arrival
-    lo = jnp.maximum(w[ia], w[ib])
-    hi = jnp.minimum(arr[ia], arr[ib])
-
-    # The four exact end positions of every pair in one batched lookup.
-    who = jnp.concatenate([ia.ravel(), ia.ravel(), ib.ravel(), ib.ravel()])
-    when = jnp.concatenate([lo.ravel(), hi.ravel(), lo.ravel(), hi.ravel()])
-    ends = jax.vmap(lambda i, t: _uav_at(p, perm, sched, i, t))(who, when).reshape(4, -1, 3)
-    r_lo = jnp.moveaxis(ends[0] - ends[2], -1, 0).reshape((3,) + ia.shape)
-    r_hi = jnp.moveaxis(ends[1] - ends[3], -1, 0).reshape((3,) + ia.shape)
-    below = times < lo[..., None]  # [*shape, T]
-    above = times > hi[..., None]
-    r = pos[:, ia] - pos[:, ib]  # [3, *shape, T]
-    r = jnp.where(below, r_lo[..., None], jnp.where(above, r_hi[..., None], r))
-    tau = jnp.clip(times, lo[..., None], hi[..., None])
-    r0, dr = r[..., :-1], r[..., 1:] - r[..., :-1]
-    dd = jnp.sum(dr * dr, axis=0)
-    s = jnp.clip(-jnp.sum(r0 * dr, axis=0) / jnp.where(dd > 0, dd, 1), 0, 1)
-    gap = r0 + s * dr
-    sq = jnp.sum(gap * gap, axis=0)  # [*shape, T - 1]
-    kk = jnp.argmin(sq, axis=-1)[..., None]
-    best = jnp.take_along_axis(sq, kk, -1)[..., 0]
-    t0 = jnp.take_along_axis(tau[..., :-1], kk, -1)[..., 0]
-    t1 = jnp.take_along_axis(tau[..., 1:], kk, -1)[..., 0]
-    sk = jnp.take_along_axis(s, kk, -1)[..., 0]
-    never = (lo > hi) | (ia == ib)
-    dist = jnp.where(never, jnp.inf, jnp.sqrt(best))
-    return dist, t0 + sk * (t1 - t0)
+    lo = jnp.maximum(w[ia][:, None], w[ib][None, :])
+    hi = jnp.minimum(arr[ia][:, None], arr[ib][None, :])
+    # a at lo/hi of each b, and b at lo/hi of each a: one batched lookup per UAV set.
+    pa = _uav_points(problem, perm, sched, ia, jnp.concatenate([lo, hi], axis=1))  # [A, 2B, 3]
+    pb = _uav_points(problem, perm, sched, ib, jnp.concatenate([lo.T, hi.T], axis=1))
+    nb = ib.shape[0]
+    r_lo = jnp.moveaxis(pa[:, :nb] - jnp.swapaxes(pb[:, :pa.shape[0]], 0, 1), -1, 0)
+    r_hi = jnp.moveaxis(pa[:, nb:] - jnp.swapaxes(pb[:, pa.shape[0]:], 0, 1), -1, 0)
+    return lo, hi, r_lo, r_hi
 
 
-def _rows_cpa(problem: AssignProblem, perm, sched: Schedule, times, pos, idx):
-    """:func:`_pairs_cpa` of UAVs ``idx`` ([k]) with every UAV: ``[k, N]``."""
+def _sets_cpa(problem, perm, sched, times, pos_a, pos_b, ia, ib, with_time: bool):
+    """Closest approach ``(dist, time)`` [A, B] of UAVs ``ia`` with UAVs ``ib`` (C8).
+
+    A pair (i, j) is airborne together over ``[lo, hi] = [max(w_i, w_j), min(arrival_i,
+    arrival_j)]`` (:func:`_cpa` on the problem's lattice plus those two ends), so its result
+    depends on the two UAVs alone, and is symmetric bit for bit. A pair never airborne
+    together, and ``i == j``, give ``+inf``; ``time`` is None unless ``with_time``.
+    """
+    lo, hi, r_lo, r_hi = _ends(problem, perm, sched, ia, ib)
+    sq, when = _cpa(times, pos_a, pos_b, r_lo, r_hi, lo, hi, with_time)
+    never = (lo > hi) | (ia[:, None] == ib[None, :])
+    return jnp.where(never, jnp.inf, jnp.sqrt(sq)), when
+
+
+def _separation(problem: AssignProblem, perm, sched: Schedule, with_time: bool = True):
+    """C8 over every UAV pair: ``(violated, distance, time)``, each ``[N, N]`` (time zeros
+    unless ``with_time``)."""
     n = problem.n
-    ia = jnp.broadcast_to(idx[:, None], (idx.shape[0], n))
-    ib = jnp.broadcast_to(jnp.arange(n)[None], (idx.shape[0], n))
-    return _pairs_cpa(problem, perm, sched, times, pos, ia, ib)
-
-
-def _separation(problem: AssignProblem, perm, sched: Schedule):
-    """C8 over every UAV pair: ``(violated, distance, time)``, each ``[N, N]``."""
-    n = problem.n
-    dtype = problem.length.dtype
     times = _lattice(problem, sched)
-    pos = _positions(problem, perm, sched, times, jnp.arange(n))
-    iu, ju = np.triu_indices(n, 1)
-    n_pairs = iu.size
-    if n_pairs == 0:
-        return jnp.zeros((n, n), bool), jnp.full((n, n), jnp.inf, dtype), jnp.zeros((n, n), dtype)
-    block = max(1, _PAIR_BLOCK // problem.n_time)
-    if n_pairs <= block:
-        d, t = _pairs_cpa(problem, perm, sched, times, pos, jnp.asarray(iu), jnp.asarray(ju))
-    else:
-        n_blocks = -(-n_pairs // block)
-        pad = n_blocks * block - n_pairs
-        ia = jnp.asarray(np.r_[iu, np.zeros(pad, iu.dtype)]).reshape(n_blocks, block)
-        ib = jnp.asarray(np.r_[ju, np.zeros(pad, ju.dtype)]).reshape(n_blocks, block)
-        d, t = jax.lax.map(lambda ab: _pairs_cpa(problem, perm, sched, times, pos, *ab), (ia, ib))
-        d, t = d.reshape(-1)[:n_pairs], t.reshape(-1)[:n_pairs]
-    iu, ju = jnp.asarray(iu), jnp.asarray(ju)
-    dist = jnp.full((n, n), jnp.inf, dtype).at[iu, ju].set(d).at[ju, iu].set(d)
-    time = jnp.zeros((n, n), dtype).at[iu, ju].set(t).at[ju, iu].set(t)
-    return dist < problem.min_sep, dist, time
+    idx = jnp.arange(n)
+    pos = _positions(problem, perm, sched, times, idx)
+    dist, when = _sets_cpa(problem, perm, sched, times, pos, pos, idx, idx, with_time)
+    if when is None:
+        when = jnp.zeros_like(dist)
+    return dist < problem.min_sep, dist, when
 
 
 def _given_timing(problem: AssignProblem, perm, speed, wait) -> Schedule:
@@ -602,7 +602,7 @@ def _bound(p: AssignProblem, perm) -> Array:
 
 
 def _evaluate(
-    problem: AssignProblem, perm: Int[Array, " N"], speed=None, wait=None
+    problem: AssignProblem, perm: Int[Array, " N"], speed=None, wait=None, with_time: bool = True
 ) -> AssignResult:
     p = problem
     perm = jnp.asarray(perm, jnp.int32)
@@ -611,7 +611,7 @@ def _evaluate(
     else:
         sched = _given_timing(p, perm, _float(speed), _float(wait))
     base = _base(p, perm, sched)
-    pair_violated, pair_distance, pair_time = _separation(p, perm, sched)
+    pair_violated, pair_distance, pair_time = _separation(p, perm, sched, with_time)
     viol = Violations(
         uav_violated=base.uav_violated,
         uav_value=base.value,
@@ -721,7 +721,7 @@ def decode(codes: Float[Array, " N"], n: int) -> Int[Array, " N"]:
 
 def _fitness(x, problem: AssignProblem):
     # Module-level so that Problem.fn keeps its identity between calls (no recompiling).
-    return _evaluate(problem, decode(x, problem.n)).total
+    return _evaluate(problem, decode(x, problem.n), with_time=False).total
 
 
 def _codes(perm, dtype) -> Array:
@@ -839,8 +839,9 @@ def _rows_total(p: AssignProblem, cand, perm, sched: Schedule, dist, pos, kmax: 
     changed = (cand != perm) | (s.wait != sched.wait) | (s.flight_time != sched.flight_time)
     idx = jnp.argsort(~changed, stable=True)[:kmax]
     times = _lattice(p, s)
-    pos = pos.at[:, idx].set(_positions(p, cand, s, times, idx))
-    rows, _ = _rows_cpa(p, cand, s, times, pos, idx)
+    new = _positions(p, cand, s, times, idx)  # [T, 3, k]
+    pos = pos.at[:, :, idx].set(new)
+    rows, _ = _sets_cpa(p, cand, s, times, new, pos, idx, jnp.arange(p.n), False)
     d2 = dist.at[idx].set(rows).at[:, idx].set(rows.T)
     n_sep = jnp.sum(jnp.triu(d2 < p.min_sep, 1), dtype=jnp.int32)
     return _total(p, base, s, base.count + n_sep)
@@ -1102,7 +1103,7 @@ def _exact(problem: AssignProblem, table, chunk: int):
     table = jax.lax.optimization_barrier(table)
     k = table.shape[0]
     lb = jax.lax.map(lambda q: _bound(problem, q), table, batch_size=min(k, 8192))
-    score = jax.vmap(lambda q: _evaluate(problem, q).total)
+    score = jax.vmap(lambda q: _evaluate(problem, q, with_time=False).total)
     _, b, _ = _branch_and_bound(
         lb, lambda ids: score(table[ids]), jnp.array(jnp.inf, lb.dtype), jnp.array(k),
         min(chunk, k), -(-k // min(chunk, k))

@@ -773,7 +773,7 @@ def test_incremental_move_scores_equal_full_evaluation():
     q = jnp.asarray(np.random.default_rng(0).permutation(6), jnp.int32)
     res = _evaluate(p, q)
     sched = schedule(p, q)
-    pos = _positions(p, q, sched, _lattice(p, sched), jnp.arange(6))
+    pos = _positions(p, q, sched, _lattice(p, sched), jnp.arange(6))  # [T, 3, N]
     cands = q[jnp.asarray(_moves(6))]
     inc = jax.jit(jax.vmap(lambda c: _rows_total(p, c, q, sched, res.violations.pair_distance,
                                                  pos, 6)))(cands)

@@ -20,18 +20,25 @@ def _bench():
 
 @pytest.mark.slow
 def test_quick_bench_writes_table_and_json(tmp_path):
-    pytest.importorskip("evosax")
+    # The peers (scipy, evosax: the bench extra) only where evosax is installed; the cases
+    # themselves always.
+    peers = importlib.util.find_spec("evosax") is not None
     bench = _bench()
     res = bench.main(["--quick", "--in-process", "--repeats", "2", "--scipy-pairs", "1",
-                      "--cases", "pairs_exp1_re52", "plan_row8", "--out", str(tmp_path)])
+                      "--cases", "pairs_exp1_re52", "plan_row8", "--out", str(tmp_path)]
+                     + ([] if peers else ["--no-peers"]))
     doc = json.loads((tmp_path / "results.json").read_text())
     assert doc["machine"]["cores"] >= 1 and doc["ceilings"]["flops_per_s"] > 0
     pairs = doc["cases"]["pairs_exp1_re52"]
     assert pairs["pairs"] == 4 and pairs["run_s"]["n"] == 2 and pairs["compile_s"]["n"] == 2
     assert pairs["run_s"]["min"] <= pairs["run_s"]["median"] <= pairs["run_s"]["max"]
     assert pairs["evals"] == 4 * 10 * 5  # pairs x population x (generations + 1)
-    assert pairs["scipy"]["evals"] > 0 and pairs["evals_per_s_over_scipy"] > 0
-    assert pairs["evosax"]["seconds_per_generation"] > 0 and pairs["over_floor"] > 0
+    assert pairs["over_floor"] > 0
+    if peers:
+        assert pairs["scipy"]["evals"] > 0 and pairs["evals_per_s_over_scipy"] > 0
+        assert pairs["evosax"]["seconds_per_generation"] > 0
+    else:
+        assert "scipy" not in pairs and "evosax" not in pairs
     row = doc["cases"]["plan_row8"]
     assert row["uavs"] == 8 and row["total"] >= row["lower_bound"] - 1e-6
     assert set(row["methods"]) >= {"de", "seed", "local_search", "de_local_search"}
