@@ -14,7 +14,8 @@ Cases:
 - ``pairs_exp1_re52``: Experiment 1's one pair, 52 copies in one call (Table 3's Re = 52);
 - ``plan_exp2``: ``plan()`` on Experiment 2 (pairs, assignment, checks);
 - ``plan_rowN``: N UAVs in a row flying to N mission points in a row across the built-in DEM
-  (the demo's threats, population 30, 150 generations), N = 8, 16, 32 (and 64 with ``--n64``):
+  (the demo's threats, population 30, 150 generations, launches staggered by 18 s: see
+  `row_scenario`), N = 8, 16, 32 (and 64 with ``--n64``):
   feasible?, total against the straight assignment (UAV i -> mission point i), gap to the
   assignment lower bound.
 
@@ -131,9 +132,23 @@ def _scenario(name: str, quick: bool, gens: int | None = None):
     return s
 
 
+#: Departure stagger of the row scenarios (hours): UAV i may leave from i x this to 0.2 h later.
+ROW_STAGGER_H = 0.005
+
+
 def row_scenario(n: int, *, quick: bool = False):
     """N UAVs in a row (y = 2 km) flying to N mission points in a row (y = 29 km) across the
-    built-in DEM, with the demo's radars and no-fly zone; population 30, 150 generations."""
+    built-in DEM, with the demo's radars and no-fly zone; population 30, 150 generations.
+
+    UAV i's wait window is ``[i s, i s + 0.2]`` h with ``s = ROW_STAGGER_H`` (18 s): the
+    launches are staggered. With one window ``[0, 0.2]`` for all, the timing rule (which sends
+    every UAV as early as allowed; separation is left to the choice of assignment) launches all
+    N at once, and where the threats funnel neighbouring routes together (0.84 km apart at
+    N = 32) the straight assignment (UAV i -> mission point i) already breaks the 0.2 km
+    separation 14 times at N = 32 (measured): a scenario no assignment search can make
+    feasible. Staggered by 18 s (about 0.6 km along the route at 120 km/h), the straight
+    assignment is feasible (closest approach 0.44 km at N = 32).
+    """
     import fdsjax
 
     xs = [2 + 26 * i / max(n - 1, 1) for i in range(n)]
@@ -156,8 +171,8 @@ def row_scenario(n: int, *, quick: bool = False):
         },
         "uav": [
             {"start": [x, 2.0, 1.3], "max_range": 80, "speed": [90, 150], "max_time": 1.0,
-             "payload": 1, "wait": [0, 0.2]}
-            for x in xs
+             "payload": 1, "wait": [ROW_STAGGER_H * i, ROW_STAGGER_H * i + 0.2]}
+            for i, x in enumerate(xs)
         ],
         "target": [{"position": [x, 29.0, 1.15], "payload": 1} for x in xs],
         "radar": [

@@ -461,27 +461,28 @@ def _positions(problem: AssignProblem, perm, sched: Schedule, times, idx):
     return jnp.transpose(_uav_points(problem, perm, sched, idx, t), (1, 2, 0))
 
 
-def _cpa(times, pos_a, pos_b, r_lo, r_hi, lo, hi, with_time: bool):
-    """Closest approach of UAV pairs (a, b), a in a set A, b in a set B, while both airborne.
+def _cpa(times, pos, ia, ib, r_lo, r_hi, lo, hi, with_time: bool):
+    """Closest approach of the UAV pairs ``(ia, ib)`` (int arrays of one shape ``P``) while
+    both are airborne.
 
-    ``pos_a`` [T, 3, A], ``pos_b`` [T, 3, B]: positions at the lattice ``times`` [T];
-    ``lo``, ``hi`` [A, B]: the interval both are airborne; ``r_lo``, ``r_hi`` [3, A, B]: their
-    exact relative position (a - b) at ``lo`` and ``hi``. The relative position is taken at the
-    lattice instants inside ``[lo, hi]`` and at its two ends, linear in between (an instant
-    before ``lo`` counts as ``lo``, after ``hi`` as ``hi``), and the closest point of approach of
-    each piece is found exactly. One ``lax.scan`` over the instants on ``[A, B]`` arrays (the
-    fastest form on CPU: a running minimum, no ``[A, B, T]`` intermediates).
+    ``pos`` [T, 3, N]: every UAV's position at the lattice ``times`` [T]; ``lo``, ``hi`` [P]:
+    the interval both are airborne; ``r_lo``, ``r_hi`` [3, P]: their exact relative position
+    (a - b) at ``lo`` and ``hi``. The relative position is taken at the lattice instants inside
+    ``[lo, hi]`` and at its two ends, linear in between (an instant before ``lo`` counts as
+    ``lo``, after ``hi`` as ``hi``), and the closest point of approach of each piece is found
+    exactly. One ``lax.scan`` over the instants on ``[P]`` arrays (on CPU several times
+    faster than ``[P, T]`` intermediates: a running minimum).
 
-    Returns ``(squared distance [A, B], time [A, B] or None)``; the first minimum wins.
+    Returns ``(squared distance [P], time [P] or None)``; the first minimum wins.
     """
-    def rel(t, pa, pb):
-        r = pa[:, :, None] - pb[:, None, :]  # [3, A, B]
+    def rel(t, x):
+        r = x[:, ia] - x[:, ib]  # [3, *P]
         return jnp.where(t < lo, r_lo, jnp.where(t > hi, r_hi, r))
 
     def step(carry, x):
         best, when, r0, t0 = carry
-        t1, pa, pb = x
-        r1 = rel(t1, pa, pb)
+        t1, x1 = x
+        r1 = rel(t1, x1)
         dr = r1 - r0
         dd = jnp.sum(dr * dr, axis=0)
         s = jnp.clip(-jnp.sum(r0 * dr, axis=0) / jnp.where(dd > 0, dd, 1), 0, 1)
@@ -494,53 +495,67 @@ def _cpa(times, pos_a, pos_b, r_lo, r_hi, lo, hi, with_time: bool):
             when = jnp.where(better, a0 + s * (a1 - a0), when)
         return (best, when, r1, t1), None
 
-    r0 = rel(times[0], pos_a[0], pos_b[0])
+    r0 = rel(times[0], pos[0])
     init = (jnp.full(lo.shape, jnp.inf, r0.dtype), jnp.zeros(lo.shape, r0.dtype) if with_time
             else None, r0, times[0])
-    (best, when, _, _), _ = jax.lax.scan(step, init, (times[1:], pos_a[1:], pos_b[1:]))
+    (best, when, _, _), _ = jax.lax.scan(step, init, (times[1:], pos[1:]))
     return best, when
 
 
 def _ends(problem: AssignProblem, perm, sched: Schedule, ia, ib):
     """For UAV sets ``ia`` [A] and ``ib`` [B]: ``lo``, ``hi`` [A, B] (the interval both are
-    airborne) and ``r_lo``, ``r_hi`` [3, A, B] (relative positions a - b there, exact)."""
+    airborne) and ``r_lo``, ``r_hi`` [3, A, B] (relative positions a - b there, exact). One
+    batched lookup per UAV on its own route (no per-pair copies of the routes)."""
     w, arr = sched.wait, sched.arrival
     lo = jnp.maximum(w[ia][:, None], w[ib][None, :])
     hi = jnp.minimum(arr[ia][:, None], arr[ib][None, :])
-    # a at lo/hi of each b, and b at lo/hi of each a: one batched lookup per UAV set.
+    na, nb = ia.shape[0], ib.shape[0]
     pa = _uav_points(problem, perm, sched, ia, jnp.concatenate([lo, hi], axis=1))  # [A, 2B, 3]
-    pb = _uav_points(problem, perm, sched, ib, jnp.concatenate([lo.T, hi.T], axis=1))
-    nb = ib.shape[0]
-    r_lo = jnp.moveaxis(pa[:, :nb] - jnp.swapaxes(pb[:, :pa.shape[0]], 0, 1), -1, 0)
-    r_hi = jnp.moveaxis(pa[:, nb:] - jnp.swapaxes(pb[:, pa.shape[0]:], 0, 1), -1, 0)
+    pb = _uav_points(problem, perm, sched, ib, jnp.concatenate([lo.T, hi.T], axis=1))  # [B, 2A, 3]
+    r_lo = jnp.moveaxis(pa[:, :nb] - jnp.swapaxes(pb[:, :na], 0, 1), -1, 0)
+    r_hi = jnp.moveaxis(pa[:, nb:] - jnp.swapaxes(pb[:, na:], 0, 1), -1, 0)
     return lo, hi, r_lo, r_hi
-
-
-def _sets_cpa(problem, perm, sched, times, pos_a, pos_b, ia, ib, with_time: bool):
-    """Closest approach ``(dist, time)`` [A, B] of UAVs ``ia`` with UAVs ``ib`` (C8).
-
-    A pair (i, j) is airborne together over ``[lo, hi] = [max(w_i, w_j), min(arrival_i,
-    arrival_j)]`` (:func:`_cpa` on the problem's lattice plus those two ends), so its result
-    depends on the two UAVs alone, and is symmetric bit for bit. A pair never airborne
-    together, and ``i == j``, give ``+inf``; ``time`` is None unless ``with_time``.
-    """
-    lo, hi, r_lo, r_hi = _ends(problem, perm, sched, ia, ib)
-    sq, when = _cpa(times, pos_a, pos_b, r_lo, r_hi, lo, hi, with_time)
-    never = (lo > hi) | (ia[:, None] == ib[None, :])
-    return jnp.where(never, jnp.inf, jnp.sqrt(sq)), when
 
 
 def _separation(problem: AssignProblem, perm, sched: Schedule, with_time: bool = True):
     """C8 over every UAV pair: ``(violated, distance, time)``, each ``[N, N]`` (time zeros
-    unless ``with_time``)."""
+    unless ``with_time``).
+
+    A pair (i, j) is airborne together over ``[lo, hi] = [max(w_i, w_j), min(arrival_i,
+    arrival_j)]`` (:func:`_cpa` on the problem's lattice plus those two ends), so its result
+    depends on the two UAVs alone; each pair is computed once (i < j) and mirrored, so the
+    matrices are symmetric bit for bit. A pair never airborne together, and the diagonal,
+    give ``+inf``.
+    """
     n = problem.n
+    dtype = problem.length.dtype
+    if n < 2:
+        return jnp.zeros((n, n), bool), jnp.full((n, n), jnp.inf, dtype), jnp.zeros((n, n), dtype)
     times = _lattice(problem, sched)
     idx = jnp.arange(n)
     pos = _positions(problem, perm, sched, times, idx)
-    dist, when = _sets_cpa(problem, perm, sched, times, pos, pos, idx, idx, with_time)
-    if when is None:
-        when = jnp.zeros_like(dist)
-    return dist < problem.min_sep, dist, when
+    lo, hi, r_lo, r_hi = _ends(problem, perm, sched, idx, idx)
+    iu, ju = (jnp.asarray(x) for x in np.triu_indices(n, 1))
+    sq, when = _cpa(times, pos, iu, ju, r_lo[:, iu, ju], r_hi[:, iu, ju], lo[iu, ju], hi[iu, ju],
+                    with_time)
+    d = jnp.where(lo[iu, ju] > hi[iu, ju], jnp.inf, jnp.sqrt(sq))
+    dist = jnp.full((n, n), jnp.inf, dtype).at[iu, ju].set(d).at[ju, iu].set(d)
+    time = jnp.zeros((n, n), dtype)
+    if with_time:
+        time = time.at[iu, ju].set(when).at[ju, iu].set(when)
+    return dist < problem.min_sep, dist, time
+
+
+def _rows(problem: AssignProblem, perm, sched: Schedule, times, pos, idx):
+    """Separation distances of UAVs ``idx`` ([k]) with every UAV, ``[k, N]`` (``pos``: every
+    UAV's lattice positions under ``perm``, [T, 3, N]); the same numbers as
+    :func:`_separation`'s rows."""
+    n = problem.n
+    lo, hi, r_lo, r_hi = _ends(problem, perm, sched, idx, jnp.arange(n))
+    ia = jnp.broadcast_to(idx[:, None], lo.shape)
+    ib = jnp.broadcast_to(jnp.arange(n)[None, :], lo.shape)
+    sq, _ = _cpa(times, pos, ia, ib, r_lo, r_hi, lo, hi, False)
+    return jnp.where((lo > hi) | (ia == ib), jnp.inf, jnp.sqrt(sq))
 
 
 def _given_timing(problem: AssignProblem, perm, speed, wait) -> Schedule:
@@ -839,9 +854,8 @@ def _rows_total(p: AssignProblem, cand, perm, sched: Schedule, dist, pos, kmax: 
     changed = (cand != perm) | (s.wait != sched.wait) | (s.flight_time != sched.flight_time)
     idx = jnp.argsort(~changed, stable=True)[:kmax]
     times = _lattice(p, s)
-    new = _positions(p, cand, s, times, idx)  # [T, 3, k]
-    pos = pos.at[:, :, idx].set(new)
-    rows, _ = _sets_cpa(p, cand, s, times, new, pos, idx, jnp.arange(p.n), False)
+    pos = pos.at[:, :, idx].set(_positions(p, cand, s, times, idx))
+    rows = _rows(p, cand, s, times, pos, idx)
     d2 = dist.at[idx].set(rows).at[:, idx].set(rows.T)
     n_sep = jnp.sum(jnp.triu(d2 < p.min_sep, 1), dtype=jnp.int32)
     return _total(p, base, s, base.count + n_sep)
