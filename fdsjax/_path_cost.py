@@ -128,15 +128,6 @@ def search_geometry(terrain, n_control: int, samples: int, report_samples: int |
     )
 
 
-def _seg_point_dist(xa, ya, za, dx, dy, dz, c):
-    """Distance from the point c to each segment (xa, ya, za) + t·(dx, dy, dz), t in [0, 1]."""
-    dd = dx * dx + dy * dy + dz * dz
-    t = ((c[0] - xa) * dx + (c[1] - ya) * dy + (c[2] - za) * dz) / jnp.maximum(dd, 1e-30)
-    t = jnp.clip(t, 0.0, 1.0)
-    qx, qy, qz = xa + t * dx - c[0], ya + t * dy - c[1], za + t * dz - c[2]
-    return jnp.sqrt(qx * qx + qy * qy + qz * qz)
-
-
 def segment_terms(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, threats,
                   band: bool = True):
     """Conservative per-segment violations of the curve through the samples (x, y, z) [S].
@@ -155,21 +146,29 @@ def segment_terms(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, t
     bound −1.5, exact +0.4); their interior samples must keep
     ``min(min_clearance, endpoint clearance)``, and the exact route check judges them.
 
+    Segment distances: the closest point of chord ``a + t·d`` to a centre ``c`` is at
+    ``t = clip((c − a)·d / |d|², 0, 1)``, with ``1/|d|²`` computed once per segment and
+    shared by every radar; a no-fly zone clips the horizontal ``t`` to the part ``[t0, t1]``
+    of the chord below its top (the same point as the closest point of that sub-chord).
+
     Returns (deficit, over, agl, radar, nofly) violations, each [S-1], and the lowest
     clearance bound over the segments that do not touch an endpoint.
     """
     ex, ey, ez = err[0], err[1], err[2]
     xa, ya, za = x[:-1], y[:-1], z[:-1]
-    dx, dy, dz = x[1:] - xa, y[1:] - ya, z[1:] - za
-    xlo, xhi = jnp.minimum(xa, x[1:]) - ex, jnp.maximum(xa, x[1:]) + ex
-    ylo, yhi = jnp.minimum(ya, y[1:]) - ey, jnp.maximum(ya, y[1:]) + ey
-    zlo, zhi = jnp.minimum(za, z[1:]) - ez, jnp.maximum(za, z[1:]) + ez
+    xb, yb, zb = x[1:], y[1:], z[1:]
+    dx, dy, dz = xb - xa, yb - ya, zb - za
+    xlo, xhi = jnp.minimum(xa, xb) - ex, jnp.maximum(xa, xb) + ex
+    ylo, yhi = jnp.minimum(ya, yb) - ey, jnp.maximum(ya, yb) + ey
+    zlo, zhi = jnp.minimum(za, zb) - ez, jnp.maximum(za, zb) + ez
     hmax = bound.max_over(xlo, xhi, ylo, yhi)
     clear_lb = zlo - hmax
     n = x.shape[0] - 1
     e = min(_END_SEGMENTS, n // 2)
     ends = (jnp.arange(n) < e) | (jnp.arange(n) >= n - e)
     # Climb-out and approach: the clearance of the interior samples 1..e and S-1-e..S-2.
+    # (Added by scatter on purpose: a concatenation got fused into the segment loop with the
+    # six height lookups recomputed per segment, 1.5x slower in the search.)
     idx = jnp.concatenate([jnp.arange(0, e + 1), jnp.arange(n - e, n + 1)])
     c = z[idx] - terrain.height(jnp.stack([x[idx], y[idx]], axis=-1))
     req_u = jnp.minimum(dom.min_clearance, c[0])
@@ -185,22 +184,32 @@ def segment_terms(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, t
         agl = jnp.zeros_like(zhi)
     e3 = jnp.sqrt(ex * ex + ey * ey + ez * ez)
     e2 = jnp.sqrt(ex * ex + ey * ey)
+    dd2 = dx * dx + dy * dy
+    inv3 = 1.0 / jnp.maximum(dd2 + dz * dz, 1e-30)
+    inv2 = 1.0 / jnp.maximum(dd2, 1e-30)
     radar = jnp.zeros_like(xa)
     for r in range(threats.n_radars):
-        d = _seg_point_dist(xa, ya, za, dx, dy, dz, threats.radar_center[r])
+        wx = threats.radar_center[r, 0] - xa
+        wy = threats.radar_center[r, 1] - ya
+        wz = threats.radar_center[r, 2] - za
+        t = jnp.clip((wx * dx + wy * dy + wz * dz) * inv3, 0.0, 1.0)
+        qx, qy, qz = t * dx - wx, t * dy - wy, t * dz - wz
+        d = jnp.sqrt(qx * qx + qy * qy + qz * qz)
         radar = radar + jnp.maximum(threats.radar_radius[r] - (d - e3), 0.0)
-    zero = jnp.zeros_like(xa)
     nofly = jnp.zeros_like(xa)
+    inv_dz = 1.0 / jnp.where(dz == 0, 1.0, dz)
     for k in range(threats.n_nofly):
-        c = threats.nofly_center[k]
         # The part of the chord with z - ez <= top (z is linear along it): [t0, t1].
         top = threats.nofly_height[k] + ez
-        tz = (top - za) / jnp.where(dz == 0, 1.0, dz)
+        tz = (top - za) * inv_dz
         t0 = jnp.where(dz < 0, jnp.clip(tz, 0.0, 1.0), 0.0)
         t1 = jnp.where(dz > 0, jnp.clip(tz, 0.0, 1.0), 1.0)
-        below = jnp.where(dz == 0, za <= top, (t0 <= t1) & (jnp.minimum(za, z[1:]) <= top))
-        d = _seg_point_dist(xa + t0 * dx, ya + t0 * dy, zero, (t1 - t0) * dx, (t1 - t0) * dy, zero,
-                            jnp.stack([c[0], c[1], jnp.zeros_like(c[0])]))
+        below = jnp.where(dz == 0, za <= top, (t0 <= t1) & (jnp.minimum(za, zb) <= top))
+        wx = threats.nofly_center[k, 0] - xa
+        wy = threats.nofly_center[k, 1] - ya
+        t = jnp.clip((wx * dx + wy * dy) * inv2, t0, t1)
+        qx, qy = t * dx - wx, t * dy - wy
+        d = jnp.sqrt(qx * qx + qy * qy)
         nofly = nofly + jnp.where(below, jnp.maximum(threats.nofly_radius[k] - (d - e2), 0.0), 0.0)
     clear_lb = jnp.where(ends, jnp.inf, clear_lb)
     return deficit, over, agl, radar, nofly, jnp.min(clear_lb)

@@ -124,3 +124,67 @@ def test_segment_bounds_cover_the_whole_curve_not_only_the_samples():
             d = np.linalg.norm(curve[below, :2] - [14.0, 20.0], axis=1)
             assert d.size == 0 or d.min() >= 1.5 - 1e-4
     assert missed > 0, "the rough DEM must hide terrain between samples (else the test proves nothing)"
+
+
+def _seg_dist_np(a, d, c):
+    # float64 reference: distance from c to the chord a + t d, t in [0, 1] (scipy-free brute
+    # minimisation would be slower; this is the textbook projection, written independently).
+    dd = np.sum(d * d, axis=-1)
+    t = np.where(dd > 0, np.sum((c - a) * d, axis=-1) / np.where(dd > 0, dd, 1.0), 0.0)
+    t = np.clip(t, 0.0, 1.0)
+    return np.linalg.norm(a + t[:, None] * d - c, axis=-1)
+
+
+def test_segment_threat_and_end_terms_against_float64_reference():
+    """segment_terms' radar / no-fly intrusions and end-segment deficits = a float64 numpy
+    version (radar: chord-to-centre distance; no-fly: horizontal distance from the axis to the
+    sub-chord below the top), on random polylines with vertical, level and zero-length chords."""
+    t = rough(5)
+    b = TerrainBound.from_terrain(t)
+    thr = Threats.create(radars=[((9.0, 17.0, 0.5), 2.0, 2.0), ((12.0, 21.0, 0.2), 3.0, 3.0)],
+                         nofly=[((14.0, 20.0), 1.5, 1.2), ((8.0, 20.0), 2.5, 0.8)])
+    f = jax.jit(lambda x, y, z, err, dom: segment_terms(x, y, z, err, dom, t, b, thr, True))
+    rng = np.random.default_rng(7)
+    for case in range(40):
+        s = 30
+        p = np.cumsum(rng.normal(size=(s, 3)) * [0.8, 0.8, 0.25], 0) + [6.0, 16.0, 1.0]
+        p[5, :2] = p[4, :2]          # a vertical chord
+        p[9, 2] = p[8, 2]            # a level chord
+        p[13] = p[12]                # a zero-length chord
+        p = p.astype(np.float32)
+        err = (rng.uniform(0, 0.2, 3) * (case % 2)).astype(np.float32)
+        dom = make_domain(jnp.asarray(p[0]), jnp.asarray(p[-1]), pa=jnp.ones(3),
+                          aux_offset=jnp.zeros(3), ceiling=5.0, min_clearance=0.3, n_key=4)
+        deficit, over, agl, radar, nofly, _ = (np.asarray(v, np.float64) for v in
+                                               f(*(jnp.asarray(p[:, i]) for i in range(3)),
+                                                 jnp.asarray(err), dom))
+        q = p.astype(np.float64)
+        a, d = q[:-1], q[1:] - q[:-1]
+        e3, e2 = np.linalg.norm(err), np.linalg.norm(err[:2])
+        want_r = sum(np.maximum(r - (_seg_dist_np(a, d, np.asarray(c, np.float64)) - e3), 0.0)
+                     for c, r in (((9.0, 17.0, 0.5), 2.0), ((12.0, 21.0, 0.2), 3.0)))
+        np.testing.assert_allclose(radar, want_r, atol=2e-5)
+        want_n = np.zeros(s - 1)
+        for (cx, cy), r, top in (((14.0, 20.0), 1.5, 1.2), ((8.0, 20.0), 2.5, 0.8)):
+            top = top + err[2]
+            for k in range(s - 1):
+                za, zb = q[k, 2], q[k + 1, 2]
+                if za == zb:
+                    lo, hi = (0.0, 1.0) if za <= top else (1.0, 0.0)
+                else:
+                    tz = np.clip((top - za) / (zb - za), 0.0, 1.0)
+                    lo, hi = (tz, 1.0) if zb < za else (0.0, tz)
+                if lo > hi or min(za, zb) > top:
+                    continue
+                sub_a = a[k:k + 1, :2] + lo * d[k:k + 1, :2]
+                dist = _seg_dist_np(sub_a, (hi - lo) * d[k:k + 1, :2], np.array([cx, cy]))[0]
+                want_n[k] += max(r - (dist - e2), 0.0)
+        np.testing.assert_allclose(nofly, want_n, atol=2e-5)
+        # End segments: the interior samples' clearance against min(min_clearance, endpoint's).
+        g = _grid(t)
+        clr = q[:, 2] - g.height(q[:, 0], q[:, 1])
+        req_u, req_t = min(0.3, clr[0]), min(0.3, clr[-1])
+        np.testing.assert_allclose(deficit[:2], np.maximum(req_u - clr[1:3], 0.0), atol=2e-5)
+        np.testing.assert_allclose(deficit[-2:], np.maximum(req_t - clr[-3:-1], 0.0), atol=2e-5)
+        np.testing.assert_allclose(over, np.maximum(np.maximum(q[:-1, 2], q[1:, 2]) + err[2] - 5.0, 0),
+                                   atol=2e-5)
