@@ -25,10 +25,12 @@ a time as a scipy user would call it; timed on ``--scipy-pairs`` pairs and scale
 evosax's ``DifferentialEvolution`` (the ``bench`` extra; vmapped over the pairs, clipped to the
 box after ``ask``). Ratios: fdsjax / peer time per generation and evaluations/s.
 
-Floor: XLA's cost analysis of one path-cost evaluation (flops, bytes) against this machine's
-measured ceilings (an f32 matmul's flop rate, a large array update's memory bandwidth):
+Floor: XLA's cost analysis of one path-cost evaluation (flops) and the compulsory bytes of a
+generation's evaluation (its arguments and outputs) against this machine's measured ceilings
+(an f32 matmul's flop rate, a large array update's memory bandwidth):
 ``floor = evaluations x max(flops / flop_rate, bytes / bandwidth)``; the table gives measured
-time / floor. Peak memory: the case's process high-water RSS (each case runs in its own
+time / floor (XLA's "bytes accessed", which charges every fusion boundary as memory traffic,
+is recorded in results.json but not used). Peak memory: the case's process high-water RSS (each case runs in its own
 process, except with ``--in-process``) and XLA's own estimate of the compiled program
 (arguments + outputs + temporaries).
 """
@@ -203,10 +205,27 @@ def _pair_objective(problem):
     return _pairs._fitness, flat, shared
 
 
+def _options() -> dict | None:
+    """The XLA compile options of fdsjax's stages (fdsjax._xla), for the peers' programs."""
+    try:
+        from fdsjax._xla import compiler_options
+    except ImportError:  # an older fdsjax
+        return None
+    return compiler_options() or None
+
+
 def _floor_per_eval(problem, ceil: dict, pop: int) -> dict:
-    """XLA's flops and bytes per evaluation, from one batched evaluation of a whole
-    generation (every pair x ``pop`` individuals, so shared tables count once per batch as
-    they do in the search), and the time floor they imply on this machine."""
+    """XLA's flops per evaluation, from one batched evaluation of a whole generation (every
+    pair x ``pop`` individuals, so shared tables count once per batch as they do in the
+    search), and the time floor they imply on this machine.
+
+    floor = max(flops / flop_rate, compulsory bytes / bandwidth), compulsory bytes = the
+    batch's arguments and outputs (genes in, fitness out, the pair domains; the terrain
+    tables are constants of the program, in cache across generations). XLA's "bytes accessed" is reported beside it but
+    not used: it charges every fusion's operands as memory traffic (and a gather its whole
+    table) although the intermediates of one evaluation stay in cache, so a floor built on it
+    sits near the measured time and says nothing (it read "1.27x over floor" at 11.5x over
+    the flops floor)."""
     import jax
     import jax.numpy as jnp
 
@@ -215,17 +234,22 @@ def _floor_per_eval(problem, ceil: dict, pop: int) -> dict:
     g = jnp.full((n_pairs, pop, problem.n_genes), 0.5, jnp.float32)
     per_pair = jax.vmap(lambda x, dom: fn(x, (dom, shared)), in_axes=(0, None))
     batch = jax.jit(jax.vmap(per_pair, in_axes=(0, 0)))
-    ca = batch.lower(g, flat).compile().cost_analysis()
+    compiled = batch.lower(g, flat).compile()
+    ca = compiled.cost_analysis()
     if isinstance(ca, list):  # older jax
         ca = ca[0]
     k = n_pairs * pop
     flops = float(ca.get("flops", 0.0)) / k
-    nbytes = float(ca.get("bytes accessed", 0.0)) / k
-    t_f, t_b = flops / ceil["flops_per_s"], nbytes / ceil["bytes_per_s"]
-    # XLA's "bytes accessed" counts every operand of every op as if nothing stayed in cache,
-    # so the bytes floor is an upper estimate; both are kept.
-    return {"flops": flops, "bytes": nbytes, "seconds": max(t_f, t_b), "seconds_flops": t_f,
-            "seconds_bytes": t_b}
+    accessed = float(ca.get("bytes accessed", 0.0)) / k
+    try:
+        m = compiled.memory_analysis()
+        io = (m.argument_size_in_bytes + m.output_size_in_bytes) / k
+    except Exception:  # noqa: BLE001 (not every backend reports it)
+        io = (g.size * 4 + n_pairs * pop * 4) / k
+    t_f, t_b = flops / ceil["flops_per_s"], io / ceil["bytes_per_s"]
+    return {"flops": flops, "bytes": io, "bytes_accessed_xla": accessed,
+            "seconds": max(t_f, t_b), "seconds_flops": t_f, "seconds_bytes": t_b,
+            "seconds_bytes_accessed_xla": accessed / ceil["bytes_per_s"]}
 
 
 def _memory(compiled) -> float | None:
@@ -246,7 +270,8 @@ def scipy_peer(problem, pop: int, gens: int, n_pairs: int) -> dict:
     from scipy.optimize import differential_evolution
 
     fn, flat, shared = _pair_objective(problem)
-    batch = jax.jit(jax.vmap(fn, in_axes=(0, None)))
+    # Compiled with the XLA options fdsjax's own stages use, so the ratio compares solvers.
+    batch = jax.jit(jax.vmap(fn, in_axes=(0, None)), compiler_options=_options())
     d = problem.n_genes
     times, nfev, nit, best = [], 0, 0, []
     for p in range(n_pairs):
@@ -309,7 +334,8 @@ def evosax_peer(problem, pop: int, gens: int, repeats: int) -> dict | None:
         state, _ = jax.lax.scan(step, state, jr.split(key, gens))
         return state.best_fitness
 
-    run = jax.jit(lambda key: jax.vmap(one)(jr.split(key, n_pairs), flat))
+    run = jax.jit(lambda key: jax.vmap(one)(jr.split(key, n_pairs), flat),
+                  compiler_options=_options())
     t0 = time.perf_counter()
     run.lower(jr.key(0)).compile()
     compile_s = time.perf_counter() - t0
