@@ -6,8 +6,10 @@
 Scenarios: one UAV over flat ground, start (5, 30) to goal (95, 30) km at 1 km height, tall
 no-fly cylinders (above the ceiling, so the height band never binds and every route's length
 is at least the 2D shortest path around the discs: the floor, `tests/oracle.py`). fdsjax:
-`solve_pairs` (ADEA, population 30, 100 generations, 6 key points) then `polish` (defaults);
-search time = warm wall time of both (compiled first). OMPL 2.0.1: Informed RRT* in the plane,
+`solve_pairs` (ADEA, population 30, 100 generations, `--key-points` key points, default 6) then
+`polish` with the floor settings ``POLISH`` (150 BFGS steps, 4 line starts and the 2**3
+left/right starts around the three obstacles nearest the line); search time = warm wall time
+of both (compiled first). OMPL 2.0.1: Informed RRT* in the plane,
 the same discs as invalid states (a state is valid when it lies outside every disc), motion
 checks every 0.05 % of the space extent, `--time` seconds of planning, then the path
 simplifier. Lengths of both are checked against the floor; medians over seeds.
@@ -41,7 +43,12 @@ LAYOUTS = {
 START, GOAL, BOX = (5.0, 30.0), (95.0, 30.0), (0.0, 100.0, 0.0, 60.0)
 
 
-def scenario(discs) -> Scenario:
+#: The polish settings of this benchmark (more starts than plan()'s default: the floor needs
+#: the route on the right side of every cylinder).
+POLISH = dict(steps=150, stages=3, starts=4, sides=3)
+
+
+def scenario(discs, key_points: int = 6) -> Scenario:
     return Scenario.from_dict({
         "name": "cylinders", "unit": "km",
         "terrain": {"source": "flat", "height": 0.0, "fit_box": list(BOX)},
@@ -49,16 +56,17 @@ def scenario(discs) -> Scenario:
                  "payload": 1}],
         "target": [{"position": [*GOAL, 1]}],
         "nofly": [{"center": [x, y], "radius": r, "height": 100} for x, y, r in discs],
-        "planner": {"population": 30, "generations": 100, "key_points": 6, "groups": 5,
+        "planner": {"population": 30, "generations": 100, "key_points": key_points, "groups": 5,
                     "pa": [10, 15, 2], "aux_offset": [1, 0, 0], "ceiling": 50},
     })
 
 
-def fdsjax_runs(discs, seeds):
-    s = scenario(discs)
+def fdsjax_runs(discs, seeds, key_points=6):
+    s = scenario(discs, key_points)
     prob = PairsProblem.from_scenario(s)
     solver = ADEA(population=30, groups=5)
-    run = jax.jit(lambda k: polish(prob, solve_pairs(prob, solver, key=k, generations=100))[0].length)
+    run = jax.jit(lambda k: polish(prob, solve_pairs(prob, solver, key=k, generations=100),
+                                   **POLISH)[0].length)
     jax.block_until_ready(run(jr.key(0)))  # compile
     out = []
     for seed in seeds:
@@ -112,18 +120,21 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--time", type=float, default=1.0)
     ap.add_argument("--no-ompl", action="store_true")
+    ap.add_argument("--key-points", type=int, default=6)
+    ap.add_argument("--layouts", nargs="+", default=list(LAYOUTS))
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     seeds = list(range(args.seeds))
     rows = []
     print("layout  floor_km  fdsjax_median_km (gap %, worst gap %, median search s)  "
           "ompl_median_km (gap %, median s)")
-    for name, discs in LAYOUTS.items():
+    for name in args.layouts:
+        discs = LAYOUTS[name]
         floor = shortest_path_around_discs(START, GOAL, discs)
-        f = fdsjax_runs(discs, seeds)
+        f = fdsjax_runs(discs, seeds, args.key_points)
         o = [] if args.no_ompl else ompl_runs(discs, seeds, args.time)
         fl = [x for x, _ in f]
-        row = {"layout": name, "floor": floor, "fdsjax_lengths": fl, "fdsjax_times": [t for _, t in f],
+        row = {"layout": name, "key_points": args.key_points, "floor": floor, "fdsjax_lengths": fl, "fdsjax_times": [t for _, t in f],
                "fdsjax_median": statistics.median(fl),
                "fdsjax_worst_gap_pct": 100 * (max(fl) / floor - 1),
                "fdsjax_median_s": statistics.median(t for _, t in f)}

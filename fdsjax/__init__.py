@@ -40,7 +40,7 @@ from ._pairs import (
     solve_pairs as solve_pairs,
 )
 from ._path_cost import PathReport as PathReport, PathWeights as PathWeights
-from ._polish import PolishInfo as PolishInfo, polish as polish
+from ._polish import PolishInfo as PolishInfo, polish as polish, polish_cost as polish_cost
 from ._plan import Plan as Plan, plan as plan, plan_document as plan_document
 from ._defaults import derived_defaults as derived_defaults
 from ._scenario import (

@@ -1,4 +1,4 @@
-"""Gradient polish: after the DE, shorten every pair's flown route with optax, all pairs in one call.
+"""Gradient polish: after the DE, shorten every pair's flown route by BFGS, all pairs in one vmapped call.
 
 The DE (Section 4) searches key points in their feasible boxes on the paper's path cost.
 It ends near a good route, not at the shortest flyable one. `polish` takes each pair's best
@@ -20,9 +20,22 @@ route constraint?*
   take-off is not penalised; the AGL band's top ``(clearance − max_agl + mD)₊`` when the
   scenario has one; the ceiling ``(z − ceiling + mD)₊``; the turn limit on the control
   polygon ``(cos α − cos α_lim + m)₊`` (the soft turn limit);
-* continuation: ``mu`` grows geometrically from ``mu0`` to ``mu1`` over the steps while
-  Adam's learning rate decays, so the penalties tighten toward the exact constraints and
-  the route settles within the margin.
+* continuation: ``mu`` grows geometrically from ``mu0`` to ``mu1`` over `stages` restarts,
+  so the penalties tighten toward the exact constraints and the route settles within the
+  margin.
+
+**The descent** (default ``method="bfgs"``): dense BFGS on the 3K key-point coordinates
+(in units of D), restarted at each penalty level, with a line search of fixed shape: every
+trial step ``alpha · d`` of ``_ALPHAS`` is evaluated at once and the lowest wins (none lower:
+a steepest-descent restart with shorter steps). No while loop, so every pair and every
+start is one lane of a ``vmap``. (optax's L-BFGS with its zoom line search, ``"lbfgs"``, is
+a while loop per step: batched, every lane runs as long as the slowest, so it runs pair
+after pair; measured slower, kept for comparison. ``"adam"``: optax Adam.)
+
+**Starts** per pair: the DE's key points, ``starts - 1`` straight lines A → T shifted
+across the track, and with ``sides > 0`` the 2**sides left/right combinations around the
+obstacles nearest the line (`_side_starts`): a descent keeps the side of each obstacle it
+starts on, so these reach the routes of other homotopy.
 
 **Never worse.** The polished route of a pair is accepted only where the checks on its
 flown trajectory hold: radar and no-fly distances (exact on the segments, as
@@ -50,7 +63,7 @@ from ._domain import control_points, turn_cosines
 from ._pairs import PairsProblem, PairsSolution, pair_domains
 from ._path_cost import path_terms
 
-__all__ = ["PolishInfo", "polish"]
+__all__ = ["PolishInfo", "polish", "polish_cost"]
 
 
 class PolishInfo(eqx.Module):
@@ -110,8 +123,65 @@ def _penalty(vs):
     return sum(jnp.sum(v * v) for v in vs)
 
 
+#: Trial step lengths of the BFGS line search (all evaluated at once) and the first inverse
+#: steepest-descent step (x is in units of D: a first step of 1e-2 D).
+_ALPHAS = tuple(2.0 ** -k for k in range(-2, 10))
+_H0 = 1e-2
+
 #: Cross-track offsets (in units of D) of the straight-line starts after the DE's own.
 _OFFSETS = (0.0, 0.25, -0.25, 0.5, -0.5, 0.1, -0.1)
+
+
+def _objective(kp, dom, basis, terrain, threats, c_req, cos_lim, max_agl, margin, mu):
+    """The polish's smooth cost of key points kp, in length units: D · J (module docstring)."""
+    ctrl, _, length, _, vs = _measures(kp, dom, basis, terrain, threats, c_req, max_agl, margin)
+    turn = jnp.maximum(turn_cosines(ctrl) - cos_lim + margin, 0.0)
+    D = jnp.linalg.norm(dom.target - dom.start) + 1e-6
+    return length + D * mu * (_penalty(vs) + jnp.sum(turn * turn))
+
+
+def _side_starts(k0, dom, threats, sides: int):
+    """Key points of 2**sides starts that pass each of the `sides` obstacles nearest the line.
+
+    The obstacles are the radars (their horizontal disc) and the no-fly zones. Those whose
+    centre lies closest to the line A → T, relative to their radius, each get a waypoint
+    1.3 radii from the centre to its left or right of the line (every combination); the
+    start's key points are spread evenly along the polyline A → waypoints (in along-track
+    order) → T, at the DE's key-point heights. These are the routes of distinct homotopy a
+    descent cannot reach from the DE's route (it keeps the side of each obstacle it starts on).
+    """
+    cs = jnp.concatenate([threats.radar_center[:, :2], threats.nofly_center], axis=0)
+    rs = jnp.concatenate([threats.radar_radius, threats.nofly_radius])
+    n_key = k0.shape[0]
+    b = min(sides, cs.shape[0])
+    if b == 0:
+        return k0[None][:0]
+    a2, t2 = dom.aux[:2], dom.target[:2]
+    L = t2 - a2
+    LL = jnp.linalg.norm(L) + 1e-9
+    u = L / LL
+    nrm = jnp.stack([-u[1], u[0]])
+    rel = cs - a2
+    t = rel @ u / LL
+    e = rel @ nrm
+    score = jnp.where((t > 0) & (t < 1), jnp.abs(e) / jnp.maximum(rs, 1e-9), jnp.inf)
+    idx = jnp.argsort(score)[:b]
+    tb, eb, rb = jnp.clip(t[idx], 0.02, 0.98), e[idx], rs[idx]
+    signs = jnp.asarray([[1.0 if (c >> i) & 1 else -1.0 for i in range(b)] for c in range(2**b)],
+                        k0.dtype)
+    order = jnp.argsort(tb)
+    frac = jnp.arange(1, n_key + 1, dtype=k0.dtype) / (n_key + 1)
+
+    def one(sg):
+        w = a2 + (tb * LL)[:, None] * u + (eb + sg * 1.3 * rb)[:, None] * nrm
+        pts = jnp.concatenate([a2[None], w[order], t2[None]], axis=0)
+        cum = jnp.concatenate([jnp.zeros(1, k0.dtype),
+                               jnp.cumsum(jnp.linalg.norm(jnp.diff(pts, axis=0), axis=1))])
+        at = frac * cum[-1]
+        xy = jnp.stack([jnp.interp(at, cum, pts[:, 0]), jnp.interp(at, cum, pts[:, 1])], axis=1)
+        return jnp.concatenate([xy, k0[:, 2:]], axis=1)
+
+    return jax.vmap(one)(signs)
 
 
 def _c_req(kp0, dom, basis, terrain, threats):
@@ -127,9 +197,7 @@ def _polish_one(kp0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0,
 
     def objective(x, mu):
         kp = dom.start + x * D
-        ctrl, _, length, _, vs = _measures(kp, dom, basis, terrain, threats, c_req, max_agl, margin)
-        turn = jnp.maximum(turn_cosines(ctrl) - cos_lim + margin, 0.0)
-        return length / D + mu * (_penalty(vs) + jnp.sum(turn * turn))
+        return _objective(kp, dom, basis, terrain, threats, c_req, cos_lim, max_agl, margin, mu) / D
 
     if method == "adam":
         sched = optax.exponential_decay(lr0, steps, lr1 / lr0)
@@ -145,6 +213,53 @@ def _polish_one(kp0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0,
             return (optax.apply_updates(x, upd), state), None
 
         (x, _), _ = jax.lax.scan(step, (x0, opt.init(x0)), jnp.arange(steps, dtype=x0.dtype))
+    elif method == "bfgs":  # dense BFGS, fixed-shape line search: vmaps without while loops
+        per = max(steps // stages, 1)
+        n = x0.size
+        eye = jnp.eye(n, dtype=x0.dtype)
+        alphas = jnp.asarray(_ALPHAS, x0.dtype)
+
+        def stage(x, mu):
+            f = lambda y: objective(y, mu)
+            vg = jax.value_and_grad(f)
+            v, g = vg(x)
+
+            def step(carry, _):
+                x, H, v, g, fresh, h = carry
+                gf = jnp.where(jnp.isfinite(g), g, 0.0).ravel()
+                # Fresh (or a failed BFGS direction): steepest descent, first step h·D long.
+                d = jnp.where(fresh, -h / jnp.maximum(jnp.linalg.norm(gf), 1e-30) * gf, -(H @ gf))
+                bad = ~(jnp.vdot(gf, d) < 0.0) | ~jnp.all(jnp.isfinite(d))
+                d = jnp.where(bad, -h / jnp.maximum(jnp.linalg.norm(gf), 1e-30) * gf, d)
+                fresh = fresh | bad
+                d = d.reshape(x.shape)
+                # Every trial step at once (a fixed set), the lowest one wins.
+                fs = jax.vmap(lambda a: f(x + a * d))(alphas)
+                fs = jnp.where(jnp.isfinite(fs), fs, jnp.inf)
+                k = jnp.argmin(fs)
+                better = fs[k] < v
+                x_new = jnp.where(better, x + alphas[k] * d, x)
+                v_new, g_new = vg(x_new)
+                s_, y_ = (x_new - x).ravel(), (jnp.where(jnp.isfinite(g_new), g_new, 0.0).ravel() - gf)
+                sy = jnp.vdot(s_, y_)
+                good = better & (sy > 1e-12 * jnp.sqrt(jnp.vdot(s_, s_) * jnp.vdot(y_, y_)))
+                rho = 1.0 / jnp.where(good, sy, 1.0)
+                # First update of a stage: from the scaled identity (Nocedal & Wright, 6.20).
+                H0 = H
+                H = jnp.where(fresh, sy / jnp.maximum(jnp.vdot(y_, y_), 1e-30) * eye, H)
+                V = eye - rho * jnp.outer(s_, y_)
+                H = jnp.where(good, V @ H @ V.T + rho * jnp.outer(s_, s_), H0)
+                # No trial step decreased J: restart from steepest descent, shorter steps.
+                h = jnp.where(better, h, h * _ALPHAS[-1] / 2)
+                fresh = jnp.where(better, fresh & ~good, True)
+                return (x_new, H, v_new, g_new, fresh, h), None
+
+            init = (x, eye, v, g, jnp.bool_(True), jnp.asarray(_H0, x.dtype))
+            (x, _, _, _, _, _), _ = jax.lax.scan(step, init, None, length=per)
+            return x, None
+
+        mus = mu0 * (mu1 / mu0) ** (jnp.arange(stages, dtype=x0.dtype) / max(stages - 1, 1))
+        x, _ = jax.lax.scan(stage, x0, mus)
     else:  # L-BFGS with a zoom line search, restarted at each penalty level
         opt = optax.lbfgs(memory_size=10)
         per = max(steps // stages, 1)
@@ -194,39 +309,43 @@ def polish(
     problem: PairsProblem,
     pairs: PairsSolution,
     *,
-    steps: int = 300,
+    steps: int = 90,
     max_agl=jnp.inf,
     ceiling=jnp.inf,
     mu=(1e2, 1e7),
     lr=(3e-3, 1e-6),
     margin: float = 2e-5,
-    method: str = "lbfgs",
-    stages: int = 6,
-    starts: int = 4,
+    method: str = "bfgs",
+    stages: int = 3,
+    starts: int = 2,
+    sides: int = 0,
 ) -> tuple[PairsSolution, PolishInfo]:
     """Polish every pair's best route (module docstring); pure JAX, jitted, vmapped over pairs.
 
     Args:
         problem: the pair problems the DE solved.
         pairs: the DE's solution (`solve_pairs`).
-        steps: Adam steps per pair (static).
+        steps: descent steps per pair and start (static; ``steps // stages`` per penalty
+            level for BFGS and L-BFGS).
         max_agl: the top of the AGL band (height above ground a route may not exceed;
             ``inf`` for none).
         ceiling: an absolute altitude the route may not exceed (the airspace ceiling), on
             top of the problem's key-point cap ``problem.ceiling``.
         mu: (first, last) penalty weight of the continuation (pass an array to vary it
             without recompiling; Python floats are static under ``filter_jit``).
-        lr: (first, last) Adam learning rate, in units of the pair's distance D.
+        lr: (first, last) Adam learning rate, in units of the pair's distance D (Adam only).
         margin: safety margin of the penalties, relative (radii, cosines) or in units of D.
-        method: ``"lbfgs"`` (optax L-BFGS with a zoom line search, restarted at each of
-            `stages` penalty levels, ``steps // stages`` iterations each) or ``"adam"``
-            (Adam, learning rate decaying from ``lr[0]`` to ``lr[1]`` while the penalty grows
-            continuously).
-        stages: penalty levels of the L-BFGS continuation (static).
-        starts: descents per pair (static, 1 to 8): from the DE's key points, then from the
-            straight line A → T shifted across the track by 0, ±0.25 D, ±0.5 D, ±0.1 D (a
-            descent keeps the side of each obstacle it starts on); the shortest candidate that
-            passes the checks is the pair's.
+        method: ``"bfgs"`` (module docstring; vmapped), ``"lbfgs"`` (optax L-BFGS with a
+            zoom line search, restarted at each of `stages` penalty levels, ``steps //
+            stages`` iterations each; pair after pair) or ``"adam"`` (Adam, learning rate
+            decaying from ``lr[0]`` to ``lr[1]`` while the penalty grows continuously).
+        stages: penalty levels of the BFGS / L-BFGS continuation (static).
+        starts: descents per pair from the DE's key points and straight lines (static, 1 to
+            8): the DE's, then the straight line A → T shifted across the track by 0,
+            ±0.25 D, ±0.5 D, ±0.1 D (a descent keeps the side of each obstacle it starts
+            on); the shortest candidate that passes the checks is the pair's.
+        sides: also start from the 2**sides left/right combinations around the `sides`
+            obstacles (radars, no-fly zones) nearest the line A → T (static; 0: none).
 
     Returns:
         (the pairs with each accepted route replaced, `PolishInfo`). A replaced pair gets
@@ -251,7 +370,7 @@ def polish(
     # as the slowest and both branches of each step are evaluated (measured ~50x slower on
     # CPU), so starts and pairs run one after the other (lax.map); Adam is vmapped.
     def over(f, xs):
-        return jax.vmap(f)(xs) if method == "adam" else jax.lax.map(f, xs)
+        return jax.lax.map(f, xs) if method == "lbfgs" else jax.vmap(f)(xs)
 
     def one(k0, dom):
         # Starts: the DE's key points, then straight lines A -> T shifted across the track
@@ -261,7 +380,8 @@ def polish(
         frac = jnp.arange(1, k0.shape[0] + 1, dtype=k0.dtype) / (k0.shape[0] + 1)
         line = dom.aux + frac[:, None] * (dom.target - dom.aux)
         offs = jnp.asarray(_OFFSETS[: max(starts - 1, 0)], k0.dtype)
-        cands = jnp.concatenate([k0[None], line[None] + offs[:, None, None] * D * cross], axis=0)
+        cands = jnp.concatenate([k0[None], line[None] + offs[:, None, None] * D * cross,
+                                 _side_starts(k0, dom, threats, sides)], axis=0)
 
         # The clearance floor is the DE route's (never worse than it where it is low).
         c_req = _c_req(k0, dom, basis, terrain, threats)
@@ -287,8 +407,10 @@ def polish(
     )
 
     # The polished routes' reports, as solve_pairs reports the DE's (same basis, threats).
+    geom = eqx.tree_at(lambda g: g.margin, problem.geom, jnp.zeros_like(problem.geom.margin))
+
     def report(k, dom):
-        f, tr, t = path_terms(dom, k, basis, terrain, threats, w)
+        f, tr, t = path_terms(dom, k, basis, terrain, threats, w, geom)
         return f, t["range_cost"], t["threat"], jnp.min(t["clearance"]), t["cosines"]
 
     f, rc, thr, mclear, cosines = jax.vmap(report)(flat(kp), fdoms)
@@ -336,3 +458,34 @@ def polish(
     info = PolishInfo(accepted=accept, length_before=length0, length_after=length,
                       checks_ok=ok, violation=worst)
     return new, info
+
+
+def polish_cost(
+    problem: PairsProblem,
+    key_points: Float[Array, "N M K 3"],
+    *,
+    mu=1e7,
+    margin: float = 2e-5,
+    max_agl=jnp.inf,
+    ceiling=jnp.inf,
+) -> Float[Array, "N M"]:
+    """The smooth cost `polish` descends, of every pair's key points, in length units.
+
+    ``D · J = L + D · mu · P`` (module docstring): the flown length plus the penalties at
+    weight `mu` (the last weight of `polish`'s continuation by default) with the same margin,
+    the required clearance being ``min_clearance``. Pure and differentiable in every leaf of
+    `problem` (threat positions and radii included) and in `key_points`: at a route `polish`
+    converged on, its gradient in a threat's leaves is the sensitivity of the polished
+    length to that threat (envelope theorem; ``experiments/sensitivity.py``).
+    """
+    doms = pair_domains(problem)
+    top = jnp.minimum(doms.ceiling, jnp.asarray(ceiling, doms.ceiling.dtype))
+    doms = eqx.tree_at(lambda d: d.ceiling, doms, top)
+    basis = problem.report_basis
+    cos_lim = jnp.cos(jnp.pi - jnp.deg2rad(problem.weights.max_turn_deg))
+
+    def one(kp, dom):
+        return _objective(kp, dom, basis, problem.terrain, problem.threats, dom.min_clearance,
+                          cos_lim, jnp.asarray(max_agl, kp.dtype), margin, mu)
+
+    return jax.vmap(jax.vmap(one))(key_points, doms)

@@ -172,7 +172,7 @@ class PlannerSettings:
     threat_margin: float = 0.02
     polish: int = 8
     gradient_polish: bool = True
-    polish_steps: int = 300
+    polish_steps: int = 90
     F: float = 0.4
     CR: float = 0.5
     seed: int = 0
