@@ -8,7 +8,9 @@ difference is the polish). Reports per seed: total flown distance of the chosen 
 Eq. (11) objective, feasibility, the pair routes the polish shortened (of N·M), the sum of all
 pair lengths before/after; and the polish stage's own warm time (median over --repeats calls
 of the compiled `fdsjax.polish`, ratio against the warm pair DE `solve_pairs` in the same
-process).
+process), and the same for last round's default (optax L-BFGS with a zoom line search, 300
+steps in 6 stages, 4 starts, pair after pair: ``PEER``; ``--peer-repeats`` runs, 0 to skip)
+on the same DE routes.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ import fdsjax
 from fdsjax import PairsProblem, plan, plan_document, polish, solve_pairs
 
 ROOT = Path(__file__).resolve().parents[1]
+#: Last round's default polish, the peer of the timing.
+PEER = dict(method="lbfgs", steps=300, stages=6, starts=4)
 
 
 def _median_time(fn, repeats):
@@ -47,6 +51,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--generations", type=int, default=None)
+    ap.add_argument("--peer-repeats", type=int, default=1)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     scen = fdsjax.load_scenario(args.config)
@@ -89,11 +94,32 @@ def main() -> None:
     pairs = solve_pairs(prob, solver, key=jr.key(0), generations=g)
     steps = scen.planner.polish_steps
     po = lambda: polish(prob, pairs, steps=steps)[0].length
-    de(), po()
+    t0 = time.perf_counter()
+    de()
+    t_de_first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    new, info = polish(prob, pairs, steps=steps)
+    jax.block_until_ready(new.length)
+    t_po_first = time.perf_counter() - t0
     t_de, ts_de = _median_time(de, args.repeats)
     t_po, ts_po = _median_time(po, args.repeats)
     timing = {"solve_pairs_median_s": t_de, "polish_median_s": t_po, "ratio": t_po / t_de,
-              "solve_pairs_runs": ts_de, "polish_runs": ts_po}
+              "solve_pairs_runs": ts_de, "polish_runs": ts_po,
+              "solve_pairs_first_call_s": t_de_first, "polish_first_call_s": t_po_first,
+              "polish_pairs_replaced": int(np.asarray(info.accepted).sum()),
+              "pair_length_sum_de": float(np.sum(np.asarray(pairs.length))),
+              "pair_length_sum_polished": float(np.sum(np.asarray(new.length)))}
+    if args.peer_repeats:
+        t0 = time.perf_counter()
+        old, oinfo = polish(prob, pairs, **PEER)
+        jax.block_until_ready(old.length)
+        t_peer_first = time.perf_counter() - t0
+        peer = lambda: polish(prob, pairs, **PEER)[0].length
+        t_peer, ts_peer = _median_time(peer, args.peer_repeats)
+        timing |= {"peer": PEER, "peer_median_s": t_peer, "peer_runs": ts_peer,
+                   "peer_first_call_s": t_peer_first, "speedup_vs_peer": t_peer / t_po,
+                   "peer_pairs_replaced": int(np.asarray(oinfo.accepted).sum()),
+                   "pair_length_sum_peer": float(np.sum(np.asarray(old.length)))}
     print(json.dumps(timing))
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": rows, "timing": timing}, indent=1))

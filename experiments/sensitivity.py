@@ -7,12 +7,14 @@ radar's top, so the route passes beside it). `fdsjax.solve_pairs` then `fdsjax.p
 the shortest flyable route (the polish runs in float64 here). At that route the radar is the
 active constraint g = R - (closest approach of the flown polyline to the centre) = 0, so the
 sensitivity of the polished length L* to the radar's parameters theta = (x, y, z, R) is
-lam * dg/dtheta, lam the KKT multiplier (grad L = -lam grad g in the key points). Every piece
+sum_s lam_s dg_s/dtheta over the segments s that touch the radar (within ACTIVE_KM), lam_s
+their KKT multipliers (grad L = -sum_s lam_s grad g_s in the key points, non-negative
+least squares). Every piece
 is a ``jax.grad`` of pure functions with the radar's centre and radius as pytree leaves of the
 `PairsProblem` (L: `fdsjax.polish_cost` with mu = 0, the flown length). Two checks, written to
 results.md:
 
-* against central finite differences of lam * g at the same key points (float64, step
+* against central finite differences of sum_s lam_s g_s at the same key points (float64, step
   1e-6 km): the derivative itself;
 * the gradient against central finite differences of the re-polished length (the radar moved
   by +-h, the route polished again from the same DE route, all 8 in one vmapped call): the
@@ -34,12 +36,14 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
+from scipy.optimize import nnls
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
 import fdsjax  # noqa: E402
 
+ACTIVE_KM = 5e-3  # segments this close to the radar's boundary (beside the closest) are active
 RADAR = ([50.0, 33.0, 0.0], 12.0)  # centre (km), radius (km): 3 km off the straight line
 
 
@@ -116,9 +120,12 @@ def main(argv=None) -> dict:
                                     pairs.control_points[0, 0, -1:]])
             return prob.report_basis @ ctrl
 
+        def gaps(kp, theta):
+            """g_s = R - (distance of segment s of the flown polyline to the centre); <= 0 outside."""
+            return theta[3] - _segment_distance(theta[:3], flight(kp))
+
         def gap(kp, theta):
-            """g = R - (closest approach of the flown polyline to the centre); <= 0 outside."""
-            return theta[3] - jnp.min(_segment_distance(theta[:3], flight(kp)))
+            return jnp.max(gaps(kp, theta))
 
         def over(kp):
             """The ceiling's constraint: highest point of the route - the key-point cap."""
@@ -126,23 +133,35 @@ def main(argv=None) -> dict:
 
         theta0 = jnp.concatenate([c0, r0[None]])
         g_len = jax.grad(flown)(kp).ravel()
-        g_gap_x, g_gap_t = jax.jit(jax.grad(gap, argnums=(0, 1)))(kp, theta0)
+        # A route that bends around the radar touches it along an arc: every segment within
+        # ACTIVE_KM of the boundary is an active constraint with its own multiplier.
+        g_all = np.asarray(gaps(kp, theta0))
+        active = np.flatnonzero(g_all > g_all.max() - ACTIVE_KM)
+        jx = jax.jacobian(gaps, argnums=0)(kp, theta0).reshape(g_all.size, -1)[active]
+        jt = np.asarray(jax.jacobian(gaps, argnums=1)(kp, theta0))[active]
         g_over = jax.grad(over)(kp).ravel()
         ceiling_active = bool(abs(float(over(kp))) < 1e-3)
-        # KKT at the polished route: grad L = -(lam grad g + nu grad over) (least squares, the
-        # ceiling only where it is active); the ceiling does not move with the radar, so
-        # dL*/dtheta = lam dg/dtheta.
-        A = jnp.stack([g_gap_x.ravel()] + ([g_over] if ceiling_active else []), axis=1)
-        mult = jnp.linalg.lstsq(A, -g_len)[0]
-        lam = float(mult[0])
+        # KKT at the polished route: grad L = -(sum_s lam_s grad g_s + nu grad over) (least
+        # squares; the ceiling only where active); the ceiling does not move with the radar,
+        # so dL*/dtheta = sum_s lam_s dg_s/dtheta.
+        A = jnp.concatenate([jx.T] + ([g_over[:, None]] if ceiling_active else []), axis=1)
+        # Non-negative least squares: contact multipliers are >= 0, and the contacts along an
+        # arc are nearly dependent (plain least squares gives large multipliers of both signs).
+        mult = jnp.asarray(nnls(np.asarray(A), -np.asarray(g_len))[0])
+        lams = np.asarray(mult[: active.size])
+        lam = float(lams.sum())
         kkt_residual = float(jnp.linalg.norm(g_len + A @ mult) / jnp.linalg.norm(g_len))
-        grad = lam * np.asarray(g_gap_t)
+        grad = lams @ jt
         gap0 = float(gap(kp, theta0))
         eye = np.eye(4)
         eps = 1e-6
-        fgap = jax.jit(jax.vmap(gap, in_axes=(None, 0)))
-        fd_gap = (np.asarray(fgap(kp, theta0 + eps * eye)) - np.asarray(fgap(kp, theta0 - eps * eye))) / (2 * eps)
-        fd_cost = lam * fd_gap
+        fgaps = jax.jit(jax.vmap(gaps, in_axes=(None, 0)))
+        fd_jt = ((np.asarray(fgaps(kp, theta0 + eps * eye))
+                  - np.asarray(fgaps(kp, theta0 - eps * eye)))[:, active] / (2 * eps)).T
+        fd_cost = lams @ fd_jt
+        # The derivative itself, per active segment: dg_s/dtheta by jax.jacobian against FD.
+        jac_err = (np.abs(jt - fd_jt).max(axis=0)
+                   / np.maximum(np.abs(fd_jt).max(axis=0), 1e-12))
         # The optimum moved: re-polish with the radar shifted by +-h in x, y, z, R and at a few
         # radii, all in one vmapped call.
         radii = np.asarray(r0) + np.linspace(-1.0, 1.0, 5)
@@ -159,14 +178,14 @@ def main(argv=None) -> dict:
         traj = np.asarray(traj)
 
     names = ["x", "y", "z", "R"]
-    err_cost = np.abs(grad - fd_cost) / np.maximum(np.abs(fd_cost), 1e-3)
+    err_cost = jac_err
     err_opt = np.abs(grad - fd_opt) / np.maximum(np.abs(fd_opt), 1e-2)
     data = dict(
         machine=m, quick=args.quick, population=pop, generations=gens, polish_steps=steps,
         radar_center=RADAR[0], radar_radius=RADAR[1], de_length_km=float(de.length[0, 0]),
         polished_length_km=float(length), gradient=dict(zip(names, grad.tolist())),
         fd_same_key_points=dict(zip(names, fd_cost.tolist())), fd_step_km=eps,
-        multiplier=lam, ceiling_active=ceiling_active, kkt_residual=kkt_residual, radar_gap_km=gap0,
+        multipliers=lams, multiplier=lam, active_segments=int(active.size), ceiling_active=ceiling_active, kkt_residual=kkt_residual, radar_gap_km=gap0,
         fd_repolished=dict(zip(names, fd_opt.tolist())), fd_repolish_step_km=h_move,
         repolish_accepted=accs.tolist(), rel_err_same_key_points=dict(zip(names, err_cost.tolist())),
         rel_err_repolished=dict(zip(names, err_opt.tolist())),
@@ -182,16 +201,17 @@ def main(argv=None) -> dict:
         f"radius {RADAR[1]} km; key points capped at 3 km, so the route passes beside it. "
         f"DE (ADEA, population {pop}, {gens} generations): {float(de.length[0, 0]):.4f} km; "
         f"polished (float64, {steps} steps): {float(length):.4f} km.", "",
-        "d length / d radar parameter (km per km) of the polished route: λ · ∂g/∂θ, with g = R − "
-        "(closest approach of the flown polyline to the radar's centre) and λ the KKT multiplier "
-        "of the radar constraint (∇L = −λ ∇g at the polished key points, least squares), every "
-        "gradient by `jax.grad` (L: `fdsjax.polish_cost` with mu = 0, the flown length). "
-        f"λ = {lam:.4f} (the ceiling of the key points {'active, in the KKT system' if ceiling_active else 'inactive'}), KKT residual |∇L + λ∇g| / |∇L| = {kkt_residual:.1e}, route "
-        f"{-gap0 * 1000:.2f} m outside the radar. Checked against central differences of λ·g "
+        "d length / d radar parameter (km per km) of the polished route: Σ_s λ_s ∂g_s/∂θ, with "
+        "g_s = R − (distance of segment s of the flown polyline to the radar's centre) for the "
+        f"{active.size} segments within {ACTIVE_KM * 1000:g} m of the boundary (the route bends "
+        "around it) and λ_s their KKT multipliers (∇L = −Σ λ_s ∇g_s at the polished key points, "
+        "non-negative least squares), every gradient by `jax.grad` (L: `fdsjax.polish_cost` with mu = 0, "
+        f"the flown length). Σ λ_s = {lam:.4f} (the ceiling of the key points {'active, in the KKT system' if ceiling_active else 'inactive'}), KKT residual |∇L + λ∇g| / |∇L| = {kkt_residual:.1e}, route "
+        f"{-gap0 * 1000:.2f} m outside the radar. Checked against central differences of every g_s "
         f"at the same key points (step {eps:g} km) and of the re-polished length (radar moved "
         f"by ±{h_move} km, the route polished again from the same DE route).", "",
-        C.md_table(["radar parameter", "jax.grad", "FD, same key points", "rel. err",
-                    "FD, re-polished", "rel. err"], rows), "",
+        C.md_table(["radar parameter", "Σ λ_s ∂g_s/∂θ (jax.grad)", "Σ λ_s × FD of g_s",
+                    "∂g_s/∂θ: jax vs FD, max rel. err", "FD, re-polished", "rel. err"], rows), "",
         f"Re-polished routes accepted: {int(accs.sum())} of {accs.size}. Times: DE "
         f"{t_de:.1f} s (with compile), first polish {t_polish:.1f} s (with compile), the 13 "
         f"re-polishes (8 differences, 5 radii) in one vmapped call {t_fd:.1f} s (with compile).", "",

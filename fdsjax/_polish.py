@@ -59,6 +59,7 @@ import optax
 from jaxtyping import Array, Bool, Float
 
 from ._contract import ANGLE_TOL_DEG, REL_TOL
+from ._xla import filter_jit
 from ._domain import control_points, turn_cosines
 from ._pairs import PairsProblem, PairsSolution, pair_domains
 from ._path_cost import path_terms
@@ -304,7 +305,7 @@ def _checks(kp, dom, basis, terrain, threats, c_req, cos_lim_deg, max_agl):
     return ok, length, ctrl, traj, worst
 
 
-@eqx.filter_jit
+@filter_jit
 def polish(
     problem: PairsProblem,
     pairs: PairsSolution,
