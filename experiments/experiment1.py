@@ -94,6 +94,27 @@ def run_way(s, res, reps, gens, solver, label):
     return label, rows, raw
 
 
+def growth_note(s, raw: dict) -> str:
+    """Why few copies are feasible with domain growth: each run re-searches only the
+    `growth_batch` infeasible copies of lowest fitness (fdsjax._pairs), so at most b of Re."""
+    from fdsjax._pairs import _growth_slots
+
+    base = fdsjax.PairsProblem.from_scenario(s)
+    parts = []
+    for re, r in raw.items():
+        b = _growth_slots(tile(base, int(re)))[1]
+        flown = 100 * float(np.mean(r["feasible_flown"]))
+        parts.append(f"Re = {re}: {b} of {re} copies re-searched, {flown:.0f}% feasible "
+                     f"(at most {100 * b / int(re):.0f}%)")
+    return ("- With domain growth, each run re-searches only its `growth_batch` infeasible copies "
+            "of lowest fitness in the wider rungs; the batch is the one computed for the "
+            "scenario's single pair (`tile` copies the pair, not the batch size), so one copy per "
+            "run: " + "; ".join(parts)
+            + ". Where the share equals its bound, every re-searched copy became feasible; the "
+            "pair planned alone (`fdsjax run` with domain growth on, tests/test_growth.py) "
+            "plans feasibly too.")
+
+
 def figures(s, out: Path, raw: dict) -> list[str]:
     import matplotlib.pyplot as plt
 
@@ -177,8 +198,11 @@ def main(argv=None) -> None:
            "feasible key points cuts a threat or the terrain: with the paper's Pa = [10, 10, 5] "
            "every box lies along the straight U1 -> T1 line; the key points can sit outside every "
            "threat while the spline between them still cuts one (issue 5's domain growth widens "
-           "the boxes where that happens).", "",
-           C.machine_line(m), ""]
+           "the boxes where that happens)."]
+    grown = [label for label, sc in ways if sc.planner.domain_growth]
+    if grown:
+        md += [growth_note(s, raw[grown[0]])]
+    md += ["", C.machine_line(m), ""]
     out.mkdir(parents=True, exist_ok=True)
     md += ["Figures: " + ", ".join(f"![{n}]({n})" for n in figures(s, out, raw))]
     C.write_results(out, "\n".join(md) + "\n", data)
