@@ -532,9 +532,18 @@ def _separation(problem: AssignProblem, perm, sched: Schedule, with_time: bool =
     if n < 2:
         return jnp.zeros((n, n), bool), jnp.full((n, n), jnp.inf, dtype), jnp.zeros((n, n), dtype)
     times = _lattice(problem, sched)
-    idx = jnp.arange(n)
-    pos = _positions(problem, perm, sched, times, idx)
-    lo, hi, r_lo, r_hi = _ends(problem, perm, sched, idx, idx)
+    w, arr = sched.wait, sched.arrival
+    lo = jnp.maximum(w[:, None], w[None, :])
+    hi = jnp.minimum(arr[:, None], arr[None, :])
+    # Every UAV at the lattice instants and at its interval ends with every other UAV: one
+    # batched lookup on its own route ([N, T + 2N] instants).
+    nt = times.shape[0]
+    q = jnp.concatenate([jnp.broadcast_to(times, (n, nt)), lo, hi], axis=1)
+    pts = _uav_points(problem, perm, sched, jnp.arange(n), q)  # [N, T + 2N, 3]
+    pos = jnp.transpose(pts[:, :nt], (1, 2, 0))  # [T, 3, N]
+    e_lo, e_hi = pts[:, nt:nt + n], pts[:, nt + n:]  # [N, N, 3]: i at lo_ij, hi_ij
+    r_lo = jnp.moveaxis(e_lo - jnp.swapaxes(e_lo, 0, 1), -1, 0)
+    r_hi = jnp.moveaxis(e_hi - jnp.swapaxes(e_hi, 0, 1), -1, 0)
     iu, ju = (jnp.asarray(x) for x in np.triu_indices(n, 1))
     sq, when = _cpa(times, pos, iu, ju, r_lo[:, iu, ju], r_hi[:, iu, ju], lo[iu, ju], hi[iu, ju],
                     with_time)
@@ -895,20 +904,31 @@ def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int):
     return f, b, i
 
 
-def _local_search(problem: AssignProblem, perm, rounds: int, chunk: int = 64,
-                  max_candidates: int = 4096):
+def _light(p: AssignProblem, perm):
+    """``(total, schedule, pair distances)`` of ``perm``: what a local-search round needs."""
+    sched = schedule(p, perm)
+    base = _base(p, perm, sched)
+    viol, dist, _ = _separation(p, perm, sched, with_time=False)
+    count = base.count + jnp.sum(jnp.triu(viol, 1), dtype=jnp.int32)
+    return _total(p, base, sched, count), sched, dist
+
+
+def _local_search_perm(problem: AssignProblem, perm, rounds: int, chunk: int = 64,
+                       max_candidates: int = 4096):
     """Best-improvement local search over swaps and 3-rotations, at most ``rounds`` moves.
 
     Each round bounds every move by Eq. (11) without separation (:func:`_bound`, cheap and
     vectorised), then scores moves exactly in increasing order of that bound, re-computing
     only the moved UAVs' separation rows (:func:`_rows_total`), until the bound exceeds the
     best total found or ``max_candidates`` moves were scored. The best move is re-scored in
-    full and taken if it lowers the total. Returns ``(result, moves_taken)``.
+    full and taken if it lowers the total. Returns ``(perm, moves_taken)`` (the caller scores
+    the result, so a stage that runs several methods evaluates them all in one batch).
     """
     p = problem
     n = p.n
+    perm = jnp.asarray(perm, jnp.int32)
     if n < 2 or rounds == 0:
-        return _evaluate(p, perm), jnp.array(0)
+        return perm, jnp.array(0)
     moves = jax.lax.optimization_barrier(jnp.asarray(_moves(n)))
     k = moves.shape[0]
     kmax = min(n, 3 + p.order.shape[0])
@@ -917,33 +937,37 @@ def _local_search(problem: AssignProblem, perm, rounds: int, chunk: int = 64,
     bound = jax.vmap(lambda q: _bound(p, q))
 
     def cond(c):
-        r, _, improved = c
-        return (r < rounds) & improved
+        return (c[0] < rounds) & c[-1]
 
     def body(c):
-        r, res, _ = c
-        q = res.perm
+        r, q, total, sched, dist, _ = c
         cands = q[moves]
         if k > 8192:  # bound memory: K x N x 6 values per candidate
             lb = jax.lax.map(lambda x: _bound(p, x), cands, batch_size=2048)
         else:
             lb = bound(cands)
-        sched = Schedule(res.speed, res.wait, res.flight_time, res.arrival)
-        dist = res.violations.pair_distance
         pos = _positions(p, q, sched, _lattice(p, sched), jnp.arange(n))
 
         def score(ids):
             return jax.vmap(lambda x: _rows_total(p, x, q, sched, dist, pos, kmax))(cands[ids])
 
-        _, b, _ = _branch_and_bound(lb, score, res.total, jnp.array(k), chunk, max_chunks)
-        new = _evaluate(p, cands[jnp.minimum(b, k - 1)])
-        better = (b < k) & (new.total < res.total)
-        res = jax.tree_util.tree_map(lambda a, o: jnp.where(better, a, o), new, res)
-        return r + better.astype(r.dtype), res, better
+        _, b, _ = _branch_and_bound(lb, score, total, jnp.array(k), chunk, max_chunks)
+        new = cands[jnp.minimum(b, k - 1)]
+        new_total, new_sched, new_dist = _light(p, new)
+        better = (b < k) & (new_total < total)
+        pick = functools.partial(jax.tree_util.tree_map, lambda x, y: jnp.where(better, x, y))
+        return (r + better.astype(r.dtype), pick(new, q), pick(new_total, total),
+                pick(new_sched, sched), pick(new_dist, dist), better)
 
-    init = (jnp.array(0), _evaluate(p, perm), jnp.array(True))
-    r, res, _ = jax.lax.while_loop(cond, body, init)
-    return res, r
+    init = (jnp.array(0), perm, *_light(p, perm), jnp.array(True))
+    out = jax.lax.while_loop(cond, body, init)
+    return out[1], out[0]
+
+
+def _local_search(problem: AssignProblem, perm, rounds: int, **kw):
+    """:func:`_local_search_perm`, its result scored: ``(AssignResult, moves_taken)``."""
+    q, r = _local_search_perm(problem, perm, rounds, **kw)
+    return _evaluate(problem, q), r
 
 
 def improve_assignment(
@@ -1054,6 +1078,16 @@ def solve_assignment(
     return _finish(problem, sol.best_x, int(polish)), sol.history
 
 
+def _de_perm(problem: AssignProblem, solver: AbstractSolver, key, generations: int, seed=None):
+    """:func:`solve_assignment`'s DE (Rule 2 write-back, duplicates redrawn, optional seed),
+    unscored: ``(best permutation, history)``; ``N >= 2``."""
+    n = problem.n
+    lower, upper = code_bounds(n)
+    run = _RuleTwo(solver, n, max(1, solver.population // 5), seed)
+    sol = solve(run, Problem(_fitness, lower, upper, problem), key=key, generations=generations)
+    return decode(sol.best_x, n), sol.history
+
+
 # --------------------------------------------------------------------------- seed and bound
 
 
@@ -1111,7 +1145,8 @@ def _permutation_table(n: int) -> np.ndarray:
     return table
 
 
-def _exact(problem: AssignProblem, table, chunk: int):
+def _exact_perm(problem: AssignProblem, table, chunk: int):
+    """The optimal permutation of ``table`` (branch and bound, see :func:`exact_assignment`)."""
     # Not a foldable constant even when this runs inside a caller's jit: XLA would otherwise
     # spend minutes constant-folding the N! table's argsorts.
     table = jax.lax.optimization_barrier(table)
@@ -1122,7 +1157,11 @@ def _exact(problem: AssignProblem, table, chunk: int):
         lb, lambda ids: score(table[ids]), jnp.array(jnp.inf, lb.dtype), jnp.array(k),
         min(chunk, k), -(-k // min(chunk, k))
     )
-    return _evaluate(problem, table[jnp.minimum(b, k - 1)])
+    return table[jnp.minimum(b, k - 1)]
+
+
+def _exact(problem: AssignProblem, table, chunk: int):
+    return _evaluate(problem, _exact_perm(problem, table, chunk))
 
 
 _exact_jit = eqx.filter_jit(_exact)

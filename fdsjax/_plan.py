@@ -28,16 +28,19 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._cache import compile_stage
+from ._xla import filter_jit
 from ._assign import (
     EXACT_MAX_N,
     AssignProblem,
     AssignResult,
+    _de_perm,
+    _evaluate,
+    _exact_perm,
+    _local_search_perm,
+    _permutation_table,
     assignment_seed,
     evaluate_assignment,
-    exact_assignment,
-    improve_assignment,
     list_violations,
-    solve_assignment,
 )
 from ._contract import SCHEMA, length_slack
 from ._de import ADEA
@@ -139,35 +142,42 @@ def assign_problem(scenario, pairs: PairsSolution, *, n_time: int = 128) -> Assi
 METHODS = ("exact", "de_local_search", "local_search", "de", "seed")
 
 
-@eqx.filter_jit
+@filter_jit
 def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact: bool):
     """Every assignment method in one compiled stage; the best total wins.
 
     With ``polish > 0``: seed (the LSA seed as is), de (the permutation DE seeded with it),
     local_search and de_local_search (local search from the seed and from the DE's best; one
     vmapped search, so it is compiled once). With ``polish == 0``, the paper's search alone:
-    de unseeded, nothing else. exact: branch-and-bound enumeration (N <= 8), either way.
+    de unseeded, nothing else. exact: branch-and-bound enumeration (N <= 8), either way. The
+    methods return permutations; all are scored in one batched Eq. (11) evaluation (one
+    compiled copy instead of one per method).
     """
+    n = aprob.n
     local = polish > 0
-    de, hist = solve_assignment(aprob, solver, key=key, generations=generations,
-                                seed=seed if local else None)
-    res = {"de": de}
+    if n < 2:
+        perms = {"de": jnp.zeros(1, jnp.int32)}
+        hist = None
+    else:
+        de, hist = _de_perm(aprob, solver, key, generations, seed if local else None)
+        perms = {"de": de}
     if local:
-        starts = jnp.stack([seed, de.perm])
-        ls = jax.vmap(lambda q: improve_assignment(aprob, q, rounds=polish))(starts)
-        res["seed"] = evaluate_assignment(aprob, seed)
-        res["local_search"] = jax.tree_util.tree_map(lambda x: x[0], ls)
-        res["de_local_search"] = jax.tree_util.tree_map(lambda x: x[1], ls)
+        perms["seed"] = seed
+        if n >= 2:
+            ls, _ = jax.vmap(lambda q: _local_search_perm(aprob, q, polish))(jnp.stack([seed, de]))
+            perms["local_search"], perms["de_local_search"] = ls[0], ls[1]
     if exact:
-        res["exact"] = exact_assignment(aprob)
-    names = [m for m in METHODS if m in res]
-    totals = jnp.stack([res[m].total for m in names])
-    best = jnp.argmin(totals)  # first minimum: the earlier method in METHODS wins ties
-    perm = jnp.stack([res[m].perm for m in names])[best]
-    return perm, best, res, hist
+        perms["exact"] = _exact_perm(aprob, jnp.asarray(_permutation_table(n)), 256)
+    names = [m for m in METHODS if m in perms]
+    batch = jax.vmap(lambda q: _evaluate(aprob, q))(jnp.stack([perms[m] for m in names]))
+    res = {m: jax.tree_util.tree_map(lambda x, i=i: x[i], batch) for i, m in enumerate(names)}
+    if hist is None:
+        hist = jnp.full(generations, res["de"].total)
+    best = jnp.argmin(batch.total)  # first minimum: the earlier method in METHODS wins ties
+    return batch.perm[best], best, res, hist
 
 
-@eqx.filter_jit
+@filter_jit
 def _check(check_problem: AssignProblem, pairs: PairsSolution, perm, threats):
     """Re-score the chosen assignment on the fine grid and gather its routes' checks."""
     result = evaluate_assignment(check_problem, perm)
