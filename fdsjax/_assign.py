@@ -994,9 +994,8 @@ def _improve_jit(problem, perm, rounds: int):
     return _local_search(problem, perm, rounds)[0]
 
 
-@functools.partial(eqx.filter_jit)
-def _finish(problem: AssignProblem, best_x, polish: int):
-    perm = decode(best_x, problem.n)
+@eqx.filter_jit
+def _finish(problem: AssignProblem, perm, polish: int):
     return _local_search(problem, perm, polish)[0]
 
 
@@ -1065,25 +1064,21 @@ def solve_assignment(
             raise ValueError(f"generations must be an int >= 1, got {generations!r}")
         result = evaluate_assignment(problem, jnp.zeros(1, jnp.int32))
         return result, jnp.full(int(generations), result.total)
-    lower, upper = code_bounds(n)
-    de_problem = Problem(_fitness, lower, upper, problem)
-    if write_back:
-        most = max(1, solver.population // 5) if redraw else 0
-        run = _RuleTwo(solver, n, most, seed)
-    else:
-        if seed is not None or redraw:
-            raise ValueError("seed and redraw need write_back=True (they act on corrected codes)")
-        run = solver
-    sol = solve(run, de_problem, key=key, generations=generations)
-    return _finish(problem, sol.best_x, int(polish)), sol.history
+    if not write_back and (seed is not None or redraw):
+        raise ValueError("seed and redraw need write_back=True (they act on corrected codes)")
+    perm, history = _de_perm(problem, solver, key, generations, seed, write_back=write_back,
+                             redraw=redraw)
+    return _finish(problem, perm, int(polish)), history
 
 
-def _de_perm(problem: AssignProblem, solver: AbstractSolver, key, generations: int, seed=None):
+def _de_perm(problem: AssignProblem, solver: AbstractSolver, key, generations: int, seed=None,
+             *, write_back: bool = True, redraw: bool = True):
     """:func:`solve_assignment`'s DE (Rule 2 write-back, duplicates redrawn, optional seed),
     unscored: ``(best permutation, history)``; ``N >= 2``."""
     n = problem.n
     lower, upper = code_bounds(n)
-    run = _RuleTwo(solver, n, max(1, solver.population // 5), seed)
+    run = (_RuleTwo(solver, n, max(1, solver.population // 5) if redraw else 0, seed)
+           if write_back else solver)
     sol = solve(run, Problem(_fitness, lower, upper, problem), key=key, generations=generations)
     return decode(sol.best_x, n), sol.history
 
