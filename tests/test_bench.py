@@ -7,15 +7,13 @@ import json
 from pathlib import Path
 
 import pytest
+from _load import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("fdsjax_bench", ROOT / "benchmarks" / "bench.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("fdsjax_bench", "benchmarks/bench.py")
 
 
 @pytest.mark.slow

@@ -1,20 +1,17 @@
 """`.ci/run` runs README.md's two commands verbatim: the extraction and the exit codes."""
 
-import importlib.util
 import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
+from _load import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("readme_commands", ROOT / ".ci" / "readme_commands.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("readme_commands", ".ci/readme_commands.py")
 
 
 def test_the_readme_commands_are_the_ones_shown():
@@ -66,7 +63,7 @@ def test_ci_run_propagates_exit_codes(tmp_path, test_cmd, expected):
     subprocess.run([*git, "-C", str(repo), "add", "-A"], check=True)
     subprocess.run([*git, "-C", str(repo), "commit", "-qm", "x"], check=True)
     (repo / ".venv").write_text("the developer's venv: .ci/run must not touch it")
-    r = subprocess.run([str(repo / ".ci" / "run")], capture_output=True, text=True)
+    r = subprocess.run([str(repo / ".ci" / "run")], check=False, capture_output=True, text=True)
     assert r.returncode == expected, r.stdout + r.stderr
     # Each command ran in its own clone: neither saw the other's (or the developer's) .venv.
     assert ("main-ran" in r.stdout) == (expected == 0)
