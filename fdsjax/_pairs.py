@@ -160,7 +160,10 @@ class PairsProblem(eqx.Module):
             n_candidates=p.candidates,
             full_space=domain == "full",
             domain_growth=bool(growth) and domain != "full",
-            growth_batch=min(n_pairs, max(4, n_pairs // 4)),
+            # max(4, pairs / 4), but at most the pairs whose rungs fill ONE growth stage
+            # of max(pairs, rungs) slots (so a plan's growth costs one extra DE at most).
+            growth_batch=max(1, min(n_pairs, max(4, n_pairs // 4),
+                                    max(n_pairs, len(GROWTH_LADDER)) // len(GROWTH_LADDER))),
         )
 
     @property
@@ -271,22 +274,25 @@ def _take(tree, idx):
 
 
 def _growth_slots(problem: PairsProblem) -> tuple[int, int]:
-    """(DE problems per stage, pairs re-searched per growth stage), both static."""
+    """(DE problems per stage, pairs re-searched in the growth rungs), both static. The
+    b·G rung searches run in ceil(b·G / slots) stages of `slots` DE problems each."""
     p, g = problem.n_uavs * problem.n_targets, problem.growth.shape[0]
     slots = max(p, g)
-    return slots, max(1, min(p, slots // g, problem.growth_batch))
+    return slots, max(1, min(p, problem.growth_batch))
 
 
 def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generations: int):
-    """Stage 0: every pair in its own domain; stage 1 (only if a pair is infeasible): the
+    """Stage 0: every pair in its own domain; then (only if a pair is infeasible) the
     `growth_batch` infeasible pairs of lowest fitness in every rung of the ladder.
 
-    Both stages run the same vmapped DE over the same number of slots inside one
-    `lax.while_loop`, so the DE is traced and compiled once; the loop stops after stage 0
-    when every pair is feasible. Each re-searched pair keeps the shortest feasible path
-    among its rungs' (its own when none is feasible): a pair costs the plan (Eq. 11) its
-    length and its length / speed, while the search's fitness (Algorithm 1 on key points)
-    can favour a wider rung's longer route.
+    Every stage runs the same vmapped DE over the same number of slots inside one
+    `lax.while_loop`, so the DE is traced and compiled once. The b·G rung searches fill
+    ceil(b·G / slots) growth stages, pair-major; the loop stops after stage 0 when every
+    pair is feasible, and after the last stage holding a rung of a pair still infeasible
+    after stage 0. Each re-searched pair keeps the shortest feasible path among its rungs'
+    (its own when none is feasible): a pair costs the plan (Eq. 11) its length and its
+    length / speed, while the search's fitness (Algorithm 1 on key points) can favour a
+    wider rung's longer route.
     """
     p = flat.start.shape[0]
     g = problem.growth.shape[0]
@@ -296,48 +302,55 @@ def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generat
     owner0 = jnp.where(jnp.arange(slots) < p, jnp.arange(slots), -1)
     keys0 = jax.vmap(lambda i: jr.fold_in(key, i))(jnp.arange(slots))
     gkey = jr.fold_in(key, p)
-    keys1 = jax.vmap(lambda i: jr.fold_in(gkey, i))(jnp.arange(slots))
     shape = jax.eval_shape(lambda: _search(problem, solver, doms0, keys0, generations))
     best = jax.tree_util.tree_map(lambda x: jnp.zeros((p,) + x.shape[1:], x.dtype), shape)
     rung0 = jnp.zeros((slots,), jnp.int32)
+    q = jnp.arange(slots)
 
     def body(carry):
-        stage, doms, owner, rung_of, best, rung = carry
+        stage, doms, owner, rung_of, best, rung, sel, k = carry
+        # Stage s >= 1 runs rung searches (s - 1)·slots ... s·slots - 1.
+        keys1 = jax.vmap(lambda i: jr.fold_in(gkey, i))((stage - 1) * slots + q)
         res = _search(problem, solver, doms, jnp.where(stage == 0, keys0, keys1), generations)
         rep = res[2]
         # Among rungs, the shortest feasible path: the pair enters Eq. (11) by its length.
         score = jnp.where(rep.feasible, rep.length, jnp.inf)
-        # Stage 0: slot q < p is pair q. Stage 1: the shortest feasible rung of each pair.
+        # Stage 0: slot q < p is pair q. Later: the shortest feasible rung of each pair
+        # (owners are only pairs infeasible after stage 0).
         mine = owner[None, :] == jnp.arange(p)[:, None]  # [p, slots]
         pick = jnp.argmin(jnp.where(mine, score[None, :], jnp.inf), axis=1)
         cand = score[pick]
         cur = jnp.where(best[2].feasible, best[2].length, jnp.inf)
-        better = jnp.any(mine, axis=1) & (cand < cur) & ~best[2].feasible
+        better = jnp.any(mine, axis=1) & (cand < cur)
         take = jnp.where(stage == 0, jnp.arange(p), pick)
         use = (stage == 0) | better
         new = _take(res, take)
         best = jax.tree_util.tree_map(
             lambda o, n: jnp.where(use.reshape((p,) + (1,) * (o.ndim - 1)), n, o), best, new)
         rung = jnp.where(use, rung_of[take], rung)
-        # The next stage: rungs of the b infeasible pairs of lowest fitness.
-        sel = jnp.argsort(jnp.where(best[2].feasible, jnp.inf, best[2].fitness))[:b]
-        rd = jax.vmap(lambda u, t: jax.vmap(lambda m: _domain(problem, u, t, problem.pa * m))(
-            problem.growth))(flat.start[sel], flat.target[sel])
-        rd = jax.tree_util.tree_map(lambda x: x.reshape((b * g,) + x.shape[2:]), rd)
-        fill = jnp.minimum(jnp.arange(slots), b * g - 1)
-        doms = _take(rd, fill)
-        q = jnp.arange(slots)
-        owner = jnp.where(q < b * g, sel[jnp.minimum(q // g, b - 1)], -1)
-        owner = jnp.where(best[2].feasible[jnp.maximum(owner, 0)], -1, owner)
-        rung_of = (q % g + 1).astype(jnp.int32)
-        return stage + 1, doms, owner, rung_of, best, rung
+        # After stage 0: the b infeasible pairs of lowest fitness; the first k of them are
+        # infeasible (feasible pairs sort last).
+        sel = jnp.where(stage == 0,
+                        jnp.argsort(jnp.where(best[2].feasible, jnp.inf, best[2].fitness))[:b], sel)
+        k = jnp.where(stage == 0, jnp.sum(~best[2].feasible[sel]), k)
+        # The next stage's rungs: searches stage·slots + q of the pair-major b·G list.
+        idx = jnp.minimum(stage * slots + q, b * g - 1)
+        pair = sel[idx // g]
+        mult = problem.growth[idx % g]
+        doms = jax.vmap(lambda u, t, m: _domain(problem, u, t, problem.pa * m))(
+            flat.start[pair], flat.target[pair], mult)
+        owner = jnp.where((stage * slots + q < b * g) & (idx // g < k), pair, -1)
+        rung_of = (idx % g + 1).astype(jnp.int32)
+        return stage + 1, doms, owner, rung_of, best, rung, sel, k
 
     def cond(carry):
-        stage, best = carry[0], carry[4]
-        return (stage == 0) | ((stage == 1) & ~jnp.all(best[2].feasible))
+        # Stage s >= 1 is needed while it holds a rung of one of the k pairs.
+        stage, k = carry[0], carry[7]
+        return (stage == 0) | ((stage - 1) * slots < k * g)
 
-    init = (jnp.int32(0), doms0, owner0, rung0, best, jnp.zeros((p,), jnp.int32))
-    *_, best, rung = jax.lax.while_loop(cond, body, init)
+    init = (jnp.int32(0), doms0, owner0, rung0, best, jnp.zeros((p,), jnp.int32),
+            jnp.zeros((b,), jnp.int32), jnp.int32(0))
+    *_, best, rung, _, _ = jax.lax.while_loop(cond, body, init)
     return best + (rung,)
 
 

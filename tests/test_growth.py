@@ -165,3 +165,54 @@ def test_growth_leaves_feasible_pairs_alone_and_keeps_shapes():
     np.testing.assert_array_equal(np.asarray(on.genes), np.asarray(off.genes))
     assert on.trajectory.shape == off.trajectory.shape == (1, 1, 200, 3)
     assert jnp.asarray(GROWTH_LADDER).shape[1] == 3
+
+
+def test_growth_batch_beyond_one_stage_re_searches_every_pair_in_every_rung():
+    """growth_batch = all 4 pairs: 4 x 3 rung searches in 3 stages of 4 slots. Each pair's
+    result is the shortest feasible of its own rung searches, recomputed here one by one
+    with `_search` on the same domains and keys (fold_in(fold_in(key, p), pair * G + rung))."""
+    import dataclasses
+
+    import equinox as eqx
+    import jax
+
+    from fdsjax._pairs import _domain, _growth_slots, _search
+
+    s = fdsjax.load_scenario(ROOT / "configs" / "experiment1.toml")
+    s = dataclasses.replace(s, planner=dataclasses.replace(
+        s.planner, population=10, generations=6, key_points=2, candidates=2, samples=8))
+    base = PairsProblem.from_scenario(s, domain_growth=True)
+    re, g = 4, len(GROWTH_LADDER)
+    prob = eqx.tree_at(lambda p: (p.starts, p.vmax), base,
+                       (jnp.repeat(base.starts, re, 0), jnp.repeat(base.vmax, re)))
+    assert _growth_slots(prob)[1] == 1  # the default: one stage of rungs
+    prob = dataclasses.replace(prob, growth_batch=re)
+    assert _growth_slots(prob) == (re, re)
+    solver = ADEA(population=10, groups=5)
+    key = jr.key(3)
+    on = solve_pairs(prob, solver, key=key, generations=6)
+    off = solve_pairs(dataclasses.replace(prob, domain_growth=False), solver, key=key, generations=6)
+    # Reference: stage 0 is the plain search; every pair infeasible there gets its 3 rungs.
+    doms = [_domain(prob, prob.starts[i], prob.targets[0], prob.pa * jnp.asarray(m))
+            for i in range(re) for m in GROWTH_LADDER]
+    flat = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *doms)
+    gkey = jr.fold_in(key, re)
+    keys = jax.vmap(lambda i: jr.fold_in(gkey, i))(jnp.arange(re * g))
+    rep = jax.jit(lambda f, k: _search(prob, solver, f, k, 6)[2])(flat, keys)
+    feas0 = np.asarray(off.feasible)[:, 0]
+    assert not feas0.all()  # the test needs at least one pair to grow
+    for i in range(re):
+        if feas0[i]:
+            assert int(on.rung[i, 0]) == 0
+            assert float(on.length[i, 0]) == float(off.length[i, 0])
+            continue
+        lens = np.where(np.asarray(rep.feasible[i * g:(i + 1) * g]),
+                        np.asarray(rep.length[i * g:(i + 1) * g]), np.inf)
+        if np.isfinite(lens).any():
+            assert int(on.rung[i, 0]) == 1 + int(np.argmin(lens)), i
+            # same rung, same search; the length to float rounding of a differently fused
+            # program (the DE's selection can amplify it a little: measured 2e-4)
+            np.testing.assert_allclose(float(on.length[i, 0]), lens.min(), rtol=2e-3)
+            assert bool(on.feasible[i, 0])
+        else:
+            assert int(on.rung[i, 0]) == 0 and not bool(on.feasible[i, 0])
