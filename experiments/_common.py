@@ -95,6 +95,18 @@ def write_results(out: Path, markdown: str, data: dict) -> None:
     (out / "results.json").write_text(json.dumps(_plain(data), separators=(",", ":")) + "\n")
 
 
+def finish(out: Path, md: list[str], data: dict, figures=None) -> None:
+    """Close ``md`` with the machine note (``data["machine"]``) and the line
+    ``figures(out)`` returns (it draws into ``out``, created first), write results.md and
+    results.json, and print results.md."""
+    md = md + [machine_line(data["machine"]), ""]
+    out.mkdir(parents=True, exist_ok=True)
+    if figures is not None:
+        md.append(figures(out))
+    write_results(out, "\n".join(md) + "\n", data)
+    print("\n".join(md))
+
+
 def md_table(header: list[str], rows: list[list]) -> str:
     def cell(v):
         if isinstance(v, float):

@@ -43,9 +43,14 @@ PAPER = {12: (16.29, 603.49, 600.92, 635.49, 91), 26: (28.37, 606.63, 603.12, 63
 
 
 def tile(problem, re: int):
-    """Re copies of the scenario's single UAV (its start and speed) against its one target."""
-    return eqx.tree_at(lambda p: (p.starts, p.vmax), problem,
-                       (jnp.repeat(problem.starts, re, axis=0), jnp.repeat(problem.vmax, re)))
+    """Re copies of the scenario's single UAV (its start and speed) against its one target.
+
+    With domain growth, every copy gets what the pair gets when planned alone: each copy
+    that is infeasible after the first search is re-searched in every rung of the ladder
+    (``growth_batch = Re``: Re x 3 rung searches, in 3 growth stages of Re slots)."""
+    tiled = eqx.tree_at(lambda p: (p.starts, p.vmax), problem,
+                        (jnp.repeat(problem.starts, re, axis=0), jnp.repeat(problem.vmax, re)))
+    return dataclasses.replace(tiled, growth_batch=re)
 
 
 def keypoint_test(problem, sol):
@@ -67,7 +72,7 @@ def run_way(s, res, reps, gens, solver, label):
         keys = [jr.key(1000 * re + r) for r in range(reps)]
         compiled, t_compile = C.compile_aot(fdsjax.solve_pairs, prob, solver, key=keys[0],
                                             generations=gens)
-        costs, lengths, flown, kpt, times, hist = [], [], [], [], [], []
+        costs, lengths, flown, kpt, times, hist, rungs = [], [], [], [], [], [], []
         for k in keys:
             sol, dt = C.timed(compiled, prob, solver, key=k, generations=gens)
             times.append(dt)
@@ -76,6 +81,7 @@ def run_way(s, res, reps, gens, solver, label):
             flown.append(np.asarray(sol.feasible)[:, 0])
             kpt.append(np.asarray(keypoint_test(prob, sol))[:, 0])
             hist.append(np.asarray(sol.history)[:, 0].mean(axis=0))
+            rungs.append(np.asarray(sol.rung)[:, 0])
         last = sol
         c = np.concatenate(costs)
         avg = float(c.mean())
@@ -85,7 +91,8 @@ def run_way(s, res, reps, gens, solver, label):
                      f"{100 * np.mean(np.concatenate(kpt)):.0f}%", f"{t_compile:.1f}"])
         raw[str(re)] = dict(seeds=[1000 * re + r for r in range(reps)], cost=np.stack(costs),
                             length=np.stack(lengths), feasible_flown=np.stack(flown),
-                            feasible_keypoints=np.stack(kpt), run_s=times, compile_s=t_compile,
+                            feasible_keypoints=np.stack(kpt), rung=np.stack(rungs),
+                            run_s=times, compile_s=t_compile,
                             mean_history=np.stack(hist).mean(axis=0),
                             # the last run's routes, for the figures (smallest Re only)
                             **(dict(example_key_points=np.asarray(last.key_points)[:, 0],
@@ -94,25 +101,20 @@ def run_way(s, res, reps, gens, solver, label):
     return label, rows, raw
 
 
-def growth_note(s, raw: dict) -> str:
-    """Why few copies are feasible with domain growth: each run re-searches only the
-    `growth_batch` infeasible copies of lowest fitness (fdsjax._pairs), so at most b of Re."""
-    from fdsjax._pairs import _growth_slots
-
-    base = fdsjax.PairsProblem.from_scenario(s)
+def growth_note(raw: dict) -> str:
+    """With domain growth, every copy infeasible after the first search is re-searched in
+    every rung (`tile`); what that gave."""
     parts = []
     for re, r in raw.items():
-        b = _growth_slots(tile(base, int(re)))[1]
         flown = 100 * float(np.mean(r["feasible_flown"]))
-        parts.append(f"Re = {re}: {b} of {re} copies re-searched, {flown:.0f}% feasible "
-                     f"(at most {100 * b / int(re):.0f}%)")
-    return ("- With domain growth, each run re-searches only its `growth_batch` infeasible copies "
-            "of lowest fitness in the wider rungs; the batch is the one computed for the "
-            "scenario's single pair (`tile` copies the pair, not the batch size), so one copy per "
-            "run: " + "; ".join(parts)
-            + ". Where the share equals its bound, every re-searched copy became feasible; the "
-            "pair planned alone (`fdsjax run` with domain growth on, tests/test_growth.py) "
-            "plans feasibly too.")
+        rung = np.asarray(r["rung"])
+        parts.append(f"Re = {re}: {flown:.0f}% feasible as flown, {100 * np.mean(rung > 0):.0f}% "
+                     "from a wider rung")
+    return ("- With domain growth, every copy that is infeasible after the first search is "
+            "re-searched in each of the 3 wider rungs (growth_batch = Re, as for the pair "
+            "planned alone), and keeps the shortest feasible route among them: "
+            + "; ".join(parts) + ". This way runs up to 4 DEs per copy, so its time is up to "
+            "4x the paper's reading's.")
 
 
 def figures(s, out: Path, raw: dict) -> list[str]:
@@ -201,12 +203,9 @@ def main(argv=None) -> None:
            "the boxes where that happens)."]
     grown = [label for label, sc in ways if sc.planner.domain_growth]
     if grown:
-        md += [growth_note(s, raw[grown[0]])]
-    md += ["", C.machine_line(m), ""]
-    out.mkdir(parents=True, exist_ok=True)
-    md += ["Figures: " + ", ".join(f"![{n}]({n})" for n in figures(s, out, raw))]
-    C.write_results(out, "\n".join(md) + "\n", data)
-    print("\n".join(md))
+        md += [growth_note(raw[grown[0]])]
+    C.finish(out, md + [""], data,
+             lambda o: "Figures: " + ", ".join(f"![{n}]({n})" for n in figures(s, o, raw)))
     print(f"wrote {out}/")
 
 

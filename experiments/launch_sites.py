@@ -97,12 +97,8 @@ def main(argv=None) -> dict:
         C.md_table(["site", "start (km)", "route length (km)", "path cost"], rows), "",
         f"Time: compile {t_compile:.1f} s, the one call over all {xy.shape[0]} sites "
         f"{t_run:.2f} s (warm) = {1e3 * t_run / xy.shape[0]:.1f} ms per site.", "",
-        C.machine_line(m), "",
     ]
-    out.mkdir(parents=True, exist_ok=True)
-    md.append(f"![launch sites]({_figure(out, s, res, best)})")
-    C.write_results(out, "\n".join(md) + "\n", data)
-    print("\n".join(md))
+    C.finish(out, md, data, lambda o: f"![launch sites]({_figure(o, s, res, best)})")
     return data
 
 

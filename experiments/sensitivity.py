@@ -215,12 +215,9 @@ def main(argv=None) -> dict:
         f"Re-polished routes accepted: {int(accs.sum())} of {accs.size}. Times: DE "
         f"{t_de:.1f} s (with compile), first polish {t_polish:.1f} s (with compile), the 13 "
         f"re-polishes (8 differences, 5 radii) in one vmapped call {t_fd:.1f} s (with compile).", "",
-        C.machine_line(m), "",
     ]
-    out.mkdir(parents=True, exist_ok=True)
-    md.append(f"![route and gradient]({_figure(out, traj, radii, np.asarray(len_r), float(length), grad)})")
-    C.write_results(out, "\n".join(md) + "\n", data)
-    print("\n".join(md))
+    C.finish(out, md, data, lambda o: "![route and gradient]("
+             f"{_figure(o, traj, radii, np.asarray(len_r), float(length), grad)})")
     return data
 
 

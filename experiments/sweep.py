@@ -30,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
 import fdsjax  # noqa: E402
+from fdsjax._xla import filter_jit  # noqa: E402
 
 PAS = {"I": (10, 10, 5), "II": (10, 15, 5), "III": (15, 15, 5), "IV": (15, 20, 5)}
 
@@ -58,7 +59,7 @@ def main(argv=None) -> None:
                                  F=jnp.full(3, F), CR=jnp.full(3, CR))
         prob = eqx.tree_at(lambda q: q.pa, base, pa)
         sol = fdsjax.solve_pairs(prob, solver, key=key, generations=gens)
-        return sol.fitness[0, 0], sol.feasible[0, 0]
+        return sol.fitness[0, 0], sol.feasible[0, 0], sol.history[0, 0]
 
     pas = jnp.asarray(list(PAS.values()), jnp.float32)
     F, CR = jnp.asarray(Fs, jnp.float32), jnp.asarray(CRs, jnp.float32)
@@ -67,21 +68,26 @@ def main(argv=None) -> None:
     grid = one
     for axis in range(4)[::-1]:  # vmap over seeds, then CR, F, Pa (outermost)
         grid = jax.vmap(grid, tuple(0 if a == axis else None for a in range(4)))
-    grid = eqx.filter_jit(grid)
+    # fdsjax's own stages compile with XLA's YNNPACK fusions off (fdsjax._xla); a caller's
+    # jit does not inherit that, so both ways here compile with the same `filter_jit`.
+    grid = filter_jit(grid)
     compiled, t_cv = C.compile_aot(grid, pas, F, CR, keys)
-    (cost, feas), t_first = C.timed(compiled, pas, F, CR, keys)
+    (cost, feas, hist), t_first = C.timed(compiled, pas, F, CR, keys)
     _, t_v = C.timed(compiled, pas, F, CR, keys)  # warm: the first call also moves the inputs
-    cost, feas = np.asarray(cost), np.asarray(feas)  # [P, F, CR, S]
+    cost, feas, hist = np.asarray(cost), np.asarray(feas), np.asarray(hist)  # [P, F, CR, S(, G)]
 
-    single = eqx.filter_jit(one)
+    single = filter_jit(one)
     c1, t_cl = C.compile_aot(single, pas[0], F[0], CR[0], keys[0])
     loop_cost = np.zeros_like(cost)
+    loop_hist = np.zeros_like(hist)
     t0 = time.perf_counter()
     for i, j, k, l in itertools.product(*(range(n) for n in cost.shape)):
-        f, _ = c1(pas[i], F[j], CR[k], keys[l])
+        f, _, h = c1(pas[i], F[j], CR[k], keys[l])
         loop_cost[i, j, k, l] = float(f)  # float() waits for the result, as a user's loop would
+        loop_hist[i, j, k, l] = np.asarray(h)
     t_l = time.perf_counter() - t0
     agree = float(np.max(np.abs(loop_cost - cost) / np.maximum(np.abs(cost), 1.0)))
+    why = divergence(hist, loop_hist)
     n = cost.size
     figs = figures(out, cost, feas, Fs, CRs, args.algorithm)
     mean = cost.mean(axis=-1)
@@ -97,6 +103,7 @@ def main(argv=None) -> None:
                       ["Python loop over one compiled run", t_cl, t_l, 1000 * t_l / n]]), "",
           f"Speed-up of the vmapped call: {t_l / t_v:.1f}x (same machine, same process, loop "
           f"right after). The loop reproduces the vmapped costs to a relative {agree:.1e}.", "",
+          why, "",
           f"Lowest mean cost: Pa {list(PAS)[bi[0]]}, F = {Fs[bi[1]]}, CR = {CRs[bi[2]]}: "
           f"{mean[bi]:.2f}; at Table 2's F = 0.4, CR = 0.5 (where on the grid): "
           + (", ".join(f"Pa {nm} {mean[i, Fs.index(0.4), CRs.index(0.5)]:.2f}" for i, nm in enumerate(PAS))
@@ -104,10 +111,36 @@ def main(argv=None) -> None:
           C.machine_line(m), "", "Figures: " + ", ".join(f"![{x}]({x})" for x in figs)]
     data = dict(machine=m, settings=dataclasses.asdict(p), algorithm=args.algorithm, pa=PAS,
                 F=Fs, CR=CRs, seeds=[3000 + k for k in seeds], cost=cost, feasible=feas,
-                loop_cost=loop_cost, time=dict(vmapped_compile_s=t_cv, vmapped_run_s=t_v,
+                loop_cost=loop_cost, history=hist, loop_history=loop_hist, time=dict(vmapped_compile_s=t_cv, vmapped_run_s=t_v,
                                                loop_compile_s=t_cl, loop_run_s=t_l))
     C.write_results(out, "\n".join(md) + "\n", data)
     print("\n".join(md))
+
+
+def divergence(hist, loop_hist, tol: float = 1e-5) -> str:
+    """Where the two ways part, generation by generation (best cost per generation): the
+    same keys give the same random draws, so runs differ only through float rounding of two
+    differently fused programs, until a selection flips and the searches go apart."""
+    rel = np.abs(hist - loop_hist) / np.maximum(np.abs(loop_hist), 1.0)  # [..., G]
+    runs = rel.reshape(-1, rel.shape[-1])
+    parted = runs > tol
+    first = np.where(parted.any(axis=1), parted.argmax(axis=1), -1)
+    n, g = runs.shape
+    same = int(np.sum(first < 0))
+    gen_max = runs.max(axis=0)
+    marks = [q for q in (0, 9, 49, 99, 249, g - 1) if q < g]
+    txt = (f"Generation by generation (best cost per generation, relative difference): {same} "
+           f"of {n} runs agree to {tol:g} in every one of the {g} generations")
+    if same < n:
+        fp = first[first >= 0]
+        txt += (f"; the other {n - same} first part at generation {int(fp.min()) + 1} to "
+                f"{int(fp.max()) + 1} (median {int(np.median(fp)) + 1}), after which the "
+                "difference grows: the largest over all runs is "
+                + ", ".join(f"{gen_max[q]:.1e} at generation {q + 1}" for q in marks)
+                + ". The random draws are the same (same keys), so this is float rounding "
+                "(the vmapped and the single-run programs fuse and order their sums "
+                "differently) amplified by DE's selection, not a different search")
+    return txt + "."
 
 
 def figures(out: Path, cost, feas, Fs, CRs, algorithm):
