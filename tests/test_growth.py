@@ -191,20 +191,23 @@ def test_growth_batch_beyond_one_stage_re_searches_every_pair_in_every_rung():
     solver = ADEA(population=10, groups=5)
     key = jr.key(3)
     on = solve_pairs(prob, solver, key=key, generations=6)
-    off = solve_pairs(dataclasses.replace(prob, domain_growth=False), solver, key=key, generations=6)
-    # Reference: stage 0 is the plain search; every pair infeasible there gets its 3 rungs.
-    doms = [_domain(prob, prob.starts[i], prob.targets[0], prob.pa * jnp.asarray(m))
-            for i in range(re) for m in GROWTH_LADDER]
-    flat = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *doms)
+    # Reference, one compiled `_search` over 4 + 12 domains: stage 0 (each pair in its own
+    # domain, key fold_in(key, pair)), then every pair's 3 rungs.
+    own = [_domain(prob, prob.starts[i], prob.targets[0], prob.pa) for i in range(re)]
+    rungs = [_domain(prob, prob.starts[i], prob.targets[0], prob.pa * jnp.asarray(m))
+             for i in range(re) for m in GROWTH_LADDER]
+    flat = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *own, *rungs)
     gkey = jr.fold_in(key, re)
-    keys = jax.vmap(lambda i: jr.fold_in(gkey, i))(jnp.arange(re * g))
-    rep = jax.jit(lambda f, k: _search(prob, solver, f, k, 6)[2])(flat, keys)
-    feas0 = np.asarray(off.feasible)[:, 0]
-    assert not feas0.all()  # the test needs at least one pair to grow
+    keys = jnp.concatenate([jax.vmap(lambda i: jr.fold_in(key, i))(jnp.arange(re)),
+                            jax.vmap(lambda i: jr.fold_in(gkey, i))(jnp.arange(re * g))])
+    ref = jax.jit(lambda f, k: _search(prob, solver, f, k, 6)[2])(flat, keys)
+    feas0 = np.asarray(ref.feasible[:re])
+    rep = jax.tree_util.tree_map(lambda x: x[re:], ref)
+    assert (~feas0).sum() >= 2  # the rungs of 2+ pairs span more than one growth stage
     for i in range(re):
         if feas0[i]:
-            assert int(on.rung[i, 0]) == 0
-            assert float(on.length[i, 0]) == float(off.length[i, 0])
+            assert int(on.rung[i, 0]) == 0 and bool(on.feasible[i, 0])
+            np.testing.assert_allclose(float(on.length[i, 0]), float(ref.length[i]), rtol=2e-3)
             continue
         lens = np.where(np.asarray(rep.feasible[i * g:(i + 1) * g]),
                         np.asarray(rep.length[i * g:(i + 1) * g]), np.inf)
