@@ -1,6 +1,6 @@
 """Experiment 1 (Section 5.1, Table 2 -> Table 3, Figures 10-11): one UAV, one mission point.
 
-    python experiments/experiment1.py [--quick] [--out results/experiment1]
+    python experiments/experiment1.py [--quick] [--growth-all] [--out results/experiment1]
 
 Reading of Re (configs/README.md, "Experiment readings"): Re = 12, 26, 39, 52 is the number
 of correspondences planned in ONE run: Re copies of the U1 -> T1 pair, batched in one
@@ -101,20 +101,21 @@ def run_way(s, res, reps, gens, solver, label):
     return label, rows, raw
 
 
-def growth_note(raw: dict) -> str:
+def growth_note(raw: dict, paper_way: dict) -> str:
     """With domain growth, every copy infeasible after the first search is re-searched in
-    every rung (`tile`); what that gave."""
+    every rung (`tile`); what that gave, and its time against the paper's reading's."""
     parts = []
     for re, r in raw.items():
         flown = 100 * float(np.mean(r["feasible_flown"]))
         rung = np.asarray(r["rung"])
+        t, t0 = float(np.mean(r["run_s"])), float(np.mean(paper_way[re]["run_s"]))
         parts.append(f"Re = {re}: {flown:.0f}% feasible as flown, {100 * np.mean(rung > 0):.0f}% "
-                     "from a wider rung")
+                     f"from a wider rung, {t:.2f} s per run ({t / t0:.1f}x the paper's reading)")
     return ("- With domain growth, every copy that is infeasible after the first search is "
             "re-searched in each of the 3 wider rungs (growth_batch = Re, as for the pair "
             "planned alone), and keeps the shortest feasible route among them: "
-            + "; ".join(parts) + ". This way runs up to 4 DEs per copy, so its time is up to "
-            "4x the paper's reading's.")
+            + "; ".join(parts) + ". This way runs up to 4 DEs per copy (up to 4x the time), so "
+            "by default it runs at the smallest Re only; `--growth-all` runs every Re.")
 
 
 def figures(s, out: Path, raw: dict) -> list[str]:
@@ -148,6 +149,8 @@ def figures(s, out: Path, raw: dict) -> list[str]:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes (the test's smoke run)")
+    ap.add_argument("--growth-all", action="store_true",
+                    help="run the domain-growth way at every Re (default: Re = 12 only)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     out = Path(args.out or C.ROOT / "results" / ("experiment1-quick" if args.quick else "experiment1"))
@@ -160,6 +163,9 @@ def main(argv=None) -> None:
         res, reps = tuple(PAPER), 20
     p = s.planner
     solver = fdsjax.make_solver(p.algorithm, population=p.population, groups=p.groups, F=p.F, CR=p.CR)
+    # The growth way (ours, not the paper's) costs up to 4 DEs per copy: by default it runs at
+    # the smallest Re only, so the script fits its 10 minutes; --growth-all runs every Re.
+    grow_res = res if (args.growth_all or args.quick) else res[:1]
     ways = [("paper's reading", s)]
     if hasattr(p, "domain_growth"):
         grow = dataclasses.replace(s, planner=dataclasses.replace(p, domain_growth=not p.domain_growth))
@@ -175,7 +181,8 @@ def main(argv=None) -> None:
     raw = {}
     data = dict(machine=m, settings=dataclasses.asdict(p), ways={})
     for label, sc in ways:
-        label, rows, r = run_way(sc, res, reps, p.generations, solver, label)
+        label, rows, r = run_way(sc, grow_res if sc.planner.domain_growth else res, reps,
+                                 p.generations, solver, label)
         raw[label] = r
         data["ways"][label] = dict(rows=rows, raw=r)
         md += [f"## Ours, {label}", "", C.md_table(header, rows), ""]
@@ -203,7 +210,7 @@ def main(argv=None) -> None:
            "the boxes where that happens)."]
     grown = [label for label, sc in ways if sc.planner.domain_growth]
     if grown:
-        md += [growth_note(raw[grown[0]])]
+        md += [growth_note(raw[grown[0]], first)]
     C.finish(out, md + [""], data,
              lambda o: "Figures: " + ", ".join(f"![{n}]({n})" for n in figures(s, o, raw)))
     print(f"wrote {out}/")
