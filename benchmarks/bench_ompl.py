@@ -1,18 +1,21 @@
 """fdsjax (DE + gradient polish) against OMPL on single-UAV routes between cylinders.
 
     pip install -e .[bench]        # the ompl wheel
-    python benchmarks/bench_ompl.py [--seeds 5] [--time 1.0] [--json out.json]
+    python benchmarks/bench_ompl.py [--seeds 5] [--time 1.0] [--key-points 10] [--json out.json]
 
 Scenarios: one UAV over flat ground, start (5, 30) to goal (95, 30) km at 1 km height, tall
 no-fly cylinders (above the ceiling, so the height band never binds and every route's length
 is at least the 2D shortest path around the discs: the floor, `tests/oracle.py`). fdsjax:
-`solve_pairs` (ADEA, population 30, 100 generations, `--key-points` key points, default 6) then
-`polish` with the floor settings ``POLISH`` (150 BFGS steps, 4 line starts and the 2**3
-left/right starts around the three obstacles nearest the line); search time = warm wall time
-of both (compiled first). OMPL 2.0.1: Informed RRT* in the plane,
-the same discs as invalid states (a state is valid when it lies outside every disc), motion
-checks every 0.05 % of the space extent, `--time` seconds of planning, then the path
-simplifier. Lengths of both are checked against the floor; medians over seeds.
+`solve_pairs` (ADEA, population 30, 100 generations, `--key-points` key points, default 10:
+configs/README.md, reading 26) then `polish` with the settings ``POLISH`` (the DE's start and
+the 2**3 left/right starts around the three obstacles nearest the line, 90 BFGS steps in 3
+penalty stages on 40 of the 200 report samples, then 20 steps on all 200 for the best
+start). Search time = warm wall time of both in one jitted call; its compile (first call)
+is reported apart. OMPL 2.0.1, in the same process: Informed RRT* in the plane, the same
+discs as invalid states (a state is valid when it lies outside every disc), motion checks
+every 0.05 % of the space extent, `--time` seconds of planning, then the path simplifier;
+its time is the wall time of both. Lengths of both are checked against the floor; medians
+over seeds, and every seed's gap.
 """
 
 from __future__ import annotations
@@ -43,12 +46,15 @@ LAYOUTS = {
 START, GOAL, BOX = (5.0, 30.0), (95.0, 30.0), (0.0, 100.0, 0.0, 60.0)
 
 
-#: The polish settings of this benchmark (more starts than plan()'s default: the floor needs
-#: the route on the right side of every cylinder).
-POLISH = dict(steps=150, stages=3, starts=4, sides=3)
+#: The polish settings of this benchmark (`polish`'s own arguments, which a user passes the
+#: same way): the left/right starts, because the floor needs the route on the right side of
+#: every cylinder, and the coarse-to-fine descent, which keeps the search short.
+POLISH = dict(steps=90, stages=3, starts=1, sides=3, coarse=40, refine=20, keep=1)
+#: The DE's budget for one route (a population of 30 for 100 generations).
+DE = dict(population=30, generations=100)
 
 
-def scenario(discs, key_points: int = 6) -> Scenario:
+def scenario(discs, key_points: int = 10) -> Scenario:
     return Scenario.from_dict({
         "name": "cylinders", "unit": "km",
         "terrain": {"source": "flat", "height": 0.0, "fit_box": list(BOX)},
@@ -56,24 +62,29 @@ def scenario(discs, key_points: int = 6) -> Scenario:
                  "payload": 1}],
         "target": [{"position": [*GOAL, 1]}],
         "nofly": [{"center": [x, y], "radius": r, "height": 100} for x, y, r in discs],
-        "planner": {"population": 30, "generations": 100, "key_points": key_points, "groups": 5,
+        "planner": {"population": DE["population"], "generations": DE["generations"],
+                    "key_points": key_points, "groups": 5,
                     "pa": [10, 15, 2], "aux_offset": [1, 0, 0], "ceiling": 50},
     })
 
 
-def fdsjax_runs(discs, seeds, key_points=6):
+def fdsjax_runs(discs, seeds, key_points=10):
+    """[(length, warm search s)] per seed, and the compile (first call) time in s."""
     s = scenario(discs, key_points)
     prob = PairsProblem.from_scenario(s)
-    solver = ADEA(population=30, groups=5)
-    run = jax.jit(lambda k: polish(prob, solve_pairs(prob, solver, key=k, generations=100),
+    solver = ADEA(population=DE["population"], groups=5)
+    run = jax.jit(lambda k: polish(prob, solve_pairs(prob, solver, key=k,
+                                                     generations=DE["generations"]),
                                    **POLISH)[0].length)
-    jax.block_until_ready(run(jr.key(0)))  # compile
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(jr.key(10_000)))  # compile (a key no seed uses)
+    compile_s = time.perf_counter() - t0
     out = []
     for seed in seeds:
         t0 = time.perf_counter()
         L = float(jax.block_until_ready(run(jr.key(seed)))[0, 0])
         out.append((L, time.perf_counter() - t0))
-    return out
+    return out, compile_s
 
 
 def ompl_runs(discs, seeds, budget):
@@ -120,35 +131,41 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--time", type=float, default=1.0)
     ap.add_argument("--no-ompl", action="store_true")
-    ap.add_argument("--key-points", type=int, default=6)
+    ap.add_argument("--key-points", type=int, default=10)
     ap.add_argument("--layouts", nargs="+", default=list(LAYOUTS))
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     seeds = list(range(args.seeds))
     rows = []
-    print("layout  floor_km  fdsjax_median_km (gap %, worst gap %, median search s)  "
-          "ompl_median_km (gap %, median s)")
+    print(f"fdsjax: DE {DE}, then polish {POLISH}, {args.key_points} key points; "
+          f"OMPL: Informed RRT* {args.time} s + simplify; {len(seeds)} seeds")
+    print("layout  floor_km  fdsjax_median_km (gap %, worst gap %, median search s, compile s)  "
+          "ompl_median_km (gap %, median s)  | fdsjax gap % per seed")
     for name in args.layouts:
         discs = LAYOUTS[name]
         floor = shortest_path_around_discs(START, GOAL, discs)
-        f = fdsjax_runs(discs, seeds, args.key_points)
+        f, compile_s = fdsjax_runs(discs, seeds, args.key_points)
         o = [] if args.no_ompl else ompl_runs(discs, seeds, args.time)
         fl = [x for x, _ in f]
-        row = {"layout": name, "key_points": args.key_points, "floor": floor, "fdsjax_lengths": fl, "fdsjax_times": [t for _, t in f],
+        gap = lambda x, f0=floor: 100 * (x / f0 - 1)
+        row = {"layout": name, "key_points": args.key_points, "de": DE, "polish": POLISH,
+               "floor": floor, "fdsjax_lengths": fl, "fdsjax_times": [t for _, t in f],
+               "fdsjax_gaps_pct": [gap(x) for x in fl],
                "fdsjax_median": statistics.median(fl),
-               "fdsjax_worst_gap_pct": 100 * (max(fl) / floor - 1),
-               "fdsjax_median_s": statistics.median(t for _, t in f)}
+               "fdsjax_worst_gap_pct": gap(max(fl)),
+               "fdsjax_median_s": statistics.median(t for _, t in f),
+               "fdsjax_compile_s": compile_s}
         if o:
             ol = [x for x, _ in o]
             row |= {"ompl_lengths": ol, "ompl_times": [t for _, t in o],
                     "ompl_median": statistics.median(ol),
                     "ompl_median_s": statistics.median(t for _, t in o)}
         rows.append(row)
-        gap = lambda x: 100 * (x / floor - 1)
         line = (f"{name:6s}  {floor:8.4f}  {row['fdsjax_median']:.4f} ({gap(row['fdsjax_median']):.4f} %, "
-                f"{row['fdsjax_worst_gap_pct']:.4f} %, {row['fdsjax_median_s']:.2f} s)")
+                f"{row['fdsjax_worst_gap_pct']:.4f} %, {row['fdsjax_median_s']:.2f} s, {compile_s:.1f} s)")
         if o:
             line += f"  {row['ompl_median']:.4f} ({gap(row['ompl_median']):.4f} %, {row['ompl_median_s']:.2f} s)"
+        line += "  | " + " ".join(f"{g:.4f}" for g in row["fdsjax_gaps_pct"])
         print(line, flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))

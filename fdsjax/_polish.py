@@ -32,6 +32,11 @@ start is one lane of a ``vmap``. (optax's L-BFGS with its zoom line search, ``"l
 a while loop per step: batched, every lane runs as long as the slowest, so it runs pair
 after pair; measured slower, kept for comparison. ``"adam"``: optax Adam.)
 
+**Coarse to fine** (``coarse=n``, off by default): the continuation runs on the polyline
+through n evenly spaced report samples (the descent's cost grows faster than linearly in the
+samples), then the ``keep`` starts lowest on that cost get ``refine`` more steps at the last
+penalty weight on all the report's samples. The checks below are always on all of them.
+
 **Starts** per pair: the DE's key points, ``starts - 1`` straight lines A → T shifted
 across the track, and with ``sides > 0`` the 2**sides left/right combinations around the
 obstacles nearest the line (`_side_starts`): a descent keeps the side of each obstacle it
@@ -55,14 +60,15 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jaxtyping import Array, Bool, Float
 
 from ._contract import ANGLE_TOL_DEG, REL_TOL
-from ._xla import filter_jit
 from ._domain import control_points, turn_cosines
 from ._pairs import PairsProblem, PairsSolution, pair_domains
 from ._path_cost import path_terms
+from ._xla import filter_jit
 
 __all__ = ["PolishInfo", "polish", "polish_cost"]
 
@@ -185,6 +191,13 @@ def _side_starts(k0, dom, threats, sides: int):
     return jax.vmap(one)(signs)
 
 
+def _coarse_rows(n: int, coarse: int):
+    """Indices of `coarse` of the report's n samples, evenly spaced, first and last kept."""
+    if coarse < 2:
+        raise ValueError(f"polish: coarse must be 0 (off) or at least 2 samples, got {coarse}")
+    return np.unique(np.round(np.linspace(0, n - 1, min(coarse, n))).astype(np.int32))
+
+
 def _c_req(kp0, dom, basis, terrain, threats):
     """Required clearance at each sample: min_clearance, or the DE route's own where lower."""
     _, _, _, clear0, _ = _measures(kp0, dom, basis, terrain, threats, 0.0, jnp.inf, 0.0)
@@ -215,52 +228,62 @@ def _polish_one(kp0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0,
 
         (x, _), _ = jax.lax.scan(step, (x0, opt.init(x0)), jnp.arange(steps, dtype=x0.dtype))
     elif method == "bfgs":  # dense BFGS, fixed-shape line search: vmaps without while loops
+        # All stages are one scan over the steps (mu and a stage-start flag per step), and
+        # each step starts with the one value_and_grad it needs, at its own mu: the BFGS
+        # update of the previous step's move is done there. So the objective is traced
+        # once with its gradient and once for the trial steps (compile time).
         per = max(steps // stages, 1)
         n = x0.size
         eye = jnp.eye(n, dtype=x0.dtype)
         alphas = jnp.asarray(_ALPHAS, x0.dtype)
+        vg = jax.value_and_grad(objective)
 
-        def stage(x, mu):
-            f = lambda y: objective(y, mu)
-            vg = jax.value_and_grad(f)
-            v, g = vg(x)
-
-            def step(carry, _):
-                x, H, v, g, fresh, h = carry
-                gf = jnp.where(jnp.isfinite(g), g, 0.0).ravel()
-                # Fresh (or a failed BFGS direction): steepest descent, first step h·D long.
-                d = jnp.where(fresh, -h / jnp.maximum(jnp.linalg.norm(gf), 1e-30) * gf, -(H @ gf))
-                bad = ~(jnp.vdot(gf, d) < 0.0) | ~jnp.all(jnp.isfinite(d))
-                d = jnp.where(bad, -h / jnp.maximum(jnp.linalg.norm(gf), 1e-30) * gf, d)
-                fresh = fresh | bad
-                d = d.reshape(x.shape)
-                # Every trial step at once (a fixed set), the lowest one wins.
-                fs = jax.vmap(lambda a: f(x + a * d))(alphas)
-                fs = jnp.where(jnp.isfinite(fs), fs, jnp.inf)
-                k = jnp.argmin(fs)
-                better = fs[k] < v
-                x_new = jnp.where(better, x + alphas[k] * d, x)
-                v_new, g_new = vg(x_new)
-                s_, y_ = (x_new - x).ravel(), (jnp.where(jnp.isfinite(g_new), g_new, 0.0).ravel() - gf)
-                sy = jnp.vdot(s_, y_)
-                good = better & (sy > 1e-12 * jnp.sqrt(jnp.vdot(s_, s_) * jnp.vdot(y_, y_)))
-                rho = 1.0 / jnp.where(good, sy, 1.0)
-                # First update of a stage: from the scaled identity (Nocedal & Wright, 6.20).
-                H0 = H
-                H = jnp.where(fresh, sy / jnp.maximum(jnp.vdot(y_, y_), 1e-30) * eye, H)
-                V = eye - rho * jnp.outer(s_, y_)
-                H = jnp.where(good, V @ H @ V.T + rho * jnp.outer(s_, s_), H0)
-                # No trial step decreased J: restart from steepest descent, shorter steps.
-                h = jnp.where(better, h, h * _ALPHAS[-1] / 2)
-                fresh = jnp.where(better, fresh & ~good, True)
-                return (x_new, H, v_new, g_new, fresh, h), None
-
-            init = (x, eye, v, g, jnp.bool_(True), jnp.asarray(_H0, x.dtype))
-            (x, _, _, _, _, _), _ = jax.lax.scan(step, init, None, length=per)
-            return x, None
+        def step(carry, inp):
+            x, x_prev, g_prev, H, fresh, h, better_prev = carry
+            mu, first = inp
+            v, g = vg(x, mu)
+            gf = jnp.where(jnp.isfinite(g), g, 0.0).ravel()
+            # The previous step's BFGS update (x_prev -> x), within a stage only.
+            s_, y_ = (x - x_prev).ravel(), gf - g_prev
+            sy = jnp.vdot(s_, y_)
+            good = (~first & better_prev
+                    & (sy > 1e-12 * jnp.sqrt(jnp.vdot(s_, s_) * jnp.vdot(y_, y_))))
+            rho = 1.0 / jnp.where(good, sy, 1.0)
+            # First update of a stage: from the scaled identity (Nocedal & Wright, 6.20).
+            Hs = jnp.where(fresh, sy / jnp.maximum(jnp.vdot(y_, y_), 1e-30) * eye, H)
+            V = eye - rho * jnp.outer(s_, y_)
+            H = jnp.where(good, V @ Hs @ V.T + rho * jnp.outer(s_, s_), H)
+            # No trial step decreased J: restart from steepest descent, shorter steps.
+            h = jnp.where(better_prev, h, h * _ALPHAS[-1] / 2)
+            fresh = jnp.where(better_prev, fresh & ~good, True)
+            # A new stage (penalty level): restart from steepest descent, first step h·D.
+            H = jnp.where(first, eye, H)
+            h = jnp.where(first, jnp.asarray(_H0, x.dtype), h)
+            fresh = fresh | first
+            sd = -h / jnp.maximum(jnp.linalg.norm(gf), 1e-30) * gf
+            d = jnp.where(fresh, sd, -(H @ gf))
+            bad = ~(jnp.vdot(gf, d) < 0.0) | ~jnp.all(jnp.isfinite(d))
+            d = jnp.where(bad, sd, d)
+            fresh = fresh | bad
+            d = d.reshape(x.shape)
+            # Every trial step at once (a fixed set), the lowest one wins.
+            fs = jax.vmap(lambda a: objective(x + a * d, mu))(alphas)
+            fs = jnp.where(jnp.isfinite(fs), fs, jnp.inf)
+            k = jnp.argmin(fs)
+            better = fs[k] < v
+            x_new = jnp.where(better, x + alphas[k] * d, x)
+            return (x_new, x, gf, H, fresh, h, better), None
 
         mus = mu0 * (mu1 / mu0) ** (jnp.arange(stages, dtype=x0.dtype) / max(stages - 1, 1))
-        x, _ = jax.lax.scan(stage, x0, mus)
+        mu_t = jnp.repeat(mus, per)
+        first = (jnp.arange(stages * per) % per) == 0
+        # Every carry depends on x0, so under the caller's vmaps the scan's carries are
+        # batched from the start: its batching rule then traces the body once per vmap
+        # level instead of once more for each carry it finds batched (trace time).
+        z = x0.ravel()[0] * 0.0
+        init = (x0, x0, jnp.zeros(n, x0.dtype) + z, eye + z, z == 0.0,
+                jnp.asarray(_H0, x0.dtype) + z, z != 0.0)
+        (x, *_), _ = jax.lax.scan(step, init, (mu_t, first))
     else:  # L-BFGS with a zoom line search, restarted at each penalty level
         opt = optax.lbfgs(memory_size=10)
         per = max(steps // stages, 1)
@@ -320,6 +343,9 @@ def polish(
     stages: int = 3,
     starts: int = 2,
     sides: int = 0,
+    coarse: int = 0,
+    refine: int = 30,
+    keep: int = 2,
 ) -> tuple[PairsSolution, PolishInfo]:
     """Polish every pair's best route (module docstring); pure JAX, jitted, vmapped over pairs.
 
@@ -347,6 +373,13 @@ def polish(
             on); the shortest candidate that passes the checks is the pair's.
         sides: also start from the 2**sides left/right combinations around the `sides`
             obstacles (radars, no-fly zones) nearest the line A → T (static; 0: none).
+        coarse: samples of the descent's `stages` (static; 0: the report basis itself).
+            With ``coarse > 0`` every start descends on the polyline through `coarse` of
+            the report's samples (evenly spaced, both ends kept), then the `keep` starts
+            lowest on that cost at the last penalty weight get `refine` more steps on the
+            report's own samples, and only those are checked (module docstring).
+        refine: steps of the final descent on the report's samples (static; with `coarse`).
+        keep: starts carried from the coarse descent to the refine (static; with `coarse`).
 
     Returns:
         (the pairs with each accepted route replaced, `PolishInfo`). A replaced pair gets
@@ -386,18 +419,27 @@ def polish(
 
         # The clearance floor is the DE route's (never worse than it where it is low).
         c_req = _c_req(k0, dom, basis, terrain, threats)
-        kps = over(
-            lambda c: _polish_one(c, dom, basis, terrain, threats, cos_lim, max_agl, steps,
-                                  mu0, mu1, lr0, lr1, margin, method, stages, c_req),
-            cands,
-        )
+        descend = lambda b, cr, n_steps, m0, n_stages: lambda c: _polish_one(
+            c, dom, b, terrain, threats, cos_lim, max_agl, n_steps, m0, mu1, lr0, lr1, margin,
+            method, n_stages, cr)
+        if coarse:
+            # Coarse to fine: every start on `coarse` samples, the `keep` lowest refined.
+            rows = _coarse_rows(basis.shape[0], coarse)
+            kps = over(descend(basis[rows], c_req[rows], steps, mu0, stages), cands)
+            cost = jax.vmap(lambda k: _objective(k, dom, basis[rows], terrain, threats,
+                                                 c_req[rows], cos_lim, max_agl, margin, mu1))(kps)
+            top = jnp.argsort(jnp.where(jnp.isfinite(cost), cost, jnp.inf))[:min(keep, len(cands))]
+            kps = over(descend(basis, c_req, refine, mu1, 1), kps[top])
+        else:
+            kps = over(descend(basis, c_req, steps, mu0, stages), cands)
+        # One check of every candidate and of the DE's own route (the last row).
         oks, lengths, ctrls, trajs, worsts = jax.vmap(
             lambda k: _checks(k, dom, basis, terrain, threats, c_req, w.max_turn_deg, max_agl)
-        )(kps)
+        )(jnp.concatenate([kps, k0[None]], axis=0))
+        ok0, length0 = oks[-1], lengths[-1]
+        oks, lengths = oks[:-1], lengths[:-1]
         b = jnp.argmin(jnp.where(oks, lengths, jnp.inf))
         kp, ctrl, traj, length, ok, worst = kps[b], ctrls[b], trajs[b], lengths[b], oks[b], worsts[b]
-        ok0, length0, _, _, _ = _checks(k0, dom, basis, terrain, threats, c_req,
-                                        w.max_turn_deg, max_agl)
         accept = ok & ((length < length0) | ~ok0)
         return kp, ctrl, traj, length, length0, ok, accept, worst
 

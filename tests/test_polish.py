@@ -86,3 +86,29 @@ def test_a_candidate_that_breaks_a_constraint_is_refused(solved):
                                               np.asarray(sol.trajectory[i, j]))
     # ... and the candidate really was shorter (so length alone would have taken it).
     assert float(info.length_after[0, 0]) < float(info.length_before[0, 0])
+
+
+def test_coarse_to_fine_descent_keeps_every_check(solved):
+    """coarse: descend on 20 of the report's samples, refine the best 2 starts on all 200."""
+    s, prob, sol = solved
+    fine, _ = polish(prob, sol, steps=300, mu=jnp.asarray([1e2, 1e7]))
+    new, info = polish(prob, sol, steps=300, mu=jnp.asarray([1e2, 1e7]), coarse=20, refine=40,
+                       keep=2)
+    acc = np.asarray(info.accepted)
+    assert acc.sum() >= 3
+    for i in range(2):
+        for j in range(2):
+            if acc[i, j]:  # judged on the report's own 200 samples, like the full descent
+                assert _independent_ok(s, new.trajectory[i, j], new.control_points[i, j])
+                assert new.trajectory.shape[2] == 200
+            else:
+                np.testing.assert_array_equal(np.asarray(new.trajectory[i, j]),
+                                              np.asarray(sol.trajectory[i, j]))
+    # As short as the full-sample descent, within 0.2 % per pair (it ends on all samples).
+    np.testing.assert_allclose(np.asarray(new.length), np.asarray(fine.length), rtol=2e-3)
+
+
+def test_coarse_needs_two_samples(solved):
+    _, prob, sol = solved
+    with pytest.raises(ValueError, match="coarse"):
+        polish(prob, sol, steps=3, coarse=1)
