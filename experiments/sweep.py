@@ -59,7 +59,7 @@ def main(argv=None) -> None:
                                  F=jnp.full(3, F), CR=jnp.full(3, CR))
         prob = eqx.tree_at(lambda q: q.pa, base, pa)
         sol = fdsjax.solve_pairs(prob, solver, key=key, generations=gens)
-        return sol.fitness[0, 0], sol.feasible[0, 0], sol.history[0, 0]
+        return sol.fitness[0, 0], sol.feasible[0, 0], sol.history[0, 0], sol.genes[0, 0]
 
     pas = jnp.asarray(list(PAS.values()), jnp.float32)
     F, CR = jnp.asarray(Fs, jnp.float32), jnp.asarray(CRs, jnp.float32)
@@ -72,22 +72,24 @@ def main(argv=None) -> None:
     # jit does not inherit that, so both ways here compile with the same `filter_jit`.
     grid = filter_jit(grid)
     compiled, t_cv = C.compile_aot(grid, pas, F, CR, keys)
-    (cost, feas, hist), t_first = C.timed(compiled, pas, F, CR, keys)
+    (cost, feas, hist, genes), t_first = C.timed(compiled, pas, F, CR, keys)
     _, t_v = C.timed(compiled, pas, F, CR, keys)  # warm: the first call also moves the inputs
-    cost, feas, hist = np.asarray(cost), np.asarray(feas), np.asarray(hist)  # [P, F, CR, S(, G)]
+    cost, feas, hist, genes = (np.asarray(x) for x in (cost, feas, hist, genes))  # [P, F, CR, S, ...]
 
     single = filter_jit(one)
     c1, t_cl = C.compile_aot(single, pas[0], F[0], CR[0], keys[0])
     loop_cost = np.zeros_like(cost)
     loop_hist = np.zeros_like(hist)
+    loop_genes = np.zeros_like(genes)
     t0 = time.perf_counter()
     for i, j, k, l in itertools.product(*(range(n) for n in cost.shape)):
-        f, _, h = c1(pas[i], F[j], CR[k], keys[l])
+        f, _, h, x = c1(pas[i], F[j], CR[k], keys[l])
         loop_cost[i, j, k, l] = float(f)  # float() waits for the result, as a user's loop would
         loop_hist[i, j, k, l] = np.asarray(h)
+        loop_genes[i, j, k, l] = np.asarray(x)
     t_l = time.perf_counter() - t0
     agree = float(np.max(np.abs(loop_cost - cost) / np.maximum(np.abs(cost), 1.0)))
-    why = divergence(hist, loop_hist)
+    why = divergence(hist, loop_hist, cost, loop_cost, feas, genes, loop_genes)
     n = cost.size
     figs = figures(out, cost, feas, Fs, CRs, args.algorithm)
     mean = cost.mean(axis=-1)
@@ -111,35 +113,50 @@ def main(argv=None) -> None:
           C.machine_line(m), "", "Figures: " + ", ".join(f"![{x}]({x})" for x in figs)]
     data = dict(machine=m, settings=dataclasses.asdict(p), algorithm=args.algorithm, pa=PAS,
                 F=Fs, CR=CRs, seeds=[3000 + k for k in seeds], cost=cost, feasible=feas,
-                loop_cost=loop_cost, history=hist, loop_history=loop_hist, time=dict(vmapped_compile_s=t_cv, vmapped_run_s=t_v,
+                loop_cost=loop_cost, history=hist, loop_history=loop_hist, genes=genes,
+                loop_genes=loop_genes, time=dict(vmapped_compile_s=t_cv, vmapped_run_s=t_v,
                                                loop_compile_s=t_cl, loop_run_s=t_l))
     C.write_results(out, "\n".join(md) + "\n", data)
     print("\n".join(md))
 
 
-def divergence(hist, loop_hist, tol: float = 1e-5) -> str:
-    """Where the two ways part, generation by generation (best cost per generation): the
-    same keys give the same random draws, so runs differ only through float rounding of two
-    differently fused programs, until a selection flips and the searches go apart."""
+def divergence(hist, loop_hist, cost, loop_cost, feas, genes, loop_genes, tol: float = 1e-5) -> str:
+    """Where and why the two ways differ: generation by generation (the search's best cost
+    after each generation), then in the reported cost (the best individual's cost on the
+    200-sample report, a different function from the 48-sample search cost). The same keys
+    give the same random draws, so the runs differ only through float rounding of two
+    differently fused programs."""
     rel = np.abs(hist - loop_hist) / np.maximum(np.abs(loop_hist), 1.0)  # [..., G]
     runs = rel.reshape(-1, rel.shape[-1])
-    parted = runs > tol
-    first = np.where(parted.any(axis=1), parted.argmax(axis=1), -1)
+    final = (np.abs(cost - loop_cost) / np.maximum(np.abs(loop_cost), 1.0)).ravel()
+    feas = np.asarray(feas).ravel()
+    dx = np.abs(genes - loop_genes).reshape(final.size, -1).max(axis=1)  # genes in [0, 1]
     n, g = runs.shape
-    same = int(np.sum(first < 0))
-    gen_max = runs.max(axis=0)
-    marks = [q for q in (0, 9, 49, 99, 249, g - 1) if q < g]
-    txt = (f"Generation by generation (best cost per generation, relative difference): {same} "
-           f"of {n} runs agree to {tol:g} in every one of the {g} generations")
-    if same < n:
-        fp = first[first >= 0]
-        txt += (f"; the other {n - same} first part at generation {int(fp.min()) + 1} to "
-                f"{int(fp.max()) + 1} (median {int(np.median(fp)) + 1}), after which the "
-                "difference grows: the largest over all runs is "
-                + ", ".join(f"{gen_max[q]:.1e} at generation {q + 1}" for q in marks)
-                + ". The random draws are the same (same keys), so this is float rounding "
-                "(the vmapped and the single-run programs fuse and order their sums "
-                "differently) amplified by DE's selection, not a different search")
+    parted = (runs > tol).any(axis=1)
+    first = np.where(parted, (runs > tol).argmax(axis=1), -1)
+    txt = (f"Why the costs differ, generation by generation (the search's best cost after each "
+           f"generation, relative difference between the two ways): {int((~parted).sum())} of "
+           f"{n} runs agree to {tol:g} in every one of the {g} generations")
+    if parted.any():
+        fp = first[parted]
+        txt += (f"; {int(parted.sum())} part at generation {int(fp.min()) + 1} to "
+                f"{int(fp.max()) + 1}, by at most {runs[parted].max():.1e} "
+                f"({runs[parted, -1].max():.1e} at the last generation)")
+    off = final > tol
+    txt += (f". The reported costs agree to {tol:g} in {int((~off).sum())} of {n} runs "
+            f"(at most {final[~off].max() if (~off).any() else float('nan'):.1e} there; their "
+            f"best genes, in [0, 1], differ by at most "
+            f"{dx[~off].max() if (~off).any() else float('nan'):.1e})")
+    if off.any():
+        txt += (f"; the other {int(off.sum())} differ by up to {final[off].max():.1e}, "
+                f"{int((~feas[off]).sum())} of them infeasible routes, while their search "
+                f"costs end within {runs[off, -1].max():.1e} and their best genes differ by "
+                f"{dx[off].min():.1e} to {dx[off].max():.1e}: on a penalised plateau the two "
+                "ways keep different best individuals of the same search cost (to rounding), "
+                "and the 200-sample report tells them apart. The random draws are the same "
+                "(same keys), so this is float rounding (the two programs fuse and order their "
+                "sums differently) flipping a selection between near-equal individuals, not a "
+                "different search")
     return txt + "."
 
 

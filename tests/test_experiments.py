@@ -21,8 +21,26 @@ SCRIPTS = {
     "experiment2": ("Table 5", "SolF"),
     "experiment3": ("Table 7", "| IV |"),
     "experiment4": ("Wilcoxon", "MOGA"),
-    "sweep": ("vmapped", "Python loop"),
+    "sweep": ("vmapped", "Python loop", "generation by generation"),
 }
+
+
+def _check_numbers(name, data):
+    """What a script wrote agrees with its own raw numbers."""
+    import numpy as np
+
+    if name == "sweep":  # same keys: the loop repeats the vmapped runs (5 generations: exactly)
+        cost, loop = np.asarray(data["cost"]), np.asarray(data["loop_cost"])
+        assert cost.shape == (4, 2, 1, 2) and np.allclose(cost, loop, rtol=1e-4)
+        h = np.asarray(data["history"])
+        assert np.all(np.diff(h, axis=-1) <= 0)  # best-so-far never rises
+    if name == "experiment1":
+        for way in data["ways"].values():
+            (row,) = way["rows"]
+            c = np.asarray(way["raw"]["2"]["cost"])
+            assert c.shape == (2, 2)
+            assert np.isclose(row[3], c.mean()) and np.isclose(row[4], c.min())
+            assert np.isclose(row[5], c.max())
 
 
 def _finite(x):
@@ -56,6 +74,7 @@ def test_quick_mode_writes_results(name, tmp_path, capsys, scripts_on_path):
     assert "load average" in md and "commit" in md  # times carry the machine note
     data = json.loads((out / "results.json").read_text())
     assert _finite(data) and data["machine"]["cores"] >= 1 and data["machine"]["commit"]
+    _check_numbers(name, data)
     pngs = sorted(out.glob("*.png"))
     assert pngs and all(p.stat().st_size > 1000 for p in pngs), name
     for p in pngs:  # every figure is linked from results.md
