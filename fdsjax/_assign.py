@@ -71,7 +71,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from ._coding import codes_from_permutation, correct_permutation
 from ._de import Problem, solve
-from ._de.base import AbstractSolver, Info, State, evaluate
+from ._de.base import AbstractSolver, Info, State, evaluate, stable_ranks
 
 __all__ = [
     "EXACT_MAX_N",
@@ -765,13 +765,24 @@ def _write_back(state: State, n: int) -> State:
 def _redraw(key, state: State, problem: Problem, n: int, most: int) -> State:
     """Diversity: up to ``most`` individuals that repeat an earlier one's permutation are
     replaced by random permutations (evaluated; the best is kept)."""
+    new = _random_perms(key, n, most, state.population.dtype)
+    return _replace_duplicates(state, new, evaluate(problem, new))
+
+
+def _random_perms(key, n: int, most: int, dtype) -> Array:
+    return jax.vmap(lambda k: jr.permutation(k, n))(jr.split(key, most)).astype(dtype)
+
+
+def _replace_duplicates(state: State, new, new_f) -> State:
+    """:func:`_redraw` given the evaluated random permutations ``new`` (``[most, N]``)."""
     pop, fit = state.population, state.fitness
+    most = new.shape[0]
     same = jnp.all(pop[:, None, :] == pop[None, :, :], axis=-1)
     dup = jnp.any(jnp.triu(same, 1), axis=0)  # b repeats some a < b
-    idx = jnp.argsort(~dup, stable=True)[:most]
-    new = jax.vmap(lambda k: jr.permutation(k, n))(jr.split(key, most))
-    new = new.astype(pop.dtype)
-    new_f = evaluate(problem, new)
+    # The first `most` duplicates, then non-duplicates, in index order (a stable argsort of
+    # ~dup, by a rank count: no sort in the program).
+    rank = stable_ranks((~dup).astype(jnp.int32))
+    idx = jnp.argmax(rank[None, :] == jnp.arange(most)[:, None], axis=1)
     take = dup[idx]
     pop = pop.at[idx].set(jnp.where(take[:, None], new, pop[idx]))
     fit = fit.at[idx].set(jnp.where(take, new_f, fit[idx]))
@@ -803,6 +814,13 @@ class _RuleTwo(AbstractSolver):
     def population(self) -> int:
         return self.inner.population
 
+    @property
+    def fusable(self) -> bool:
+        # `solve` runs the parts below (one evaluation per pass: the inner solver's trials
+        # and the random permutations of the redraw, in one batch) when the inner solver
+        # has them; `init`/`step` (the same results) serve direct callers and other solvers.
+        return self.inner.fusable
+
     def init(self, key: PRNGKeyArray, problem: Problem) -> State:
         state = _write_back(self.inner.init(key, problem), self.n)
         if self.seed is None:
@@ -820,6 +838,43 @@ class _RuleTwo(AbstractSolver):
         state = _write_back(state, self.n)
         if self.redraw:
             state = _redraw(k_redraw, state, problem, self.n, self.redraw)
+            info = eqx.tree_at(lambda i: i.best_f, info, state.best_f)
+        return state, info
+
+    # The parts `solve` fuses (see AbstractSolver): the batch is the inner solver's NP rows,
+    # then `redraw` rows of random permutations (at generation 0, copies, evaluated and unused).
+    # Correcting codes does not change their permutation, so writing them back before the
+    # evaluation gives the same fitness as `init`'s writing back after it.
+
+    def initial(self, key: PRNGKeyArray, problem: Problem):
+        x = jax.vmap(lambda c: _codes(decode(c, self.n), c.dtype))(self.inner.initial(key, problem))
+        if self.seed is not None:
+            x = x.at[0].set(_codes(self.seed, x.dtype))
+        return jnp.concatenate([x, x[: self.redraw]]) if self.redraw else x
+
+    def _split(self, x, f, e):
+        k = self.inner.population
+        head = lambda t: jax.tree_util.tree_map(lambda a: a[:k], t)
+        return head(x), head(f), head(e), x[k:], f[k:]
+
+    def start(self, x, f, e) -> State:
+        x, f, e, _, _ = self._split(x, f, e)
+        return self.inner.start(x, f, e)
+
+    def propose(self, key: PRNGKeyArray, state: State, problem: Problem):
+        k_step, k_redraw = jr.split(key)
+        trials, aux = self.inner.propose(k_step, state, problem)
+        if self.redraw:
+            new = _random_perms(k_redraw, self.n, self.redraw, trials.dtype)
+            trials = jnp.concatenate([trials, new])
+        return trials, aux
+
+    def accept(self, state: State, x, f, e, aux, problem: Problem) -> tuple[State, Info]:
+        x, f, e, new, new_f = self._split(x, f, e)
+        state, info = self.inner.accept(state, x, f, e, aux, problem)
+        state = _write_back(state, self.n)
+        if self.redraw:
+            state = _replace_duplicates(state, new, new_f)
             info = eqx.tree_at(lambda i: i.best_f, info, state.best_f)
         return state, info
 

@@ -841,3 +841,45 @@ def test_bad_inputs_raise_clear_errors():
         evaluate_assignment(p, jnp.array([0, 1]), speed=jnp.ones(2))
     with pytest.raises(ValueError, match="chunk"):
         exact_assignment(p, chunk=0)
+
+
+def test_rule_two_fused_equals_init_step_and_evaluates_once():
+    """The Rule 2 wrapper under `solve` (the inner solver's trials and the redraw's random
+    permutations scored in one batch, the seed inside the initial batch) gives what its own
+    `init` and `step` give, compiled (the program before), and puts Eq. (11) into the
+    program once."""
+    import equinox as eqx
+
+    from fdsjax._assign import _fitness, _RuleTwo, assignment_seed, code_bounds
+    from fdsjax._de import Problem, solve
+
+    p = problem(random_problem(5, 5, n_order=2, n_time=16))
+    seed = jnp.asarray(assignment_seed(p)["perm"])
+    run = _RuleTwo(ADEA(population=10, groups=2), 5, 2, seed)
+    assert run.fusable
+    prob = Problem(_fitness, *code_bounds(5), p)
+    gens = 6
+    sol = solve(run, prob, key=jr.key(3), generations=gens)
+
+    @eqx.filter_jit
+    def loop(key):
+        k_init, k_run = jr.split(key)
+        step = lambda st, k: run.step(k, st, prob)
+        return jax.lax.scan(step, run.init(k_init, prob), jr.split(k_run, gens))
+
+    state, info = loop(jr.key(3))
+    np.testing.assert_array_equal(sol.state.population, state.population)
+    np.testing.assert_allclose(sol.state.fitness, state.fitness, rtol=1e-6)
+    np.testing.assert_allclose(sol.history, info.best_f, rtol=1e-6)
+    # Each call of the objective while tracing is one copy of Eq. (11) in the program
+    # (the wrapper's own init and step trace it four times: population, seed, trials, redraw).
+    calls = []
+
+    def counted(x, a):
+        calls.append(1)
+        return _fitness(x, a)
+
+    cprob = Problem(counted, *code_bounds(5), p)
+    jax.make_jaxpr(lambda k: solve(run, cprob, key=k, generations=gens).best_f)(jr.key(0))
+    assert len(calls) == 1
+

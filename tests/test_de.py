@@ -350,6 +350,82 @@ def test_same_key_same_result_bitwise():
     assert not np.array_equal(a.state.population, c.state.population)
 
 
+def _cosh_objective(x, a):
+    # cosh appears nowhere else in a solver's program: it marks the objective in the jaxpr.
+    return jnp.sum(jnp.cosh(x - a))
+
+
+def _cosh_objectives(x, a):
+    f = _cosh_objective(x, a)
+    return f, jnp.stack([f, jnp.sum(x)])
+
+
+def _fused_solvers():
+    from fdsjax._de import MOGA, MSFDE
+
+    return {"ADEA": ADEA(population=12, groups=3), "DE": DE("best1", population=12),
+            "MSFDE": MSFDE(population=12, learning_period=3), "MOGA": MOGA(population=12)}
+
+
+def _cosh_problem():
+    sample = lambda k, a: jr.uniform(k, (4,), minval=-1.0, maxval=1.0)
+    return Problem(_cosh_objective, -2 * jnp.ones(4), 2 * jnp.ones(4), args=jnp.full(4, 0.3),
+                   sample=sample, objectives=_cosh_objectives)
+
+
+@pytest.mark.parametrize("name", ["ADEA", "DE", "MSFDE", "MOGA"])
+def test_objective_traced_once_into_solve(name):
+    """Generation 0 and every later generation share one evaluation: the objective appears
+    once in `solve`'s program (it appeared twice before: init and step)."""
+    solver = _fused_solvers()[name]
+    assert solver.fusable
+    p = _cosh_problem()
+    jaxpr = str(jax.make_jaxpr(lambda k: solve(solver, p, key=k, generations=3))(jr.key(0)))
+    assert jaxpr.count("cosh") == 1
+
+
+# DE shares ADEA's parts; MSFDE's differ in start (its memory) and accept.
+@pytest.mark.parametrize("name", ["ADEA", "MOGA", pytest.param("MSFDE", marks=pytest.mark.slow)])
+def test_solve_equals_init_then_step_loop(name):
+    """`solve` runs the parts of init/step in one scan with one evaluation (generation 0
+    evaluates the initial population): the same result as a compiled `init` then `step` with
+    the g-th key of the split run key (the program `solve` compiled before)."""
+    solver = _fused_solvers()[name]
+    p = _cosh_problem()
+    gens = 7
+    sol = solve(solver, p, key=jr.key(11), generations=gens)
+
+    @eqx.filter_jit
+    def loop(key):  # the public API: init, then step over the split run key
+        k_init, k_run = jr.split(key)
+        step = lambda st, k: solver.step(k, st, p)
+        return jax.lax.scan(step, solver.init(k_init, p), jr.split(k_run, gens))
+
+    state, info = loop(jr.key(11))
+    # The same random streams and operations; two programs may still round an objective
+    # value differently (summation order), so floats are compared to 1e-6.
+    for x, y in zip(jax.tree.leaves((sol.state, sol.info)), jax.tree.leaves((state, info))):
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+        else:
+            np.testing.assert_array_equal(x, y)
+
+
+class _OwnLoop(ADEA):
+    # A user's solver that overrides step: solve must run it, not the fused parts.
+    def step(self, key, state, problem):
+        new, info = super().step(key, state, problem)
+        return eqx.tree_at(lambda s: s.best_f, new, new.best_f - 1.0), info
+
+
+def test_solve_runs_a_solver_own_step():
+    solver = _OwnLoop(population=12, groups=3)
+    assert not solver.fusable
+    sol = solve(solver, P5, key=jr.key(2), generations=3)
+    ref = solve(ADEA(population=12, groups=3), P5, key=jr.key(2), generations=3)
+    np.testing.assert_allclose(sol.best_f, ref.best_f - 1.0)
+
+
 def test_vmap_over_F_CR_equals_loop():
     p = P5
     Fs = jnp.array([[1.0, 0.8, 0.5], [0.6, 0.6, 0.6], [0.9, 0.3, 0.7]])

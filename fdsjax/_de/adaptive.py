@@ -44,8 +44,8 @@ from .base import (
     as_float_array,
     check_int,
     check_rates,
-    de_generation,
-    init_state,
+    de_accept,
+    de_propose,
     random_words,
     stable_ranks,
     words_to_uniform,
@@ -147,14 +147,13 @@ class ADEA(AbstractSolver):
         self, key: PRNGKeyArray, fitness: Float[Array, " NP"]
     ) -> tuple[Int[Array, " NP"], Int[Array, " NP"], Int[Array, " NP"]]:
         """The per-individual ``(group, klass, strategy)`` of one generation (Algorithm 4)."""
-        words = random_words(key, (fitness.shape[0], 2))
+        return self._strategies(random_words(key, (fitness.shape[0], 2)), fitness)
+
+    def _strategies(self, words, fitness):
         group, klass = classify(words[:, 0], fitness, self.groups)
         return group, klass, draw_strategies(words[:, 1], klass)
 
-    def init(self, key: PRNGKeyArray, problem: Problem) -> State:
-        return init_state(key, problem, self.population)
-
-    def step(self, key: PRNGKeyArray, state: State, problem: Problem) -> tuple[State, Info]:
+    def propose(self, key: PRNGKeyArray, state: State, problem: Problem):
         if self.F.shape != (N_STRATEGIES,) or self.CR.shape != (N_STRATEGIES,):
             raise ValueError(
                 f"ADEA.F and ADEA.CR must have shape [3] inside solve, got {self.F.shape} and "
@@ -162,4 +161,7 @@ class ADEA(AbstractSolver):
             )
         k_strategy, k_gen = jr.split(key)
         _, _, s = self.strategies(k_strategy, state.fitness)
-        return de_generation(k_gen, state, problem, s, self.F[s], self.CR[s])
+        return de_propose(k_gen, state, problem, s, self.F[s], self.CR[s]), s
+
+    def accept(self, state: State, trials, f, e, aux, problem: Problem) -> tuple[State, Info]:
+        return de_accept(state, trials, f, aux)

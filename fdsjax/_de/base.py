@@ -30,7 +30,6 @@ The operators, and the readings of the paper they fix:
 
 from __future__ import annotations
 
-import abc
 import math
 from collections.abc import Callable
 
@@ -52,7 +51,10 @@ __all__ = [
     "Solution",
     "State",
     "binomial_crossover",
+    "de_accept",
     "de_generation",
+    "de_propose",
+    "de_trials",
     "draw_distinct",
     "draw_indices",
     "evaluate",
@@ -293,15 +295,65 @@ class AbstractSolver(eqx.Module):
 
     Every concrete solver has a static int field ``population`` (``NP``). It is not declared
     here so that each solver can order its own fields (``DE("best1")``).
+
+    A solver either implements ``init`` and ``step`` itself, or (every fdsjax solver) the
+    four parts they are made of, so that :func:`solve` can put the objective into its
+    program ONCE:
+
+    - ``initial(key, problem) -> x0``: generation 0's individuals, unevaluated;
+    - ``start(x0, f0, e0) -> State``: the generation-0 state from their evaluation;
+    - ``propose(key, state, problem) -> (trials, aux)``: a generation's trial individuals
+      (the same number of rows as ``initial`` gives) and anything ``accept`` needs;
+    - ``accept(state, trials, f, e, aux, problem) -> (State, Info)``: selection.
+
+    ``evaluate(problem, x) -> (f, e)`` scores a batch (``e``: ``None``, or e.g. MOGA's
+    objective vectors). ``init`` is ``start`` of the evaluated ``initial``, ``step`` is
+    ``accept`` of the evaluated ``propose``.
     """
 
-    @abc.abstractmethod
+    def initial(self, key: PRNGKeyArray, problem: Problem) -> Float[Array, "B D"]:
+        """Generation 0's individuals (Eq. 1-2), not yet evaluated."""
+        return initial_population(key, problem, self.population)
+
+    def evaluate(self, problem: Problem, x: Float[Array, "B D"]) -> tuple[Array, PyTree]:
+        """``(fitness [B], extra)`` of a batch; ``extra`` is ``None`` unless a solver needs more
+        than the scalar fitness (``MOGA``: the objective vectors)."""
+        return evaluate(problem, x), None
+
+    def start(self, x: Float[Array, "B D"], f: Float[Array, " B"], e: PyTree) -> State:
+        """The generation-0 :class:`State` of the evaluated initial individuals."""
+        return _with_best(x, f, jnp.array(0, dtype=jnp.int32))
+
+    def propose(self, key: PRNGKeyArray, state: State, problem: Problem) -> tuple[Array, PyTree]:
+        """One generation's trial individuals (mutation, crossover, bound handling) and the
+        ``aux`` data that :meth:`accept` needs (e.g. the strategy codes)."""
+        raise NotImplementedError(f"{type(self).__name__} implements init/step only")
+
+    def accept(
+        self, state: State, trials: Array, f: Array, e: PyTree, aux: PyTree, problem: Problem
+    ) -> tuple[State, Info]:
+        """Selection of the evaluated ``trials`` (``f``, ``e`` from :meth:`evaluate`)."""
+        raise NotImplementedError(f"{type(self).__name__} implements init/step only")
+
+    @property
+    def fusable(self) -> bool:
+        """Whether :func:`solve` may run this solver through ``initial/start/propose/accept``
+        (the objective traced once): it implements them and not its own ``init``/``step``."""
+        cls = type(self)
+        return (cls.propose is not AbstractSolver.propose
+                and cls.accept is not AbstractSolver.accept
+                and cls.init is AbstractSolver.init and cls.step is AbstractSolver.step)
+
     def init(self, key: PRNGKeyArray, problem: Problem) -> State:
         """The generation-0 state: an initial population and its fitness."""
+        x = self.initial(key, problem)
+        return self.start(x, *self.evaluate(problem, x))
 
-    @abc.abstractmethod
     def step(self, key: PRNGKeyArray, state: State, problem: Problem) -> tuple[State, Info]:
         """One generation: mutation, crossover, bound handling, selection."""
+        trials, aux = self.propose(key, state, problem)
+        f, e = self.evaluate(problem, trials)
+        return self.accept(state, trials, f, e, aux, problem)
 
 
 def _check_box(problem: Problem) -> None:
@@ -546,6 +598,45 @@ def init_state(key: PRNGKeyArray, problem: Problem, population: int) -> State:
     return _with_best(x, evaluate(problem, x), jnp.array(0, dtype=jnp.int32))
 
 
+def de_propose(
+    key: PRNGKeyArray,
+    state: State,
+    problem: Problem,
+    strategy: Int[Array, " NP"],
+    F: Float[Array, " NP"],
+    CR: Float[Array, " NP"],
+) -> Float[Array, "NP D"]:
+    """A DE generation's trials: mutation (:func:`mutate`), binomial crossover (Eq. 6) and
+    reflection into the box, with per-individual strategy, ``F`` and ``CR``."""
+    n, d = state.population.shape
+    return de_trials(random_words(key, (n, 3 + d + 1)), state, problem, strategy, F, CR)
+
+
+def de_trials(
+    words: UInt32[Array, "NP D4"],
+    state: State,
+    problem: Problem,
+    strategy: Int[Array, " NP"],
+    F: Float[Array, " NP"],
+    CR: Float[Array, " NP"],
+) -> Float[Array, "NP D"]:
+    """:func:`de_propose` given its random words, ``[NP, 3 + D + 1]`` (indices, crossover)."""
+    _check_box(problem)
+    x = state.population
+    v = mutate(x, state.best_x, draw_indices(words[:, :3]), strategy, F)
+    return reflect(binomial_crossover(words[:, 3:], x, v, CR), problem.lower, problem.upper)
+
+
+def de_accept(
+    state: State, trials: Float[Array, "NP D"], f: Float[Array, " NP"], strategy: Int[Array, " NP"]
+) -> tuple[State, Info]:
+    """Greedy selection (Eq. 7) of evaluated DE trials, and the generation's :class:`Info`."""
+    pop, fit = greedy_select(state.population, state.fitness, trials, f)
+    new = _with_best(pop, fit, state.generation + 1)
+    counts = jnp.sum(strategy[:, None] == jnp.arange(N_STRATEGIES), axis=0, dtype=jnp.int32)
+    return new, Info(best_f=new.best_f, mean_f=jnp.mean(fit), strategy_counts=counts)
+
+
 def de_generation(
     key: PRNGKeyArray,
     state: State,
@@ -557,7 +648,8 @@ def de_generation(
     """One DE generation with per-individual strategy, ``F`` and ``CR``.
 
     Mutation (:func:`mutate`), binomial crossover (Eq. 6), reflection into the box,
-    evaluation, greedy selection (Eq. 7).
+    evaluation, greedy selection (Eq. 7): :func:`de_accept` of the evaluated
+    :func:`de_propose`.
 
     Args:
         key: this generation's key.
@@ -568,26 +660,56 @@ def de_generation(
     Returns:
         the next state and this generation's :class:`Info`.
     """
-    _check_box(problem)
-    x = state.population
-    n, d = x.shape
-    words = random_words(key, (n, 3 + d + 1))
-    v = mutate(x, state.best_x, draw_indices(words[:, :3]), strategy, F)
-    u = reflect(binomial_crossover(words[:, 3:], x, v, CR), problem.lower, problem.upper)
-    pop, fit = greedy_select(x, state.fitness, u, evaluate(problem, u))
-    new = _with_best(pop, fit, state.generation + 1)
-    counts = jnp.sum(strategy[:, None] == jnp.arange(N_STRATEGIES), axis=0, dtype=jnp.int32)
-    return new, Info(best_f=new.best_f, mean_f=jnp.mean(fit), strategy_counts=counts)
+    u = de_propose(key, state, problem, strategy, F, CR)
+    return de_accept(state, u, evaluate(problem, u), strategy)
+
+
+def _tree_where(cond, a, b):
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
+
+
+def _solve_fused(solver: AbstractSolver, problem: Problem, k_init, k_run, generations: int):
+    """``G + 1`` passes of one scan body with ONE evaluation in it: pass 0 evaluates the initial
+    individuals and starts the state from them; pass ``g >= 1`` is generation ``g`` (its key
+    the ``g``-th of ``jr.split(k_run, G)``, as in ``init`` + ``G`` ``step`` calls).
+
+    Pass 0's proposal (from a placeholder state at fitness +inf) is computed and discarded,
+    and so are pass 0's ``accept``/``Info`` and later passes' ``start``: cheap next to the
+    objective, which now appears once in the program instead of twice.
+    """
+    x0 = solver.initial(k_init, problem)
+    f0 = jnp.full(x0.shape[:1], jnp.inf, x0.dtype)
+    if type(solver).evaluate is AbstractSolver.evaluate:
+        e0 = None
+    else:  # a solver with extra evaluation output (MOGA): its shapes, not traced into the program
+        shape = jax.eval_shape(lambda x: solver.evaluate(problem, x)[1], x0)
+        e0 = jax.tree_util.tree_map(lambda s: jnp.full(s.shape, jnp.inf, s.dtype), shape)
+    keys = jr.split(k_run, generations)
+
+    def body(state, g):
+        trials, aux = solver.propose(keys[jnp.maximum(g - 1, 0)], state, problem)
+        first = g == 0
+        x = jnp.where(first, x0, trials)
+        f, e = solver.evaluate(problem, x)
+        stepped, info = solver.accept(state, x, f, e, aux, problem)
+        return _tree_where(first, solver.start(x, f, e), stepped), info
+
+    state, info = jax.lax.scan(body, solver.start(x0, f0, e0),
+                               jnp.arange(generations + 1, dtype=jnp.int32))
+    return state, jax.tree_util.tree_map(lambda a: a[1:], info)
 
 
 @eqx.filter_jit
 def _solve(solver: AbstractSolver, problem: Problem, key: PRNGKeyArray, generations: int):
     k_init, k_run = jr.split(key)
+    if solver.fusable:
+        state, info = _solve_fused(solver, problem, k_init, k_run, generations)
+    else:
 
-    def body(state, k):
-        return solver.step(k, state, problem)
+        def body(state, k):
+            return solver.step(k, state, problem)
 
-    state, info = jax.lax.scan(body, solver.init(k_init, problem), jr.split(k_run, generations))
+        state, info = jax.lax.scan(body, solver.init(k_init, problem), jr.split(k_run, generations))
     return Solution(
         best_x=state.best_x, best_f=state.best_f, history=info.best_f, info=info, state=state
     )
@@ -602,6 +724,12 @@ def solve(
     solver's float hyperparameters and the problem's arrays are traced, so new values of the
     same shapes reuse the compiled code). Generation ``g`` uses the ``g``-th key of
     ``jr.split`` of the run key; the same key gives the same result bit for bit.
+
+    For the fdsjax solvers (``solver.fusable``) the scan runs ``G + 1`` passes with one
+    evaluation each: pass 0 evaluates the initial population, pass ``g`` generation ``g``,
+    so the objective is compiled once rather than twice (``init`` and ``step``); the result
+    is that of ``init`` followed by ``G`` calls of ``step`` (up to float rounding: the
+    programs differ), and the budget is the same, ``NP + G NP`` evaluations.
 
     To solve many problems at once, ``jax.vmap`` over ``solve`` (e.g. over problems whose
     array leaves carry a leading pair axis, over keys, or over solver instances).

@@ -28,8 +28,8 @@ from .base import (
     as_float_array,
     check_int,
     check_rates,
-    de_generation,
-    init_state,
+    de_accept,
+    de_propose,
 )
 
 __all__ = ["DE", "STRATEGIES"]
@@ -61,10 +61,7 @@ class DE(AbstractSolver):
         check_rates("F", self.F, lo=0.0, hi=None)
         check_rates("CR", self.CR, lo=0.0, hi=1.0)
 
-    def init(self, key: PRNGKeyArray, problem: Problem) -> State:
-        return init_state(key, problem, self.population)
-
-    def step(self, key: PRNGKeyArray, state: State, problem: Problem) -> tuple[State, Info]:
+    def propose(self, key: PRNGKeyArray, state: State, problem: Problem):
         if self.F.shape != () or self.CR.shape != ():
             raise ValueError(
                 f"DE.F and DE.CR must be scalars inside solve, got shapes {self.F.shape} and "
@@ -72,6 +69,9 @@ class DE(AbstractSolver):
             )
         n = self.population
         s = jnp.full((n,), STRATEGIES[self.strategy], jnp.int32)
-        return de_generation(
-            key, state, problem, s, jnp.broadcast_to(self.F, (n,)), jnp.broadcast_to(self.CR, (n,))
-        )
+        u = de_propose(key, state, problem, s, jnp.broadcast_to(self.F, (n,)),
+                       jnp.broadcast_to(self.CR, (n,)))
+        return u, s
+
+    def accept(self, state: State, trials, f, e, aux, problem: Problem) -> tuple[State, Info]:
+        return de_accept(state, trials, f, aux)

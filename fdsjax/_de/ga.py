@@ -42,7 +42,6 @@ from .base import (
     as_float_array,
     check_int,
     check_rates,
-    initial_population,
     random_words,
     reflect,
     stable_ranks,
@@ -134,18 +133,19 @@ class MOGA(AbstractSolver):
         check_rates("sigma", self.sigma, lo=0.0, hi=None)
         check_rates("share", self.share, lo=1e-12, hi=None)
 
-    def init(self, key: PRNGKeyArray, problem: Problem) -> State:
-        x = initial_population(key, problem, self.population)
-        f, o = evaluate_objectives(problem, x)
+    def evaluate(self, problem: Problem, x):
+        return evaluate_objectives(problem, x)
+
+    def start(self, x, f, o) -> State:
         i = jnp.argmin(f)
         return State(x, f, x[i], f[i], jnp.array(0, jnp.int32), o)
 
-    def step(self, key: PRNGKeyArray, state: State, problem: Problem) -> tuple[State, Info]:
+    def propose(self, key: PRNGKeyArray, state: State, problem: Problem):
         for name in ("crossover", "mutation", "eta", "sigma", "share"):
             if getattr(self, name).shape != ():
                 raise ValueError(f"MOGA.{name} must be a scalar inside solve; to run several "
                                  "settings, jax.vmap over solve")
-        x, f, o = state.population, state.fitness, state.extra
+        x, o = state.population, state.extra
         n, d = x.shape
         k_words, k_norm = jr.split(key)
         w = random_words(k_words, (n, 2 + 1 + 2 * d))
@@ -163,7 +163,13 @@ class MOGA(AbstractSolver):
         mut = words_to_uniform(w[:, 3 + d :], x.dtype) < self.mutation
         noise = self.sigma * (problem.upper - problem.lower) * jr.normal(k_norm, (n, d), x.dtype)
         kids = reflect(jnp.where(mut, kids + noise, kids), problem.lower, problem.upper)
-        kf, ko = evaluate_objectives(problem, kids)
+        counts = jnp.stack(
+            [2 * jnp.sum(cross, dtype=jnp.int32), jnp.sum(jnp.any(mut, axis=1), dtype=jnp.int32)]
+        )
+        return kids, counts
+
+    def accept(self, state: State, kids, kf, ko, counts, problem: Problem) -> tuple[State, Info]:
+        x, f, o = state.population, state.fitness, state.extra
         # Elitism: the parents' `elite` best replace the offspring's `elite` worst (scalar f).
         e = self.elite
         best_parents = jnp.argsort(stable_ranks(f))[:e]
@@ -173,7 +179,4 @@ class MOGA(AbstractSolver):
         ko = ko.at[worst_kids].set(o[best_parents])
         i = jnp.argmin(kf)
         new = State(kids, kf, kids[i], kf[i], state.generation + 1, ko)
-        counts = jnp.stack(
-            [2 * jnp.sum(cross, dtype=jnp.int32), jnp.sum(jnp.any(mut, axis=1), dtype=jnp.int32)]
-        )
         return new, Info(best_f=new.best_f, mean_f=jnp.mean(kf), strategy_counts=counts)

@@ -46,9 +46,7 @@ from .base import (
     check_int,
     check_rates,
     draw_distinct,
-    evaluate,
     greedy_select,
-    init_state,
     random_words,
     reflect,
     words_to_uniform,
@@ -121,8 +119,8 @@ class MSFDE(AbstractSolver):
         check_rates("CR_sd", self.CR_sd, lo=0.0, hi=None)
         check_rates("epsilon", self.epsilon, lo=1e-12, hi=None)
 
-    def init(self, key: PRNGKeyArray, problem: Problem) -> State:
-        s = init_state(key, problem, self.population)
+    def start(self, x, f, e) -> State:
+        s = super().start(x, f, e)
         lp = self.learning_period
         dt = s.fitness.dtype
         mem = MSFDEMemory(
@@ -144,7 +142,7 @@ class MSFDE(AbstractSolver):
         learnt = s / jnp.sum(s)
         return jnp.where(state.generation >= self.learning_period, learnt, jnp.full((_K,), 1.0 / _K))
 
-    def step(self, key: PRNGKeyArray, state: State, problem: Problem) -> tuple[State, Info]:
+    def propose(self, key: PRNGKeyArray, state: State, problem: Problem):
         for name in ("F_mean", "F_sd", "CR_init", "CR_sd", "epsilon"):
             if getattr(self, name).shape != ():
                 raise ValueError(f"MSFDE.{name} must be a scalar inside solve; to run several "
@@ -165,8 +163,12 @@ class MSFDE(AbstractSolver):
         v = msfde_mutants(x, state.best_x, idx, strategy, F, K)
         crossed = binomial_crossover(words[:, 7:], x, v, CR)
         trial = jnp.where((strategy == CURRENT_TO_RAND_1)[:, None], v, crossed)
-        trial = reflect(trial, problem.lower, problem.upper)
-        tf = evaluate(problem, trial)
+        return reflect(trial, problem.lower, problem.upper), (strategy, CR)
+
+    def accept(self, state: State, trial, tf, e, aux, problem: Problem) -> tuple[State, Info]:
+        strategy, CR = aux
+        x = state.population
+        mem: MSFDEMemory = state.extra
         improved = tf < state.fitness
         pop, fit = greedy_select(x, state.fitness, trial, tf)
         onehot = strategy[:, None] == jnp.arange(_K)
