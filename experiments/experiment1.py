@@ -114,8 +114,10 @@ def growth_note(raw: dict, paper_way: dict) -> str:
     return ("- With domain growth, every copy that is infeasible after the first search is "
             "re-searched in each of the 3 wider rungs (growth_batch = Re, as for the pair "
             "planned alone), and keeps the shortest feasible route among them: "
-            + "; ".join(parts) + ". This way runs up to 4 DEs per copy (up to 4x the time), so "
-            "by default it runs at the smallest Re only; `--growth-all` runs every Re.")
+            + "; ".join(parts) + ". This way runs up to 4 DEs per copy instead of 1 (the time "
+            "ratio above is measured, and also holds the growth stages' own work and any change "
+            "of load between the two ways), so by default it runs at the smallest Re only; "
+            "`--growth-all` runs every Re.")
 
 
 def figures(s, out: Path, raw: dict) -> list[str]:
