@@ -113,11 +113,22 @@ def main(argv=None) -> None:
           C.machine_line(m), "", "Figures: " + ", ".join(f"![{x}]({x})" for x in figs)]
     data = dict(machine=m, settings=dataclasses.asdict(p), algorithm=args.algorithm, pa=PAS,
                 F=Fs, CR=CRs, seeds=[3000 + k for k in seeds], cost=cost, feasible=feas,
-                loop_cost=loop_cost, history=hist, loop_history=loop_hist, genes=genes,
-                loop_genes=loop_genes, time=dict(vmapped_compile_s=t_cv, vmapped_run_s=t_v,
+                loop_cost=loop_cost, history=hist, loop_history_vs_vmapped=parting(hist, loop_hist),
+                genes=genes, loop_genes=loop_genes, time=dict(vmapped_compile_s=t_cv, vmapped_run_s=t_v,
                                                loop_compile_s=t_cl, loop_run_s=t_l))
     C.write_results(out, "\n".join(md) + "\n", data)
     print("\n".join(md))
+
+
+def parting(hist, loop_hist, tol: float = 1e-5) -> dict:
+    """The loop's histories against the vmapped ones, per run (grid order), kept in
+    results.json in place of a second full set of histories: the first generation (1-based)
+    where the best costs differ by more than ``tol`` relatively (0: never), and the largest
+    relative difference over all generations."""
+    rel = np.abs(hist - loop_hist) / np.maximum(np.abs(loop_hist), 1.0)
+    parted = rel > tol
+    first = np.where(parted.any(axis=-1), parted.argmax(axis=-1) + 1, 0)
+    return dict(tol=tol, first_generation_parted=first, max_rel_diff=rel.max(axis=-1))
 
 
 def divergence(hist, loop_hist, cost, loop_cost, feas, genes, loop_genes, tol: float = 1e-5) -> str:
