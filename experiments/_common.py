@@ -121,7 +121,9 @@ def md_table(header: list[str], rows: list[list]) -> str:
 def savefig(fig, path: Path) -> str:
     import matplotlib.pyplot as plt
 
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    from fdsjax.plot import save_tight
+
+    save_tight(fig, path)
     plt.close(fig)
     return path.name
 

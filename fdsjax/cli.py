@@ -174,6 +174,10 @@ def _cmd_run(args) -> int:
     if args.seed is not None and args.seed < 0:
         _err(f"--seed: must be >= 0, got {args.seed}")
         return EXIT_BAD_INPUT
+    from ._cache import enable_compile_cache
+
+    # On before the scenario is read: its checks run small JAX programs, cached too.
+    cache = None if args.no_cache else enable_compile_cache()
     scen = _load_for_output(args)
     if scen is None:
         return EXIT_BAD_INPUT
@@ -184,9 +188,6 @@ def _cmd_run(args) -> int:
     from ._plan import plan, plan_document
 
     say = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
-    from ._cache import enable_compile_cache
-
-    cache = None if args.no_cache else enable_compile_cache()
     if say:
         say(f"fdsjax: planning '{scen.name}' ({scen.source}), seed {scen.planner.seed}")
         say("fdsjax: compilation cache " + (f"in {cache}" if cache else "off"))

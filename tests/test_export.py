@@ -932,3 +932,28 @@ def test_verify_document_checks_tol():
 
     with pytest.raises(ValueError, match="tol: must be a finite number"):
         verify_document({}, TerrainGrid(np.zeros((2, 2)), 0, 0, 1, 1), tol=float("nan"))
+
+
+def test_save_tight_crops_as_matplotlib_tight(tmp_path):
+    """`plot.save_tight` measures the crop once: the image is matplotlib's own
+    ``bbox_inches="tight"`` crop (to a pixel of rounding), not the uncropped figure."""
+    import matplotlib.image as mpimg
+
+    from fdsjax import plot
+
+    plt = plot._plt()
+    sizes = {}
+    for way in ("ours", "matplotlib", "uncropped"):
+        fig = plt.figure(figsize=(6, 5))
+        ax = fig.add_subplot(projection="3d")
+        ax.plot([0, 1, 2], [0, 1, 0], [0, 2, 1])
+        ax.set_title("crop")
+        path = tmp_path / f"{way}.png"
+        if way == "ours":
+            plot.save_tight(fig, path)
+        else:
+            fig.savefig(path, dpi=110, bbox_inches="tight" if way == "matplotlib" else None)
+        plt.close(fig)
+        sizes[way] = np.array(mpimg.imread(path).shape[:2])
+    assert np.all(np.abs(sizes["ours"] - sizes["matplotlib"]) <= 1), sizes
+    assert np.all(sizes["uncropped"] - sizes["ours"] > 50), sizes
