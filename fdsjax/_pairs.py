@@ -410,20 +410,19 @@ def check_pairs(scenario, pairs: PairsSolution) -> PairsSolution:
     (`fdsjax._routecheck`: exact threat distances and height band (`route_band`, endpoints
     exempt) on the reported polyline, float64 turns of the control polygon,
     `route_violations` with the scale of every pair's route), so no pair is called feasible that the plan then rejects, and none rejected that
-    it would accept. Host side; ~50 ms for 64 pairs.
+    it would accept. Host side, vectorised over all pairs' segments.
     """
-    from ._routecheck import plan_scale, route_band, route_turn_deg, route_violations
+    from ._routecheck import plan_scale, route_bands, route_turns_deg, route_violations
 
     n, m = pairs.length.shape
     traj = np.asarray(pairs.trajectory)
     ctrl = np.asarray(pairs.control_points)
     rd, nd, zmax = (np.asarray(a) for a in _pair_route_checks(pairs.trajectory, scenario.threats()))
     air = scenario.airspace
-    band = [[route_band(traj[i, j], scenario.terrain, air.min_clearance, air.max_agl)
-             for j in range(m)] for i in range(n)]
-    bv = {k: np.array([[band[i][j][k] for j in range(m)] for i in range(n)])
-          for k in ("clearance", "clearance_limit", "agl", "agl_limit")}
-    turn = np.array([[route_turn_deg(ctrl[i, j]) for j in range(m)] for i in range(n)]).reshape(n, m)
+    # Vectorised over every segment of every pair (the same float64 values as `route_band`
+    # of each route alone).
+    bv = route_bands(traj, scenario.terrain, air.min_clearance, air.max_agl)
+    turn = route_turns_deg(ctrl)
     scale = plan_scale(scenario.terrain, traj, ctrl)
     ok = np.ones((n, m), bool)
     for j in range(m):

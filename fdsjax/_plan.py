@@ -50,11 +50,10 @@ from ._polish import PolishInfo
 from ._polish import polish as polish_pairs
 from ._routecheck import (
     plan_scale,
-    route_band,
+    route_bands,
     route_checks,
-    route_clearance,
     route_clearances,
-    route_turn_deg,
+    route_turns_deg,
     route_violations,
 )
 from ._waypoints import choose_waypoints, leg_report
@@ -257,7 +256,10 @@ def plan(
         generations, assignment_generations: default ``planner.generations``.
         exact: enumerate the optimal assignment (default: when N ≤ 8).
         progress: called with one line per stage (e.g. ``print``).
-        timing: if a dict is given, ``compile_s`` and ``run_s`` are stored in it.
+        timing: if a dict is given, ``compile_s`` and ``run_s`` are stored in it, and
+            ``stages``: each stage's ``{"compile_s", "run_s"}`` (``pairs``, ``polish`` when
+            it runs, ``check_pairs``, ``assignment`` (the compiled stage), ``assignment_host``
+            (building the assignment problem and its seed), ``checks``).
         polish: run the gradient polish on every pair after the DE (`fdsjax.polish`; a
             polished route replaces the DE's only where it passes the checks, the exact
             float64 terrain clearance included, and is shorter). Default
@@ -275,7 +277,12 @@ def plan(
     n = scenario.n_uavs
     exact = (n <= EXACT_MAX_N) if exact is None else exact
     k_pairs, k_assign = jr.split(key)
-    compile_s = run_s = 0.0
+    stages: dict[str, dict] = {}
+
+    def took(name, c_s, r_s):
+        st = stages.setdefault(name, {"compile_s": 0.0, "run_s": 0.0})
+        st["compile_s"] += c_s
+        st["run_s"] += r_s
 
     problem = PairsProblem.from_scenario(scenario)
     _say(progress, f"[1/3] pair planning: {n} x {scenario.n_targets} pairs, population "
@@ -286,8 +293,7 @@ def plan(
     pairs = compiled(problem, solver, key=k_pairs, generations=gens)
     jax.block_until_ready(pairs.fitness)
     t2 = time.perf_counter()
-    compile_s += t1 - t0
-    run_s += t2 - t1
+    took("pairs", t1 - t0, t2 - t1)
     grown = int(np.count_nonzero(np.asarray(pairs.rung)))
     _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s"
                    + (f"; {grown} pair paths from a grown domain" if grown else ""))
@@ -295,8 +301,7 @@ def plan(
     if p.gradient_polish if polish is None else polish:
         t0 = time.perf_counter()
         pairs, polish_info, c_s, r_s = _polish_stage(scenario, problem, pairs, p.polish_steps)
-        compile_s += c_s
-        run_s += r_s
+        took("polish", c_s, r_s)
         info = polish_info
         acc = np.asarray(info.accepted)
         before = float(np.asarray(info.length_before).sum())
@@ -309,12 +314,16 @@ def plan(
     # Pair feasibility is the final route check itself, run on every pair.
     t0 = time.perf_counter()
     pairs = check_pairs(scenario, pairs)
-    run_s += time.perf_counter() - t0
+    t_check = time.perf_counter() - t0
+    took("check_pairs", 0.0, t_check)
     nfeas = int(np.asarray(pairs.feasible).sum())
-    _say(progress, f"      {nfeas} of {n * scenario.n_targets} pair paths feasible (final route checks)")
+    _say(progress, f"      {nfeas} of {n * scenario.n_targets} pair paths feasible (final route "
+                   f"checks, {t_check:.2f} s)")
 
+    t0 = time.perf_counter()
     aprob = assign_problem(scenario, pairs)
     seeded = assignment_seed(aprob)
+    took("assignment_host", 0.0, time.perf_counter() - t0)
     _say(progress, "[2/3] assignment: " + (
                    f"optimal pair-cost assignment (scipy LSA) as seed, local search, seeded "
                    f"permutation DE, {agens} generations, then up to {p.polish} swap/rotation "
@@ -331,8 +340,7 @@ def plan(
                                          seed, bool(exact and n > 1))
     jax.block_until_ready(perm)
     t2 = time.perf_counter()
-    compile_s += t1 - t0
-    run_s += t2 - t1
+    took("assignment", t1 - t0, t2 - t1)
     names = [m for m in METHODS if m in methods]
     chosen = names[int(best_i)]
     best = methods.get("exact")
@@ -349,21 +357,23 @@ def plan(
     _say(progress, "[3/3] route checks")
     threats = scenario.threats()
     # The search scored separation on a coarse grid; the plan reports the fine one.
+    t0 = time.perf_counter()
     check_problem = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
+    t_host = time.perf_counter() - t0
     t0 = time.perf_counter()
     check = compile_stage(_check, check_problem, pairs, perm, threats)
     t1 = time.perf_counter()
     result, traj, t, ctrl, length, rd, nd, zmax = check(check_problem, pairs, perm, threats)
-    clear = jnp.asarray([route_clearance(x, scenario.terrain) for x in np.asarray(traj)])
-    turn = jnp.asarray([route_turn_deg(c) for c in np.asarray(ctrl)])
+    clear = jnp.asarray(route_clearances(np.asarray(traj), scenario.terrain))
+    turn = jnp.asarray(route_turns_deg(np.asarray(ctrl)))
     t2 = time.perf_counter()
-    compile_s += t1 - t0
-    run_s += t2 - t1
-    _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s")
+    took("checks", t1 - t0, t2 - t1 + t_host)
+    _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1 + t_host:.2f} s")
     hist_pairs = jnp.sum(pairs.history.reshape(-1, pairs.history.shape[-1]), axis=0)
     if timing is not None:
-        timing["compile_s"] = compile_s
-        timing["run_s"] = run_s
+        timing["compile_s"] = sum(st["compile_s"] for st in stages.values())
+        timing["run_s"] = sum(st["run_s"] for st in stages.values())
+        timing["stages"] = stages
     return Plan(
         pairs=pairs,
         problem=check_problem,
@@ -406,15 +416,15 @@ def plan_violations(plan: Plan, scenario) -> list[dict]:
     # The scale of every pair's route, as `check_pairs` judged the pairs: same slack, same verdict.
     scale = plan_scale(scenario.terrain, plan.pairs.trajectory, plan.pairs.control_points)
     air = scenario.airspace
-    band = [route_band(x, scenario.terrain, air.min_clearance, air.max_agl)
-            for x in np.asarray(plan.trajectory)]
+    band = route_bands(np.asarray(plan.trajectory), scenario.terrain, air.min_clearance,
+                       air.max_agl)
     return out + route_violations(
         scenario,
         np.asarray(plan.perm),
-        clearance=np.array([b["clearance"] for b in band]),
-        clearance_limit=np.array([b["clearance_limit"] for b in band]),
-        agl=np.array([b["agl"] for b in band]),
-        agl_limit=np.array([b["agl_limit"] for b in band]),
+        clearance=band["clearance"],
+        clearance_limit=band["clearance_limit"],
+        agl=band["agl"],
+        agl_limit=band["agl_limit"],
         turn=np.asarray(plan.max_turn_deg),
         radar_distance=np.asarray(plan.radar_distance),
         nofly_distance=np.asarray(plan.nofly_distance),

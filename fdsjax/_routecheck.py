@@ -32,9 +32,12 @@ __all__ = [
     "route_checks",
     "route_clearance",
     "route_band",
+    "route_bands",
     "route_clearances",
     "route_turn_deg",
+    "route_turns_deg",
     "segment_band",
+    "segment_bands",
     "route_violations",
 ]
 
@@ -131,14 +134,25 @@ def _segment_minima(a, b, z, x0, y0, dx, dy) -> np.ndarray:
     return np.min(np.where(ok, m, np.inf), axis=1)
 
 
+#: Segments `_segment_minima` takes at once (its tables are ``[segments, grid lines]``).
+_CHUNK = 1 << 15
+
+
+def _minima(a, b, z, x0, y0, dx, dy) -> np.ndarray:
+    """`_segment_minima` in chunks of segments (each segment's value does not depend on the
+    others, so the result is the same; only the peak memory is bounded)."""
+    if len(a) <= _CHUNK:
+        return _segment_minima(a, b, z, x0, y0, dx, dy)
+    return np.concatenate([_segment_minima(a[k:k + _CHUNK], b[k:k + _CHUNK], z, x0, y0, dx, dy)
+                           for k in range(0, len(a), _CHUNK)])
+
+
 def route_clearances(trajs, terrain) -> np.ndarray:
     """`route_clearance` of a batch of routes ``[..., S, 3]``; returns ``[...]``."""
-    z = np.asarray(terrain.z, np.float64)
-    g = (float(terrain.x0), float(terrain.y0), float(terrain.dx), float(terrain.dy))
     p = np.asarray(trajs, np.float64)
     batch, s = p.shape[:-2], p.shape[-2]
     p = p.reshape(-1, s, 3)
-    m = _segment_minima(p[:, :-1].reshape(-1, 3), p[:, 1:].reshape(-1, 3), z, *g)
+    m = _minima(p[:, :-1].reshape(-1, 3), p[:, 1:].reshape(-1, 3), *_grid(terrain))
     return m.reshape(len(p), s - 1).min(axis=1).reshape(batch)
 
 
@@ -161,22 +175,33 @@ def segment_band(traj, terrain, min_clearance: float, max_agl: float) -> dict:
         ``low``, ``need``: [S-1] each segment's lowest clearance and its required clearance;
         ``high``, ``top``: [S-1] each segment's highest height above ground and its limit.
     """
-    p = np.asarray(traj, np.float64)
-    z, x0, y0, dx, dy = _grid(terrain)
-    a, b = p[:-1], p[1:]
-    low = _segment_minima(a, b, z, x0, y0, dx, dy)
+    return {k: v[0] for k, v in segment_bands(np.asarray(traj)[None], terrain, min_clearance,
+                                              max_agl).items()}
+
+
+def segment_bands(trajs, terrain, min_clearance: float, max_agl: float) -> dict:
+    """`segment_band` of a batch of routes ``[..., S, 3]``, vectorised over all their
+    segments at once; each value ``[..., S-1]``."""
+    p = np.asarray(trajs, np.float64)
+    batch, s = p.shape[:-2], p.shape[-2]
+    p = p.reshape(-1, s, 3)
+    r = len(p)
+    grid = _grid(terrain)
+    z, rest = grid[0], grid[1:]
+    a, b = p[:, :-1].reshape(-1, 3), p[:, 1:].reshape(-1, 3)
+    low = _minima(a, b, *grid).reshape(r, s - 1)
     flip = np.array([1.0, 1.0, -1.0])
-    high = -_segment_minima(a * flip, b * flip, -z, x0, y0, dx, dy)
-    ends = p[[0, -1]]
-    end_clear = _segment_minima(ends, ends, z, x0, y0, dx, dy)  # zero-length: the point itself
-    n = len(low)
-    need = np.full(n, float(min_clearance))
-    top = np.full(n, float(max_agl))
-    need[0] = min(need[0], end_clear[0])
-    need[-1] = min(need[-1], end_clear[1])
-    top[0] = max(top[0], end_clear[0])
-    top[-1] = max(top[-1], end_clear[1])
-    return {"low": low, "need": need, "high": high, "top": top}
+    high = -_minima(a * flip, b * flip, -z, *rest).reshape(r, s - 1)
+    ends = p[:, [0, -1]].reshape(-1, 3)
+    end_clear = _minima(ends, ends, *grid).reshape(r, 2)  # zero-length: the point itself
+    need = np.full((r, s - 1), float(min_clearance))
+    top = np.full((r, s - 1), float(max_agl))
+    need[:, 0] = np.minimum(need[:, 0], end_clear[:, 0])
+    need[:, -1] = np.minimum(need[:, -1], end_clear[:, 1])
+    top[:, 0] = np.maximum(top[:, 0], end_clear[:, 0])
+    top[:, -1] = np.maximum(top[:, -1], end_clear[:, 1])
+    out = {"low": low, "need": need, "high": high, "top": top}
+    return {k: v.reshape(batch + (s - 1,)) for k, v in out.items()}
 
 
 def route_band(traj, terrain, min_clearance: float, max_agl: float) -> dict:
@@ -188,11 +213,21 @@ def route_band(traj, terrain, min_clearance: float, max_agl: float) -> dict:
         height above ground and limit of the segment that rises furthest above its limit
         (with ``max_agl = inf``, the highest segment and inf).
     """
-    s = segment_band(traj, terrain, min_clearance, max_agl)
-    k = int(np.argmax(s["need"] - s["low"]))
-    h = int(np.argmax(s["high"] - s["top"])) if np.isfinite(max_agl) else int(np.argmax(s["high"]))
-    return {"clearance": float(s["low"][k]), "clearance_limit": float(s["need"][k]),
-            "agl": float(s["high"][h]), "agl_limit": float(s["top"][h])}
+    return {k: float(v[0]) for k, v in route_bands(np.asarray(traj)[None], terrain,
+                                                   min_clearance, max_agl).items()}
+
+
+def route_bands(trajs, terrain, min_clearance: float, max_agl: float) -> dict:
+    """`route_band` of a batch of routes ``[..., S, 3]``; each value ``[...]``."""
+    s = segment_bands(trajs, terrain, min_clearance, max_agl)
+
+    def at(x, k):
+        return np.take_along_axis(x, k[..., None], axis=-1)[..., 0]
+
+    k = np.argmax(s["need"] - s["low"], axis=-1)
+    h = np.argmax(s["high"] - s["top"] if np.isfinite(max_agl) else s["high"], axis=-1)
+    return {"clearance": at(s["low"], k), "clearance_limit": at(s["need"], k),
+            "agl": at(s["high"], h), "agl_limit": at(s["top"], h)}
 
 
 def route_clearance(traj, terrain) -> float:
@@ -210,12 +245,17 @@ def route_turn_deg(control_points) -> float:
     ``atan2(|d1 × d2|, d1 · d2)`` for legs ``d1``, ``d2`` (float64); a zero-length leg is
     no turn.
     """
+    return float(route_turns_deg(np.asarray(control_points)[None])[0])
+
+
+def route_turns_deg(control_points) -> np.ndarray:
+    """`route_turn_deg` of a batch of control polygons ``[..., C, 3]``; returns ``[...]``."""
     c = np.asarray(control_points, np.float64)
-    legs = np.diff(c, axis=0)
-    d1, d2 = legs[:-1], legs[1:]
+    legs = np.diff(c, axis=-2)
+    d1, d2 = legs[..., :-1, :], legs[..., 1:, :]
     turn = np.degrees(np.arctan2(np.linalg.norm(np.cross(d1, d2), axis=-1),
                                  np.sum(d1 * d2, axis=-1)))
-    return float(turn.max()) if turn.size else 0.0
+    return turn.max(axis=-1) if turn.shape[-1] else np.zeros(turn.shape[:-1])
 
 
 def route_violations(

@@ -68,3 +68,18 @@ def test_plan_does_not_recompile_for_new_values_of_the_same_shapes(scenario, no_
     jax.jit(lambda x: x * 3.0 + 1.0)(np.float32(2.0))
     counter.on = False
     assert counter.n == 1
+
+
+def test_plan_timing_splits_the_stages(scenario):
+    timing: dict = {}
+    plan(scenario, timing=timing)
+    st = timing["stages"]
+    polish = {"polish"} if scenario.planner.gradient_polish else set()
+    assert set(st) == {"pairs", "check_pairs", "assignment_host", "assignment", "checks"} | polish
+    for v in st.values():
+        assert v["compile_s"] >= 0 and v["run_s"] >= 0
+    assert timing["run_s"] == pytest.approx(sum(v["run_s"] for v in st.values()))
+    assert timing["compile_s"] == pytest.approx(sum(v["compile_s"] for v in st.values()))
+    assert st["pairs"]["run_s"] > 0 and st["assignment"]["run_s"] > 0
+    doc = plan_document(plan(scenario), scenario, timing=timing)
+    assert doc["timing"]["stages"]["check_pairs"] == st["check_pairs"]

@@ -70,3 +70,56 @@ def test_route_turn_deg(seed):
     assert route_turn_deg(c) == pytest.approx(ref, abs=1e-9)
     assert route_turn_deg(c) == pytest.approx(max_turn_deg(c), abs=1e-9)
     assert route_turn_deg([[0, 0, 0], [1, 0, 0], [1, 0, 0], [2, 0, 0]]) == 0.0
+
+
+def _band_alone(p, g, min_clearance, max_agl):
+    """One route's band the way it was computed before batching: each route alone, segments
+    of that route only, one `_segment_minima` call per quantity (no chunks)."""
+    from fdsjax._routecheck import _segment_minima
+
+    grid = (g.z, g.x0, g.y0, g.dx, g.dy)
+    low = _segment_minima(p[:-1], p[1:], *grid)
+    flip = np.array([1.0, 1.0, -1.0])
+    high = -_segment_minima(p[:-1] * flip, p[1:] * flip, -g.z, g.x0, g.y0, g.dx, g.dy)
+    ends = p[[0, -1]]
+    e = _segment_minima(ends, ends, *grid)
+    need, top = np.full(len(low), min_clearance), np.full(len(low), max_agl)
+    need[0] = min(need[0], e[0])
+    need[-1] = min(need[-1], e[1])
+    top[0], top[-1] = max(top[0], e[0]), max(top[-1], e[1])
+    k = int(np.argmax(need - low))
+    h = int(np.argmax(high - top)) if np.isfinite(max_agl) else int(np.argmax(high))
+    return (low[k], need[k], high[h], top[h])
+
+
+@pytest.mark.parametrize("max_agl", [1.5, np.inf])
+def test_batched_bands_and_turns_equal_each_route_alone(monkeypatch, max_agl):
+    import fdsjax._routecheck as rc
+
+    rng = np.random.default_rng(7)
+    z = rng.uniform(0, 3, (7, 9))
+    g = _Grid(z, -1.0, 0.5, 0.7, 0.9)
+    routes = np.column_stack([rng.uniform(-2, 7, 3 * 4 * 9), rng.uniform(-1, 7, 3 * 4 * 9),
+                              rng.uniform(0.5, 4, 3 * 4 * 9)]).reshape(3, 4, 9, 3)
+    routes[0, 0, 1] = routes[0, 0, 0]  # a zero-length first segment
+    monkeypatch.setattr(rc, "_CHUNK", 5)  # chunk boundaries inside routes
+    got = rc.route_bands(routes, g, 0.5, max_agl)
+    turns = rc.route_turns_deg(routes)
+    assert got["clearance"].shape == (3, 4) and turns.shape == (3, 4)
+    for i in range(3):
+        for j in range(4):
+            ref = _band_alone(routes[i, j], g, 0.5, max_agl)
+            assert (got["clearance"][i, j], got["clearance_limit"][i, j], got["agl"][i, j],
+                    got["agl_limit"][i, j]) == ref  # bit for bit
+            legs = np.diff(routes[i, j], axis=0)
+            ref_turn = np.degrees(np.arctan2(np.linalg.norm(np.cross(legs[:-1], legs[1:]), axis=-1),
+                                             np.sum(legs[:-1] * legs[1:], axis=-1))).max()
+            assert turns[i, j] == ref_turn
+            assert rc.route_turn_deg(routes[i, j]) == ref_turn
+            single = rc.route_band(routes[i, j], g, 0.5, max_agl)
+            assert tuple(single.values()) == ref
+    # The clearance itself agrees with the verifier's own code.
+    clear = rc.route_clearances(routes, g)
+    for i, j in [(0, 0), (2, 3)]:
+        assert clear[i, j] == pytest.approx(min_clearance(routes[i, j], TerrainGrid(z, -1.0, 0.5, 0.7, 0.9))[0], abs=1e-10)
+    assert rc.route_turns_deg(routes[..., :2, :]).tolist() == np.zeros((3, 4)).tolist()
