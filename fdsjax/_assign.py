@@ -71,7 +71,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from ._coding import codes_from_permutation, correct_permutation
 from ._de import Problem, solve
-from ._de.base import AbstractSolver, Info, State, evaluate, stable_ranks
+from ._de.base import AbstractSolver, Info, State, evaluate, random_words, stable_ranks
 
 __all__ = [
     "EXACT_MAX_N",
@@ -770,7 +770,11 @@ def _redraw(key, state: State, problem: Problem, n: int, most: int) -> State:
 
 
 def _random_perms(key, n: int, most: int, dtype) -> Array:
-    return jax.vmap(lambda k: jr.permutation(k, n))(jr.split(key, most)).astype(dtype)
+    """``most`` uniformly random permutations of ``0..n-1``: the ranks of random words (ties,
+    of probability below ``n^2 / 2^33``, broken by position). One flat draw and a rank count
+    instead of ``jr.permutation``'s split, draw and sort per permutation, which compiled for
+    seconds inside the DE's scan."""
+    return stable_ranks(random_words(key, (most, n))).astype(dtype)
 
 
 def _replace_duplicates(state: State, new, new_f) -> State:

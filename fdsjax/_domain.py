@@ -38,8 +38,9 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.random as jr
 from jaxtyping import Array, Float, PRNGKeyArray
+
+from ._de.base import random_words, words_to_uniform
 
 __all__ = ["PairDomain", "make_domain", "genes_to_key_points", "control_points", "sample_genes",
            "turn_cosines"]
@@ -209,12 +210,14 @@ def sample_genes(
     """
     k = dom.centers.shape[0]
     cos_lim = jnp.cos(jnp.pi - jnp.deg2rad(max_turn_deg))
-    keys = jr.split(key, k)
+    # Every candidate of every key point from one flat draw: each random-number call site is
+    # a threefry program of its own, and under the pair and population vmaps one inside the
+    # scan below compiled for seconds (solve_pairs on Experiment 2: 18.1 -> 13.3 s CPU).
+    cands = words_to_uniform(random_words(key, (k, n_candidates, 3)), dom.start.dtype)
 
     def body(carry, inp):
         prev2, prev = carry
-        subkey, center = inp
-        g = jr.uniform(subkey, (n_candidates, 3), dtype=dom.start.dtype)
+        g, center = inp
         one = eqx.tree_at(lambda d: d.centers, dom, center[None, :])
         pts = jax.vmap(lambda gi: _place(one, gi[None, :], terrain)[0])(g)
         inside = jax.vmap(lambda p: jnp.sum(threats.inside_radar(p)) + jnp.sum(threats.inside_nofly(p)))(pts)
@@ -226,5 +229,5 @@ def sample_genes(
         pick = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmin(score))
         return (prev, pts[pick]), g[pick]
 
-    _, genes = jax.lax.scan(body, (dom.start, dom.aux), (keys, dom.centers))
+    _, genes = jax.lax.scan(body, (dom.start, dom.aux), (cands, dom.centers))
     return genes.reshape(-1)

@@ -883,3 +883,16 @@ def test_rule_two_fused_equals_init_step_and_evaluates_once():
     jax.make_jaxpr(lambda k: solve(run, cprob, key=k, generations=gens).best_f)(jr.key(0))
     assert len(calls) == 1
 
+
+def test_redraw_permutations_are_uniform():
+    """The redraw's random permutations (ranks of random words): valid, and uniform over the
+    3! = 6 permutations of 3 (chi-square against equal counts)."""
+    from scipy.stats import chisquare
+
+    from fdsjax._assign import _random_perms
+
+    perms = np.asarray(_random_perms(jr.key(5), 3, 6000, jnp.int32))
+    assert all(sorted(q) == [0, 1, 2] for q in perms.tolist())
+    codes = perms @ np.array([9, 3, 1])
+    counts = np.array([np.sum(codes == c) for c in np.unique(codes)])
+    assert counts.size == 6 and chisquare(counts).pvalue > 1e-3

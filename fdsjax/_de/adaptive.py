@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-import jax.random as jr
 from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt32
 
 from .base import (
@@ -45,7 +44,7 @@ from .base import (
     check_int,
     check_rates,
     de_accept,
-    de_propose,
+    de_trials,
     random_words,
     stable_ranks,
     words_to_uniform,
@@ -159,9 +158,12 @@ class ADEA(AbstractSolver):
                 f"ADEA.F and ADEA.CR must have shape [3] inside solve, got {self.F.shape} and "
                 f"{self.CR.shape}; to run several settings, jax.vmap over solve"
             )
-        k_strategy, k_gen = jr.split(key)
-        _, _, s = self.strategies(k_strategy, state.fitness)
-        return de_propose(k_gen, state, problem, s, self.F[s], self.CR[s]), s
+        # One flat draw per generation: the groups and strategies (2 words per individual),
+        # then mutation and crossover (D + 4); one random-number program instead of three.
+        n, d = state.population.shape
+        words = random_words(key, (n, 2 + 3 + d + 1))
+        _, _, s = self._strategies(words[:, :2], state.fitness)
+        return de_trials(words[:, 2:], state, problem, s, self.F[s], self.CR[s]), s
 
     def accept(self, state: State, trials, f, e, aux, problem: Problem) -> tuple[State, Info]:
         return de_accept(state, trials, f, aux)
