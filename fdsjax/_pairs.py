@@ -318,8 +318,11 @@ def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generat
         # Stage 0: slot q < p is pair q. Later: the shortest feasible rung of each pair
         # (owners are only pairs infeasible after stage 0).
         mine = owner[None, :] == jnp.arange(p)[:, None]  # [p, slots]
-        pick = jnp.argmin(jnp.where(mine, score[None, :], jnp.inf), axis=1)
-        cand = score[pick]
+        # (A pair with no feasible slot this stage must not take another pair's: its `cand`
+        # is the minimum over its own slots, +inf, never the score of argmin's slot 0.)
+        mine_score = jnp.where(mine, score[None, :], jnp.inf)
+        pick = jnp.argmin(mine_score, axis=1)
+        cand = jnp.min(mine_score, axis=1)
         cur = jnp.where(best[2].feasible, best[2].length, jnp.inf)
         better = jnp.any(mine, axis=1) & (cand < cur)
         take = jnp.where(stage == 0, jnp.arange(p), pick)

@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import equinox as eqx
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 import fdsjax
 from fdsjax import Scenario
 from fdsjax._de import ADEA
+from fdsjax._de.base import AbstractSolver, Info
 from fdsjax._pairs import GROWTH_LADDER, PairsProblem, check_pairs, solve_pairs
 from fdsjax._plan import plan, plan_violations
 from fdsjax._routecheck import route_checks
@@ -167,20 +169,40 @@ def test_growth_leaves_feasible_pairs_alone_and_keeps_shapes():
     assert jnp.asarray(GROWTH_LADDER).shape[1] == 3
 
 
+class _BestOfSample(AbstractSolver):
+    """A solver with no DE: the best of its ``population`` initial individuals (Algorithm 3's
+    sampler), kept for every generation. Its result is a function of the key and the domain
+    that two differently fused programs reproduce up to rounding of the path reports, with
+    no selection to amplify it, so the growth test can demand the same rung and the same
+    genes from a separate `_search`."""
+
+    population: int = eqx.field(static=True, default=6)
+
+    def propose(self, key, state, problem):
+        return state.population, None
+
+    def accept(self, state, trials, f, e, aux, problem):
+        return state, Info(state.best_f, jnp.mean(state.fitness), jnp.zeros((3,), jnp.int32))
+
+
 def test_growth_batch_beyond_one_stage_re_searches_every_pair_in_every_rung():
     """growth_batch = all 4 pairs: 4 x 3 rung searches in 3 stages of 4 slots. Each pair's
-    result is the shortest feasible of its own rung searches, recomputed here one by one
-    with `_search` on the same domains and keys (fold_in(fold_in(key, p), pair * G + rung))."""
+    result is the shortest feasible of its own rung searches (its own when none is), recomputed
+    here with a separate `_search` on the same domains and keys: the j-th infeasible pair by
+    stage-0 fitness searches rung r with key fold_in(fold_in(key, pairs), j * G + r).
+
+    The solver is `_BestOfSample` (a DE's selection would amplify the rounding differences of
+    the two programs into different searches, so that the shortest rung is another one): the
+    check is the growth's bookkeeping (stages, owners, keys, domains, the pick), exact."""
     import dataclasses
 
-    import equinox as eqx
     import jax
 
     from fdsjax._pairs import _domain, _growth_slots, _search
 
     s = fdsjax.load_scenario(ROOT / "configs" / "experiment1.toml")
     s = dataclasses.replace(s, planner=dataclasses.replace(
-        s.planner, population=10, generations=6, key_points=2, candidates=2, samples=8))
+        s.planner, population=6, generations=1, key_points=2, candidates=2, samples=8))
     base = PairsProblem.from_scenario(s, domain_growth=True)
     re, g = 4, len(GROWTH_LADDER)
     prob = eqx.tree_at(lambda p: (p.starts, p.vmax), base,
@@ -188,34 +210,44 @@ def test_growth_batch_beyond_one_stage_re_searches_every_pair_in_every_rung():
     assert _growth_slots(prob)[1] == 1  # the default: one stage of rungs
     prob = dataclasses.replace(prob, growth_batch=re)
     assert _growth_slots(prob) == (re, re)
-    solver = ADEA(population=10, groups=5)
+    solver = _BestOfSample()
     key = jr.key(3)
-    on = solve_pairs(prob, solver, key=key, generations=6)
-    # Reference, one compiled `_search` over 4 + 12 domains: stage 0 (each pair in its own
-    # domain, key fold_in(key, pair)), then every pair's 3 rungs.
-    own = [_domain(prob, prob.starts[i], prob.targets[0], prob.pa) for i in range(re)]
+    on = solve_pairs(prob, solver, key=key, generations=1)
+    # Reference, `_search` compiled once for 12 domains. Stage 0: each pair in its own domain
+    # (key fold_in(key, pair); padded to 12). Then the growth's order of the infeasible pairs,
+    # lowest fitness first, and the rung searches of the j-th of them with keys
+    # fold_in(fold_in(key, 4), j * G + rung).
+    search = jax.jit(lambda f, k: _search(prob, solver, f, k, 1))
+    stack = lambda doms: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *doms)
+    own = [_domain(prob, prob.starts[i % re], prob.targets[0], prob.pa) for i in range(re * g)]
+    genes0, _, ref0, _, _ = search(stack(own), jax.vmap(lambda i: jr.fold_in(key, i))(jnp.arange(re * g) % re))
+    feas0 = np.asarray(ref0.feasible[:re])
+    order = np.argsort(np.where(feas0, np.inf, np.asarray(ref0.fitness[:re])), kind="stable")
     rungs = [_domain(prob, prob.starts[i], prob.targets[0], prob.pa * jnp.asarray(m))
-             for i in range(re) for m in GROWTH_LADDER]
-    flat = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *own, *rungs)
+             for i in order for m in GROWTH_LADDER]
     gkey = jr.fold_in(key, re)
-    keys = jnp.concatenate([jax.vmap(lambda i: jr.fold_in(key, i))(jnp.arange(re)),
-                            jax.vmap(lambda i: jr.fold_in(gkey, i))(jnp.arange(re * g))])
-    ref = jax.jit(lambda f, k: _search(prob, solver, f, k, 6)[2])(flat, keys)
-    feas0 = np.asarray(ref.feasible[:re])
-    rep = jax.tree_util.tree_map(lambda x: x[re:], ref)
-    assert (~feas0).sum() >= 2  # the rungs of 2+ pairs span more than one growth stage
+    genes1, _, ref1, _, _ = search(stack(rungs), jax.vmap(lambda i: jr.fold_in(gkey, i))(jnp.arange(re * g)))
+    # indexed by pair, then rung
+    inv = np.argsort(order)
+    genes1 = np.asarray(genes1).reshape(re, g, -1)[inv]
+    feas = np.asarray(ref1.feasible).reshape(re, g)[inv]
+    length = np.asarray(ref1.length).reshape(re, g)[inv]
+    genes0 = np.asarray(genes0)
+    # Every pair infeasible at stage 0, so the 12 rung searches fill all 3 growth stages; some
+    # pairs have a feasible rung (searched in the last stage too) and some have none (they
+    # keep their own result, and must not take another pair's from the same stage).
+    assert not feas0.any()
+    assert feas.any(axis=1).sum() >= 1 and (~feas.any(axis=1)).sum() >= 1
+    assert feas[order[2:]].any()  # a pair whose rungs are searched in stage 2 or 3
     for i in range(re):
-        if feas0[i]:
-            assert int(on.rung[i, 0]) == 0 and bool(on.feasible[i, 0])
-            np.testing.assert_allclose(float(on.length[i, 0]), float(ref.length[i]), rtol=2e-3)
-            continue
-        lens = np.where(np.asarray(rep.feasible[i * g:(i + 1) * g]),
-                        np.asarray(rep.length[i * g:(i + 1) * g]), np.inf)
+        lens = np.where(feas[i], length[i], np.inf)
         if np.isfinite(lens).any():
-            assert int(on.rung[i, 0]) == 1 + int(np.argmin(lens)), i
-            # same rung, same search; the length to float rounding of a differently fused
-            # program (the DE's selection can amplify it a little: measured 2e-4)
-            np.testing.assert_allclose(float(on.length[i, 0]), lens.min(), rtol=2e-3)
+            r = int(np.argmin(lens))
+            assert int(on.rung[i, 0]) == 1 + r, i
             assert bool(on.feasible[i, 0])
+            np.testing.assert_allclose(np.asarray(on.genes[i, 0]), genes1[i, r],
+                                       rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(float(on.length[i, 0]), lens.min(), rtol=1e-5)
         else:
             assert int(on.rung[i, 0]) == 0 and not bool(on.feasible[i, 0])
+            np.testing.assert_allclose(np.asarray(on.genes[i, 0]), genes0[i], rtol=1e-5, atol=1e-6)
