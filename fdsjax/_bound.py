@@ -102,10 +102,12 @@ class TerrainBound(eqx.Module):
 
     def _nodes(self, xlo, xhi, ylo, yhi):
         _, ny, nx = self.hi.shape
-        fx0 = jnp.clip((xlo - self.x0) / self.dx, 0.0, nx - 1)
-        fx1 = jnp.clip((xhi - self.x0) / self.dx, 0.0, nx - 1)
-        fy0 = jnp.clip((ylo - self.y0) / self.dy, 0.0, ny - 1)
-        fy1 = jnp.clip((yhi - self.y0) / self.dy, 0.0, ny - 1)
+        # One reciprocal per call (a division per box costs several multiplications on CPU).
+        rx, ry = 1.0 / self.dx, 1.0 / self.dy
+        fx0 = jnp.clip((xlo - self.x0) * rx, 0.0, nx - 1)
+        fx1 = jnp.clip((xhi - self.x0) * rx, 0.0, nx - 1)
+        fy0 = jnp.clip((ylo - self.y0) * ry, 0.0, ny - 1)
+        fy1 = jnp.clip((yhi - self.y0) * ry, 0.0, ny - 1)
         return (jnp.floor(fx0).astype(jnp.int32), jnp.ceil(fx1).astype(jnp.int32),
                 jnp.floor(fy0).astype(jnp.int32), jnp.ceil(fy1).astype(jnp.int32))
 
@@ -130,6 +132,12 @@ class TerrainBound(eqx.Module):
         """Lower bound of the terrain height over the boxes (as `max_over`)."""
         k, big = self._index(xlo, xhi, ylo, yhi)
         return jnp.where(big, self.zmin, self.lo.reshape(-1)[k])
+
+    def max_min_over(self, xlo, xhi, ylo, yhi):
+        """``(max_over(...), min_over(...))`` from one index computation."""
+        k, big = self._index(xlo, xhi, ylo, yhi)
+        return (jnp.where(big, self.zmax, self.hi.reshape(-1)[k]),
+                jnp.where(big, self.zmin, self.lo.reshape(-1)[k]))
 
 
 def polyline_clearance(traj, terrain, bound: TerrainBound, *, max_cross: int = 8):

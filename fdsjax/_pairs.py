@@ -43,7 +43,7 @@ from ._path_cost import (
     search_geometry,
 )
 from ._spline import bspline_matrix
-from ._xla import filter_jit
+from ._xla import SEARCH_OPTIONS, filter_jit
 
 __all__ = ["PairsProblem", "PairsSolution", "solve_pairs", "pair_domains", "check_pairs",
            "GROWTH_LADDER"]
@@ -357,7 +357,7 @@ def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generat
     return best + (rung,)
 
 
-@filter_jit
+@filter_jit(options=SEARCH_OPTIONS)
 def solve_pairs(problem: PairsProblem, solver, *, key: PRNGKeyArray, generations: int) -> PairsSolution:
     """Run the solver on every UAV–mission-point pair at once.
 

@@ -154,6 +154,24 @@ def segment_terms(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, t
     Returns (deficit, over, agl, radar, nofly) violations, each [S-1], and the lowest
     clearance bound over the segments that do not touch an endpoint.
     """
+    box, ends, over, agl, radar, nofly, clear_lb = _segment_parts(
+        x, y, z, err, dom, terrain, bound, threats, band, None)
+    e = ends[0].shape[0]
+    n = box.shape[0]
+    deficit = box.at[:e].add(ends[0]).at[n - e:].add(ends[1])
+    return deficit, over, agl, radar, nofly, clear_lb
+
+
+def _segment_parts(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, threats,
+                   band: bool, end_clearance):
+    """`segment_terms`' values with the clearance deficit in two parts: ``box`` [S-1] (the
+    box bound's deficit, 0 on the `_END_SEGMENTS` end segments) and ``ends`` (the end
+    segments' deficits, ``([e], [e])`` for the first and the last ``e``). The search adds the
+    parts to its penalty sum separately (a scatter of the ends into ``box`` costs a pass over
+    every segment). ``end_clearance``: the clearances ``(c_U, c_T)`` at the first and last
+    sample when the caller has them (`path_terms`: the pair's own endpoints, the same values,
+    computed once per pair instead of once per individual); None computes them here.
+    """
     ex, ey, ez = err[0], err[1], err[2]
     xa, ya, za = x[:-1], y[:-1], z[:-1]
     xb, yb, zb = x[1:], y[1:], z[1:]
@@ -161,25 +179,32 @@ def segment_terms(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, t
     xlo, xhi = jnp.minimum(xa, xb) - ex, jnp.maximum(xa, xb) + ex
     ylo, yhi = jnp.minimum(ya, yb) - ey, jnp.maximum(ya, yb) + ey
     zlo, zhi = jnp.minimum(za, zb) - ez, jnp.maximum(za, zb) + ez
-    hmax = bound.max_over(xlo, xhi, ylo, yhi)
+    if band:
+        hmax, hmin = bound.max_min_over(xlo, xhi, ylo, yhi)
+    else:
+        hmax = bound.max_over(xlo, xhi, ylo, yhi)
     clear_lb = zlo - hmax
     n = x.shape[0] - 1
     e = min(_END_SEGMENTS, n // 2)
     ends = (jnp.arange(n) < e) | (jnp.arange(n) >= n - e)
-    # Climb-out and approach: the clearance of the interior samples 1..e and S-1-e..S-2.
-    # (Added by scatter on purpose: a concatenation got fused into the segment loop with the
-    # six height lookups recomputed per segment, 1.5x slower in the search.)
-    idx = jnp.concatenate([jnp.arange(0, e + 1), jnp.arange(n - e, n + 1)])
-    c = z[idx] - terrain.height(jnp.stack([x[idx], y[idx]], axis=-1))
-    req_u = jnp.minimum(dom.min_clearance, c[0])
-    req_t = jnp.minimum(dom.min_clearance, c[-1])
-    deficit = jnp.maximum(dom.min_clearance - clear_lb, 0.0)
-    deficit = jnp.where(ends, 0.0, deficit)
-    deficit = deficit.at[:e].add(jnp.maximum(req_u - c[1:e + 1], 0.0))
-    deficit = deficit.at[n - e:].add(jnp.maximum(req_t - c[e + 1:-1], 0.0))
+    # Climb-out and approach: the clearance of the interior samples 1..e and S-1-e..S-2
+    # (static slices: one height lookup per sample).
+    ix = jnp.concatenate([x[1:e + 1], x[n - e:n]])
+    iy = jnp.concatenate([y[1:e + 1], y[n - e:n]])
+    c_in = jnp.concatenate([z[1:e + 1], z[n - e:n]]) - terrain.height(jnp.stack([ix, iy], -1))
+    if end_clearance is None:
+        c_u = z[0] - terrain.height(jnp.stack([x[0], y[0]]))
+        c_t = z[n] - terrain.height(jnp.stack([x[n], y[n]]))
+    else:
+        c_u, c_t = end_clearance
+    req_u = jnp.minimum(dom.min_clearance, c_u)
+    req_t = jnp.minimum(dom.min_clearance, c_t)
+    box = jnp.maximum(dom.min_clearance - clear_lb, 0.0)
+    box = jnp.where(ends, 0.0, box)
+    end_def = (jnp.maximum(req_u - c_in[:e], 0.0), jnp.maximum(req_t - c_in[e:], 0.0))
     over = jnp.maximum(zhi - dom.ceiling, 0.0)
     if band:
-        agl = jnp.maximum(zhi - bound.min_over(xlo, xhi, ylo, yhi) - dom.max_agl, 0.0)
+        agl = jnp.maximum(zhi - hmin - dom.max_agl, 0.0)
     else:
         agl = jnp.zeros_like(zhi)
     e3 = jnp.sqrt(ex * ex + ey * ey + ez * ez)
@@ -212,7 +237,7 @@ def segment_terms(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, t
         d = jnp.sqrt(qx * qx + qy * qy)
         nofly = nofly + jnp.where(below, jnp.maximum(threats.nofly_radius[k] - (d - e2), 0.0), 0.0)
     clear_lb = jnp.where(ends, jnp.inf, clear_lb)
-    return deficit, over, agl, radar, nofly, jnp.min(clear_lb)
+    return box, end_def, over, agl, radar, nofly, jnp.min(clear_lb)
 
 
 def path_terms(dom: PairDomain, key_points, basis, terrain, threats, weights: PathWeights,
@@ -241,8 +266,14 @@ def path_terms(dom: PairDomain, key_points, basis, terrain, threats, weights: Pa
     # reported polyline's chords of the curve).
     c2 = geom.curvature.astype(ctrl.dtype) @ ctrl
     err = geom.margin * jnp.max(jnp.abs(c2), axis=0)
-    deficit, over, agl, radar, nofly, clear_lb = segment_terms(x, y, z, err, dom, terrain,
-                                                               geom.bound, threats, geom.band)
+    # The endpoints' clearances: the curve starts at U and ends at T exactly (clamped
+    # B-spline, first and last basis rows one-hot), and under the population's vmap the
+    # pair's own U and T are computed once per pair.
+    c_end = (dom.start[2] - terrain.height(dom.start), dom.target[2] - terrain.height(dom.target))
+    box, (end_u, end_t), over, agl, radar, nofly, clear_lb = _segment_parts(
+        x, y, z, err, dom, terrain, geom.bound, threats, geom.band, c_end)
+    e = end_u.shape[0]
+    n = box.shape[0]
     cosines = turn_cosines(ctrl)
     cos_lim = jnp.cos(jnp.pi - jnp.deg2rad(weights.max_turn_deg))
     turn_excess = jnp.maximum(cosines - cos_lim, 0.0)
@@ -251,7 +282,8 @@ def path_terms(dom: PairDomain, key_points, basis, terrain, threats, weights: Pa
     fitness = (
         rc
         + weights.threat * threat
-        + weights.terrain * jnp.sum((deficit + over + agl + radar + nofly) * seg)
+        + weights.terrain * (jnp.sum((box + over + agl + radar + nofly) * seg)
+                             + jnp.sum(end_u * seg[:e]) + jnp.sum(end_t * seg[n - e:]))
         + weights.turn * jnp.sum(turn_excess)
     )
     terms = dict(
@@ -263,7 +295,7 @@ def path_terms(dom: PairDomain, key_points, basis, terrain, threats, weights: Pa
         clearance_bound=clear_lb,
         cosines=cosines,
         turn_excess=turn_excess,
-        deficit=deficit,
+        deficit=box.at[:e].add(end_u).at[n - e:].add(end_t),
         over=over,
         agl=agl,
         radar=radar,

@@ -299,8 +299,9 @@ class Terrain(eqx.Module):
         """
         xy = jnp.asarray(xy)
         ny, nx = self.z.shape
-        fx = jnp.clip((xy[..., 0] - self.x0) / self.dx, 0.0, nx - 1)
-        fy = jnp.clip((xy[..., 1] - self.y0) / self.dy, 0.0, ny - 1)
+        # One reciprocal per call, not a division per point (several multiplications' cost).
+        fx = jnp.clip((xy[..., 0] - self.x0) * (1.0 / self.dx), 0.0, nx - 1)
+        fy = jnp.clip((xy[..., 1] - self.y0) * (1.0 / self.dy), 0.0, ny - 1)
         # The floor index stops at n-2 so the last node is reached with weight 1, not by
         # reading past the grid.
         j0 = jnp.clip(jnp.floor(fx), 0, nx - 2).astype(jnp.int32)

@@ -8,6 +8,16 @@ they cost more than XLA's own fused loops: turning the YNNPACK fusions off
 passes) made `solve_pairs` on Experiment 2 ~1.5x faster (measured A/B in one process,
 benchmarks/bench.py). Results change only by float rounding (summation order).
 
+The pair search (`solve_pairs`) adds `SEARCH_OPTIONS`: ``xla_cpu_enable_fast_min_max``
+emits min/max (``jnp.maximum``, ``jnp.clip``, the min/max reductions) as plain compare-and-
+select instead of NaN-propagating code. The values are the same whenever no operand is NaN
+(bit-identical results on Experiment 2, checked), and the evaluation ran ~10 % faster (A/B in
+one process). With a NaN operand the result may be the other operand instead of NaN: the
+search's verdicts are not trusted for that anyway (`plan()` judges every route by its own
+host-side checks, `fdsjax._pairs.check_pairs`), and the search's guard that maps a NaN
+fitness to +inf stays. Only the pair search gets it: the polish, the assignment stage and
+the checks keep NaN-propagating min/max.
+
 The options are passed per compilation (``jax.jit(..., compiler_options=...)``), so a user's
 own programs keep XLA's defaults. JAX accepts them only on a top-level jit: called inside
 a caller's jit/vmap, a stage is traced into the caller's program and compiled with the
@@ -25,10 +35,13 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-__all__ = ["CPU_OPTIONS", "compiler_options", "filter_jit"]
+__all__ = ["CPU_OPTIONS", "SEARCH_OPTIONS", "compiler_options", "filter_jit"]
 
 #: The options fdsjax's stages compile with on CPU.
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+#: Added to `CPU_OPTIONS` for the pair search (`filter_jit(options=SEARCH_OPTIONS)`).
+SEARCH_OPTIONS = {"xla_cpu_enable_fast_min_max": True}
 
 
 @functools.cache
@@ -43,6 +56,25 @@ def compiler_options() -> dict:
     except Exception:  # noqa: BLE001 (an unknown option or an old jax: compile with defaults)
         return {}
     return dict(CPU_OPTIONS)
+
+
+def _with_extra(extra: tuple) -> dict:
+    # compiler_options() plus a stage's own extra options, where the base options apply and
+    # this jaxlib accepts the extra ones (else the base options alone).
+    base = compiler_options()
+    if not base or not extra:
+        return base
+    return _accepted(tuple(sorted(base.items())) + extra)
+
+
+@functools.cache
+def _accepted(items: tuple) -> dict:
+    opts = dict(items)
+    try:
+        jax.jit(lambda x: jnp.maximum(x, 1), compiler_options=opts).lower(jnp.float32(0)).compile()
+    except Exception:  # noqa: BLE001 (an option this jaxlib does not know)
+        return compiler_options()
+    return opts
 
 
 def _traced(args, kwargs) -> bool:
@@ -61,16 +93,17 @@ class _LazyJit:
     # eqx.filter_jit with `compiler_options()` for top-level calls, built at the first use
     # (not at import: the check compiles, and the backend must not be chosen at import
     # time); a plain eqx.filter_jit when called inside a caller's trace.
-    def __init__(self, fn, kwargs):
+    def __init__(self, fn, kwargs, options=None):
         self._fn = fn
         self._kwargs = kwargs
+        self._extra = tuple(sorted((options or {}).items()))
         self._jit = None
         self._nested = eqx.filter_jit(fn, **kwargs)
         functools.update_wrapper(self, fn)
 
     def _get(self):
         if self._jit is None:
-            opts = compiler_options()
+            opts = _with_extra(self._extra)
             self._jit = (eqx.filter_jit(self._fn, **self._kwargs, compiler_options=opts)
                          if opts else self._nested)
         return self._jit
@@ -78,7 +111,7 @@ class _LazyJit:
     @property
     def xla_options(self) -> dict:
         """The compile options of top-level calls (for a caller that compiles an export)."""
-        return compiler_options()
+        return _with_extra(self._extra)
 
     def __call__(self, *args, **kwargs):
         if _traced(args, kwargs):
@@ -91,9 +124,10 @@ class _LazyJit:
         return getattr(self._get(), name)
 
 
-def filter_jit(fn=None, **kwargs):
+def filter_jit(fn=None, *, options: dict | None = None, **kwargs):
     """`equinox.filter_jit` compiled with `compiler_options()` (decorator, with or without
-    keyword arguments for ``filter_jit``)."""
+    keyword arguments for ``filter_jit``); ``options``: extra XLA options of this stage, added
+    where `compiler_options()` apply (e.g. `SEARCH_OPTIONS`)."""
     if fn is None:
-        return lambda f: _LazyJit(f, kwargs)
-    return _LazyJit(fn, kwargs)
+        return lambda f: _LazyJit(f, kwargs, options)
+    return _LazyJit(fn, kwargs, options)

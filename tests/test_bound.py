@@ -1,6 +1,7 @@
 """The search's view between samples: terrain range tables, exact polyline clearance, and
 the per-segment bounds of the path cost, against float64 numpy brute force."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -188,3 +189,59 @@ def test_segment_threat_and_end_terms_against_float64_reference():
         np.testing.assert_allclose(deficit[-2:], np.maximum(req_t - clr[-3:-1], 0.0), atol=2e-5)
         np.testing.assert_allclose(over, np.maximum(np.maximum(q[:-1, 2], q[1:, 2]) + err[2] - 5.0, 0),
                                    atol=2e-5)
+
+
+def test_max_min_over_is_max_over_and_min_over():
+    t = rough(6)
+    b = TerrainBound.from_terrain(t)
+    rng = np.random.default_rng(8)
+    c = rng.uniform([-3, 0], [22, 33], size=(200, 2))
+    w = rng.exponential(1.5, size=(200, 2))
+    box = (c[:, 0] - w[:, 0], c[:, 0] + w[:, 0], c[:, 1] - w[:, 1], c[:, 1] + w[:, 1])
+    hi, lo = jax.jit(lambda b, *a: b.max_min_over(*a))(b, *box)
+    np.testing.assert_array_equal(hi, b.max_over(*box))
+    np.testing.assert_array_equal(lo, b.min_over(*box))
+
+
+def test_path_fitness_is_the_sum_of_segment_terms_with_ground_level_endpoints():
+    """path_terms sums the end segments' deficits apart from the other segments and takes the
+    endpoints' clearances from the pair's U and T: its fitness must equal the float64 sum of
+    `segment_terms`' own per-segment values (endpoints on the ground: end deficits > 0)."""
+    from fdsjax._path_cost import PathWeights, path_terms
+
+    t = rough(4)
+    s = 24
+    basis = jnp.asarray(bspline_matrix(7, s), jnp.float32)
+    geom = search_geometry(t, 7, s, 200)
+    thr = Threats.create(radars=[((9.0, 17.0, 0.5), 2.0, 2.0)], nofly=[((14.0, 20.0), 1.5, 2.0)])
+    w = PathWeights(threat=jnp.float32(0.7), terrain=jnp.float32(30.0), turn=jnp.float32(5.0),
+                    max_turn_deg=jnp.float32(60.0))
+
+    @jax.jit
+    def both(ctrl):
+        dom = make_domain(ctrl[0], ctrl[-1], pa=jnp.ones(3), aux_offset=jnp.zeros(3), ceiling=1.6,
+                          min_clearance=0.3, n_key=4)
+        dom = eqx.tree_at(lambda d: d.aux, dom, ctrl[1])
+        f, traj, terms = path_terms(dom, ctrl[2:-1], basis, t, thr, w, geom)
+        x, y, z = traj[:, 0], traj[:, 1], traj[:, 2]
+        err = geom.margin * jnp.max(jnp.abs(geom.curvature @ ctrl), axis=0)
+        return f, traj, terms, segment_terms(x, y, z, err, dom, t, geom.bound, thr, True)
+
+    end_cases = 0
+    for seed in range(12):
+        ctrl = np.asarray(_curve_case(seed, t, s), np.float64)
+        for i in (0, -1):  # endpoints on the terrain (below min_clearance)
+            ctrl[i, 2] = float(t.height(jnp.asarray(ctrl[i, :2], jnp.float32))) + 0.01
+        ctrl = jnp.asarray(ctrl, jnp.float32)
+        f, traj, terms, (deficit, over, agl, radar, nofly, _) = both(ctrl)
+        p = np.asarray(traj, np.float64)
+        seg = np.linalg.norm(p[1:] - p[:-1], axis=1)
+        ds = np.concatenate([seg[:1] * 0.5, 0.5 * (seg[1:] + seg[:-1]), seg[-1:] * 0.5])
+        thr_s = np.asarray(thr.costs(traj), np.float64)
+        v = sum(np.asarray(a, np.float64) for a in (deficit, over, agl, radar, nofly))
+        want = (float(terms["range_cost"]) + 0.7 * np.sum(thr_s * ds) + 30.0 * np.sum(v * seg)
+                + 5.0 * float(np.sum(np.asarray(terms["turn_excess"], np.float64))))
+        np.testing.assert_allclose(float(f), want, rtol=2e-5, atol=1e-4)
+        np.testing.assert_array_equal(np.asarray(terms["deficit"]), np.asarray(deficit))
+        end_cases += bool(np.asarray(deficit)[[0, 1, -2, -1]].max() > 0)
+    assert end_cases > 0, "no end deficit: the test would not see the end segments' sum"

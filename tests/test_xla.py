@@ -44,3 +44,26 @@ def test_nested_calls_use_the_callers_compile():
     assert jnp.allclose(jax.vmap(g)(x), np_ref)
     assert jnp.allclose(jax.jit(jax.vmap(g))(x), np_ref)
     assert jnp.allclose(g(x[0]), np_ref[0])
+
+
+def test_search_options_accepted_and_same_values_without_nan():
+    # solve_pairs compiles with SEARCH_OPTIONS (fast min/max) on CPU: the same values as
+    # NaN-propagating min/max whenever no operand is NaN.
+    _xla.compiler_options.cache_clear()
+    if jax.default_backend() != "cpu":
+        pytest.skip("CPU-only options")
+    from fdsjax import solve_pairs
+
+    assert solve_pairs.xla_options == {**_xla.CPU_OPTIONS, **_xla.SEARCH_OPTIONS}
+
+    def f(x, y):
+        a = jnp.maximum(x - y, 0.0) + jnp.clip(x * y, -0.3, 0.4) - jnp.minimum(x, 2 * y)
+        return a, jnp.min(a, axis=-1), jnp.max(x * y, axis=-1)
+
+    k1, k2 = jax.random.split(jax.random.key(0))
+    x = jax.random.normal(k1, (37, 53))
+    y = jax.random.normal(k2, (37, 53))
+    fast = _xla.filter_jit(f, options=_xla.SEARCH_OPTIONS)
+    assert fast.xla_options == solve_pairs.xla_options
+    for got, want in zip(fast(x, y), jax.jit(f)(x, y)):
+        assert jnp.array_equal(got, want)
