@@ -437,6 +437,7 @@ def _plan_case(s, args, *, straight: bool) -> dict:
     from fdsjax._assign import evaluate_assignment
 
     comp, runs, warm = [], [], []
+    stages: dict = {}
     doc = None
     for r in range(args.repeats):
         jax.clear_caches()
@@ -448,11 +449,14 @@ def _plan_case(s, args, *, straight: bool) -> dict:
         timing2: dict = {}
         result = plan(s, timing=timing2)
         warm.append(time.perf_counter() - t0)
+        for k, v in timing2["stages"].items():  # the warm run's split
+            stages.setdefault(k, []).append(v["run_s"])
         doc = plan_document(result, s, timing=timing2)
     o = doc["objective"]
     out = {
         "uavs": s.n_uavs, "population": s.planner.population, "generations": s.planner.generations,
         "compile_s": _stats(comp), "run_s": _stats(runs), "warm_wall_s": _stats(warm),
+        "warm_stage_run_s": {k: _stats(v) for k, v in stages.items()},
         "feasible": doc["feasible"], "n_violations": len(doc["violations"]),
         "total": o["total"], "lower_bound": o.get("lower_bound"),
         "gap_to_lower_bound": o.get("gap_to_lower_bound"), "chosen": o.get("chosen_method"),
@@ -527,6 +531,31 @@ def table(results: dict) -> str:
     return "\n".join(rows)
 
 
+#: The columns of `stage_table`, in pipeline order (`plan(timing=)`'s stages).
+STAGES = ("pairs", "polish", "check_pairs", "assignment_host", "assignment", "checks")
+
+
+def stage_table(results: dict) -> str:
+    """Where a warm `plan()` spends its time, per stage (medians), and how it grows with N:
+    the pair search and `check_pairs` grow as the N^2 pairs, the assignment's Eq. (11) as its
+    N(N-1)/2 UAV pairs x instants per evaluation."""
+    plans = {k: r for k, r in results["cases"].items()
+             if k.startswith("plan") and "warm_stage_run_s" in r}
+    if not plans:
+        return ""
+    cols = [c for c in STAGES if any(c in r["warm_stage_run_s"] for r in plans.values())]
+    rows = ["| case | N | pairs N^2 | UAV pairs | peak RSS | " + " | ".join(cols) + " |",
+            "|" + "---|" * (5 + len(cols))]
+    for k, r in plans.items():
+        n = r["uavs"]
+        st = r["warm_stage_run_s"]
+        rows.append(f"| {k} | {n} | {n * n} | {n * (n - 1) // 2} | "
+                    f"{r.get('peak_rss_mib', 0):.0f} MiB | "
+                    + " | ".join(f"{st[c]['median']:.3g} s" if c in st else "-" for c in cols)
+                    + " |")
+    return "\n".join(rows)
+
+
 def _run_case(name: str, args, ceil) -> dict:
     if args.in_process:
         out = CASES[name](args, ceil)
@@ -580,6 +609,10 @@ def main(argv=None) -> dict:
               f"({m['device']}), jax {m['jax']}, load average {m['load_average']}; ceilings "
               f"{ceil['flops_per_s'] / 1e9:.3g} GFLOP/s, {ceil['bytes_per_s'] / 1e9:.3g} GB/s; "
               f"wall {results['wall_s']:.0f} s")
+    stab = stage_table(results)
+    if stab:
+        tab += ("\n\nWarm `plan()` by stage (run seconds, medians; `plan(timing=)`'s "
+                "`stages`):\n\n" + stab)
     print(header)
     print(tab)
     out = Path(args.out)

@@ -40,6 +40,10 @@ def test_quick_bench_writes_table_and_json(tmp_path):
     row = doc["cases"]["plan_row8"]
     assert row["uavs"] == 8 and row["total"] >= row["lower_bound"] - 1e-6
     assert set(row["methods"]) >= {"de", "seed", "local_search", "de_local_search"}
+    st = row["warm_stage_run_s"]
+    assert {"pairs", "check_pairs", "assignment", "checks"} <= set(st)
+    assert all(v["n"] == 2 and v["min"] >= 0 for v in st.values())
     md = (tmp_path / "results.md").read_text()
     assert "| pairs_exp1_re52 |" in md and "| plan_row8 |" in md and "cores" in md
+    assert "Warm `plan()` by stage" in md and "| plan_row8 | 8 | 64 | 28 |" in md
     assert res["cases"].keys() == doc["cases"].keys()
