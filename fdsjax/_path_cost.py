@@ -223,13 +223,16 @@ def _segment_parts(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, 
         radar = radar + jnp.maximum(threats.radar_radius[r] - (d - e3), 0.0)
     nofly = jnp.zeros_like(xa)
     inv_dz = 1.0 / jnp.where(dz == 0, 1.0, dz)
+    zmin = jnp.minimum(za, zb)
     for k in range(threats.n_nofly):
-        # The part of the chord with z - ez <= top (z is linear along it): [t0, t1].
+        # The part of the chord with z - ez <= top (z is linear along it): [t0, t1]. It is
+        # not empty exactly when the chord's lower end is below the top (then t0 <= t1: for
+        # dz < 0, t0 = clip(tz) <= 1 = t1; for dz > 0, za <= top gives t1 = clip(tz) >= 0).
         top = threats.nofly_height[k] + ez
-        tz = (top - za) * inv_dz
-        t0 = jnp.where(dz < 0, jnp.clip(tz, 0.0, 1.0), 0.0)
-        t1 = jnp.where(dz > 0, jnp.clip(tz, 0.0, 1.0), 1.0)
-        below = jnp.where(dz == 0, za <= top, (t0 <= t1) & (jnp.minimum(za, zb) <= top))
+        tz = jnp.clip((top - za) * inv_dz, 0.0, 1.0)
+        t0 = jnp.where(dz < 0, tz, 0.0)
+        t1 = jnp.where(dz > 0, tz, 1.0)
+        below = zmin <= top
         wx = threats.nofly_center[k, 0] - xa
         wy = threats.nofly_center[k, 1] - ya
         t = jnp.clip((wx * dx + wy * dy) * inv2, t0, t1)
