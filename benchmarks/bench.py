@@ -12,6 +12,9 @@ Cases:
 
 - ``pairs_exp2``: ``solve_pairs`` on Experiment 2 (64 pairs, population 50, 500 generations);
 - ``pairs_exp1_re52``: Experiment 1's one pair, 52 copies in one call (Table 3's Re = 52);
+- ``pairs_exp2_sharded`` (not in the default set; ``--cases pairs_exp2_sharded``): ``pairs_exp2``
+  with the pair axis split over the machine's cores as host devices, against the one-device
+  program in the same process (compile, run, bit-identical results);
 - ``plan_exp2``: ``plan()`` on Experiment 2 (pairs, assignment, checks);
 - ``plan_rowN``: N UAVs in a row flying to N mission points in a row across the built-in DEM
   (the demo's threats, population 30, 150 generations, launches staggered by 18 s: see
@@ -414,6 +417,69 @@ def case_pairs_exp2(args, ceil) -> dict:
                        args, ceil)
 
 
+def case_pairs_exp2_sharded(args, ceil) -> dict:
+    """``pairs_exp2`` with the pair axis split over this machine's cores, each a host device
+    (`fdsjax._shard.solve_pairs_sharded`; the case's subprocess gets
+    ``--xla_force_host_platform_device_count``, see `HOST_DEVICE_CASES`), against the
+    one-device program in the same process: compile and run times alternated, and whether
+    the results are bit-identical."""
+    import jax
+    import jax.random as jr
+    import numpy as np
+
+    from fdsjax import ADEA, PairsProblem, solve_pairs
+    from fdsjax._shard import device_mesh, shard_pairs_problem
+
+    s = _scenario("experiment2", args.quick)
+    p = s.planner
+    problem = PairsProblem.from_scenario(s)
+    k = max(d for d in range(1, jax.device_count() + 1) if problem.n_uavs % d == 0)
+    if k < 2:
+        return {"error": "one device: run it through bench.py's own subprocess (not "
+                         "--in-process), which sets --xla_force_host_platform_device_count"}
+    probs = {"single": problem,
+             "sharded": shard_pairs_problem(problem, device_mesh(jax.devices()[:k]))}
+    solver = ADEA(population=p.population, groups=p.groups)
+    gens = p.generations
+    comp = {n: [] for n in probs}
+    compiled = {}
+    for _ in range(args.repeats):
+        for n, prob in probs.items():
+            jax.clear_caches()
+            t0 = time.perf_counter()
+            compiled[n] = solve_pairs.lower(prob, solver, key=jr.key(0), generations=gens).compile()
+            comp[n].append(time.perf_counter() - t0)
+
+    def call(n, r):
+        return compiled[n](probs[n], solver, key=jr.key(r), generations=gens)
+
+    first = {n: jax.block_until_ready(call(n, 1)) for n in probs}  # moves the inputs
+    equal = all(np.array_equal(np.asarray(getattr(first["single"], f)),
+                               np.asarray(getattr(first["sharded"], f)))
+                for f in ("fitness", "genes", "feasible"))
+    runs = {n: [] for n in probs}
+    for r in range(args.repeats):
+        for n in probs:
+            t0 = time.perf_counter()
+            jax.block_until_ready(call(n, r + 2).fitness)
+            runs[n].append(time.perf_counter() - t0)
+    n_pairs = problem.n_uavs * problem.n_targets
+    evals = n_pairs * p.population * (gens + 1)
+    fit = np.asarray(first["sharded"].fitness)
+    return {
+        "pairs": n_pairs, "population": p.population, "generations": gens, "evals": evals,
+        "devices": k, "compile_s": _stats(comp["sharded"]),
+        "compile_single_s": _stats(comp["single"]), "run_s": _stats(runs["sharded"]),
+        "run_single_s": _stats(runs["single"]),
+        "evals_per_s": _stats([evals / t for t in runs["sharded"]]),
+        "speedup_over_single": statistics.median(
+            [a / b for a, b in zip(runs["single"], runs["sharded"])]),
+        "equal_to_single": equal,
+        "mean_best": float(np.mean(fit[np.isfinite(fit)])) if np.isfinite(fit).any() else None,
+        "feasible_pairs": int(np.asarray(first["sharded"].feasible).sum()),
+    }
+
+
 def case_pairs_exp1_re52(args, ceil) -> dict:
     import equinox as eqx
     import jax.numpy as jnp
@@ -483,6 +549,7 @@ def _row(n):
 
 CASES = {
     "pairs_exp2": case_pairs_exp2,
+    "pairs_exp2_sharded": case_pairs_exp2_sharded,
     "pairs_exp1_re52": case_pairs_exp1_re52,
     "plan_exp2": case_plan_exp2,
     "plan_row8": _row(8),
@@ -491,6 +558,9 @@ CASES = {
     "plan_row64": _row(64),
 }
 
+
+#: Cases whose subprocess sees every core as a host device (not in the default set).
+HOST_DEVICE_CASES = ("pairs_exp2_sharded",)
 
 # --------------------------------------------------------------------------- table
 
@@ -514,6 +584,11 @@ def table(results: dict) -> str:
             mem += f" / {r['xla_memory_mib']:.0f} MiB"
         if name.startswith("pairs"):
             res = f"{r['feasible_pairs']}/{r['pairs']} feasible, mean best {r['mean_best']:.4g}"
+            if "speedup_over_single" in r:
+                res += (f"; {r['devices']} host devices: {r['speedup_over_single']:.3g}x the "
+                        f"one-device run ({_fmt(r['run_single_s'])}, compile "
+                        f"{_fmt(r['compile_single_s'])}), "
+                        f"{'bit-identical' if r['equal_to_single'] else 'RESULTS DIFFER'}")
             sc = f"{r['evals_per_s_over_scipy']:.3g}x" if "scipy" in r else "-"
             ev = f"{r['time_per_gen_over_evosax']:.3g}x" if "evosax" in r else "-"
             of = f"{r['over_floor']:.3g}x" if r.get("over_floor") else "-"
@@ -566,7 +641,12 @@ def _run_case(name: str, args, ceil) -> dict:
            "--scipy-pairs", str(args.scipy_pairs), "--ceil", json.dumps(ceil)]
     cmd += ["--quick"] if args.quick else []
     cmd += [] if args.peers else ["--no-peers"]
-    p = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    env = None
+    if name in HOST_DEVICE_CASES:
+        env = dict(os.environ)
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count="
+                            f"{os.cpu_count() or 1}").strip()
+    p = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env)
     if p.returncode != 0:
         return {"error": (p.stderr.strip().splitlines() or ["?"])[-1][:200]}
     return json.loads(p.stdout.strip().splitlines()[-1])
