@@ -217,17 +217,101 @@ def route_band(traj, terrain, min_clearance: float, max_agl: float) -> dict:
                                                    min_clearance, max_agl).items()}
 
 
+#: Grid nodes per side of the window `_segment_bounds` bounds a segment's terrain by.
+_WINDOW = 5
+
+
+def _point_heights(pts, z, x0, y0, dx, dy) -> np.ndarray:
+    """Bilinear terrain height under points [n, 3] (clamped at the grid's edges), float64."""
+    ny, nx = z.shape
+    size = np.array([nx - 1.0, ny - 1.0])
+    f = np.clip((pts[:, :2] - [x0, y0]) / [dx, dy], 0, size)
+    c = np.clip(np.floor(f), 0, size - 1).astype(np.int64)
+    u, v = (f - c).T
+    j, i = c.T
+    z00, z10, z01, z11 = z[i, j], z[i, j + 1], z[i + 1, j], z[i + 1, j + 1]
+    return z00 + (z10 - z00) * u + (z01 - z00) * v + (z11 - z10 - z01 + z00) * u * v
+
+
+def _segment_bounds(a, b, z, x0, y0, dx, dy):
+    """Cheap bounds of each segment's terrain: ``(hmin, hmax)`` [n], the lowest and highest
+    grid node of the node rectangle its horizontal extent spans (the bilinear terrain over
+    the segment lies between them); ``-inf, +inf`` where the rectangle is wider than
+    `_WINDOW` nodes."""
+    ny, nx = z.shape
+    size = np.array([nx - 1.0, ny - 1.0])
+    fa = (a[:, :2] - [x0, y0]) / [dx, dy]
+    fb = fa + (b[:, :2] - a[:, :2]) / [dx, dy]
+    lo = np.clip(np.floor(np.minimum(fa, fb)), 0, size).astype(np.int64)
+    hi = np.clip(np.ceil(np.maximum(fa, fb)), 0, size).astype(np.int64)
+    w = _WINDOW
+    ok = np.all(hi - lo < w, axis=1)
+    d = np.arange(w)
+    jj = np.minimum(lo[:, 0, None] + d, nx - 1)  # [n, w] columns
+    ii = np.minimum(lo[:, 1, None] + d, ny - 1)  # [n, w] rows
+    inside = ((d[None, :, None] <= (hi - lo)[:, None, 1, None])
+              & (d[None, None, :] <= (hi - lo)[:, None, 0, None]))  # [n, row, col]
+    zz = z[ii[:, :, None], jj[:, None, :]]
+    hmin = np.where(ok, np.min(np.where(inside, zz, np.inf), axis=(1, 2)), -np.inf)
+    hmax = np.where(ok, np.max(np.where(inside, zz, -np.inf), axis=(1, 2)), np.inf)
+    return hmin, hmax
+
+
 def route_bands(trajs, terrain, min_clearance: float, max_agl: float) -> dict:
-    """`route_band` of a batch of routes ``[..., S, 3]``; each value ``[...]``."""
-    s = segment_bands(trajs, terrain, min_clearance, max_agl)
+    """`route_band` of a batch of routes ``[..., S, 3]``; each value ``[...]``.
+
+    The same numbers as `route_band` of each route alone, bit for bit, with most segments
+    never computed exactly: every segment's clearance is first bounded cheaply (above by
+    its endpoints' clearances, below by its lowest endpoint over the highest grid node
+    under it, `_segment_bounds`; likewise its height above ground), and only the segments
+    whose bound can reach the route's worst are computed exactly (`_segment_minima`). The
+    worst segment (the first of equal ones) is always among them, so its value is exact.
+    """
+    p = np.asarray(trajs, np.float64)
+    batch, s = p.shape[:-2], p.shape[-2]
+    p = p.reshape(-1, s, 3)
+    r = len(p)
+    grid = _grid(terrain)
+    z, rest = grid[0], grid[1:]
+    a, b = p[:, :-1].reshape(-1, 3), p[:, 1:].reshape(-1, 3)
+    ends = p[:, [0, -1]].reshape(-1, 3)
+    end_clear = _minima(ends, ends, *grid).reshape(r, 2)  # as `segment_bands`
+    need = np.full((r, s - 1), float(min_clearance))
+    top = np.full((r, s - 1), float(max_agl))
+    need[:, 0] = np.minimum(need[:, 0], end_clear[:, 0])
+    need[:, -1] = np.minimum(need[:, -1], end_clear[:, 1])
+    top[:, 0] = np.maximum(top[:, 0], end_clear[:, 0])
+    top[:, -1] = np.maximum(top[:, -1], end_clear[:, 1])
+    # Bounds of each segment's lowest clearance `low` and highest height above ground
+    # `high`, widened by far more than the exact computation's rounding.
+    c = (p[..., 2] - _point_heights(p.reshape(-1, 3), *grid).reshape(r, s))  # [r, s]
+    hmin, hmax = (x.reshape(r, s - 1) for x in _segment_bounds(a, b, *grid))
+    za, zb = p[:, :-1, 2], p[:, 1:, 2]
+    tol = 1e-9 * (1.0 + float(np.max(np.abs(z), initial=0.0)) + float(np.max(np.abs(p[..., 2]))))
+    low_up = np.minimum(c[:, :-1], c[:, 1:]) + tol
+    low_lo = np.minimum(za, zb) - hmax - tol
+    high_lo = np.maximum(c[:, :-1], c[:, 1:]) - tol
+    high_up = np.maximum(za, zb) - hmin + tol
+    agl_key = np.isfinite(max_agl)
+    # Candidates: segments whose largest possible deficit reaches the largest sure one.
+    cand_l = (need - low_lo) >= np.max(need - low_up, axis=1, keepdims=True)
+    off = top if agl_key else 0.0
+    cand_h = (high_up - off) >= np.max(high_lo - off, axis=1, keepdims=True)
+    low = np.full((r, s - 1), np.inf)
+    high = np.full((r, s - 1), -np.inf)
+    fl, fh = cand_l.reshape(-1), cand_h.reshape(-1)
+    flip = np.array([1.0, 1.0, -1.0])
+    low.reshape(-1)[fl] = _minima(a[fl], b[fl], *grid)
+    high.reshape(-1)[fh] = -_minima(a[fh] * flip, b[fh] * flip, -z, *rest)
 
     def at(x, k):
         return np.take_along_axis(x, k[..., None], axis=-1)[..., 0]
 
-    k = np.argmax(s["need"] - s["low"], axis=-1)
-    h = np.argmax(s["high"] - s["top"] if np.isfinite(max_agl) else s["high"], axis=-1)
-    return {"clearance": at(s["low"], k), "clearance_limit": at(s["need"], k),
-            "agl": at(s["high"], h), "agl_limit": at(s["top"], h)}
+    k = np.argmax(np.where(cand_l, need - low, -np.inf), axis=-1)
+    h = np.argmax(np.where(cand_h, high - top if agl_key else high, -np.inf), axis=-1)
+    out = {"clearance": at(low, k), "clearance_limit": at(need, k),
+           "agl": at(high, h), "agl_limit": at(top, h)}
+    return {key: v.reshape(batch) for key, v in out.items()}
 
 
 def route_clearance(traj, terrain) -> float:

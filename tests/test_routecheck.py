@@ -123,3 +123,39 @@ def test_batched_bands_and_turns_equal_each_route_alone(monkeypatch, max_agl):
     for i, j in [(0, 0), (2, 3)]:
         assert clear[i, j] == pytest.approx(min_clearance(routes[i, j], TerrainGrid(z, -1.0, 0.5, 0.7, 0.9))[0], abs=1e-10)
     assert rc.route_turns_deg(routes[..., :2, :]).tolist() == np.zeros((3, 4)).tolist()
+
+
+@pytest.mark.parametrize("max_agl", [0.9, np.inf])
+def test_route_bands_prune_segments_and_stay_exact(monkeypatch, max_agl):
+    """Smooth, densely sampled routes (as planned ones are): most segments are bounded away
+    from the worst and never computed exactly, and the values still equal each route alone."""
+    import fdsjax._routecheck as rc
+
+    rng = np.random.default_rng(3)
+    z = np.cumsum(np.cumsum(rng.normal(0, 0.05, (30, 40)), 0), 1)
+    z -= z.min()
+    g = _Grid(z, 0.0, 0.0, 1.0, 1.0)
+    t = np.linspace(0, 1, 120)[:, None]
+    routes = []
+    for k in range(6):
+        a, b = rng.uniform([1, 1], [38, 28]), rng.uniform([1, 1], [38, 28])
+        xy = a + t * (b - a) + np.sin(3 * np.pi * t) * rng.normal(0, 1, 2)
+        h = np.clip(z.max() * 0.6 + 0.5 * np.sin(5 * t[:, 0] + k), 0, None)
+        routes.append(np.column_stack([xy, h]))
+    routes = np.stack(routes)
+    seen = {}
+    real = rc._minima
+
+    def counting(a, b, *grid):
+        seen[len(seen)] = len(a)
+        return real(a, b, *grid)
+
+    monkeypatch.setattr(rc, "_minima", counting)
+    got = rc.route_bands(routes, g, 0.5, max_agl)
+    # 2 x 6 end points, then the candidate segments of the clearance and of the height above
+    # ground: far fewer than the 6 x 119 segments each.
+    assert seen[0] == 12 and seen[1] + seen[2] < 6 * 119
+    for k in range(6):
+        ref = _band_alone(routes[k], g, 0.5, max_agl)
+        assert (got["clearance"][k], got["clearance_limit"][k], got["agl"][k],
+                got["agl_limit"][k]) == ref
