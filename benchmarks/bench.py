@@ -209,10 +209,18 @@ def _pair_objective(problem):
 
 
 def _options() -> dict | None:
-    """The XLA compile options of fdsjax's stages (fdsjax._xla), for the peers' programs."""
+    """The XLA compile options of `solve_pairs` (fdsjax._xla: the stages' CPU options and the
+    search's own), for the peers' programs and the floor's cost analysis: the program
+    measured and the peers' objective compile as the search's does."""
+    try:
+        from fdsjax import solve_pairs
+
+        return dict(solve_pairs.xla_options) or None
+    except (ImportError, AttributeError):  # an older fdsjax
+        pass
     try:
         from fdsjax._xla import compiler_options
-    except ImportError:  # an older fdsjax
+    except ImportError:
         return None
     return compiler_options() or None
 
@@ -236,7 +244,9 @@ def _floor_per_eval(problem, ceil: dict, pop: int) -> dict:
     n_pairs = problem.n_uavs * problem.n_targets
     g = jnp.full((n_pairs, pop, problem.n_genes), 0.5, jnp.float32)
     per_pair = jax.vmap(lambda x, dom: fn(x, (dom, shared)), in_axes=(0, None))
-    batch = jax.jit(jax.vmap(per_pair, in_axes=(0, 0)))
+    # Compiled as the search compiles it (XLA's default CPU pipeline, with YNNPACK fusions,
+    # counted 28.1 kFLOP where the search's own program has 22.4 k).
+    batch = jax.jit(jax.vmap(per_pair, in_axes=(0, 0)), compiler_options=_options())
     compiled = batch.lower(g, flat).compile()
     ca = compiled.cost_analysis()
     if isinstance(ca, list):  # older jax
