@@ -179,19 +179,20 @@ def segment_band(traj, terrain, min_clearance: float, max_agl: float) -> dict:
                                               max_agl).items()}
 
 
-def segment_bands(trajs, terrain, min_clearance: float, max_agl: float) -> dict:
-    """`segment_band` of a batch of routes ``[..., S, 3]``, vectorised over all their
-    segments at once; each value ``[..., S-1]``."""
+def _segments(trajs, terrain):
+    """Routes ``[..., S, 3]`` as float64 ``p`` [R, S, 3], their batch shape, the terrain
+    grid and every segment's ends ``a``, ``b`` [R (S-1), 3]."""
     p = np.asarray(trajs, np.float64)
     batch, s = p.shape[:-2], p.shape[-2]
     p = p.reshape(-1, s, 3)
-    r = len(p)
-    grid = _grid(terrain)
-    z, rest = grid[0], grid[1:]
-    a, b = p[:, :-1].reshape(-1, 3), p[:, 1:].reshape(-1, 3)
-    low = _minima(a, b, *grid).reshape(r, s - 1)
-    flip = np.array([1.0, 1.0, -1.0])
-    high = -_minima(a * flip, b * flip, -z, *rest).reshape(r, s - 1)
+    return p, batch, _grid(terrain), p[:, :-1].reshape(-1, 3), p[:, 1:].reshape(-1, 3)
+
+
+def _limits(p, grid, min_clearance: float, max_agl: float):
+    """Each segment's required clearance and height-above-ground limit, ``(need, top)``
+    [R, S-1], of routes ``p`` [R, S, 3]: the end segments exempt down (up) to their own
+    endpoint's clearance (`segment_band`)."""
+    r, s = p.shape[:2]
     ends = p[:, [0, -1]].reshape(-1, 3)
     end_clear = _minima(ends, ends, *grid).reshape(r, 2)  # zero-length: the point itself
     need = np.full((r, s - 1), float(min_clearance))
@@ -200,6 +201,19 @@ def segment_bands(trajs, terrain, min_clearance: float, max_agl: float) -> dict:
     need[:, -1] = np.minimum(need[:, -1], end_clear[:, 1])
     top[:, 0] = np.maximum(top[:, 0], end_clear[:, 0])
     top[:, -1] = np.maximum(top[:, -1], end_clear[:, 1])
+    return need, top
+
+
+def segment_bands(trajs, terrain, min_clearance: float, max_agl: float) -> dict:
+    """`segment_band` of a batch of routes ``[..., S, 3]``, vectorised over all their
+    segments at once; each value ``[..., S-1]``."""
+    p, batch, grid, a, b = _segments(trajs, terrain)
+    r, s = p.shape[:2]
+    z, rest = grid[0], grid[1:]
+    low = _minima(a, b, *grid).reshape(r, s - 1)
+    flip = np.array([1.0, 1.0, -1.0])
+    high = -_minima(a * flip, b * flip, -z, *rest).reshape(r, s - 1)
+    need, top = _limits(p, grid, min_clearance, max_agl)
     out = {"low": low, "need": need, "high": high, "top": top}
     return {k: v.reshape(batch + (s - 1,)) for k, v in out.items()}
 
@@ -267,21 +281,10 @@ def route_bands(trajs, terrain, min_clearance: float, max_agl: float) -> dict:
     whose bound can reach the route's worst are computed exactly (`_segment_minima`). The
     worst segment (the first of equal ones) is always among them, so its value is exact.
     """
-    p = np.asarray(trajs, np.float64)
-    batch, s = p.shape[:-2], p.shape[-2]
-    p = p.reshape(-1, s, 3)
-    r = len(p)
-    grid = _grid(terrain)
+    p, batch, grid, a, b = _segments(trajs, terrain)
+    r, s = p.shape[:2]
     z, rest = grid[0], grid[1:]
-    a, b = p[:, :-1].reshape(-1, 3), p[:, 1:].reshape(-1, 3)
-    ends = p[:, [0, -1]].reshape(-1, 3)
-    end_clear = _minima(ends, ends, *grid).reshape(r, 2)  # as `segment_bands`
-    need = np.full((r, s - 1), float(min_clearance))
-    top = np.full((r, s - 1), float(max_agl))
-    need[:, 0] = np.minimum(need[:, 0], end_clear[:, 0])
-    need[:, -1] = np.minimum(need[:, -1], end_clear[:, 1])
-    top[:, 0] = np.maximum(top[:, 0], end_clear[:, 0])
-    top[:, -1] = np.maximum(top[:, -1], end_clear[:, 1])
+    need, top = _limits(p, grid, min_clearance, max_agl)
     # Bounds of each segment's lowest clearance `low` and highest height above ground
     # `high`, widened by far more than the exact computation's rounding.
     c = (p[..., 2] - _point_heights(p.reshape(-1, 3), *grid).reshape(r, s))  # [r, s]
