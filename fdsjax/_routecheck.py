@@ -297,9 +297,11 @@ def route_bands(trajs, terrain, min_clearance: float, max_agl: float) -> dict:
     high_up = np.maximum(za, zb) - hmin + tol
     agl_key = np.isfinite(max_agl)
     # Candidates: segments whose largest possible deficit reaches the largest sure one.
-    cand_l = (need - low_lo) >= np.max(need - low_up, axis=1, keepdims=True)
+    # (Written as "not below", so a NaN anywhere in a route makes all its segments
+    # candidates: it then gets exactly the unpruned computation.)
+    cand_l = ~((need - low_lo) < np.max(need - low_up, axis=1, keepdims=True))
     off = top if agl_key else 0.0
-    cand_h = (high_up - off) >= np.max(high_lo - off, axis=1, keepdims=True)
+    cand_h = ~((high_up - off) < np.max(high_lo - off, axis=1, keepdims=True))
     low = np.full((r, s - 1), np.inf)
     high = np.full((r, s - 1), -np.inf)
     fl, fh = cand_l.reshape(-1), cand_h.reshape(-1)

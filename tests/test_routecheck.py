@@ -159,3 +159,18 @@ def test_route_bands_prune_segments_and_stay_exact(monkeypatch, max_agl):
         ref = _band_alone(routes[k], g, 0.5, max_agl)
         assert (got["clearance"][k], got["clearance_limit"][k], got["agl"][k],
                 got["agl_limit"][k]) == ref
+
+
+def test_route_bands_with_a_nan_height_match_the_unpruned_computation():
+    import fdsjax._routecheck as rc
+
+    z = np.random.default_rng(0).uniform(0, 3, (7, 9))
+    g = _Grid(z, 0.0, 0.0, 1.0, 1.0)
+    r = np.column_stack([np.linspace(1, 6, 40), np.linspace(1, 5, 40), np.full(40, 4.0)])
+    r[10, 2] = np.nan
+    got = rc.route_bands(np.stack([r, np.nan_to_num(r, nan=4.0)]), g, 0.5, 1.5)
+    for k, route in enumerate([r, np.nan_to_num(r, nan=4.0)]):
+        np.testing.assert_array_equal(
+            [got["clearance"][k], got["clearance_limit"][k], got["agl"][k], got["agl_limit"][k]],
+            _band_alone(route, g, 0.5, 1.5))
+    assert np.isnan(got["clearance"][0]) and np.isfinite(got["clearance"][1])
