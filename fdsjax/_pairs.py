@@ -435,4 +435,6 @@ def check_pairs(scenario, pairs: PairsSolution) -> PairsSolution:
                                   radar_distance=rd[:, j], nofly_distance=nd[:, j],
                                   max_z=zmax[:, j], scale=scale):
             ok[v["uav"], j] = False
+    # A non-finite route or control point is never feasible (no comparison with NaN fails).
+    ok &= np.isfinite(traj).all(axis=(-2, -1)) & np.isfinite(ctrl).all(axis=(-2, -1))
     return eqx.tree_at(lambda s: s.feasible, pairs, jnp.asarray(ok))

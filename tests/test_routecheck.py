@@ -174,3 +174,34 @@ def test_route_bands_with_a_nan_height_match_the_unpruned_computation():
             [got["clearance"][k], got["clearance_limit"][k], got["agl"][k], got["agl_limit"][k]],
             _band_alone(route, g, 0.5, 1.5))
     assert np.isnan(got["clearance"][0]) and np.isfinite(got["clearance"][1])
+
+
+def test_check_pairs_calls_a_route_with_nan_infeasible():
+    """Straight routes high above a flat terrain pass; the same routes with one NaN height
+    (which every limit comparison would let through) do not."""
+    import tomllib
+
+    import jax.numpy as jnp
+    from test_cli import TINY
+
+    from fdsjax import Scenario
+    from fdsjax._pairs import PairsSolution, check_pairs
+
+    s = Scenario.from_dict(tomllib.loads(TINY.format(range0=500)))
+    u, t = s.starts(), s.target_positions()
+    f = np.linspace(0, 1, 20)[:, None]
+    traj = np.stack([[u[i] + f * (t[j] - u[i]) for j in range(2)] for i in range(2)])
+    traj[..., 1:-1, 2] = 8.0  # above the terrain and below every ceiling
+    ctrl = traj[:, :, ::4]
+    nan = traj.copy()
+    nan[1, 0, 5, 2] = np.nan
+    z = np.zeros((2, 2))
+    out = []
+    for tr in (traj, nan):
+        sol = PairsSolution(genes=z, key_points=z, control_points=jnp.asarray(ctrl),
+                            trajectory=jnp.asarray(tr), length=z, time_h=z, fitness=z,
+                            feasible=np.zeros((2, 2), bool), report=None, history=z, rung=z)
+        out.append(np.asarray(check_pairs(s, sol).feasible))
+    assert out[0][1, 0]  # the finite route passes every check, so the NaN is what fails
+    assert not out[1][1, 0]
+    np.testing.assert_array_equal(np.delete(out[0].ravel(), 2), np.delete(out[1].ravel(), 2))
