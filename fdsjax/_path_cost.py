@@ -353,6 +353,12 @@ def path_report(genes, dom: PairDomain, basis, terrain, threats, weights: PathWe
         & ~jnp.any(t["agl"] > 0)
         & (max_turn <= weights.max_turn_deg + ANGLE_TOL_DEG)
         & ~above
+        # A non-finite route is never feasible: comparisons with NaN are False, and under
+        # the search's fast min/max (fdsjax._xla.SEARCH_OPTIONS) a min/max reduction can drop
+        # a NaN operand, so the flags above alone could pass it.
+        & jnp.isfinite(f)
+        & jnp.all(jnp.isfinite(traj))
+        & jnp.all(jnp.isfinite(kp))
     )
     rep = PathReport(
         length=t["length"],

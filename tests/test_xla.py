@@ -67,3 +67,30 @@ def test_search_options_accepted_and_same_values_without_nan():
     assert fast.xla_options == solve_pairs.xla_options
     for got, want in zip(fast(x, y), jax.jit(f)(x, y)):
         assert jnp.array_equal(got, want)
+
+
+def test_a_non_finite_route_is_infeasible_under_the_search_options():
+    # Under SEARCH_OPTIONS a min reduction drops NaN operands (path_report's lowest clearance
+    # of a NaN route came out +inf): the report must still call the route infeasible.
+    from pathlib import Path
+
+    import equinox as eqx
+
+    from fdsjax import PairsProblem, load_scenario
+    from fdsjax._pairs import pair_domains
+    from fdsjax._path_cost import path_report
+
+    root = Path(__file__).resolve().parents[1]
+    prob = PairsProblem.from_scenario(load_scenario(root / "configs" / "demo.toml"))
+    dom = jax.tree_util.tree_map(lambda x: x[0, 0], pair_domains(prob))
+    g = jnp.full((prob.n_genes,), 0.5)
+
+    def feasible(g, dom):
+        return path_report(g, dom, prob.report_basis, prob.terrain, prob.threats,
+                           prob.weights)[0].feasible
+
+    bad = eqx.tree_at(lambda d: d.aux, dom, dom.aux.at[2].set(jnp.nan))
+    for f in (jax.jit(feasible), _xla.filter_jit(feasible, options=_xla.SEARCH_OPTIONS)):
+        assert bool(f(g, dom))  # the same route with finite inputs is feasible
+        assert not bool(f(g, bad))
+        assert not bool(f(g.at[3].set(jnp.nan), dom))
