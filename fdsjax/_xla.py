@@ -12,10 +12,10 @@ The pair search (`solve_pairs`) adds `SEARCH_OPTIONS`: ``xla_cpu_enable_fast_min
 emits min/max (``jnp.maximum``, ``jnp.clip``, the min/max reductions) as plain compare-and-
 select instead of NaN-propagating code. The values are the same whenever no operand is NaN
 (bit-identical results on Experiment 2, checked), and the evaluation ran ~10 % faster (A/B in
-one process). With a NaN operand the result may be the other operand instead of NaN: the
-search's verdicts are not trusted for that anyway (`plan()` judges every route by its own
-host-side checks, `fdsjax._pairs.check_pairs`), and the search's guard that maps a NaN
-fitness to +inf stays. Only the pair search gets it: the polish, the assignment stage and
+one process). With a NaN operand the result may be the other operand instead of NaN (a min
+reduction drops a NaN): `path_report` therefore calls a route with a non-finite fitness,
+sample or key point infeasible, `plan()` judges every route by its own host-side checks
+(`fdsjax._pairs.check_pairs`), and the search's guard that maps a NaN fitness to +inf stays. Only the pair search gets it: the polish, the assignment stage and
 the checks keep NaN-propagating min/max.
 
 The options are passed per compilation (``jax.jit(..., compiler_options=...)``), so a user's
