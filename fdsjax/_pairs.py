@@ -300,9 +300,10 @@ def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generat
     pad = jnp.minimum(jnp.arange(slots), p - 1)
     doms0 = _take(flat, pad)
     owner0 = jnp.where(jnp.arange(slots) < p, jnp.arange(slots), -1)
-    keys0 = jax.vmap(lambda i: jr.fold_in(key, i))(jnp.arange(slots))
     gkey = jr.fold_in(key, p)
-    shape = jax.eval_shape(lambda: _search(problem, solver, doms0, keys0, generations))
+    shape = jax.eval_shape(lambda: _search(  # shapes only: nothing enters the program
+        problem, solver, doms0, jax.vmap(lambda i: jr.fold_in(key, i))(jnp.arange(slots)),
+        generations))
     best = jax.tree_util.tree_map(lambda x: jnp.zeros((p,) + x.shape[1:], x.dtype), shape)
     rung0 = jnp.zeros((slots,), jnp.int32)
     q = jnp.arange(slots)
@@ -310,8 +311,12 @@ def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generat
     def body(carry):
         stage, doms, owner, rung_of, best, rung, sel, k = carry
         # Stage s >= 1 runs rung searches (s - 1)·slots ... s·slots - 1.
-        keys1 = jax.vmap(lambda i: jr.fold_in(gkey, i))((stage - 1) * slots + q)
-        res = _search(problem, solver, doms, jnp.where(stage == 0, keys0, keys1), generations)
+        # Stage 0: slot q has key fold_in(key, q); stage s >= 1: fold_in(gkey, (s-1)·slots + q).
+        # One fold_in call site for both (each is a threefry program of its own).
+        k_data = jnp.where(stage == 0, jr.key_data(key), jr.key_data(gkey))
+        keys = jax.vmap(lambda i: jr.fold_in(jr.wrap_key_data(k_data, impl=jr.key_impl(key)), i))(
+            jnp.where(stage == 0, q, (stage - 1) * slots + q))
+        res = _search(problem, solver, doms, keys, generations)
         rep = res[2]
         # Among rungs, the shortest feasible path: the pair enters Eq. (11) by its length.
         score = jnp.where(rep.feasible, rep.length, jnp.inf)

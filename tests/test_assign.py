@@ -863,9 +863,9 @@ def test_rule_two_fused_equals_init_step_and_evaluates_once():
 
     @eqx.filter_jit
     def loop(key):
-        k_init, k_run = jr.split(key)
+        keys = jr.split(key, gens + 1)
         step = lambda st, k: run.step(k, st, prob)
-        return jax.lax.scan(step, run.init(k_init, prob), jr.split(k_run, gens))
+        return jax.lax.scan(step, run.init(keys[0], prob), keys[1:])
 
     state, info = loop(jr.key(3))
     np.testing.assert_array_equal(sol.state.population, state.population)

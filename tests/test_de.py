@@ -20,8 +20,10 @@ from fdsjax._de.base import (
     draw_indices,
     greedy_select,
     mutate,
+    random_words,
     reflect,
     stable_ranks,
+    words_to_normal,
 )
 
 D = 10
@@ -389,7 +391,7 @@ def test_objective_traced_once_into_solve(name):
 def test_solve_equals_init_then_step_loop(name):
     """`solve` runs the parts of init/step in one scan with one evaluation (generation 0
     evaluates the initial population): the same result as a compiled `init` then `step` with
-    the g-th key of the split run key (the program `solve` compiled before)."""
+    keys[g] of jr.split(key, G + 1) (the program `solve` compiled before)."""
     solver = _fused_solvers()[name]
     p = _cosh_problem()
     gens = 7
@@ -397,9 +399,9 @@ def test_solve_equals_init_then_step_loop(name):
 
     @eqx.filter_jit
     def loop(key):  # the public API: init, then step over the split run key
-        k_init, k_run = jr.split(key)
+        keys = jr.split(key, gens + 1)
         step = lambda st, k: solver.step(k, st, p)
-        return jax.lax.scan(step, solver.init(k_init, p), jr.split(k_run, gens))
+        return jax.lax.scan(step, solver.init(keys[0], p), keys[1:])
 
     state, info = loop(jr.key(11))
     # The same random streams and operations; two programs may still round an objective
@@ -774,3 +776,17 @@ def test_make_solver_wires_table8():
     d = make_solver("de", population=50, F=0.4, CR=0.5)
     assert d.strategy == "rand1" and float(d.F) == pytest.approx(0.4)
     assert isinstance(make_solver("adea", population=50, groups=5), ADEA)
+
+
+def test_words_to_normal_is_standard_normal():
+    """MSFDE's and MOGA's normal draws come from their generation's words: standard normal
+    (KS against scipy's), finite at the extreme words, and the inverse CDF at the midpoints
+    of the 2^24 grid checked against scipy's float64 ppf."""
+    w = np.asarray(random_words(jr.key(2), (20000,)))
+    z = np.asarray(words_to_normal(jnp.asarray(w)))
+    assert stats.kstest(z, stats.norm.cdf).pvalue > 1e-3
+    edges = jnp.asarray([0, 255, 2**31, 2**32 - 1], jnp.uint32)
+    ze = np.asarray(words_to_normal(edges))
+    u = ((np.asarray(edges) >> 8).astype(np.float64) + 0.5) / 2**24
+    np.testing.assert_allclose(ze, stats.norm.ppf(u), rtol=1e-4, atol=1e-5)
+    assert np.all(np.isfinite(ze)) and ze[0] == ze[1] and ze[0] < -5 and ze[3] == -ze[0]

@@ -67,6 +67,7 @@ __all__ = [
     "solve",
     "stable_ranks",
     "words_to_int",
+    "words_to_normal",
     "words_to_uniform",
 ]
 
@@ -140,6 +141,18 @@ def words_to_uniform(words: UInt32[Array, "*s"], dtype=None) -> Float[Array, "*s
     """Uniform floats in ``[0, 1)`` on the grid ``k / 2**24`` from the top 24 bits of each word."""
     dtype = float_dtype() if dtype is None else dtype
     return (words >> 8).astype(dtype) * jnp.asarray(2.0**-24, dtype)
+
+
+def words_to_normal(words: UInt32[Array, "*s"], dtype=None) -> Float[Array, "*s"]:
+    """Standard normal floats from the top 24 bits of each word, by the inverse CDF
+    (``sqrt(2) erfinv(2u - 1)``, as ``jr.normal``) at the midpoints ``u = (k + 1/2) / 2**24``:
+    never infinite, tails cut at ``|z| < 5.4``. It lets a generation's normal draws come
+    from its one block of words instead of a random-number program of their own."""
+    dtype = float_dtype() if dtype is None else dtype
+    # 2u - 1 = (k - 2^23 + 1/2) / 2^23, exact in float32 (24 significant bits) and symmetric.
+    k = (words >> 8).astype(jnp.int32) - 2**23
+    x = (k.astype(dtype) + jnp.asarray(0.5, dtype)) * jnp.asarray(2.0**-23, dtype)
+    return jnp.asarray(np.sqrt(2.0), dtype) * jax.lax.erf_inv(x)
 
 
 def words_to_int(words: UInt32[Array, "*s"], n) -> Int[Array, "*s"]:
@@ -668,26 +681,25 @@ def _tree_where(cond, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
 
 
-def _solve_fused(solver: AbstractSolver, problem: Problem, k_init, k_run, generations: int):
+def _solve_fused(solver: AbstractSolver, problem: Problem, keys, generations: int):
     """``G + 1`` passes of one scan body with ONE evaluation in it: pass 0 evaluates the initial
-    individuals and starts the state from them; pass ``g >= 1`` is generation ``g`` (its key
-    the ``g``-th of ``jr.split(k_run, G)``, as in ``init`` + ``G`` ``step`` calls).
+    individuals (key ``keys[0]``) and starts the state from them; pass ``g >= 1`` is generation
+    ``g`` (key ``keys[g]``), as in ``init`` + ``G`` ``step`` calls.
 
     Pass 0's proposal (from a placeholder state at fitness +inf) is computed and discarded,
     and so are pass 0's ``accept``/``Info`` and later passes' ``start``: cheap next to the
     objective, which now appears once in the program instead of twice.
     """
-    x0 = solver.initial(k_init, problem)
+    x0 = solver.initial(keys[0], problem)
     f0 = jnp.full(x0.shape[:1], jnp.inf, x0.dtype)
     if type(solver).evaluate is AbstractSolver.evaluate:
         e0 = None
     else:  # a solver with extra evaluation output (MOGA): its shapes, not traced into the program
         shape = jax.eval_shape(lambda x: solver.evaluate(problem, x)[1], x0)
         e0 = jax.tree_util.tree_map(lambda s: jnp.full(s.shape, jnp.inf, s.dtype), shape)
-    keys = jr.split(k_run, generations)
 
     def body(state, g):
-        trials, aux = solver.propose(keys[jnp.maximum(g - 1, 0)], state, problem)
+        trials, aux = solver.propose(keys[jnp.maximum(g, 1)], state, problem)
         first = g == 0
         x = jnp.where(first, x0, trials)
         f, e = solver.evaluate(problem, x)
@@ -701,15 +713,17 @@ def _solve_fused(solver: AbstractSolver, problem: Problem, k_init, k_run, genera
 
 @eqx.filter_jit
 def _solve(solver: AbstractSolver, problem: Problem, key: PRNGKeyArray, generations: int):
-    k_init, k_run = jr.split(key)
+    # One split for the initial population and every generation: each random-number call
+    # site is a threefry program of its own, compiled for a fraction of a second or more.
+    keys = jr.split(key, generations + 1)
     if solver.fusable:
-        state, info = _solve_fused(solver, problem, k_init, k_run, generations)
+        state, info = _solve_fused(solver, problem, keys, generations)
     else:
 
         def body(state, k):
             return solver.step(k, state, problem)
 
-        state, info = jax.lax.scan(body, solver.init(k_init, problem), jr.split(k_run, generations))
+        state, info = jax.lax.scan(body, solver.init(keys[0], problem), keys[1:])
     return Solution(
         best_x=state.best_x, best_f=state.best_f, history=info.best_f, info=info, state=state
     )
@@ -722,8 +736,9 @@ def solve(
 
     One jit-compiled ``lax.scan`` over the generations (``generations`` is static; the
     solver's float hyperparameters and the problem's arrays are traced, so new values of the
-    same shapes reuse the compiled code). Generation ``g`` uses the ``g``-th key of
-    ``jr.split`` of the run key; the same key gives the same result bit for bit.
+    same shapes reuse the compiled code). With ``keys = jr.split(key, G + 1)``, the initial
+    population uses ``keys[0]`` and generation ``g`` uses ``keys[g]``; the same key gives the
+    same result bit for bit.
 
     For the fdsjax solvers (``solver.fusable``) the scan runs ``G + 1`` passes with one
     evaluation each: pass 0 evaluates the initial population, pass ``g`` generation ``g``,

@@ -31,7 +31,6 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.random as jr
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from .base import (
@@ -46,6 +45,7 @@ from .base import (
     reflect,
     stable_ranks,
     words_to_int,
+    words_to_normal,
     words_to_uniform,
 )
 
@@ -147,8 +147,8 @@ class MOGA(AbstractSolver):
                                  "settings, jax.vmap over solve")
         x, o = state.population, state.extra
         n, d = x.shape
-        k_words, k_norm = jr.split(key)
-        w = random_words(k_words, (n, 2 + 1 + 2 * d))
+        # One flat draw per generation, the mutation noise's normals included (D words each).
+        w = random_words(key, (n, 2 + 1 + 3 * d))
         rank = pareto_ranks(o)
         score = rank.astype(x.dtype) + niche_counts(o, rank, self.share) / (n + 1)
         # Binary tournaments.
@@ -160,8 +160,8 @@ class MOGA(AbstractSolver):
         c1 = jnp.where(cross[:, None], c1, p1)
         c2 = jnp.where(cross[:, None], c2, p2)
         kids = jnp.stack([c1, c2], axis=1).reshape(n, d)
-        mut = words_to_uniform(w[:, 3 + d :], x.dtype) < self.mutation
-        noise = self.sigma * (problem.upper - problem.lower) * jr.normal(k_norm, (n, d), x.dtype)
+        mut = words_to_uniform(w[:, 3 + d : 3 + 2 * d], x.dtype) < self.mutation
+        noise = self.sigma * (problem.upper - problem.lower) * words_to_normal(w[:, 3 + 2 * d :], x.dtype)
         kids = reflect(jnp.where(mut, kids + noise, kids), problem.lower, problem.upper)
         counts = jnp.stack(
             [2 * jnp.sum(cross, dtype=jnp.int32), jnp.sum(jnp.any(mut, axis=1), dtype=jnp.int32)]

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-import jax.random as jr
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from .base import (
@@ -49,6 +48,7 @@ from .base import (
     greedy_select,
     random_words,
     reflect,
+    words_to_normal,
     words_to_uniform,
 )
 
@@ -150,18 +150,18 @@ class MSFDE(AbstractSolver):
         x = state.population
         n, d = x.shape
         mem: MSFDEMemory = state.extra
-        k_words, k_norm = jr.split(key)
-        words = random_words(k_words, (n, 2 + 5 + d + 1))
+        # One flat draw per generation (the normals of F and CR too: 2 words per individual).
+        words = random_words(key, (n, 2 + 5 + d + 1 + 2))
         u = words_to_uniform(words[:, 0], x.dtype)
         cum = jnp.cumsum(self.probabilities(state))
         strategy = jnp.minimum(jnp.sum(u[:, None] >= cum[None, :-1], axis=1), _K - 1).astype(jnp.int32)
         K = words_to_uniform(words[:, 1], x.dtype)
         idx = draw_distinct(words[:, 2:7])
-        z = jr.normal(k_norm, (2, n), x.dtype)
+        z = words_to_normal(words[:, 8 + d :].T, x.dtype)
         F = self.F_mean + self.F_sd * z[0]
         CR = jnp.clip(mem.crm[strategy] + self.CR_sd * z[1], 0.0, 1.0)
         v = msfde_mutants(x, state.best_x, idx, strategy, F, K)
-        crossed = binomial_crossover(words[:, 7:], x, v, CR)
+        crossed = binomial_crossover(words[:, 7 : 8 + d], x, v, CR)
         trial = jnp.where((strategy == CURRENT_TO_RAND_1)[:, None], v, crossed)
         return reflect(trial, problem.lower, problem.upper), (strategy, CR)
 
