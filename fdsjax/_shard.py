@@ -18,7 +18,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._pairs import PairsProblem, PairsSolution, solve_pairs
-from ._xla import filter_jit
+from ._xla import SEARCH_OPTIONS, filter_jit
 
 __all__ = ["device_mesh", "shard_pairs_problem", "solve_pairs_seeds", "solve_pairs_sharded"]
 
@@ -57,7 +57,7 @@ def solve_pairs_sharded(problem: PairsProblem, solver, *, key, generations: int,
                        generations=generations)
 
 
-@filter_jit
+@filter_jit(options=SEARCH_OPTIONS)  # the pair search's options
 def _seeds(problem, solver, keys, generations: int):
     return jax.vmap(lambda k: solve_pairs(problem, solver, key=k, generations=generations))(keys)
 

@@ -18,6 +18,14 @@ sample or key point infeasible, `plan()` judges every route by its own host-side
 (`fdsjax._pairs.check_pairs`), and the search's guard that maps a NaN fitness to +inf stays. Only the pair search gets it: the polish, the assignment stage and
 the checks keep NaN-propagating min/max.
 
+Every stage also compiles at ``xla_backend_optimization_level=2`` (XLA's CPU default is 3)
+but the pair search, which keeps 3 (in `SEARCH_OPTIONS`): LLVM's optimisation of the
+generated loops is a large part of a stage's compile. Measured A/B in one process (levels
+3 / 2, CPU seconds, medians of 2, the 2-core machine shared, load 6-8): Experiment 2's
+assignment stage compiles in 19.9 / 17.2 s and runs in 3.58 / 3.65 s; the demo's polish
+compiles in 12.7 / 12.1 s and runs in 0.40 / 0.42 s; `solve_pairs` on Experiment 2 would
+compile in 13.1 / 10.8 s but run in 7.15 / 8.15 s (+14 %), so it keeps level 3.
+
 The options are passed per compilation (``jax.jit(..., compiler_options=...)``), so a user's
 own programs keep XLA's defaults. JAX accepts them only on a top-level jit: called inside
 a caller's jit/vmap, a stage is traced into the caller's program and compiled with the
@@ -38,10 +46,11 @@ import jax.numpy as jnp
 __all__ = ["CPU_OPTIONS", "SEARCH_OPTIONS", "compiler_options", "filter_jit"]
 
 #: The options fdsjax's stages compile with on CPU.
-CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_backend_optimization_level": 2}
 
-#: Added to `CPU_OPTIONS` for the pair search (`filter_jit(options=SEARCH_OPTIONS)`).
-SEARCH_OPTIONS = {"xla_cpu_enable_fast_min_max": True}
+#: Added to `CPU_OPTIONS` for the pair search (`filter_jit(options=SEARCH_OPTIONS)`); it keeps
+#: XLA's default optimisation level 3, whose loops run ~14 % faster there.
+SEARCH_OPTIONS = {"xla_cpu_enable_fast_min_max": True, "xla_backend_optimization_level": 3}
 
 
 @functools.cache

@@ -94,3 +94,51 @@ def test_a_non_finite_route_is_infeasible_under_the_search_options():
         assert bool(f(g, dom))  # the same route with finite inputs is feasible
         assert not bool(f(g, bad))
         assert not bool(f(g.at[3].set(jnp.nan), dom))
+
+
+def _recorded_overrides(monkeypatch):
+    # What each XLA compilation of this process is handed: the compile options' overrides
+    # (the "env option overrides" that jax.jit(compiler_options=...) becomes).
+    from jax._src import compiler
+
+    seen = []
+    real = compiler.compile_or_get_cached
+
+    def spy(backend, computation, devices, compile_options, *a, **k):
+        seen.append(dict(compile_options.env_option_overrides))
+        return real(backend, computation, devices, compile_options, *a, **k)
+
+    monkeypatch.setattr(compiler, "compile_or_get_cached", spy)
+    return seen
+
+
+def test_optimization_level_reaches_the_compiler_and_env_restores_defaults(monkeypatch):
+    """A stage compiled through `_xla.filter_jit` is compiled with CPU_OPTIONS (the
+    optimisation level included); a stage's own `options=` update them; with
+    FDSJAX_XLA_DEFAULTS=1 nothing is passed, so XLA compiles with its defaults."""
+    if jax.default_backend() != "cpu":
+        pytest.skip("CPU-only options")
+    from fdsjax._pairs import solve_pairs
+    from fdsjax._plan import _assign_stage
+
+    assert _xla.CPU_OPTIONS["xla_backend_optimization_level"] == 2
+    _xla.compiler_options.cache_clear()
+    assert _assign_stage.xla_options["xla_backend_optimization_level"] == 2
+    assert solve_pairs.xla_options["xla_backend_optimization_level"] == 3
+    x = jnp.arange(5.0)
+    seen = _recorded_overrides(monkeypatch)
+    _xla.compiler_options.cache_clear()
+    _xla.filter_jit(lambda v: jnp.sin(v) * 3.0)(x)
+    assert seen[-1].get("xla_backend_optimization_level") == 2
+    assert seen[-1].get("xla_cpu_experimental_ynn_fusion_type") == ""
+    _xla.filter_jit(lambda v: jnp.cos(v) * 3.0, options={"xla_backend_optimization_level": 3})(x)
+    assert seen[-1].get("xla_backend_optimization_level") == 3
+    monkeypatch.setenv("FDSJAX_XLA_DEFAULTS", "1")
+    _xla.compiler_options.cache_clear()
+    try:
+        _xla.filter_jit(lambda v: jnp.tan(v) * 3.0)(x)
+        assert "xla_backend_optimization_level" not in seen[-1]
+        assert "xla_cpu_experimental_ynn_fusion_type" not in seen[-1]
+    finally:
+        monkeypatch.delenv("FDSJAX_XLA_DEFAULTS")
+        _xla.compiler_options.cache_clear()
