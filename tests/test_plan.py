@@ -30,7 +30,10 @@ def test_plan_is_deterministic(scenario):
     first, second = _doc(scenario), _doc(scenario)
     assert first == second
     other = _doc(scenario.replace(planner=dataclasses.replace(scenario.planner, seed=11)))
-    assert other["routes"] != first["routes"]  # the seed matters, so the equality above is not vacuous
+    # The seed matters, so the equality above is not vacuous. (Not the routes: on this small
+    # scenario the gradient polish can take both seeds to the same route from its
+    # seed-independent straight-line start; the DE's convergence history differs.)
+    assert other["convergence"]["pairs"] != first["convergence"]["pairs"]
 
 
 class _CompileCounter:
