@@ -188,13 +188,21 @@ def _segments(trajs, terrain):
     return p, batch, _grid(terrain), p[:, :-1].reshape(-1, 3), p[:, 1:].reshape(-1, 3)
 
 
-def _limits(p, grid, min_clearance: float, max_agl: float):
+def _point_clearances(p, grid) -> np.ndarray:
+    """Height above the terrain of every point of ``p`` [..., 3] (`_minima` of the
+    zero-length segment at the point), float64 ``[...]``."""
+    pts = p.reshape(-1, 3)
+    return _minima(pts, pts, *grid).reshape(p.shape[:-1])
+
+
+def _limits(p, grid, min_clearance: float, max_agl: float, end_clear=None):
     """Each segment's required clearance and height-above-ground limit, ``(need, top)``
     [R, S-1], of routes ``p`` [R, S, 3]: the end segments exempt down (up) to their own
-    endpoint's clearance (`segment_band`)."""
+    endpoint's clearance (`segment_band`). ``end_clear`` [R, 2]: those clearances, when the
+    caller has them (`_point_clearances` of the endpoints)."""
     r, s = p.shape[:2]
-    ends = p[:, [0, -1]].reshape(-1, 3)
-    end_clear = _minima(ends, ends, *grid).reshape(r, 2)  # zero-length: the point itself
+    if end_clear is None:
+        end_clear = _point_clearances(p[:, [0, -1]], grid)
     need = np.full((r, s - 1), float(min_clearance))
     top = np.full((r, s - 1), float(max_agl))
     need[:, 0] = np.minimum(need[:, 0], end_clear[:, 0])
@@ -235,18 +243,6 @@ def route_band(traj, terrain, min_clearance: float, max_agl: float) -> dict:
 _WINDOW = 5
 
 
-def _point_heights(pts, z, x0, y0, dx, dy) -> np.ndarray:
-    """Bilinear terrain height under points [n, 3] (clamped at the grid's edges), float64."""
-    ny, nx = z.shape
-    size = np.array([nx - 1.0, ny - 1.0])
-    f = np.clip((pts[:, :2] - [x0, y0]) / [dx, dy], 0, size)
-    c = np.clip(np.floor(f), 0, size - 1).astype(np.int64)
-    u, v = (f - c).T
-    j, i = c.T
-    z00, z10, z01, z11 = z[i, j], z[i, j + 1], z[i + 1, j], z[i + 1, j + 1]
-    return z00 + (z10 - z00) * u + (z01 - z00) * v + (z11 - z10 - z01 + z00) * u * v
-
-
 def _segment_bounds(a, b, z, x0, y0, dx, dy):
     """Cheap bounds of each segment's terrain: ``(hmin, hmax)`` [n], the lowest and highest
     grid node of the node rectangle its horizontal extent spans (the bilinear terrain over
@@ -284,10 +280,11 @@ def route_bands(trajs, terrain, min_clearance: float, max_agl: float) -> dict:
     p, batch, grid, a, b = _segments(trajs, terrain)
     r, s = p.shape[:2]
     z, rest = grid[0], grid[1:]
-    need, top = _limits(p, grid, min_clearance, max_agl)
+    # Every sample's clearance [r, s] (its endpoints' also set the end segments' limits).
+    c = _point_clearances(p, grid)
+    need, top = _limits(p, grid, min_clearance, max_agl, end_clear=c[:, [0, -1]])
     # Bounds of each segment's lowest clearance `low` and highest height above ground
     # `high`, widened by far more than the exact computation's rounding.
-    c = (p[..., 2] - _point_heights(p.reshape(-1, 3), *grid).reshape(r, s))  # [r, s]
     hmin, hmax = (x.reshape(r, s - 1) for x in _segment_bounds(a, b, *grid))
     za, zb = p[:, :-1, 2], p[:, 1:, 2]
     tol = 1e-9 * (1.0 + float(np.max(np.abs(z), initial=0.0)) + float(np.max(np.abs(p[..., 2]))))

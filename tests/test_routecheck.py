@@ -152,9 +152,10 @@ def test_route_bands_prune_segments_and_stay_exact(monkeypatch, max_agl):
 
     monkeypatch.setattr(rc, "_minima", counting)
     got = rc.route_bands(routes, g, 0.5, max_agl)
-    # 2 x 6 end points, then the candidate segments of the clearance and of the height above
+    # The 6 x 120 sample points (their clearances bound the segments and give the end
+    # segments' limits), then the candidate segments of the clearance and of the height above
     # ground: far fewer than the 6 x 119 segments each.
-    assert seen[0] == 12 and seen[1] + seen[2] < 6 * 119
+    assert seen[0] == 6 * 120 and seen[1] + seen[2] < 6 * 119
     for k in range(6):
         ref = _band_alone(routes[k], g, 0.5, max_agl)
         assert (got["clearance"][k], got["clearance_limit"][k], got["agl"][k],
