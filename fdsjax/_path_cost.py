@@ -156,10 +156,13 @@ def segment_terms(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, t
     """
     box, ends, over, agl, radar, nofly, clear_lb = _segment_parts(
         x, y, z, err, dom, terrain, bound, threats, band, None)
-    e = ends[0].shape[0]
-    n = box.shape[0]
-    deficit = box.at[:e].add(ends[0]).at[n - e:].add(ends[1])
-    return deficit, over, agl, radar, nofly, clear_lb
+    return _deficit(box, ends), over, agl, radar, nofly, clear_lb
+
+
+def _deficit(box, ends):
+    """The per-segment clearance deficit [S-1] from `_segment_parts`' two parts."""
+    e, n = ends[0].shape[0], box.shape[0]
+    return box.at[:e].add(ends[0]).at[n - e:].add(ends[1])
 
 
 def _segment_parts(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, threats,
@@ -298,7 +301,7 @@ def path_terms(dom: PairDomain, key_points, basis, terrain, threats, weights: Pa
         clearance_bound=clear_lb,
         cosines=cosines,
         turn_excess=turn_excess,
-        deficit=box.at[:e].add(end_u).at[n - e:].add(end_t),
+        deficit=_deficit(box, (end_u, end_t)),
         over=over,
         agl=agl,
         radar=radar,
