@@ -58,6 +58,7 @@ from ._scenario import (
 )
 from ._shard import (
     device_mesh as device_mesh,
+    pair_mesh as pair_mesh,
     shard_pairs_problem as shard_pairs_problem,
     solve_pairs_seeds as solve_pairs_seeds,
     solve_pairs_sharded as solve_pairs_sharded,

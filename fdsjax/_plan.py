@@ -46,6 +46,7 @@ from ._contract import SCHEMA, length_slack
 from ._de import ADEA
 from ._de.select import solver_from_planner
 from ._pairs import PairsProblem, PairsSolution, check_pairs, solve_pairs
+from ._shard import pair_mesh, shard_pairs_problem
 from ._polish import PolishInfo
 from ._polish import polish as polish_pairs
 from ._routecheck import (
@@ -245,6 +246,7 @@ def plan(
     progress: Callable[[str], None] | None = None,
     timing: dict | None = None,
     polish: bool | None = None,
+    devices=None,
 ) -> Plan:
     """Plan a whole team mission.
 
@@ -264,6 +266,10 @@ def plan(
             polished route replaces the DE's only where it passes the checks, the exact
             float64 terrain clearance included, and is shorter). Default
             ``planner.gradient_polish``.
+        devices: the devices the pair search is split over (its UAV axis, `jax.sharding`;
+            bit-identical to one device): default every local device of the default backend,
+            as many of them as divide the UAV count (`fdsjax.pair_mesh`). Everything after the
+            pair search runs on the first. ``fdsjax run`` makes one CPU device per core.
 
     Returns:
         the `Plan`.
@@ -285,15 +291,21 @@ def plan(
         st["run_s"] += r_s
 
     problem = PairsProblem.from_scenario(scenario)
+    mesh = pair_mesh(n, devices)
+    searched = problem if mesh is None else shard_pairs_problem(problem, mesh)
     _say(progress, f"[1/3] pair planning: {n} x {scenario.n_targets} pairs, population "
-                   f"{solver.population}, {gens} generations")
+                   f"{solver.population}, {gens} generations"
+                   + (f", split over {mesh.devices.size} devices" if mesh is not None else ""))
     t0 = time.perf_counter()
-    compiled = compile_stage(solve_pairs, problem, solver, key=k_pairs, generations=gens)
+    compiled = compile_stage(solve_pairs, searched, solver, key=k_pairs, generations=gens)
     t1 = time.perf_counter()
-    pairs = compiled(problem, solver, key=k_pairs, generations=gens)
+    pairs = compiled(searched, solver, key=k_pairs, generations=gens)
     jax.block_until_ready(pairs.fitness)
     t2 = time.perf_counter()
     took("pairs", t1 - t0, t2 - t1)
+    if mesh is not None:  # the later stages on one device, as without the split
+        first = mesh.devices.reshape(-1)[0]
+        pairs = jax.device_put(pairs, first)
     grown = int(np.count_nonzero(np.asarray(pairs.rung)))
     _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s"
                    + (f"; {grown} pair paths from a grown domain" if grown else ""))

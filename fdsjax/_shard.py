@@ -20,7 +20,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ._pairs import PairsProblem, PairsSolution, solve_pairs
 from ._xla import SEARCH_OPTIONS, filter_jit
 
-__all__ = ["device_mesh", "shard_pairs_problem", "solve_pairs_seeds", "solve_pairs_sharded"]
+__all__ = ["device_mesh", "pair_mesh", "shard_pairs_problem", "solve_pairs_seeds",
+           "solve_pairs_sharded"]
 
 AXIS = "shard"
 
@@ -29,6 +30,15 @@ def device_mesh(devices=None) -> Mesh:
     """A 1-D mesh over ``devices`` (default: every device, ``jax.devices()``)."""
     devs = np.asarray(jax.devices() if devices is None else devices)
     return Mesh(devs.reshape(-1), (AXIS,))
+
+
+def pair_mesh(n_uavs: int, devices=None) -> Mesh | None:
+    """The mesh `plan()` splits its pair search over: the largest number of ``devices``
+    (default: every local device of the default backend) that divides the UAV count, or None
+    when that is one device (nothing to split). The split is bit-identical to one device."""
+    devs = list(jax.local_devices() if devices is None else devices)
+    d = max((k for k in range(1, len(devs) + 1) if n_uavs % k == 0), default=1)
+    return None if d <= 1 else device_mesh(devs[:d])
 
 
 def _put(x, mesh: Mesh, split: bool):

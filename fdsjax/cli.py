@@ -59,6 +59,15 @@ def _parser() -> argparse.ArgumentParser:
         help="gradient polish of every pair route after the DE (default: planner.gradient_polish)",
     )
     rn.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=None,
+        metavar="N",
+        help="CPU devices the pair search is split over (also: FDSJAX_CPU_DEVICES; default one "
+        "per core; 1 turns the split off; no effect when XLA_FLAGS sets "
+        "--xla_force_host_platform_device_count). The split is bit-identical to one device",
+    )
+    rn.add_argument(
         "--no-cache",
         action="store_true",
         help="do not use the persistent compilation cache (also: FDSJAX_NO_CACHE=1); by "
@@ -78,7 +87,10 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The console script. Called with ``argv`` (in-process, e.g. from tests), ``run`` leaves
+    the JAX CPU device count alone unless ``--cpu-devices`` is given."""
     args = _parser().parse_args(argv)
+    args.script = argv is None
     if args.version:
         from . import __version__
 
@@ -165,6 +177,39 @@ def _cmd_scenario(args) -> int:
     return EXIT_OK
 
 
+def _cpu_devices(requested: int | None) -> int | None:
+    """Make the CPU backend ``requested`` devices (default ``FDSJAX_CPU_DEVICES``, else one per
+    core this process may run on), before JAX starts it, so `plan()` splits the pair search over
+    them (`fdsjax.pair_mesh`). Returns the count set, or None where the user's XLA_FLAGS or JAX
+    configuration already chose one. Raises ValueError for a count below 1."""
+    import os
+
+    if requested is None:
+        env = os.environ.get("FDSJAX_CPU_DEVICES", "").strip()
+        if env:
+            try:
+                requested = int(env)
+            except ValueError:
+                raise ValueError(f"FDSJAX_CPU_DEVICES: must be an integer, got {env!r}") from None
+    if requested is not None and requested < 1:
+        raise ValueError(f"must be >= 1, got {requested}")
+    import jax
+
+    if ("xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
+            or jax.config.jax_num_cpu_devices != -1):
+        return None
+    if requested is None:
+        try:
+            requested = len(os.sched_getaffinity(0))
+        except AttributeError:  # pragma: no cover (not Linux)
+            requested = os.cpu_count() or 1
+    try:
+        jax.config.update("jax_num_cpu_devices", requested)
+    except RuntimeError:  # the CPU backend already started (fdsjax called in-process)
+        return None
+    return requested
+
+
 def _cmd_run(args) -> int:
     import dataclasses
     import time
@@ -173,6 +218,12 @@ def _cmd_run(args) -> int:
 
     if args.seed is not None and args.seed < 0:
         _err(f"--seed: must be >= 0, got {args.seed}")
+        return EXIT_BAD_INPUT
+    try:
+        if args.script or args.cpu_devices is not None:
+            _cpu_devices(args.cpu_devices)
+    except ValueError as e:
+        _err(f"--cpu-devices: {e}")
         return EXIT_BAD_INPUT
     from ._cache import enable_compile_cache
 
