@@ -790,3 +790,26 @@ def test_words_to_normal_is_standard_normal():
     u = ((np.asarray(edges) >> 8).astype(np.float64) + 0.5) / 2**24
     np.testing.assert_allclose(ze, stats.norm.ppf(u), rtol=1e-4, atol=1e-5)
     assert np.all(np.isfinite(ze)) and ze[0] == ze[1] and ze[0] < -5 and ze[3] == -ze[0]
+
+
+def test_random_words_are_jax_bits():
+    """`random_words` (its own unrolled Threefry-2x32 on CPU) gives JAX's ``jr.bits`` words bit
+    for bit, eagerly, under jit and under vmap; the hash itself matches Random123's
+    known-answer vectors for Threefry-2x32-20."""
+    from fdsjax._de.base import _threefry2x32
+
+    kat = [((0, 0), (0, 0), (0x6B200159, 0x99BA4EFE)),
+           ((0xFFFFFFFF,) * 2, (0xFFFFFFFF,) * 2, (0x1CB996FC, 0xBB002BE7)),
+           ((0x13198A2E, 0x03707344), (0x243F6A88, 0x85A308D3), (0xC4923A9C, 0x483DF7A0))]
+    for key, ctr, want in kat:
+        got = _threefry2x32(*(jnp.uint32(v) for v in key + ctr))
+        assert tuple(int(v) for v in got) == want
+    for shape in [(1,), (7,), (50, 21), (3, 5, 3)]:
+        k = jr.fold_in(jr.key(3), shape[0])
+        want = np.asarray(jr.bits(k, (math.prod(shape),), jnp.uint32)).reshape(shape)
+        assert np.array_equal(np.asarray(random_words(k, shape)), want)
+        assert np.array_equal(np.asarray(jax.jit(lambda k: random_words(k, shape))(k)), want)
+    ks = jr.split(jr.key(9), 6)
+    got = jax.jit(jax.vmap(lambda k: random_words(k, (4, 9))))(ks)
+    want = jax.vmap(lambda k: jr.bits(k, (36,), jnp.uint32).reshape(4, 9))(ks)
+    assert np.array_equal(np.asarray(got), np.asarray(want))

@@ -132,9 +132,72 @@ def check_rates(name: str, value: Array, *, lo: float, hi: float | None) -> None
 # It also makes every operator a deterministic function that tests can feed with numpy words.
 
 
-def random_words(key: PRNGKeyArray, shape: tuple[int, ...]) -> UInt32[Array, "*shape"]:
-    """Uniform 32-bit words of the given shape, drawn as one flat ``jr.bits`` call."""
-    return jr.bits(key, (math.prod(shape),), dtype=jnp.uint32).reshape(shape)
+def random_words(key: PRNGKeyArray, shape: tuple[int, ...], *,
+                 own_hash: bool = True) -> UInt32[Array, "*shape"]:
+    """Uniform 32-bit words of the given shape: ``jr.bits(key, (prod(shape),), uint32)``
+    reshaped, bit for bit (`_threefry_words` where it applies and `own_hash`, else
+    ``jr.bits`` itself)."""
+    n = math.prod(shape)
+    if own_hash and _own_threefry(key):
+        return _threefry_words(jr.key_data(key), n).reshape(shape)
+    return jr.bits(key, (n,), dtype=jnp.uint32).reshape(shape)
+
+
+def _own_threefry(key) -> bool:
+    # A scalar new-style threefry2x32 key under partitionable threefry (JAX's default): the
+    # case whose jr.bits `_threefry_words` reproduces.
+    try:
+        return (jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and key.shape == ()
+                and str(jr.key_impl(key)) == "threefry2x32"
+                and bool(jax.config.jax_threefry_partitionable))
+    except (AttributeError, TypeError):
+        return False
+
+
+_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+
+
+def _threefry2x32(k0, k1, x0, x1):
+    """The Threefry-2x32 hash, 20 rounds (Salmon et al. 2011, Random123), of the counter
+    words ``(x0, x1)`` under the key ``(k0, k1)`` (uint32 arrays); returns ``(y0, y1)``.
+    The arithmetic of JAX's own lowering, unrolled."""
+    ks = (k0, k1, k0 ^ k1 ^ jnp.uint32(0x1BD11BDA))
+    x0, x1 = x0 + ks[0], x1 + ks[1]
+
+    def rotl(v, r):
+        return jax.lax.shift_left(v, jnp.uint32(r)) | jax.lax.shift_right_logical(
+            v, jnp.uint32(32 - r))
+
+    for block in range(5):
+        for r in _ROTATIONS[block % 2]:
+            x0 = x0 + x1
+            x1 = rotl(x1, r) ^ x0
+        x0 = x0 + ks[(block + 1) % 3]
+        x1 = x1 + ks[(block + 2) % 3] + jnp.uint32(block + 1)
+    return x0, x1
+
+
+def _threefry_words(k, n: int) -> UInt32[Array, " n"]:
+    """``jr.bits(key, (n,), uint32)`` of a threefry2x32 key with data ``k`` ([2] uint32), for
+    partitionable threefry: `_threefry2x32` of the 64-bit counters ``(0, i)``, ``i < n``, its
+    two output words xor-ed. On CPU JAX lowers the hash's 5 blocks of rounds as a while loop
+    whose every step writes its state to memory; unrolled, XLA fuses the whole hash into one
+    loop (solve_pairs on Experiment 2: ~10 % less time, the same results bit for bit)."""
+    k = jnp.asarray(k, jnp.uint32)
+
+    def hash_():
+        y0, y1 = _threefry2x32(k[0], k[1], jnp.zeros((n,), jnp.uint32),
+                               jnp.arange(n, dtype=jnp.uint32))
+        return y0 ^ y1
+
+    # One pass of a while loop whose trip count XLA cannot see (min(k0 | 1, 1) is 1): its
+    # result is one array in memory. Without it XLA fuses the hash into every consumer and
+    # computes it again there (the rank comparisons of the group draw: 50x per word), and
+    # the search ran ~1.5x slower; jax.lax.optimization_barrier did not prevent that.
+    trips = jnp.minimum(k[0] | jnp.uint32(1), jnp.uint32(1)).astype(jnp.int32)
+    _, out = jax.lax.while_loop(lambda c: c[0] < trips, lambda c: (c[0] + 1, hash_()),
+                                (jnp.int32(0), jnp.zeros((n,), jnp.uint32)))
+    return out
 
 
 def words_to_uniform(words: UInt32[Array, "*s"], dtype=None) -> Float[Array, "*s"]:

@@ -151,7 +151,9 @@ class MSFDE(AbstractSolver):
         n, d = x.shape
         mem: MSFDEMemory = state.extra
         # One flat draw per generation (the normals of F and CR too: 2 words per individual).
-        words = random_words(key, (n, 2 + 5 + d + 1 + 2))
+        # JAX's own hash (own_hash=False): the same words, but with `_threefry_words`' program
+        # XLA fuses the normals' erf_inv differently and MSFDE's results change by rounding.
+        words = random_words(key, (n, 2 + 5 + d + 1 + 2), own_hash=False)
         u = words_to_uniform(words[:, 0], x.dtype)
         cum = jnp.cumsum(self.probabilities(state))
         strategy = jnp.minimum(jnp.sum(u[:, None] >= cum[None, :-1], axis=1), _K - 1).astype(jnp.int32)
