@@ -436,22 +436,39 @@ def _lattice(problem: AssignProblem, sched: Schedule) -> Array:
     get from :func:`schedule`, ``max_i (wmax_i + max_j t_cap(i, j))``; so it depends on the
     problem only, not on the assignment (an explicit timing beyond it widens it).
     """
+    lo, hi = _lattice_ends(problem, sched)
+    return jnp.linspace(lo, hi, problem.n_time)
+
+
+def _lattice_span(problem: AssignProblem):
+    """The assignment-independent ends of :func:`_lattice`: ``(min wmin, max_i (wmax_i +
+    max_j t_cap(i, j)))``."""
     p = problem
     d = p.length
     t_cap = jnp.maximum(d / p.vmax[:, None], jnp.minimum(d / p.vmin[:, None], p.max_time[:, None]))
-    lo = jnp.minimum(jnp.min(p.wmin), jnp.min(sched.wait))
-    hi = jnp.maximum(jnp.max(p.wmax + jnp.max(t_cap, axis=1)), jnp.max(sched.arrival))
-    return jnp.linspace(lo, hi, p.n_time)
+    return jnp.min(p.wmin), jnp.max(p.wmax + jnp.max(t_cap, axis=1))
+
+
+def _lattice_ends(problem: AssignProblem, sched: Schedule):
+    """``(lo, hi)`` of :func:`_lattice` (widened by a timing beyond :func:`_lattice_span`)."""
+    lo, hi = _lattice_span(problem)
+    return jnp.minimum(lo, jnp.min(sched.wait)), jnp.maximum(hi, jnp.max(sched.arrival))
 
 
 def _uav_points(problem: AssignProblem, perm, sched: Schedule, idx, t):
     """``[k, Q, 3]`` positions of UAVs ``idx`` ([k]) at times ``t`` ([k, Q], one row per UAV;
     on the ground before departure, at its mission point after arrival)."""
-    ft = sched.flight_time[idx][:, None]
-    frac = (t - sched.wait[idx][:, None]) / jnp.where(ft > 0, ft, 1)
+    return _points_on(problem.arclen[idx, perm[idx]], problem.traj[idx, perm[idx]],
+                      sched.wait[idx], sched.flight_time[idx], t)
+
+
+def _points_on(arc, pts, wait, flight_time, t):
+    """``[k, Q, 3]`` positions at times ``t`` ([k, Q]) of ``k`` UAVs flying the routes ``arc``
+    ([k, S] cumulative arc length), ``pts`` ([k, S, 3]), leaving at ``wait`` ([k]) for a flight of
+    ``flight_time`` ([k]) at constant speed."""
+    ft = flight_time[:, None]
+    frac = (t - wait[:, None]) / jnp.where(ft > 0, ft, 1)
     frac = jnp.clip(jnp.where(ft > 0, frac, 1), 0, 1)
-    arc = problem.arclen[idx, perm[idx]]  # [k, S]
-    pts = problem.traj[idx, perm[idx]]  # [k, S, 3]
     return jax.vmap(_route_points)(arc, pts, frac * arc[:, -1:])
 
 
@@ -719,6 +736,186 @@ def evaluate_assignment(
     return _evaluate_jit(problem, perm, speed, wait)
 
 
+# --------------------------------------------------------------------------- separation table
+
+#: Windows of lattice instants in :func:`_sep_table`'s pruning bound.
+_TABLE_WINDOWS = 127
+#: Largest ``C(N, 2) N^2`` (UAV pairs x mission-point pairs) the table holds (one byte each).
+_TABLE_MAX = 1 << 27
+
+
+class _SepTable(eqx.Module):
+    """C8 of every UAV pair on every pair of routes when neither UAV is delayed, precomputed.
+
+    With the timing rule a UAV leaves at ``wmin`` and flies at ``vmax`` unless an order
+    constraint delays it, so its motion is fixed by its route alone; then a UAV pair's
+    separation on the lattice depends on the two routes only, and the permutation DE's Eq. (11)
+    needs just a lookup (:func:`_table_totals`). ``viol[p, a, b]``: UAVs ``iu[p] < ju[p]``
+    flying to ``a`` and ``b`` on the lattice ``linspace(lo, hi)`` come closer than ``min_sep``
+    (the same numbers as :func:`_separation`). ``pos``: ``[N, M, T, 3]`` every undelayed UAV on
+    every route at the lattice instants; ``ft``: ``[N, M]`` its flight time.
+    """
+
+    viol: Array
+    pos: Array
+    ft: Array
+    lo: Array
+    hi: Array
+    n_exact: Array  # quads whose closest approach was computed (the rest were pruned)
+
+
+def _use_table(problem: AssignProblem) -> bool:
+    """Whether the DE scores separation by :class:`_SepTable`: the rows it still computes per
+    individual (UAVs an order constraint may delay) are fewer than the UAV pairs."""
+    n, o = problem.n, problem.order.shape[0]
+    return n >= 2 and min(n, o) * n < n * (n - 1) // 2 and n ** 4 // 2 <= _TABLE_MAX
+
+
+def _undelayed(problem: AssignProblem) -> Schedule:
+    """The timing rule's schedule of UAV ``i`` flying to ``j`` when nothing delays it, ``[N, M]``
+    fields (:func:`schedule` itself, on the problem without order constraints)."""
+    p = eqx.tree_at(lambda q: q.order, problem, jnp.zeros((0, 2), jnp.int32))
+    s = jax.vmap(lambda j: schedule(p, jnp.full(p.n, j, jnp.int32)))(jnp.arange(p.n))
+    return jax.tree_util.tree_map(lambda x: x.T, s)
+
+
+def _sep_table(problem: AssignProblem, chunk: int = 4096) -> _SepTable:
+    """:class:`_SepTable` of ``problem``.
+
+    Each quad (UAV pair, route pair) is first bounded: over ``_TABLE_WINDOWS`` windows of the
+    lattice, a UAV stays within ``speed x half the window`` of its position at the window's
+    middle instant, so when in every window both are airborne together the two balls are
+    farther apart than ``min_sep`` (with a margin for rounding), the pair cannot conflict.
+    Only the other quads get :func:`_cpa` (in chunks of ``chunk``, a ``while_loop`` over as
+    many as there are), with the same formulas and inputs as :func:`_separation`.
+    """
+    p = problem
+    n = p.n
+    nt = p.n_time
+    und = _undelayed(p)
+    ft, arr = und.flight_time, und.arrival  # [N, M]
+    w = p.wmin
+    lo0, hi0 = _lattice_span(p)
+    times = jnp.linspace(lo0, hi0, nt)
+    pos = jax.vmap(lambda i: _points_on(p.arclen[i], p.traj[i], jnp.full(n, w[i]), ft[i],
+                                        jnp.broadcast_to(times, (n, nt))))(jnp.arange(n))
+    # The bound: windows of consecutive instants [k0, k1] (shared ends). Flying at most
+    # `speed` along its route, a UAV is within speed x (t - t_k0) of its position at t_k0 and
+    # speed x (t_k1 - t) of that at t_k1, so within speed x (t_k1 - t_k0) / 2 of their midpoint.
+    nw = min(_TABLE_WINDOWS, nt - 1)
+    k0 = (np.arange(nw) * (nt - 1)) // nw
+    k1 = (np.arange(1, nw + 1) * (nt - 1)) // nw
+    t0, t1 = times[k0], times[k1]
+    speed = jnp.where(ft > 0, p.arclen[..., -1] / jnp.where(ft > 0, ft, 1), 0)  # [N, M]
+    radius = jnp.swapaxes(speed[..., None] * ((t1 - t0) * 0.5005), 1, 2)  # [N, W, M]
+    centre = jnp.transpose((pos[:, :, k0] + pos[:, :, k1]) * 0.5, (0, 3, 2, 1))  # [N, 3, W, M]
+    scale = jnp.max(jnp.abs(p.traj)) + jnp.max(p.arclen)
+    reach = p.min_sep * 1.001 + 1e-5 * scale  # farther than this: no conflict, rounding included
+    iu, ju = (jnp.asarray(x) for x in np.triu_indices(n, 1))
+    npairs = iu.shape[0]
+
+    def candidates(q):
+        i, j = iu[q], ju[q]
+        lo = jnp.maximum(w[i], w[j])
+        hi = jnp.minimum(arr[i][:, None], arr[j][None, :])  # [M, M]
+        ci, cj = centre[i], centre[j]
+        sq = sum((ci[c][:, :, None] - cj[c][:, None, :]) ** 2 for c in range(3))  # [W, M, M]
+        lim = reach + radius[i][:, :, None] + radius[j][:, None, :]
+        live = (t1[:, None, None] >= lo) & (t0[:, None, None] <= hi)  # windows meeting [lo, hi]
+        near = jnp.any(live & (sq <= lim * lim), axis=0)
+        return (lo <= hi) & near & ~jnp.eye(n, dtype=bool)
+
+    cand = jax.lax.map(candidates, jnp.arange(npairs),
+                       batch_size=max(1, min(npairs, 2 ** 14 // (n * n))))
+    flat = cand.reshape(-1)
+    size = flat.shape[0]
+    count = jnp.sum(flat, dtype=jnp.int32)
+    n_chunks = -(-size // chunk)
+    (ids,) = jnp.nonzero(flat, size=n_chunks * chunk, fill_value=size)
+    m2 = n * n
+
+    def quads(ids):
+        valid = ids < size
+        q = jnp.where(valid, ids, 0)
+        pr, ab = q // m2, q % m2
+        a, b = ab // n, ab % n
+        i, j = iu[pr], ju[pr]
+        lo = jnp.maximum(w[i], w[j])
+        hi = jnp.minimum(arr[i, a], arr[j, b])
+        arcs = jnp.concatenate([p.arclen[i, a], p.arclen[j, b]])
+        pts = jnp.concatenate([p.traj[i, a], p.traj[j, b]])
+        ends = _points_on(arcs, pts, jnp.concatenate([w[i], w[j]]),
+                          jnp.concatenate([ft[i, a], ft[j, b]]),
+                          jnp.tile(jnp.stack([lo, hi], axis=1), (2, 1)))  # [2C, 2, 3]
+        c = ids.shape[0]
+        r_lo = (ends[:c, 0] - ends[c:, 0]).T
+        r_hi = (ends[:c, 1] - ends[c:, 1]).T
+        x = jnp.transpose(jnp.concatenate([pos[i, a], pos[j, b]]), (1, 2, 0))  # [T, 3, 2C]
+        sq, _ = _cpa(times, x, jnp.arange(c), c + jnp.arange(c), r_lo, r_hi, lo, hi, False)
+        d = jnp.where(lo > hi, jnp.inf, jnp.sqrt(sq))
+        return jnp.where(valid, ids, size), d < p.min_sep
+
+    def body(c):
+        k, viol = c
+        at, v = quads(jax.lax.dynamic_slice(ids, (k * chunk,), (chunk,)))
+        return k + 1, viol.at[at].set(v, mode="drop")
+
+    _, viol = jax.lax.while_loop(lambda c: c[0] * chunk < count, body,
+                                 (jnp.array(0), jnp.zeros(size, bool)))
+    return _SepTable(viol=viol.reshape(npairs, n, n), pos=pos, ft=ft, lo=lo0, hi=hi0,
+                     n_exact=count)
+
+
+def _maybe_table(problem: AssignProblem) -> _SepTable | None:
+    """:func:`_sep_table` where :func:`_use_table` says it pays, else ``None``."""
+    return _sep_table(problem) if _use_table(problem) else None
+
+
+def _table_totals(problem: AssignProblem, table: _SepTable, perms) -> Array:
+    """Eq. (11) totals of the permutations ``perms`` ([B, N]) with separation from ``table``,
+    the same numbers as ``_evaluate(problem, perm, with_time=False).total``.
+
+    UAVs whose timing differs from the undelayed one (at most ``min(N, O)``: those an order
+    constraint delays) get their separation rows computed in full (:func:`_rows`); the other
+    UAV pairs are looked up. When some individual's lattice differs from the table's (a
+    schedule beyond :func:`_lattice_span`), or more UAVs are delayed, the whole batch is
+    scored in full instead.
+    """
+    p = problem
+    n = p.n
+    kmax = min(n, p.order.shape[0])
+    iu, ju = (jnp.asarray(x) for x in np.triu_indices(n, 1))
+    rows_n = jnp.arange(n)
+
+    def one(q):
+        s = schedule(p, q)
+        base = _base(p, q, s)
+        lo, hi = _lattice_ends(p, s)
+        ok = (lo == table.lo) & (hi == table.hi)
+        hit = table.viol[jnp.arange(iu.shape[0]), q[iu], q[ju]]
+        if kmax:
+            changed = (s.wait != p.wmin) | (s.flight_time != table.ft[rows_n, q])
+            ok &= jnp.sum(changed) <= kmax
+            idx = jnp.argsort(~changed, stable=True)[:kmax]
+            times = jnp.linspace(lo, hi, p.n_time)
+            pos = jnp.transpose(table.pos[rows_n, q], (1, 2, 0))  # [T, 3, N]
+            pos = pos.at[:, :, idx].set(_positions(p, q, s, times, idx))
+            d = _rows(p, q, s, times, pos, idx)  # [k, N]
+            mine = jnp.zeros(n, bool).at[idx].set(True)
+            hit &= ~(mine[iu] | mine[ju])
+            extra = jnp.sum((d < p.min_sep) & (~mine[None, :] | (rows_n[None, :] > idx[:, None])),
+                            dtype=jnp.int32)
+        else:
+            extra = jnp.array(0, jnp.int32)
+        n_sep = jnp.sum(hit, dtype=jnp.int32) + extra
+        return _total(p, base, s, base.count + n_sep), ok
+
+    fast, ok = jax.vmap(one)(perms)
+    return jax.lax.cond(
+        jnp.all(ok), lambda: fast,
+        lambda: jax.vmap(lambda q: _evaluate(p, q, with_time=False).total)(perms))
+
+
 # --------------------------------------------------------------------------- DE search
 
 
@@ -883,6 +1080,20 @@ class _RuleTwo(AbstractSolver):
         return state, info
 
 
+class _RuleTwoTable(_RuleTwo):
+    """:class:`_RuleTwo` whose batch evaluation takes separation from a :class:`_SepTable`
+    (:func:`_table_totals`: the same fitness as ``_fitness``, looked up)."""
+
+    table: _SepTable = None
+
+    def evaluate(self, problem: Problem, x):
+        if problem.fn is not _fitness:
+            return super().evaluate(problem, x)
+        f = _table_totals(problem.args, self.table, jax.vmap(lambda c: decode(c, self.n))(x))
+        f = f.astype(x.dtype)  # as `evaluate`: non-finite values count as +inf
+        return jnp.where(jnp.isfinite(f), f, jnp.inf), None
+
+
 # --------------------------------------------------------------------------- local search
 
 
@@ -973,15 +1184,17 @@ def _light(p: AssignProblem, perm):
 
 
 def _local_search_perm(problem: AssignProblem, perm, rounds: int, chunk: int = 64,
-                       max_candidates: int = 4096):
+                       max_candidates: int = 4096, table: _SepTable | None = None):
     """Best-improvement local search over swaps and 3-rotations, at most ``rounds`` moves.
 
     Each round bounds every move by Eq. (11) without separation (:func:`_bound`, cheap and
     vectorised), then scores moves exactly in increasing order of that bound, re-computing
     only the moved UAVs' separation rows (:func:`_rows_total`), until the bound exceeds the
     best total found or ``max_candidates`` moves were scored. The best move is re-scored in
-    full and taken if it lowers the total. Returns ``(perm, moves_taken)`` (the caller scores
-    the result, so a stage that runs several methods evaluates them all in one batch).
+    full and taken if it lowers the total. With a separation ``table`` (:func:`_sep_table`)
+    every total is :func:`_table_totals`' instead (the same numbers, looked up). Returns
+    ``(perm, moves_taken)`` (the caller scores the result, so a stage that runs several
+    methods evaluates them all in one batch).
     """
     p = problem
     n = p.n
@@ -994,6 +1207,11 @@ def _local_search_perm(problem: AssignProblem, perm, rounds: int, chunk: int = 6
     chunk = min(chunk, k)
     max_chunks = max(1, max_candidates // chunk)
     bound = jax.vmap(lambda q: _bound(p, q))
+    if table is None:
+        light = functools.partial(_light, p)
+    else:
+        def light(q):
+            return _table_totals(p, table, q[None])[0], None, None
 
     def cond(c):
         return (c[0] < rounds) & c[-1]
@@ -1005,20 +1223,24 @@ def _local_search_perm(problem: AssignProblem, perm, rounds: int, chunk: int = 6
             lb = jax.lax.map(lambda x: _bound(p, x), cands, batch_size=2048)
         else:
             lb = bound(cands)
-        pos = _positions(p, q, sched, _lattice(p, sched), jnp.arange(n))
+        if table is None:
+            pos = _positions(p, q, sched, _lattice(p, sched), jnp.arange(n))
 
-        def score(ids):
-            return jax.vmap(lambda x: _rows_total(p, x, q, sched, dist, pos, kmax))(cands[ids])
+            def score(ids):
+                return jax.vmap(lambda x: _rows_total(p, x, q, sched, dist, pos, kmax))(cands[ids])
+        else:
+            def score(ids):
+                return _table_totals(p, table, cands[ids])
 
         _, b, _ = _branch_and_bound(lb, score, total, jnp.array(k), chunk, max_chunks)
         new = cands[jnp.minimum(b, k - 1)]
-        new_total, new_sched, new_dist = _light(p, new)
+        new_total, new_sched, new_dist = light(new)
         better = (b < k) & (new_total < total)
         pick = functools.partial(jax.tree_util.tree_map, lambda x, y: jnp.where(better, x, y))
         return (r + better.astype(r.dtype), pick(new, q), pick(new_total, total),
                 pick(new_sched, sched), pick(new_dist, dist), better)
 
-    init = (jnp.array(0), perm, *_light(p, perm), jnp.array(True))
+    init = (jnp.array(0), perm, *light(perm), jnp.array(True))
     out = jax.lax.while_loop(cond, body, init)
     return out[1], out[0]
 
@@ -1131,13 +1353,21 @@ def solve_assignment(
 
 
 def _de_perm(problem: AssignProblem, solver: AbstractSolver, key, generations: int, seed=None,
-             *, write_back: bool = True, redraw: bool = True):
+             *, write_back: bool = True, redraw: bool = True, table: _SepTable | None = None):
     """:func:`solve_assignment`'s DE (Rule 2 write-back, duplicates redrawn, optional seed),
-    unscored: ``(best permutation, history)``; ``N >= 2``."""
+    unscored: ``(best permutation, history)``; ``N >= 2``. Separation comes from ``table``
+    when given (:func:`_sep_table`, the same fitness), else from :func:`_maybe_table`."""
     n = problem.n
     lower, upper = code_bounds(n)
-    run = (_RuleTwo(solver, n, max(1, solver.population // 5) if redraw else 0, seed)
-           if write_back else solver)
+    if table is None and write_back:
+        table = _maybe_table(problem)
+    redraws = max(1, solver.population // 5) if redraw else 0
+    if not write_back:
+        run = solver
+    elif table is None:
+        run = _RuleTwo(solver, n, redraws, seed)
+    else:
+        run = _RuleTwoTable(solver, n, redraws, seed, table)
     sol = solve(run, Problem(_fitness, lower, upper, problem), key=key, generations=generations)
     return decode(sol.best_x, n), sol.history
 
@@ -1199,14 +1429,18 @@ def _permutation_table(n: int) -> np.ndarray:
     return table
 
 
-def _exact_perm(problem: AssignProblem, table, chunk: int):
-    """The optimal permutation of ``table`` (branch and bound, see :func:`exact_assignment`)."""
+def _exact_perm(problem: AssignProblem, table, chunk: int, sep: _SepTable | None = None):
+    """The optimal permutation of ``table`` (branch and bound, see :func:`exact_assignment`;
+    with a separation table ``sep``, totals from :func:`_table_totals`, the same numbers)."""
     # Not a foldable constant even when this runs inside a caller's jit: XLA would otherwise
     # spend minutes constant-folding the N! table's argsorts.
     table = jax.lax.optimization_barrier(table)
     k = table.shape[0]
     lb = jax.lax.map(lambda q: _bound(problem, q), table, batch_size=min(k, 8192))
-    score = jax.vmap(lambda q: _evaluate(problem, q, with_time=False).total)
+    if sep is None:
+        score = jax.vmap(lambda q: _evaluate(problem, q, with_time=False).total)
+    else:
+        score = functools.partial(_table_totals, problem, sep)
     _, b, _ = _branch_and_bound(
         lb, lambda ids: score(table[ids]), jnp.array(jnp.inf, lb.dtype), jnp.array(k),
         min(chunk, k), -(-k // min(chunk, k))

@@ -37,6 +37,7 @@ from ._assign import (
     _evaluate,
     _exact_perm,
     _local_search_perm,
+    _maybe_table,
     _permutation_table,
     assignment_seed,
     evaluate_assignment,
@@ -155,19 +156,26 @@ def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact
     """
     n = aprob.n
     local = polish > 0
+    # Separation of every UAV pair on every route pair, once, where it pays: the searches
+    # below then look it up (the same totals).
+    table = _maybe_table(aprob)
     if n < 2:
         perms = {"de": jnp.zeros(1, jnp.int32)}
         hist = None
     else:
-        de, hist = _de_perm(aprob, solver, key, generations, seed if local else None)
+        de, hist = _de_perm(aprob, solver, key, generations, seed if local else None, table=table)
         perms = {"de": de}
     if local:
         perms["seed"] = seed
         if n >= 2:
-            ls, _ = jax.vmap(lambda q: _local_search_perm(aprob, q, polish))(jnp.stack([seed, de]))
+            search = lambda q: _local_search_perm(aprob, q, polish, table=table)
+            # One compiled search for both starts; a map, not a vmap, with the table (its
+            # fallback branch must stay a branch, which a batched predicate would not).
+            starts = jnp.stack([seed, de])
+            ls, _ = jax.vmap(search)(starts) if table is None else jax.lax.map(search, starts)
             perms["local_search"], perms["de_local_search"] = ls[0], ls[1]
     if exact:
-        perms["exact"] = _exact_perm(aprob, jnp.asarray(_permutation_table(n)), 256)
+        perms["exact"] = _exact_perm(aprob, jnp.asarray(_permutation_table(n)), 256, table)
     names = [m for m in METHODS if m in perms]
     batch = jax.vmap(lambda q: _evaluate(aprob, q))(jnp.stack([perms[m] for m in names]))
     res = {m: jax.tree_util.tree_map(lambda x, i=i: x[i], batch) for i, m in enumerate(names)}

@@ -896,3 +896,28 @@ def test_redraw_permutations_are_uniform():
     codes = perms @ np.array([9, 3, 1])
     counts = np.array([np.sum(codes == c) for c in np.unique(codes)])
     assert counts.size == 6 and chisquare(counts).pvalue > 1e-3
+
+
+@pytest.mark.parametrize("seed,n,n_order", [(0, 7, 0), (4, 10, 2)])
+def test_separation_table_gives_the_full_evaluation_bit_for_bit(seed, n, n_order):
+    """The DE's Eq. (11) with separation looked up in the precomputed, pruned table (rows of
+    the UAVs an order constraint delays recomputed) equals the full evaluation exactly, on
+    random permutations; and on a table whose lattice does not match, the batch falls back
+    to the full evaluation."""
+    import equinox as eqx
+
+    from fdsjax._assign import _evaluate, _sep_table, _table_totals, _use_table
+
+    p = problem(random_problem(seed, n, n_order=n_order, n_time=24))
+    assert _use_table(p)
+    table = jax.jit(_sep_table)(p)
+    assert 0 < int(table.n_exact) < np.asarray(table.viol).size  # pruned, not everything
+    rng = np.random.default_rng(seed)
+    perms = jnp.asarray(np.stack([rng.permutation(n) for _ in range(300)]), jnp.int32)
+    res = jax.jit(jax.vmap(lambda q: _evaluate(p, q, with_time=False)))(perms)
+    full, n_sep = res.total, np.asarray(res.violations.pair_violated).sum(axis=(1, 2))
+    assert 0 < np.sum(n_sep > 0) < perms.shape[0]  # separation matters on some
+    totals = jax.jit(_table_totals)
+    np.testing.assert_array_equal(totals(p, table, perms), full)
+    off = eqx.tree_at(lambda t: t.hi, table, table.hi + 1)
+    np.testing.assert_array_equal(totals(p, off, perms), full)
