@@ -206,3 +206,33 @@ def test_check_pairs_calls_a_route_with_nan_infeasible():
     assert out[0][1, 0]  # the finite route passes every check, so the NaN is what fails
     assert not out[1][1, 0]
     np.testing.assert_array_equal(np.delete(out[0].ravel(), 2), np.delete(out[1].ravel(), 2))
+
+
+def test_segment_bounds_are_the_extrema_of_the_nodes_under_each_segment():
+    """`_segment_bounds` (rectangle minima/maxima from running-extremum tables) against a
+    loop over every segment's node rectangle, on random segments (some outside the grid,
+    some of zero length, some too wide for the window)."""
+    from fdsjax._routecheck import _WINDOW, _segment_bounds
+
+    rng = np.random.default_rng(3)
+    z = rng.normal(size=(23, 31))
+    x0, y0, dx, dy = 3.0, -2.0, 0.5, 0.7
+    n = 3000
+    a = np.c_[rng.uniform(-2, 20, n), rng.uniform(-5, 16, n), rng.normal(size=n)]
+    b = a + np.c_[rng.normal(0, 1.2, (n, 2)), rng.normal(size=n)]
+    b[::9] = a[::9]
+    hmin, hmax = _segment_bounds(a, b, z, x0, y0, dx, dy)
+    ny, nx = z.shape
+    fa = (a[:, :2] - [x0, y0]) / [dx, dy]
+    fb = (b[:, :2] - [x0, y0]) / [dx, dy]
+    size = np.array([nx - 1.0, ny - 1.0])
+    want_min, want_max = np.full(n, -np.inf), np.full(n, np.inf)
+    for k in range(n):
+        lo = np.clip(np.floor(np.minimum(fa[k], fb[k])), 0, size).astype(int)
+        hi = np.clip(np.ceil(np.maximum(fa[k], fb[k])), 0, size).astype(int)
+        if np.all(hi - lo < _WINDOW):
+            block = z[lo[1]:hi[1] + 1, lo[0]:hi[0] + 1]
+            want_min[k], want_max[k] = block.min(), block.max()
+    assert 0.3 < np.mean(np.isfinite(want_min)) < 1
+    np.testing.assert_array_equal(hmin, want_min)
+    np.testing.assert_array_equal(hmax, want_max)
