@@ -893,9 +893,11 @@ def _table_totals(problem: AssignProblem, table: _SepTable, perms) -> Array:
         lo, hi = _lattice_ends(p, s)
         ok = (lo == table.lo) & (hi == table.hi)
         hit = table.viol[jnp.arange(iu.shape[0]), q[iu], q[ju]]
+        # UAVs not flying as the table has them (delayed; or an ulp apart, which two programs'
+        # roundings of the timing rule can give): their rows are computed, or all of them.
+        changed = (s.wait != p.wmin) | (s.flight_time != table.ft[rows_n, q])
+        ok &= jnp.sum(changed) <= kmax
         if kmax:
-            changed = (s.wait != p.wmin) | (s.flight_time != table.ft[rows_n, q])
-            ok &= jnp.sum(changed) <= kmax
             idx = jnp.argsort(~changed, stable=True)[:kmax]
             times = jnp.linspace(lo, hi, p.n_time)
             pos = jnp.transpose(table.pos[rows_n, q], (1, 2, 0))  # [T, 3, N]
