@@ -13,7 +13,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ["FDSJAX_NO_CACHE"] = "1"
 
 _CACHE_NAMES = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-                "jax_persistent_cache_min_entry_size_bytes")
+                "jax_persistent_cache_min_entry_size_bytes", "jax_compilation_cache_max_size")
 _session = {}
 
 
@@ -23,33 +23,72 @@ def _reset_jax_cache():
     compilation_cache.reset_cache()
 
 
+def _xdist_controller(config) -> bool:
+    """This process hands the tests to pytest-xdist workers (``-n N``) and runs none itself."""
+    return not hasattr(config, "workerinput") and bool(config.getoption("numprocesses", None))
+
+
 def pytest_configure(config):
     """... but the test session shares one persistent cache in a fresh temporary folder, so a
     program that several tests build (the same stage traced from different function objects, or
     the same shapes in another test module) is compiled once per session. Nothing persists
     across sessions: every run starts cold, as CI does. ``FDSJAX_TEST_CACHE=0`` turns it off.
-    A test that counts compilations turns it off for itself (the `no_compile_cache` fixture)."""
+    A test that counts compilations turns it off for itself (the `no_compile_cache` fixture).
+
+    Under pytest-xdist the controller makes the folder and hands it to every worker
+    (`pytest_configure_node`), so the workers share it too; JAX then takes a file lock around
+    each cache read and write (its size-capped mode, with a cap no session reaches), so no
+    worker reads an entry another is still writing."""
     if os.environ.get("FDSJAX_TEST_CACHE", "1").strip().lower() in ("0", "false", "no", "off"):
+        return
+    workerinput = getattr(config, "workerinput", {})
+    if _xdist_controller(config):
+        _session["dir"] = tempfile.mkdtemp(prefix="fdsjax-test-jaxcache-")
         return
     import jax
 
     _session["old"] = {n: getattr(jax.config, n) for n in _CACHE_NAMES}
-    _session["dir"] = tempfile.mkdtemp(prefix="fdsjax-test-jaxcache-")
-    jax.config.update("jax_compilation_cache_dir", _session["dir"])
+    if "fdsjax_test_cache_dir" in workerinput:
+        folder = workerinput["fdsjax_test_cache_dir"]
+        try:
+            import filelock  # noqa: F401  (JAX's locked cache needs it)
+
+            jax.config.update("jax_compilation_cache_max_size", 1 << 40)
+        except ImportError:  # no lock: each worker keeps its own part of the folder
+            folder = os.path.join(folder, workerinput["workerid"])
+    else:
+        folder = _session["dir"] = tempfile.mkdtemp(prefix="fdsjax-test-jaxcache-")
+    jax.config.update("jax_compilation_cache_dir", folder)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     _reset_jax_cache()
 
 
-def pytest_unconfigure(config):
-    if "dir" not in _session:
-        return
-    import jax
+@pytest.hookimpl(optionalhook=True)
+def pytest_configure_node(node):
+    if "dir" in _session:
+        node.workerinput["fdsjax_test_cache_dir"] = _session["dir"]
 
-    for n, v in _session.pop("old").items():
-        jax.config.update(n, v)
-    _reset_jax_cache()
-    shutil.rmtree(_session.pop("dir"), ignore_errors=True)
+
+def pytest_unconfigure(config):
+    if "old" in _session:
+        import jax
+
+        for n, v in _session.pop("old").items():
+            jax.config.update(n, v)
+        _reset_jax_cache()
+    if "dir" in _session:  # the folder's maker removes it (the controller under xdist)
+        shutil.rmtree(_session.pop("dir"), ignore_errors=True)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (``--dist loadfile``: a module's tests stay in one worker, so they share
+    its fixtures and compiled programs) the modules with slow-marked tests go first, so the
+    longest modules start early and the workers finish together. Otherwise the order is kept."""
+    if not hasattr(config, "workerinput"):
+        return
+    slow = {item.nodeid.split("::")[0] for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.nodeid.split("::")[0] not in slow)  # stable
 
 
 @pytest.fixture
@@ -68,31 +107,87 @@ def no_compile_cache():
         _reset_jax_cache()
 
 
-_compile = {"n": 0, "s": 0.0, "trace_s": 0.0, "lower_s": 0.0, "hits": 0, "saved_s": 0.0}
+_KEYS = ("n", "s", "trace_s", "lower_s", "hits", "saved_s")
+_compile = dict.fromkeys(_KEYS, 0)
+# The same tally per test module (the module of the test running when jax reported it; module
+# fixtures count towards their first test's module), with the module's wall time.
+_modules: dict = {}
+_current = {"module": "(collection)"}
+
+
+def _module_tally(name):
+    return _modules.setdefault(name, dict.fromkeys(_KEYS + ("wall_s", "tests"), 0))
 
 
 def _on_duration(name, secs, **kw):
-    if name == "/jax/core/compile/backend_compile_duration":
-        _compile["n"] += 1
-        _compile["s"] += secs
-    elif name == "/jax/core/compile/jaxpr_trace_duration":
-        _compile["trace_s"] += secs
-    elif name == "/jax/core/compile/jaxpr_to_mlir_module_duration":
-        _compile["lower_s"] += secs
-    elif name == "/jax/compilation_cache/compile_time_saved_sec":
-        _compile["hits"] += 1
-        _compile["saved_s"] += secs
+    key = {"/jax/core/compile/backend_compile_duration": "s",
+           "/jax/core/compile/jaxpr_trace_duration": "trace_s",
+           "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+           "/jax/compilation_cache/compile_time_saved_sec": "saved_s"}.get(name)
+    if key is None:
+        return
+    for tally in (_compile, _module_tally(_current["module"])):
+        tally[key] += secs
+        if key == "s":
+            tally["n"] += 1
+        elif key == "saved_s":
+            tally["hits"] += 1
 
 
 def pytest_sessionstart(session):
+    if _xdist_controller(session.config):  # the workers count; the controller adds them up
+        return
     import jax.monitoring
 
     jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    _current["module"] = item.nodeid.split("::")[0]
+    try:
+        return (yield)
+    finally:
+        _current["module"] = "(between tests)"
+
+
+def pytest_runtest_logreport(report):
+    if getattr(report, "node", None) is not None:  # pytest-xdist: the worker already counted it
+        return
+    tally = _module_tally(report.nodeid.split("::")[0])
+    tally["wall_s"] += report.duration
+    tally["tests"] += report.when == "call" or (report.when == "setup" and report.skipped)
+
+
+def pytest_sessionfinish(session):
+    workeroutput = getattr(session.config, "workeroutput", None)
+    if workeroutput is not None:  # a pytest-xdist worker hands its tallies to the controller
+        workeroutput["fdsjax_compile"] = {"total": _compile, "modules": _modules}
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    got = getattr(node, "workeroutput", {}).get("fdsjax_compile")
+    if not got:
+        return
+    for k in _KEYS:
+        _compile[k] += got["total"][k]
+    for name, t in got["modules"].items():
+        mine = _module_tally(name)
+        for k, v in t.items():
+            mine[k] += v
+
+
 def pytest_terminal_summary(terminalreporter):
     c = _compile
-    terminalreporter.write_line(
-        f"jax: {c['n']} backend compilations, {c['s']:.0f} s; tracing {c['trace_s']:.0f} s, "
-        f"lowering {c['lower_s']:.0f} s; persistent-cache hits {c['hits']} "
-        f"(compile time saved {c['saved_s']:.0f} s)")
+    w = terminalreporter.write_line
+    if _modules:
+        w("jax per test module (wall = the module's setup + call + teardown, summed over tests):")
+        w(f"{'module':<42} {'tests':>5} {'wall s':>7} {'compiles':>8} {'compile s':>9} "
+          f"{'trace s':>7} {'cache hits':>10}")
+        for name, t in sorted(_modules.items(), key=lambda kv: -kv[1]["wall_s"]):
+            w(f"{name:<42} {t['tests']:>5} {t['wall_s']:>7.1f} {t['n']:>8} {t['s']:>9.1f} "
+              f"{t['trace_s']:>7.1f} {t['hits']:>10}")
+    w(f"jax: {c['n']} backend compilations, {c['s']:.0f} s; tracing {c['trace_s']:.0f} s, "
+      f"lowering {c['lower_s']:.0f} s; persistent-cache hits {c['hits']} "
+      f"(compile time saved {c['saved_s']:.0f} s)")

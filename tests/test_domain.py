@@ -1,5 +1,6 @@
 """Feasible domain space (Alg. 3) and the path cost (Alg. 1 + threats + terrain + turns)."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.random as jr
@@ -22,8 +23,12 @@ WEIGHTS = PathWeights(threat=jnp.float32(10.0), terrain=jnp.float32(100.0),
                       turn=jnp.float32(100.0), max_turn_deg=jnp.float32(60.0))
 
 
+# Jitted (floats static): eagerly, each of its ops would compile on its own.
+_make_domain = eqx.filter_jit(make_domain)
+
+
 def _dom(start=(10.0, 20.0, 10.0), target=(130.0, 80.0, 12.0), pa=(8.0, 10.0, 3.0), clearance=0.5):
-    return make_domain(jnp.asarray(start), jnp.asarray(target), pa=jnp.asarray(pa),
+    return _make_domain(jnp.asarray(start), jnp.asarray(target), pa=jnp.asarray(pa),
                        aux_offset=jnp.asarray([5.0, 0.0, 2.0]), ceiling=20.0,
                        min_clearance=clearance, n_key=K)
 
@@ -56,7 +61,7 @@ def test_domain_geometry_against_numpy():
 def test_key_points_sorted_along_track_and_lifted_above_terrain():
     dom = _dom(start=(10, 20, 1.0), target=(130, 80, 1.0), pa=(40.0, 10.0, 5.0), clearance=0.5)
     g = jr.uniform(jr.key(3), (200, 3 * K))
-    kp = np.asarray(jax.vmap(lambda x: genes_to_key_points(dom, x, TERRAIN))(g))
+    kp = np.asarray(jax.jit(jax.vmap(lambda x: genes_to_key_points(dom, x, TERRAIN)))(g))
     e1 = np.asarray(dom.along)
     s = (kp - np.asarray(dom.start)) @ e1
     assert np.all(np.diff(s, axis=1) >= -1e-4)
@@ -142,7 +147,8 @@ def test_path_report_flags_against_numpy():
     dom = _dom()
     basis = jnp.asarray(bspline_matrix(K + 3, 200), jnp.float32)
     g = jr.uniform(jr.key(0), (3 * K,))
-    rep, kp, traj = path_report(g, dom, basis, TERRAIN, THREATS, WEIGHTS)
+    # Jitted as the pipeline runs it (eagerly, each of its ops would compile on its own).
+    rep, kp, traj = jax.jit(lambda x: path_report(x, dom, basis, TERRAIN, THREATS, WEIGHTS))(g)
     ctrl = np.asarray(control_points(dom, kp), np.float64)
     tr = bspline_matrix(K + 3, 200) @ ctrl
     np.testing.assert_allclose(traj, tr, rtol=1e-5, atol=1e-4)
@@ -162,13 +168,16 @@ def test_path_cost_gradient_matches_finite_differences_float64():
         thr = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), THREATS)
         w = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), WEIGHTS)
         f = jax.jit(lambda g: path_fitness(g, dom, basis, terr, thr, w))
+        grad_f, f_many = jax.jit(jax.grad(f)), jax.jit(jax.vmap(f))  # one program each
         rng = np.random.default_rng(2)
+        eps = 1e-6
+        steps = np.concatenate([np.eye(3 * K), -np.eye(3 * K)]) * eps  # the central stencil
         for _ in range(4):
-            g = jnp.asarray(rng.uniform(0.05, 0.95, 3 * K))
-            grad = np.asarray(jax.grad(f)(g))
+            g = rng.uniform(0.05, 0.95, 3 * K)
+            grad = np.asarray(grad_f(jnp.asarray(g)))
             assert np.all(np.isfinite(grad))
-            eps = 1e-6
-            fd = np.array([(f(g.at[i].add(eps)) - f(g.at[i].add(-eps))) / (2 * eps) for i in range(3 * K)])
+            fs = np.asarray(f_many(jnp.asarray(g + steps)), np.float64)
+            fd = (fs[: 3 * K] - fs[3 * K:]) / (2 * eps)
             # The threat cost jumps at each radius; a sample crossing it inside the ±1e-6
             # stencil would break the comparison (not seen with these seeds).
             np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-4)
