@@ -263,7 +263,8 @@ def test_classes_are_tertiles_of_random_equal_groups():
     keys = jr.split(jr.key(11), reps)
     fitness = jr.normal(jr.key(12), (reps, n))  # continuous: no ties
     solver = ADEA(population=n, groups=groups)
-    group, klass, strategy = (np.asarray(a) for a in jax.vmap(solver.strategies)(keys, fitness))
+    group, klass, strategy = (np.asarray(a) for a in
+                             jax.jit(jax.vmap(solver.strategies))(keys, fitness))
     fitness = np.asarray(fitness)
     together = np.zeros((n, n))
     for rep in range(reps):
