@@ -834,6 +834,8 @@ def _sep_table(problem: AssignProblem, chunk: int = 4096) -> _SepTable:
     (ids,) = jnp.nonzero(flat, size=n_chunks * chunk, fill_value=size)
     m2 = n * n
 
+    flat_pos = jnp.transpose(pos.reshape(n * n, nt, 3), (1, 2, 0))  # [T, 3, N M]
+
     def quads(ids):
         valid = ids < size
         q = jnp.where(valid, ids, 0)
@@ -850,8 +852,7 @@ def _sep_table(problem: AssignProblem, chunk: int = 4096) -> _SepTable:
         c = ids.shape[0]
         r_lo = (ends[:c, 0] - ends[c:, 0]).T
         r_hi = (ends[:c, 1] - ends[c:, 1]).T
-        x = jnp.transpose(jnp.concatenate([pos[i, a], pos[j, b]]), (1, 2, 0))  # [T, 3, 2C]
-        sq, _ = _cpa(times, x, jnp.arange(c), c + jnp.arange(c), r_lo, r_hi, lo, hi, False)
+        sq, _ = _cpa(times, flat_pos, i * n + a, j * n + b, r_lo, r_hi, lo, hi, False)
         d = jnp.where(lo > hi, jnp.inf, jnp.sqrt(sq))
         return jnp.where(valid, ids, size), d < p.min_sep
 
