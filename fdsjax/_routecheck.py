@@ -256,34 +256,15 @@ def _segment_bounds(a, b, z, x0, y0, dx, dy):
     hi = np.clip(np.ceil(np.maximum(fa, fb)), 0, size).astype(np.int64)
     w = _WINDOW
     ok = np.all(hi - lo < w, axis=1)
-    span = np.minimum(hi - lo, w - 1)  # [n, 2] columns, rows - 1
-    tmin, tmax = _window_extrema(z, w)
-    at = (span[:, 1], span[:, 0], lo[:, 1], lo[:, 0])
-    hmin = np.where(ok, tmin[at], -np.inf)
-    hmax = np.where(ok, tmax[at], np.inf)
+    d = np.arange(w)
+    jj = np.minimum(lo[:, 0, None] + d, nx - 1)  # [n, w] columns
+    ii = np.minimum(lo[:, 1, None] + d, ny - 1)  # [n, w] rows
+    inside = ((d[None, :, None] <= (hi - lo)[:, None, 1, None])
+              & (d[None, None, :] <= (hi - lo)[:, None, 0, None]))  # [n, row, col]
+    zz = z[ii[:, :, None], jj[:, None, :]]
+    hmin = np.where(ok, np.min(np.where(inside, zz, np.inf), axis=(1, 2)), -np.inf)
+    hmax = np.where(ok, np.max(np.where(inside, zz, -np.inf), axis=(1, 2)), np.inf)
     return hmin, hmax
-
-
-def _window_extrema(z, w: int):
-    """``(tmin, tmax)`` [w, w, ny, nx]: ``tmin[h, c, i, j] = min z[i:i+h+1, j:j+c+1]`` (the
-    node rectangle of h + 1 rows and c + 1 columns from node (i, j); likewise the max), for
-    every rectangle of up to ``w`` x ``w`` nodes inside the grid (running minima along the rows,
-    then the columns: the same values as the minimum over the rectangle's nodes)."""
-    ny, nx = z.shape
-    out = []
-    for red, fill in ((np.minimum, np.inf), (np.maximum, -np.inf)):
-        t = np.full((w, w, ny, nx), fill)
-        rows = z.copy()
-        for h in range(w):
-            if h:
-                rows = red(rows[:-1], z[h:])  # [ny - h, nx]: rows i..i+h
-            cols = rows
-            for c in range(w):
-                if c:
-                    cols = red(cols[:, :-1], rows[:, c:])  # columns j..j+c
-                t[h, c, :cols.shape[0], :cols.shape[1]] = cols
-        out.append(t)
-    return out[0], out[1]
 
 
 def route_bands(trajs, terrain, min_clearance: float, max_agl: float) -> dict:

@@ -209,7 +209,7 @@ def test_check_pairs_calls_a_route_with_nan_infeasible():
 
 
 def test_segment_bounds_are_the_extrema_of_the_nodes_under_each_segment():
-    """`_segment_bounds` (rectangle minima/maxima from running-extremum tables) against a
+    """`_segment_bounds` (rectangle minima/maxima of the gathered window nodes) against a
     loop over every segment's node rectangle, on random segments (some outside the grid,
     some of zero length, some too wide for the window)."""
     from fdsjax._routecheck import _WINDOW, _segment_bounds
