@@ -19,7 +19,8 @@ So the search bounds the terrain over the whole box a trajectory piece can occup
   at most `MAX_TABLE_ELEMENTS`; a rectangle needing a larger block gets the whole grid's
   extremes (still sound).
 
-Built in JAX (so it also works under a caller's ``jit``); `fdsjax.PairsProblem` builds it
+Built in numpy from a concrete grid, in JAX from a traced one (so it also works under a
+caller's ``jit``; the same values: min/max are exact); `fdsjax.PairsProblem` builds it
 once per scenario.
 """
 
@@ -30,6 +31,7 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 __all__ = ["MAX_TABLE_ELEMENTS", "TerrainBound", "polyline_clearance"]
@@ -38,16 +40,38 @@ __all__ = ["MAX_TABLE_ELEMENTS", "TerrainBound", "polyline_clearance"]
 MAX_TABLE_ELEMENTS = 1 << 23
 
 
-def _shift_extreme(a, s, axis, fill, op):
-    # op(a[i], a[i + s]) along axis, a[i + s] := fill past the edge (block clipped at the edge).
-    n = a.shape[axis]
-    if s >= n:
-        return a
-    pad = [(0, 0)] * a.ndim
-    pad[axis] = (0, s)
-    b = jnp.pad(a, pad, constant_values=fill)
-    b = jax.lax.slice_in_dim(b, s, s + n, axis=axis)
-    return op(a, b)
+def _range_tables(z, levels: int):
+    """(hi, lo, zmax, zmin) of the heights `z` [ny, nx]: `levels` square levels of extremes."""
+    # A concrete grid (the usual case: a scenario's terrain) in numpy, all at once; op by op
+    # in JAX that was ~60 small programs lowered and compiled anew in every process (about
+    # 1 s). min/max are exact, so both paths give the same values. A traced grid (the table
+    # built under a caller's jit) in JAX.
+    xp = jnp if isinstance(z, jax.core.Tracer) else np
+    z = xp.asarray(z)
+
+    def shift(a, s, axis, fill, op):
+        # op(a[i], a[i + s]) along axis, a[i + s] := fill past the edge (block clipped).
+        n = a.shape[axis]
+        if s >= n:
+            return a
+        pad = [(0, 0)] * a.ndim
+        pad[axis] = (0, s)
+        b = xp.pad(a, pad, constant_values=fill)
+        idx = [slice(None)] * a.ndim
+        idx[axis] = slice(s, s + n)
+        return op(a, b[tuple(idx)])
+
+    hi, lo = [z], [z]
+    for lvl in range(1, levels):
+        s = 1 << (lvl - 1)
+        h, m = hi[-1], lo[-1]
+        for axis in (0, 1):
+            h = shift(h, s, axis, -np.inf, xp.maximum)
+            m = shift(m, s, axis, np.inf, xp.minimum)
+        hi.append(h)
+        lo.append(m)
+    out = xp.stack(hi), xp.stack(lo), xp.max(z), xp.min(z)
+    return tuple(jnp.asarray(a) for a in out)
 
 
 class TerrainBound(eqx.Module):
@@ -74,17 +98,9 @@ class TerrainBound(eqx.Module):
         ny, nx = z.shape
         levels = max(1, int(math.floor(math.log2(max(ny, nx)))) + 1)
         levels = max(1, min(levels, max_elements // (ny * nx)))
-        hi, lo = [z], [z]
-        for lvl in range(1, levels):
-            s = 1 << (lvl - 1)
-            h, m = hi[-1], lo[-1]
-            for axis in (0, 1):
-                h = _shift_extreme(h, s, axis, -jnp.inf, jnp.maximum)
-                m = _shift_extreme(m, s, axis, jnp.inf, jnp.minimum)
-            hi.append(h)
-            lo.append(m)
+        hi, lo, zmax, zmin = _range_tables(z, levels)
         return cls(
-            hi=jnp.stack(hi), lo=jnp.stack(lo), zmax=jnp.max(z), zmin=jnp.min(z),
+            hi=hi, lo=lo, zmax=zmax, zmin=zmin,
             x0=jnp.asarray(terrain.x0), y0=jnp.asarray(terrain.y0),
             dx=jnp.asarray(terrain.dx), dy=jnp.asarray(terrain.dy),
         )

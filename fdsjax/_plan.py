@@ -200,6 +200,16 @@ def _check(check_problem: AssignProblem, pairs: PairsSolution, perm, threats):
     return result, traj, t, ctrl, arc[:, -1], rd, nd, zmax
 
 
+@jax.jit
+def _keep_where(keep, new, old):
+    # Per pair [N, M]: the polished route where kept, else the DE's (one program for every
+    # leaf instead of one dispatch each).
+    def pick(a, b):
+        return jnp.where(keep.reshape(keep.shape + (1,) * (a.ndim - 2)), a, b)
+
+    return jax.tree_util.tree_map(pick, new, old)
+
+
 def _polish_stage(scenario, problem, pairs, steps):
     """Gradient polish of every pair, then the exact float64 clearance as the last gate.
 
@@ -227,11 +237,7 @@ def _polish_stage(scenario, problem, pairs, steps):
     else:
         keep = acc
     keep_j = jnp.asarray(keep)
-
-    def pick(a, b):
-        return jnp.where(keep_j.reshape(keep_j.shape + (1,) * (a.ndim - 2)), a, b)
-
-    merged = jax.tree_util.tree_map(pick, new, pairs)
+    merged = _keep_where(keep_j, new, pairs)
     jax.block_until_ready(merged.length)
     t2 = time.perf_counter()
     return merged, eqx.tree_at(lambda i: i.accepted, info, keep_j), t1 - t0, t2 - t1

@@ -891,6 +891,7 @@ def _geometry_problems(s: Scenario) -> list[str]:
     The endpoints are exempt from ``airspace.min_clearance`` (a take-off from the ground is
     fine); above ``max_agl`` no route could start or end there, so that is refused.
     """
+    import equinox as eqx
     import jax.numpy as jnp
 
     out = []
@@ -899,7 +900,8 @@ def _geometry_problems(s: Scenario) -> list[str]:
     pts = [(f"uav[{i}].start", u.start) for i, u in enumerate(s.uavs)]
     pts += [(f"target[{j}].position", t.position) for j, t in enumerate(s.targets)]
     xy = jnp.asarray(np.array([p[:2] for _, p in pts], dtype=np.float32))
-    ground = np.asarray(s.terrain.height(xy), dtype=np.float64)
+    # Jitted: one program, not a dozen op-by-op dispatches compiled anew in every process.
+    ground = np.asarray(eqx.filter_jit(type(s.terrain).height)(s.terrain, xy), dtype=np.float64)
     tol = 1e-6 * max(1.0, float(np.abs(ground).max()))
     for (field, p), g in zip(pts, ground):
         x, y, z = p
