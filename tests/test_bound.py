@@ -57,6 +57,27 @@ def test_range_table_bounds_hold_and_are_tight_on_node_blocks():
     assert h == np.float32(z[20:22, 10:12].max())
 
 
+def test_range_tables_are_each_block_extreme_and_the_same_built_under_jit():
+    # Every entry against a float64 brute force over its (edge-clipped) node block; the
+    # traced build (JAX, under a caller's jit) equals the concrete one (numpy) bit for bit.
+    t = rough(4, n=(13, 22))
+    z = np.asarray(t.z, np.float64)
+    for max_el in (1 << 23, 3 * z.size):
+        b = TerrainBound.from_terrain(t, max_elements=max_el)
+        hi, lo = np.asarray(b.hi), np.asarray(b.lo)
+        assert hi.shape[0] == (5 if max_el > 3 * z.size else 3)
+        for lvl in range(hi.shape[0]):
+            n = 1 << lvl
+            for i in range(z.shape[0]):
+                for j in range(z.shape[1]):
+                    blk = z[i:i + n, j:j + n]
+                    assert hi[lvl, i, j] == np.float32(blk.max()) and lo[lvl, i, j] == np.float32(blk.min())
+        traced = eqx.filter_jit(lambda tt, m=max_el: TerrainBound.from_terrain(tt, max_elements=m))(t)
+        for f in ("hi", "lo", "zmax", "zmin"):
+            x, y = np.asarray(getattr(traced, f)), np.asarray(getattr(b, f))
+            assert x.dtype == y.dtype == np.float32 and np.array_equal(x, y), f
+
+
 def test_polyline_clearance_is_the_exact_route_check_or_a_lower_bound():
     t = rough(2)
     b = TerrainBound.from_terrain(t)
