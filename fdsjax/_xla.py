@@ -32,6 +32,13 @@ a caller's jit/vmap, a stage is traced into the caller's program and compiled wi
 caller's options. They are checked once per process by compiling a trivial function (a
 jaxlib that does not know the option gets none), only on the CPU backend, and
 ``FDSJAX_XLA_DEFAULTS=1`` turns them off.
+
+``FDSJAX_XLA_OPT_LEVEL=N`` (0-3) is a hook for the test suite (``tests/conftest.py`` sets it
+to 0, beside ``XLA_FLAGS=--xla_backend_optimization_level=0`` for the tests' own jits): every
+stage then compiles at level N instead of its own, which cuts the suite's compile time at some
+run time. Results may change by float rounding against the users' options; the tests that
+compare two programs compile both the same way, and a test that pins the users' compiled
+outputs removes the variable in its subprocess. Not meant for users (unset: no effect).
 """
 
 from __future__ import annotations
@@ -53,9 +60,34 @@ CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_backend_optimiza
 SEARCH_OPTIONS = {"xla_cpu_enable_fast_min_max": True, "xla_backend_optimization_level": 3}
 
 
-@functools.cache
+_LEVEL_ENV = "FDSJAX_XLA_OPT_LEVEL"
+
+
+def _level_override() -> int | None:
+    # The test suite's optimisation level (FDSJAX_XLA_OPT_LEVEL), None where unset.
+    raw = os.environ.get(_LEVEL_ENV, "").strip()
+    if not raw:
+        return None
+    if raw not in ("0", "1", "2", "3"):
+        raise ValueError(f"{_LEVEL_ENV}={raw!r}: must be an XLA optimisation level, 0 to 3")
+    return int(raw)
+
+
+def _leveled(opts: dict) -> dict:
+    level = _level_override()
+    if not opts or level is None:
+        return opts
+    return {**opts, "xla_backend_optimization_level": level}
+
+
 def compiler_options() -> dict:
     """`CPU_OPTIONS` where they apply (CPU backend, a jaxlib that accepts them), else ``{}``."""
+    return _leveled(_cpu_options())
+
+
+@functools.cache
+def _cpu_options() -> dict:
+    # CPU_OPTIONS where they apply, checked once per process (before any level override).
     if os.environ.get("FDSJAX_XLA_DEFAULTS", "") not in ("", "0"):
         return {}
     try:
@@ -67,13 +99,16 @@ def compiler_options() -> dict:
     return dict(CPU_OPTIONS)
 
 
+compiler_options.cache_clear = _cpu_options.cache_clear  # re-check (after an env change)
+
+
 def _with_extra(extra: tuple) -> dict:
     # compiler_options() plus a stage's own extra options, where the base options apply and
     # this jaxlib accepts the extra ones (else the base options alone).
-    base = compiler_options()
+    base = _cpu_options()
     if not base or not extra:
-        return base
-    return _accepted(tuple(sorted(base.items())) + extra)
+        return _leveled(base)
+    return _leveled(_accepted(tuple(sorted(base.items())) + extra))
 
 
 @functools.cache
@@ -82,7 +117,7 @@ def _accepted(items: tuple) -> dict:
     try:
         jax.jit(lambda x: jnp.maximum(x, 1), compiler_options=opts).lower(jnp.float32(0)).compile()
     except Exception:  # noqa: BLE001 (an option this jaxlib does not know)
-        return compiler_options()
+        return _cpu_options()
     return opts
 
 

@@ -11,6 +11,17 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # Tests never read or write the user's persistent compilation cache: the CLI's own cache is off
 # (tests/test_cache.py turns it on in subprocesses, inside a temporary folder) ...
 os.environ["FDSJAX_NO_CACHE"] = "1"
+# Tests compile at XLA's lowest optimisation level: most of the suite's time is compiling, and
+# LLVM's optimisation of the generated loops is a large part of that. fdsjax's stages read the
+# level from FDSJAX_XLA_OPT_LEVEL (fdsjax/_xla.py; it replaces their own 2 or 3), the tests' own
+# jits from XLA_FLAGS; subprocesses inherit both. Results may differ from the users' options by
+# float rounding only; every test that compares two programs compiles both the same way.
+# ``FDSJAX_XLA_OPT_LEVEL= python -m pytest`` (set, empty) runs on the users' options.
+os.environ.setdefault("FDSJAX_XLA_OPT_LEVEL", "0")
+if (os.environ["FDSJAX_XLA_OPT_LEVEL"].strip()
+        and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", "")):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level="
+                               + os.environ["FDSJAX_XLA_OPT_LEVEL"].strip()).strip()
 
 _CACHE_NAMES = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
                 "jax_persistent_cache_min_entry_size_bytes", "jax_compilation_cache_max_size")

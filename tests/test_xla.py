@@ -7,6 +7,13 @@ import pytest
 from fdsjax import _xla
 
 
+@pytest.fixture(autouse=True)
+def _users_level(monkeypatch):
+    # These tests check the options users get: without the test suite's level override
+    # (tests/conftest.py sets FDSJAX_XLA_OPT_LEVEL).
+    monkeypatch.delenv("FDSJAX_XLA_OPT_LEVEL", raising=False)
+
+
 def test_cpu_options_accepted_by_this_jaxlib():
     # The speed-up of solve_pairs rests on these options; a jaxlib that stopped accepting
     # them would silently fall back to the defaults, so say so here.
@@ -142,3 +149,29 @@ def test_optimization_level_reaches_the_compiler_and_env_restores_defaults(monke
     finally:
         monkeypatch.delenv("FDSJAX_XLA_DEFAULTS")
         _xla.compiler_options.cache_clear()
+
+
+def test_opt_level_env_overrides_every_stage_level_and_rejects_bad_values(monkeypatch):
+    """FDSJAX_XLA_OPT_LEVEL (the test suite's hook) replaces each stage's own level, the pair
+    search's 3 included, and keeps the other options; unset, the stages' own levels."""
+    if jax.default_backend() != "cpu":
+        pytest.skip("CPU-only options")
+    from fdsjax._pairs import solve_pairs
+    from fdsjax._plan import _assign_stage
+
+    monkeypatch.setenv("FDSJAX_XLA_OPT_LEVEL", "0")
+    assert _xla.compiler_options() == {**_xla.CPU_OPTIONS, "xla_backend_optimization_level": 0}
+    assert _assign_stage.xla_options["xla_backend_optimization_level"] == 0
+    search = solve_pairs.xla_options
+    assert search["xla_backend_optimization_level"] == 0
+    assert search["xla_cpu_enable_fast_min_max"] is True
+    seen = _recorded_overrides(monkeypatch)
+    _xla.filter_jit(lambda v: jnp.sinh(v) * 3.0)(jnp.arange(5.0))
+    assert seen[-1].get("xla_backend_optimization_level") == 0
+    for bad in ("4", "-1", "fast", "2.0"):
+        monkeypatch.setenv("FDSJAX_XLA_OPT_LEVEL", bad)
+        with pytest.raises(ValueError, match="FDSJAX_XLA_OPT_LEVEL"):
+            _xla.compiler_options()
+    monkeypatch.setenv("FDSJAX_XLA_OPT_LEVEL", "")
+    assert _xla.compiler_options() == _xla.CPU_OPTIONS
+    assert solve_pairs.xla_options["xla_backend_optimization_level"] == 3
