@@ -55,8 +55,10 @@ print(json.dumps(out))
 
 @pytest.mark.slow
 def test_sharded_equals_unsharded_on_8_cpu_devices():
+    # The users' compile options (not the suite's FDSJAX_XLA_OPT_LEVEL, tests/conftest.py):
+    # the plan's bit-for-bit equality across the split and the unsplit program is the users'.
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8",
-               JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
+               JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), FDSJAX_XLA_OPT_LEVEL="")
     p = subprocess.run([sys.executable, "-c", SNIPPET], cwd=ROOT, env=env, capture_output=True,
                        text=True, timeout=900, check=False)
     assert p.returncode == 0, p.stderr[-3000:]
