@@ -1451,6 +1451,21 @@ def _exact_perm(problem: AssignProblem, table, chunk: int, sep: _SepTable | None
     return table[jnp.minimum(b, k - 1)]
 
 
+#: Largest ``N!`` that :func:`_exact_all` scores in one batch (no branch and bound).
+_DIRECT_MAX = 720
+
+
+def _exact_all(problem: AssignProblem, table):
+    """Every permutation of ``table`` ([K, N], :func:`_permutation_table`) scored in one batch,
+    ``(results [K], index of the optimum)``: the same optimum as :func:`_exact_perm` (the first
+    of equal totals in the table's order, as its branch and bound ties go), with one compiled
+    Eq. (11) and no bound, sort or loop: for small ``N`` (``N! <= _DIRECT_MAX``), where the
+    branch and bound's own program costs more to compile than scoring all ``N!``."""
+    table = jax.lax.optimization_barrier(table)
+    res = jax.vmap(lambda q: _evaluate(problem, q))(table)
+    return res, jnp.argmin(jnp.where(jnp.isnan(res.total), jnp.inf, res.total))
+
+
 def _exact(problem: AssignProblem, table, chunk: int):
     return _evaluate(problem, _exact_perm(problem, table, chunk))
 

@@ -30,11 +30,13 @@ from jaxtyping import Array, Float, Int
 from ._cache import compile_stage
 from ._xla import filter_jit
 from ._assign import (
+    _DIRECT_MAX,
     EXACT_MAX_N,
     AssignProblem,
     AssignResult,
     _de_perm,
     _evaluate,
+    _exact_all,
     _exact_perm,
     _local_search_perm,
     _maybe_table,
@@ -75,8 +77,9 @@ class Plan(eqx.Module):
     chosen assignment, its timing and its Eq. (11) score re-checked on that grid
     (`AssignResult`; its separation is the reported one); exact: the enumerated optimum (N ≤ 8) or
     None; methods: ``chosen`` (the method whose assignment won), ``methods`` (each method's
-    `AssignResult` on the search grid: seed, local_search, de, exact), ``lower_bound`` and
-    ``distance_lower_bound`` (floats, `assignment_seed`); assignment_history: [G] best Eq. (11) total per generation; pairs_history: [G]
+    `AssignResult` on the search grid, those that ran: seed, local_search, de, exact), ``lower_bound`` and
+    ``distance_lower_bound`` (floats, `assignment_seed`); assignment_history: [G] the DE's best Eq. (11) total per generation
+    ([0] when the DE did not run: the exact enumeration alone, see `plan`); pairs_history: [G]
     the sum over pairs of the best path cost per generation; trajectory: [N, S, 3] each
     UAV's flown route; time_h: [N, S] the clock at each sample (wait + arc length / speed);
     control_points: [N, K+3, 3]; length: [N]; min_clearance: [N] the smallest height
@@ -144,30 +147,46 @@ METHODS = ("exact", "de_local_search", "local_search", "de", "seed")
 
 
 @filter_jit
-def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact: bool):
-    """Every assignment method in one compiled stage; the best total wins.
+def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact: bool,
+                  all_methods: bool = False):
+    """The assignment methods in one compiled stage; the best total wins.
 
     With ``polish > 0``: seed (the LSA seed as is), de (the permutation DE seeded with it),
     local_search and de_local_search (local search from the seed and from the DE's best; one
     vmapped search, so it is compiled once). With ``polish == 0``, the paper's search alone:
-    de unseeded, nothing else. exact: branch-and-bound enumeration (N <= 8), either way. The
-    methods return permutations; all are scored in one batched Eq. (11) evaluation (one
-    compiled copy instead of one per method).
+    de unseeded, nothing else. exact: branch-and-bound enumeration (N <= 8), either way. With
+    ``exact`` and ``polish > 0`` only exact and seed run unless ``all_methods``: exact is the
+    optimum of the same Eq. (11), so the DE and the local search could only tie it (and ties go
+    to exact). The methods return permutations; all are scored in one batched Eq. (11)
+    evaluation (one compiled copy instead of one per method). The history is the DE's, empty
+    when the DE does not run.
     """
     n = aprob.n
     local = polish > 0
+    heuristics = not (exact and local and not all_methods)
+    if not heuristics and math.factorial(n) <= _DIRECT_MAX:
+        # Small N: every permutation scored in one batch, exact and the seed read from it.
+        full = jnp.asarray(_permutation_table(n))
+        allres, i_exact = _exact_all(aprob, full)
+        i_seed = jnp.argmax(jnp.all(full == seed[None, :], axis=1))
+        batch = jax.tree_util.tree_map(lambda x: x[jnp.stack([i_exact, i_seed])], allres)
+        res = {"exact": jax.tree_util.tree_map(lambda x: x[0], batch),
+               "seed": jax.tree_util.tree_map(lambda x: x[1], batch)}
+        best = jnp.argmin(batch.total)  # exact: the first minimum (the seed can only tie it)
+        return batch.perm[best], best, res, jnp.zeros(0, batch.total.dtype)
     # Separation of every UAV pair on every route pair, once, where it pays: the searches
     # below then look it up (the same totals).
     table = _maybe_table(aprob)
+    hist = None
+    perms = {}
     if n < 2:
-        perms = {"de": jnp.zeros(1, jnp.int32)}
-        hist = None
-    else:
+        perms["de"] = jnp.zeros(1, jnp.int32)
+    elif heuristics:
         de, hist = _de_perm(aprob, solver, key, generations, seed if local else None, table=table)
-        perms = {"de": de}
+        perms["de"] = de
     if local:
         perms["seed"] = seed
-        if n >= 2:
+        if n >= 2 and heuristics:
             search = lambda q: _local_search_perm(aprob, q, polish, table=table)
             # One compiled search for both starts; a map, not a vmap, with the table (its
             # fallback branch must stay a branch, which a batched predicate would not).
@@ -180,7 +199,8 @@ def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact
     batch = jax.vmap(lambda q: _evaluate(aprob, q))(jnp.stack([perms[m] for m in names]))
     res = {m: jax.tree_util.tree_map(lambda x, i=i: x[i], batch) for i, m in enumerate(names)}
     if hist is None:
-        hist = jnp.full(generations, res["de"].total)
+        hist = (jnp.full(generations, res["de"].total) if "de" in res
+                else jnp.zeros(0, batch.total.dtype))
     best = jnp.argmin(batch.total)  # first minimum: the earlier method in METHODS wins ties
     return batch.perm[best], best, res, hist
 
@@ -261,6 +281,7 @@ def plan(
     timing: dict | None = None,
     polish: bool | None = None,
     devices=None,
+    all_methods: bool = False,
 ) -> Plan:
     """Plan a whole team mission.
 
@@ -270,7 +291,11 @@ def plan(
         solver: the pair solver (default: ``planner.algorithm`` with the planner's settings).
         assignment_solver: the assignment DE (default the same settings).
         generations, assignment_generations: default ``planner.generations``.
-        exact: enumerate the optimal assignment (default: when N ≤ 8).
+        exact: enumerate the optimal assignment (default: when N ≤ 8). With
+            ``planner.polish > 0`` the enumeration then runs alone beside the LSA seed:
+            its branch and bound is the optimum of the same Eq. (11), so the permutation DE
+            and the local search could only tie it (``all_methods=True`` runs them too).
+            With ``polish = 0`` (the paper's mode, the experiments) the DE runs either way.
         progress: called with one line per stage (e.g. ``print``).
         timing: if a dict is given, ``compile_s`` and ``run_s`` are stored in it, and
             ``stages``: each stage's ``{"compile_s", "run_s"}`` (``pairs``, ``polish`` when
@@ -284,6 +309,10 @@ def plan(
             bit-identical to one device): default every local device of the default backend,
             as many of them as divide the UAV count (`fdsjax.pair_mesh`). Everything after the
             pair search runs on the first. ``fdsjax run`` makes one CPU device per core.
+        all_methods: run every assignment method even where the exact enumeration makes
+            the heuristics redundant (``polish > 0`` and ``exact``); the chosen assignment is
+            the same (ties go to exact), plan.json's ``objective.methods`` lists them all
+            and ``convergence.assignment`` holds the DE's history (else empty).
 
     Returns:
         the `Plan`.
@@ -350,20 +379,27 @@ def plan(
     aprob = assign_problem(scenario, pairs)
     seeded = assignment_seed(aprob)
     took("assignment_host", 0.0, time.perf_counter() - t0)
+    use_exact = bool(exact and n > 1)
+    heuristics = not (use_exact and p.polish and not all_methods)
     _say(progress, "[2/3] assignment: " + (
                    f"optimal pair-cost assignment (scipy LSA) as seed, local search, seeded "
                    f"permutation DE, {agens} generations, then up to {p.polish} swap/rotation "
                    f"moves" if p.polish else f"permutation DE, {agens} generations")
                    + (" + exact enumeration of "
-                   f"{math.factorial(n)} assignments (branch and bound)" if exact and n > 1 else ""))
+                   f"{math.factorial(n)} assignments (branch and bound)" if use_exact else "")
+                   if heuristics else
+                   f"exact enumeration of {math.factorial(n)} assignments ("
+                   + ("all scored at once" if math.factorial(n) <= _DIRECT_MAX else
+                      "branch and bound")
+                   + "), beside the optimal pair-cost assignment (scipy LSA)")
     # Compiled ahead of time, so compilation and run are timed apart.
     seed = jnp.asarray(seeded["perm"])
     t0 = time.perf_counter()
     stage = compile_stage(_assign_stage, aprob, assignment_solver, k_assign, agens, p.polish,
-                          seed, bool(exact and n > 1))
+                          seed, use_exact, bool(all_methods))
     t1 = time.perf_counter()
     perm, best_i, methods, ahist = stage(aprob, assignment_solver, k_assign, agens, p.polish,
-                                         seed, bool(exact and n > 1))
+                                         seed, use_exact, bool(all_methods))
     jax.block_until_ready(perm)
     t2 = time.perf_counter()
     took("assignment", t1 - t0, t2 - t1)

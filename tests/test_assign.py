@@ -662,6 +662,38 @@ def test_exact_matches_brute_force(seed, n):
     np.testing.assert_allclose(ref["total"], want_total, rtol=1e-5)
 
 
+@pytest.mark.parametrize("seed,n", [(11, 4)])
+def test_exact_all_is_the_branch_and_bound_optimum_bit_for_bit(seed, n):
+    # plan()'s small-N exact (every permutation in one batch, no branch and bound) against
+    # exact_assignment's branch and bound (same problems and shapes as the test above, so its
+    # program is reused), and the float64 reference enumeration.
+    from fdsjax._assign import _exact_all, _permutation_table
+    from fdsjax._plan import _assign_stage
+
+    d = random_problem(seed, n, n_order=3, n_time=16)
+    p = problem(d)
+    bnb = exact_assignment(p, chunk=7)
+    table = jnp.asarray(_permutation_table(n))
+    res, i = jax.jit(_exact_all)(p, table)
+    assert np.array_equal(np.asarray(res.perm[i]), np.asarray(bnb.perm))
+    # The same Eq. (11) up to the rounding of a batched against an unbatched program.
+    np.testing.assert_allclose(res.total[i], bnb.total, rtol=1e-6)
+    want_total, _ = brute_force(d)
+    np.testing.assert_allclose(res.total[i], want_total, rtol=1e-5)
+    # The stage with polish > 0 and exact: exact and the seed only, read from that batch.
+    seed_perm = jnp.asarray(np.roll(np.arange(n), 1), jnp.int32)
+    perm, best, methods, hist = _assign_stage(p, ADEA(population=5), jr.key(0), 3, 2, seed_perm,
+                                              True)
+    assert set(methods) == {"exact", "seed"} and int(best) == 0 and hist.shape == (0,)
+    assert np.array_equal(np.asarray(perm), np.asarray(bnb.perm))
+    one = evaluate_assignment(p, seed_perm)
+    assert np.array_equal(methods["seed"].perm, seed_perm)
+    assert int(methods["seed"].n_violations) == int(one.n_violations)
+    np.testing.assert_allclose(methods["seed"].total, one.total, rtol=1e-6)
+    np.testing.assert_allclose(methods["exact"].total, bnb.total, rtol=1e-6)
+    assert float(methods["exact"].total) <= float(methods["seed"].total)
+
+
 def test_exact_matches_brute_force_on_random_cost_matrices():
     """Distance-only objective on a random cost matrix (a linear assignment problem)."""
     rng = np.random.default_rng(3)

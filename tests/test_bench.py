@@ -39,7 +39,8 @@ def test_quick_bench_writes_table_and_json(tmp_path):
         assert "scipy" not in pairs and "evosax" not in pairs
     row = doc["cases"]["plan_row8"]
     assert row["uavs"] == 8 and row["total"] >= row["lower_bound"] - 1e-6
-    assert set(row["methods"]) >= {"de", "seed", "local_search", "de_local_search"}
+    # N <= 8 with polish: the exact enumeration alone beside the seed (plan(all_methods=False)).
+    assert set(row["methods"]) == {"exact", "seed"} and row["chosen"] == "exact"
     st = row["warm_stage_run_s"]
     assert {"pairs", "check_pairs", "assignment", "checks"} <= set(st)
     assert all(v["n"] == 2 and v["min"] >= 0 for v in st.values())
