@@ -457,9 +457,29 @@ def _lattice_ends(problem: AssignProblem, sched: Schedule):
 
 def _uav_points(problem: AssignProblem, perm, sched: Schedule, idx, t):
     """``[k, Q, 3]`` positions of UAVs ``idx`` ([k]) at times ``t`` ([k, Q], one row per UAV;
-    on the ground before departure, at its mission point after arrival)."""
-    return _points_on(problem.arclen[idx, perm[idx]], problem.traj[idx, perm[idx]],
-                      sched.wait[idx], sched.flight_time[idx], t)
+    on the ground before departure, at its mission point after arrival).
+
+    :func:`_points_on`'s numbers (the same searchsorted and formulas, bit for bit), with the
+    route samples read from the problem's flat ``traj`` by index: no per-call copy of every
+    UAV's ``[S, 3]`` route (inside a batched evaluation, twice as fast on Experiment 2)."""
+    p = problem
+    m, n_s = p.length.shape[1], p.arclen.shape[-1]
+    j = perm[idx]
+    arc = p.arclen[idx, j]  # [k, S]
+    ft = sched.flight_time[idx][:, None]
+    frac = (t - sched.wait[idx][:, None]) / jnp.where(ft > 0, ft, 1)
+    frac = jnp.clip(jnp.where(ft > 0, frac, 1), 0, 1)
+    s = frac * arc[:, -1:]
+    k = jnp.clip(jax.vmap(lambda a, x: jnp.searchsorted(a, x, side="right"))(arc, s) - 1,
+                 0, n_s - 2)
+    x0 = jnp.take_along_axis(arc, k, axis=1)
+    x1 = jnp.take_along_axis(arc, k + 1, axis=1)
+    gap = x1 - x0
+    f = jnp.where(gap > 0, jnp.clip((s - x0) / jnp.where(gap > 0, gap, 1), 0, 1), 0)
+    at = ((idx * m + j) * n_s)[:, None] + k  # [k, Q] rows of the flat samples
+    flat = p.traj.reshape(-1, 3)
+    p0, p1 = flat[at], flat[at + 1]
+    return p0 + f[..., None] * (p1 - p0)
 
 
 def _points_on(arc, pts, wait, flight_time, t):
