@@ -263,7 +263,7 @@ def _summary(doc: dict, out, wall: float) -> None:
           f"time {o['time']:.4g} h, penalty {o['penalty']:.6g}")
     if o["exact_optimum"] is not None:
         gap = o["total"] - o["exact_optimum"]
-        print(f"  exact optimum {o['exact_optimum']:.6g} (DE gap {gap:.3g})")
+        print(f"  exact optimum {o['exact_optimum']:.6g} (the plan's gap to it {gap:.3g})")
     sep = doc["min_separation"]
     print(f"  smallest separation {'n/a' if sep is None else f'{sep:.4g} {unit}'}")
     for r in doc["routes"]:
