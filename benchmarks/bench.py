@@ -20,7 +20,14 @@ Cases:
   (the demo's threats, population 30, 150 generations, launches staggered by 18 s: see
   `row_scenario`), N = 8, 16, 32 (and 64 with ``--n64``):
   feasible?, total against the straight assignment (UAV i -> mission point i), gap to the
-  assignment lower bound.
+  assignment lower bound;
+- ``plan_scatter32`` (not in the default set): 32 UAVs and 32 mission points at random
+  places on the built-in DEM (`scatter_scenario`), where nearest-K candidate pairs are not
+  trivially right.
+
+Every plan case runs the scenario's ``planner.pair_candidates`` (``"auto"``: all pairs up to
+16 mission points, else the 12 nearest per UAV), or ``--pair-candidates`` (``all`` or K);
+the table says which (``pairs: K of M per UAV`` or ``all pairs``).
 
 Peers, on the identical objective (fdsjax's jitted path cost of one pair) and budget (the
 same population and generations): scipy's ``differential_evolution`` (vectorised, one pair at
@@ -187,6 +194,57 @@ def row_scenario(n: int, *, quick: bool = False):
         "nofly": [{"center": [15, 10], "radius": 2.0, "height": 2.0}],
     }
     return fdsjax.Scenario.from_dict(data, base_dir=ROOT / "configs", source=f"row{n}")
+
+
+def scatter_scenario(n: int, *, seed: int = 0, quick: bool = False, pair_candidates="auto"):
+    """N UAVs and N mission points at random places on the built-in DEM (seeded numpy draw,
+    x in [2, 28] km, y in [2, 29] km, 0.3 km above the ground), with the row scenarios' threats
+    and planner settings: where nearest-K candidate pairs are not trivially right (in a row,
+    UAV i's nearest mission points hold its straight assignment). Points are drawn until each
+    is 1 km outside every radar and the no-fly zone (horizontally) and 1 km from the other
+    points of its kind; UAV i's launch window starts ``i x ROW_STAGGER_H`` as in the rows."""
+    import numpy as np
+
+    import fdsjax
+
+    rng = np.random.default_rng(seed)
+    threats = [((10, 15), 4.0), ((21, 17), 4.5), ((15, 10), 2.0)]
+
+    def draw(k):
+        pts = []
+        while len(pts) < k:
+            x, y = rng.uniform(2, 28), rng.uniform(2, 29)
+            if all(np.hypot(x - cx, y - cy) > r + 1.0 for (cx, cy), r in threats) and all(
+                    np.hypot(x - a, y - b) > 1.0 for a, b in pts):
+                pts.append((float(x), float(y)))
+        return pts
+
+    starts, goals = draw(n), draw(n)
+    base = row_scenario(n, quick=quick)
+    data = {
+        "name": f"scatter{n}",
+        "unit": "km",
+        "min_separation": 0.2,
+        "terrain": {"source": "builtin"},
+        "airspace": {"min_clearance": 0.05},
+        "planner": {**{k: getattr(base.planner, k) for k in (
+            "population", "generations", "key_points", "ceiling", "samples", "seed")},
+            "pa": [2.0, 6.0, 0.3], "aux_offset": [1.0, 0.0, 0.1], "gradient_polish": False,
+            "pair_candidates": pair_candidates},
+        "uav": [
+            {"xy": list(xy), "agl": 0.3, "max_range": 80, "speed": [90, 150],
+             "max_time": 1.0, "payload": 1,
+             "wait": [ROW_STAGGER_H * i, ROW_STAGGER_H * i + 0.2]}
+            for i, xy in enumerate(starts)
+        ],
+        "target": [{"xy": list(xy), "agl": 0.3, "payload": 1} for xy in goals],
+        "radar": [
+            {"center": [10, 15, 0.83], "radius": 4.0, "k": 4.0},
+            {"center": [21, 17, 0.34], "radius": 4.5, "k": 4.5},
+        ],
+        "nofly": [{"center": [15, 10], "radius": 2.0, "height": 2.0}],
+    }
+    return fdsjax.Scenario.from_dict(data, base_dir=ROOT / "configs", source=f"scatter{n}")
 
 
 # --------------------------------------------------------------------------- the objective
@@ -509,6 +567,12 @@ def _plan_case(s, args, *, straight: bool) -> dict:
     import jax
     import numpy as np
 
+    pc = getattr(args, "pair_candidates", None)
+    if pc is not None:
+        pc = pc if pc in ("all", "auto") else int(pc)
+        pc = "all" if not isinstance(pc, str) and pc >= s.n_targets else pc  # K >= M: every pair
+        s = dataclasses.replace(s, planner=dataclasses.replace(s.planner, pair_candidates=pc))
+
     from fdsjax import plan, plan_document
     from fdsjax._assign import evaluate_assignment
 
@@ -538,6 +602,9 @@ def _plan_case(s, args, *, straight: bool) -> dict:
         "gap_to_lower_bound": o.get("gap_to_lower_bound"), "chosen": o.get("chosen_method"),
         "methods": {m: v["total"] for m, v in (o.get("methods") or {}).items()},
         "exact_optimum": o.get("exact_optimum"),
+        "pair_candidates": s.planner.pair_candidates,
+        "candidates_per_uav": doc["pairs"].get("candidates_per_uav"),
+        "pairs_searched": doc["pairs"].get("n_searched"),
     }
     if straight:
         ident = np.arange(s.n_uavs, dtype=np.int32)
@@ -566,6 +633,8 @@ CASES = {
     "plan_row16": _row(16),
     "plan_row32": _row(32),
     "plan_row64": _row(64),
+    "plan_scatter32": lambda args, ceil: _plan_case(scatter_scenario(32, quick=args.quick), args,
+                                                    straight=False),
 }
 
 
@@ -611,6 +680,11 @@ def table(results: dict) -> str:
                 res += f", straight {r['straight_total']:.6g}"
             if r.get("gap_to_lower_bound") is not None:
                 res += f", gap to LB {r['gap_to_lower_bound']:.4g}"
+            if r.get("candidates_per_uav") is not None:
+                res += (f"; pairs: {r['candidates_per_uav']} of {r['uavs']} per UAV "
+                        f"({r['pairs_searched']} searched)")
+            elif "pair_candidates" in r:
+                res += "; all pairs"
             rows.append(f"| {name} | {_fmt(r['compile_s'])} | {_fmt(r['run_s'])}; warm wall "
                         f"{_fmt(r['warm_wall_s'])} | - | {mem} | - | - | - | {res} |")
     return "\n".join(rows)
@@ -650,6 +724,7 @@ def _run_case(name: str, args, ceil) -> dict:
     cmd = [sys.executable, __file__, "--case", name, "--repeats", str(args.repeats),
            "--scipy-pairs", str(args.scipy_pairs), "--ceil", json.dumps(ceil)]
     cmd += ["--quick"] if args.quick else []
+    cmd += [] if args.pair_candidates is None else ["--pair-candidates", args.pair_candidates]
     cmd += [] if args.peers else ["--no-peers"]
     env = None
     if name in HOST_DEVICE_CASES:
@@ -662,12 +737,21 @@ def _run_case(name: str, args, ceil) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+def _pair_candidates_arg(v: str) -> str:
+    if v in ("all", "auto") or (v.isdigit() and int(v) >= 1):
+        return v
+    raise argparse.ArgumentTypeError(f"expected all, auto or an integer >= 1, got {v!r}")
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="tiny budgets (seconds), for the test")
     ap.add_argument("--repeats", type=int, default=None, help="runs per figure (default 5; 2 quick)")
     ap.add_argument("--cases", nargs="*", default=None, help=f"subset of {list(CASES)}")
     ap.add_argument("--n64", action="store_true", help="also the N = 64 row scenario")
+    ap.add_argument("--pair-candidates", default=None, type=_pair_candidates_arg,
+                    help="planner.pair_candidates of the plan cases: all, auto or K (default: "
+                         "the scenario's, auto)")
     ap.add_argument("--no-peers", dest="peers", action="store_false", help="skip scipy/evosax")
     ap.add_argument("--scipy-pairs", type=int, default=2, help="pairs scipy is timed on")
     ap.add_argument("--in-process", action="store_true", help="no subprocess per case")

@@ -315,7 +315,9 @@ def check_plan_document(doc: dict) -> list[str]:
     ``control_points`` (K+3) x 3 (K = ``planner.key_points`` when given, else K >= 1);
     ``route.target == assignment[route.uav]``; violation names from `PLAN_CONSTRAINTS`;
     ``feasible`` is true exactly when ``violations`` is empty. ``pairs.length``, ``time_h``
-    and ``fitness`` may hold null where a pair has no finite value. A UAV's ``wait`` window
+    and ``fitness`` may hold null where a pair has no finite value. The optional
+    ``pairs.searched`` (N x M booleans, ``planner.pair_candidates``) marks the pairs searched;
+    a pair not searched must not be feasible. A UAV's ``wait`` window
     ``[min, max]`` (h) is optional in ``scenario.uavs`` (the verifier takes ``[0, 0]``
     without it, the scenario default). The whole document is walked
     for NaN, infinity and non-JSON values. Extra keys are allowed. Numpy and JAX values are
@@ -413,6 +415,17 @@ def _check_top(c: _Check, d: dict) -> None:
                         boolean=k == "feasible",
                         null=k != "feasible",
                     )
+            if "searched" in p:  # optional (planner.pair_candidates): pairs searched
+                ok = c.matrix(p["searched"], n, m if m is not None else _row_len(p["searched"]),
+                              "pairs.searched", boolean=True, null=False)
+                feas = p.get("feasible")
+                if ok is not None and isinstance(feas, list) and isinstance(p["searched"], list):
+                    bad = [(i, j) for i, (fr, sr) in enumerate(zip(feas, p["searched"]))
+                           if isinstance(fr, list) and isinstance(sr, list)
+                           for j, (f, q) in enumerate(zip(fr, sr)) if f is True and q is False]
+                    if bad:
+                        c.add("pairs.feasible", f"pair {list(bad[0])} is feasible but was not "
+                              f"searched ({len(bad)} such)")
     if "min_separation" in d:
         c.num(d["min_separation"], "min_separation", ge=0, null=True)
     if "convergence" in d:

@@ -31,6 +31,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from ._bound import TerrainBound
+from ._candidates import candidate_pairs, candidates_per_uav
 from ._de import Problem, solve
 from ._domain import PairDomain, make_domain, sample_genes
 from ._path_cost import (
@@ -70,6 +71,9 @@ class PairsProblem(eqx.Module):
     basis used during the search; report_basis: [S_r, C] the denser basis of the reported
     trajectories. Static: n_key (K), n_candidates (Alg. 3 candidates per key point),
     full_space (FS-ADEA when True), domain_growth, growth_batch (pairs re-searched).
+    candidates: [N, K] the mission points each UAV's search considers
+    (``planner.pair_candidates``, `fdsjax._candidates`; ascending, distinct per row), or None
+    for all N·M pairs; the others are not searched (`PairsSolution.searched`).
     """
 
     starts: Float[Array, "N 3"]
@@ -94,6 +98,7 @@ class PairsProblem(eqx.Module):
     full_space: bool = eqx.field(static=True)
     domain_growth: bool = eqx.field(static=True, default=False)
     growth_batch: int = eqx.field(static=True, default=0)
+    candidates: Int[Array, "N K"] | None = None
 
     @classmethod
     def from_scenario(
@@ -104,6 +109,7 @@ class PairsProblem(eqx.Module):
         samples: int | None = None,
         report_samples: int | None = None,
         domain_growth: bool | None = None,
+        pair_candidates=None,
     ) -> "PairsProblem":
         """Build the pair problems of a validated `Scenario`.
 
@@ -114,6 +120,8 @@ class PairsProblem(eqx.Module):
                 ``planner.samples``).
             report_samples: samples of the reported trajectories (default 200).
             domain_growth: default ``planner.domain_growth``.
+            pair_candidates: ``"auto"``, ``"all"`` or K (`fdsjax._candidates`); default
+                ``planner.pair_candidates``.
         """
         p = scenario.planner
         domain = domain or p.domain
@@ -131,7 +139,11 @@ class PairsProblem(eqx.Module):
         max_agl = float(scenario.airspace.max_agl)
         min_clear = float(scenario.airspace.min_clearance)
         growth = p.domain_growth if domain_growth is None else domain_growth
-        n_pairs = scenario.n_uavs * scenario.n_targets
+        pc = getattr(p, "pair_candidates", "all") if pair_candidates is None else pair_candidates
+        kc = candidates_per_uav(pc, scenario.n_targets)
+        cand = None if kc is None else jnp.asarray(
+            candidate_pairs(scenario.starts(), scenario.target_positions(), kc))
+        n_pairs = scenario.n_uavs * (scenario.n_targets if kc is None else kc)  # searched
         return cls(
             starts=jnp.asarray(scenario.starts(), f32),
             targets=jnp.asarray(scenario.target_positions(), f32),
@@ -164,6 +176,7 @@ class PairsProblem(eqx.Module):
             # of max(pairs, rungs) slots (so a plan's growth costs one extra DE at most).
             growth_batch=max(1, min(n_pairs, max(4, n_pairs // 4),
                                     max(n_pairs, len(GROWTH_LADDER)) // len(GROWTH_LADDER))),
+            candidates=cand,
         )
 
     @property
@@ -178,6 +191,12 @@ class PairsProblem(eqx.Module):
     def n_genes(self) -> int:
         return 3 * self.n_key
 
+    @property
+    def n_searched(self) -> int:
+        """The pairs the search runs: N·K with candidates, else N·M."""
+        k = self.n_targets if self.candidates is None else self.candidates.shape[1]
+        return self.n_uavs * k
+
 
 class PairsSolution(eqx.Module):
     """Best path of every pair, indexed [i, j] = UAV i to mission point j.
@@ -187,7 +206,12 @@ class PairsSolution(eqx.Module):
     time_h (at the UAV's top speed), fitness: [N, M]; feasible: [N, M]; report: the full
     `PathReport` per pair; history: [N, M, G] best fitness after each generation;
     rung: [N, M] the domain the path comes from (0: its own, g: growth rung g, Pa times
-    ``GROWTH_LADDER[g - 1]``).
+    ``GROWTH_LADDER[g - 1]``; -1: not searched); searched: [N, M] the pair was searched (a
+    candidate, ``planner.pair_candidates``). A pair not searched is never feasible and holds a
+    finite placeholder: the straight line from start to mission point (trajectory, control and
+    key points on it, genes 0), length, fitness and range_cost its length (a lower bound of
+    any route's), every other report value 0 or False, history 0. None (hand-built
+    solutions): every pair searched.
     """
 
     genes: Float[Array, "N M G3"]
@@ -201,6 +225,7 @@ class PairsSolution(eqx.Module):
     report: PathReport
     history: Float[Array, "N M gens"]
     rung: Int[Array, "N M"]
+    searched: Bool[Array, "N M"] | None = None
 
 
 def _domain(problem: PairsProblem, u, t, pa):
@@ -276,12 +301,13 @@ def _take(tree, idx):
 def _growth_slots(problem: PairsProblem) -> tuple[int, int]:
     """(DE problems per stage, pairs re-searched in the growth rungs), both static. The
     b·G rung searches run in ceil(b·G / slots) stages of `slots` DE problems each."""
-    p, g = problem.n_uavs * problem.n_targets, problem.growth.shape[0]
+    p, g = problem.n_searched, problem.growth.shape[0]
     slots = max(p, g)
     return slots, max(1, min(p, problem.growth_batch))
 
 
-def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generations: int):
+def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generations: int,
+                   ids=None, n_all: int | None = None):
     """Stage 0: every pair in its own domain; then (only if a pair is infeasible) the
     `growth_batch` infeasible pairs of lowest fitness in every rung of the ladder.
 
@@ -293,6 +319,10 @@ def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generat
     (its own when none is feasible): a pair costs the plan (Eq. 11) its length and its
     length / speed, while the search's fitness (Algorithm 1 on key points) can favour a
     wider rung's longer route.
+
+    ``ids`` ([p] int, candidates only): the pairs' indices among all ``n_all`` = N·M, so
+    stage 0 gives a pair the key it has without candidates (``fold_in(key, i·M + j)``) and
+    the growth stages fold from ``fold_in(key, n_all)``. Default: slot q is pair q of p.
     """
     p = flat.start.shape[0]
     g = problem.growth.shape[0]
@@ -300,7 +330,11 @@ def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generat
     pad = jnp.minimum(jnp.arange(slots), p - 1)
     doms0 = _take(flat, pad)
     owner0 = jnp.where(jnp.arange(slots) < p, jnp.arange(slots), -1)
-    gkey = jr.fold_in(key, p)
+    gkey = jr.fold_in(key, p if n_all is None else n_all)
+    if ids is None:
+        ids0 = jnp.arange(slots)
+    else:  # slots past p (only when p < rungs) are padding, with keys of no pair
+        ids0 = jnp.concatenate([ids, n_all + 1 + jnp.arange(slots - p)]).astype(ids.dtype)
     shape = jax.eval_shape(lambda: _search(  # shapes only: nothing enters the program
         problem, solver, doms0, jax.vmap(lambda i: jr.fold_in(key, i))(jnp.arange(slots)),
         generations))
@@ -315,7 +349,7 @@ def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generat
         # One fold_in call site for both (each is a threefry program of its own).
         k_data = jnp.where(stage == 0, jr.key_data(key), jr.key_data(gkey))
         keys = jax.vmap(lambda i: jr.fold_in(jr.wrap_key_data(k_data, impl=jr.key_impl(key)), i))(
-            jnp.where(stage == 0, q, (stage - 1) * slots + q))
+            jnp.where(stage == 0, ids0, (stage - 1) * slots + q))
         res = _search(problem, solver, doms, keys, generations)
         rep = res[2]
         # Among rungs, the shortest feasible path: the pair enters Eq. (11) by its length.
@@ -379,6 +413,8 @@ def solve_pairs(problem: PairsProblem, solver, *, key: PRNGKeyArray, generations
     n, m = problem.n_uavs, problem.n_targets
     doms = pair_domains(problem)
     flat = jax.tree_util.tree_map(lambda x: x.reshape((n * m,) + x.shape[2:]), doms)
+    if problem.candidates is not None:
+        return _solve_candidates(problem, solver, doms, flat, key, generations)
     keys = jax.vmap(lambda p: jr.fold_in(key, p))(jnp.arange(n * m))
     if problem.domain_growth and problem.growth.shape[0] > 0:
         out = _solve_growing(problem, solver, flat, key, generations)
@@ -401,6 +437,57 @@ def solve_pairs(problem: PairsProblem, solver, *, key: PRNGKeyArray, generations
         report=rep,
         history=hist,
         rung=rung,
+        searched=jnp.ones((n, m), bool),
+    )
+
+
+def _solve_candidates(problem: PairsProblem, solver, doms, flat, key, generations: int):
+    """`solve_pairs` on the N·K candidate pairs only, scattered into the [N, M] layout.
+
+    Candidate (i, j) is searched exactly as without candidates (its domain, key
+    ``fold_in(key, i·M + j)``, domain growth among the candidates); every other pair gets
+    the placeholder `PairsSolution` describes (not searched, never feasible, finite).
+    """
+    n, m = problem.n_uavs, problem.n_targets
+    cand = problem.candidates
+    ids = (jnp.arange(n, dtype=cand.dtype)[:, None] * m + cand).reshape(-1)  # [N K]
+    sub = _take(flat, ids)
+    if problem.domain_growth and problem.growth.shape[0] > 0:
+        out = _solve_growing(problem, solver, sub, key, generations, ids=ids, n_all=n * m)
+    else:
+        keys = jax.vmap(lambda p: jr.fold_in(key, p))(ids)
+        out = _search(problem, solver, sub, keys, generations) + (jnp.zeros(ids.shape, jnp.int32),)
+    best_x, hist, rep, kp, traj, rung = out
+    ctrl = jnp.concatenate([sub.start[:, None], sub.aux[:, None], kp, sub.target[:, None]], axis=1)
+    # The placeholder of a pair not searched: the straight line start -> mission point.
+    u, t = flat.start, flat.target  # [N M, 3]
+    c = ctrl.shape[1]
+    line = lambda k: u[:, None] + jnp.linspace(0.0, 1.0, k, dtype=u.dtype)[None, :, None] * (
+        t - u)[:, None]
+    ctrl0, traj0 = line(c), line(traj.shape[1])
+    dist = jnp.sqrt(jnp.sum((t - u) ** 2, axis=-1))
+    zero = lambda x: jnp.zeros((n * m,) + x.shape[1:], x.dtype)
+    rep0 = jax.tree_util.tree_map(zero, rep)
+    rep0 = eqx.tree_at(lambda r: (r.length, r.fitness, r.range_cost), rep0, (dist, dist, dist))
+    base = (zero(best_x), zero(hist), rep0, ctrl0[:, 2:-1], traj0, jnp.full((n * m,), -1, jnp.int32),
+            ctrl0, jnp.zeros((n * m,), bool))
+    got = (best_x, hist, rep, kp, traj, rung, ctrl, jnp.ones(ids.shape, bool))
+    full = jax.tree_util.tree_map(lambda b, x: b.at[ids].set(x, unique_indices=True), base, got)
+    best_x, hist, rep, kp, traj, rung, ctrl, searched = jax.tree_util.tree_map(
+        lambda x: x.reshape((n, m) + x.shape[1:]), full)
+    return PairsSolution(
+        genes=best_x,
+        key_points=kp,
+        control_points=ctrl,
+        trajectory=traj,
+        length=rep.length,
+        time_h=rep.length / problem.vmax[:, None],
+        fitness=rep.fitness,
+        feasible=rep.feasible & searched,
+        report=eqx.tree_at(lambda r: r.feasible, rep, rep.feasible & searched),
+        history=hist,
+        rung=rung,
+        searched=searched,
     )
 
 
@@ -442,4 +529,7 @@ def check_pairs(scenario, pairs: PairsSolution) -> PairsSolution:
             ok[v["uav"], j] = False
     # A non-finite route or control point is never feasible (no comparison with NaN fails).
     ok &= np.isfinite(traj).all(axis=(-2, -1)) & np.isfinite(ctrl).all(axis=(-2, -1))
+    # Nor is a pair not searched (not a candidate): its route is a placeholder, not judged.
+    if pairs.searched is not None:
+        ok &= np.asarray(pairs.searched)
     return eqx.tree_at(lambda s: s.feasible, pairs, jnp.asarray(ok))

@@ -256,6 +256,8 @@ def _polish_stage(scenario, problem, pairs, steps):
         keep = acc & (c_new >= need - slack)
     else:
         keep = acc
+    if pairs.searched is not None:  # a pair not searched keeps its placeholder (never feasible)
+        keep = keep & np.asarray(pairs.searched)
     keep_j = jnp.asarray(keep)
     merged = _keep_where(keep_j, new, pairs)
     jax.block_until_ready(merged.length)
@@ -336,8 +338,12 @@ def plan(
     problem = PairsProblem.from_scenario(scenario)
     mesh = pair_mesh(n, devices)
     searched = problem if mesh is None else shard_pairs_problem(problem, mesh)
-    _say(progress, f"[1/3] pair planning: {n} x {scenario.n_targets} pairs, population "
-                   f"{solver.population}, {gens} generations"
+    m = scenario.n_targets
+    kc = None if problem.candidates is None else int(problem.candidates.shape[1])
+    _say(progress, (f"[1/3] pair planning: {n} x {m} pairs" if kc is None else
+                    f"[1/3] pair planning: searching {n} x {kc} of {n} x {m} pairs ({kc} nearest "
+                    f"mission points per UAV)")
+                   + f", population {solver.population}, {gens} generations"
                    + (f", split over {mesh.devices.size} devices" if mesh is not None else ""))
     t0 = time.perf_counter()
     compiled = compile_stage(solve_pairs, searched, solver, key=k_pairs, generations=gens)
@@ -349,7 +355,7 @@ def plan(
     if mesh is not None:  # the later stages on one device, as without the split
         first = mesh.devices.reshape(-1)[0]
         pairs = jax.device_put(pairs, first)
-    grown = int(np.count_nonzero(np.asarray(pairs.rung)))
+    grown = int(np.count_nonzero(np.asarray(pairs.rung) > 0))  # -1: not searched
     _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s"
                    + (f"; {grown} pair paths from a grown domain" if grown else ""))
     polish_info = None
@@ -372,8 +378,9 @@ def plan(
     t_check = time.perf_counter() - t0
     took("check_pairs", 0.0, t_check)
     nfeas = int(np.asarray(pairs.feasible).sum())
-    _say(progress, f"      {nfeas} of {n * scenario.n_targets} pair paths feasible (final route "
-                   f"checks, {t_check:.2f} s)")
+    _say(progress, f"      {nfeas} of {n * m} pair paths feasible (final route checks, "
+                   f"{t_check:.2f} s)" + ("" if kc is None else
+                                          f"; the {n * (m - kc)} pairs not searched are not"))
 
     t0 = time.perf_counter()
     aprob = assign_problem(scenario, pairs)
@@ -560,6 +567,8 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
         )
     pairs = plan.pairs
     fit = np.asarray(pairs.fitness, dtype=np.float64)
+    searched = (np.ones(fit.shape, bool) if pairs.searched is None
+                else np.asarray(pairs.searched, bool))
     return {
         "schema": SCHEMA,
         "units": {"length": unit, "time": "h", "speed": f"{unit}/h"},
@@ -605,8 +614,15 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
         "pairs": {
             "length": _lst(pairs.length),
             "time_h": _lst(pairs.time_h),
-            "fitness": [[v if np.isfinite(v) else None for v in row] for row in fit.tolist()],
+            # null where not finite, or not searched (a placeholder, not a searched value)
+            "fitness": [[v if np.isfinite(v) and ok else None for v, ok in zip(row, srow)]
+                        for row, srow in zip(fit.tolist(), searched.tolist())],
             "feasible": np.asarray(pairs.feasible).tolist(),
+            # planner.pair_candidates: the pairs searched; the others were not candidates
+            # (never feasible, a straight-line placeholder).
+            "searched": searched.tolist(),
+            "n_searched": int(searched.sum()),
+            "candidates_per_uav": None if searched.all() else int(searched.sum(axis=1).max()),
         },
         "min_separation": _num(a.min_separation),
         "convergence": {

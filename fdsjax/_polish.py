@@ -443,7 +443,17 @@ def polish(
         accept = ok & ((length < length0) | ~ok0)
         return kp, ctrl, traj, length, length0, ok, accept, worst
 
-    kp, ctrl, traj, length, length0, ok, accept, worst = over(lambda a: one(*a), (kp0, fdoms))
+    if problem.candidates is None:
+        kp, ctrl, traj, length, length0, ok, accept, worst = over(lambda a: one(*a), (kp0, fdoms))
+    else:  # only the pairs searched (planner.pair_candidates); the others keep their placeholder
+        ids = (jnp.arange(n, dtype=problem.candidates.dtype)[:, None] * m
+               + problem.candidates).reshape(-1)
+        got = over(lambda a: one(*a), (kp0[ids], jax.tree_util.tree_map(lambda x: x[ids], fdoms)))
+        keep = (kp0, flat(pairs.control_points), flat(pairs.trajectory), flat(pairs.length),
+                flat(pairs.length))
+        base = keep + tuple(jnp.zeros((n * m,) + x.shape[1:], x.dtype) for x in got[len(keep):])
+        kp, ctrl, traj, length, length0, ok, accept, worst = (
+            b.at[ids].set(x.astype(b.dtype), unique_indices=True) for b, x in zip(base, got))
     un = lambda x: x.reshape((n, m) + x.shape[1:])
     kp, ctrl, traj, length, length0, ok, accept, worst = jax.tree_util.tree_map(
         un, (kp, ctrl, traj, length, length0, ok, accept, worst)

@@ -164,6 +164,7 @@ class PlannerSettings:
     aux_offset: tuple[float, float, float] | None = None
     samples: int | None = None
     candidates: int = 16
+    pair_candidates: int | str = "auto"
     groups: int = 5
     domain: str = "fds"
     algorithm: str = "adea"
@@ -592,6 +593,10 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
     # -- airspace and planner
     airspace = _airspace(top["airspace"], err)
     planner = _planner(top["planner"], err)
+    pc = planner.pair_candidates
+    if not isinstance(pc, str) and targets and pc > len(targets):
+        err.add("planner.pair_candidates", f"must be <= the {len(targets)} mission points "
+                f"(K = M searches every pair; 'all' says so), got {pc}")
 
     if err.items:
         raise ScenarioError(err.items, source=source)
@@ -793,6 +798,7 @@ def _planner(pt, err: _Errors) -> PlannerSettings:
     kw["key_points"] = _integer(f["key_points"], "planner.key_points", err, minimum=1)
     kw["samples"] = _optional(f["samples"], lambda v: _integer(v, "planner.samples", err, minimum=8))
     kw["candidates"] = _integer(f["candidates"], "planner.candidates", err, minimum=1)
+    kw["pair_candidates"] = _pair_candidates(f["pair_candidates"], err)
     kw["groups"] = _integer(f["groups"], "planner.groups", err, minimum=1)
     kw["seed"] = _integer(f["seed"], "planner.seed", err, minimum=0)
     kw["polish"] = _integer(f["polish"], "planner.polish", err, minimum=0)
@@ -838,6 +844,23 @@ def _planner(pt, err: _Errors) -> PlannerSettings:
         return d  # a problem was recorded; the scenario is refused
     kw = {k: (None if v is _UNSET else v) for k, v in kw.items()}
     return PlannerSettings(weights=Weights(**wkw), **kw)
+
+
+def _pair_candidates(v, err: _Errors):
+    """``planner.pair_candidates``: "auto", "all" or an integer K >= 1 (K <= M is checked
+    with the mission points)."""
+    if isinstance(v, str):
+        if v in ("auto", "all"):
+            return v
+        err.add("planner.pair_candidates", f"expected 'auto', 'all' or an integer >= 1 (mission "
+                f"points searched per UAV), got {v!r}")
+        return None
+    if (v is _MISSING or v is None or isinstance(v, bool) or not isinstance(v, (int, float))
+            or (isinstance(v, float) and not v.is_integer())):
+        err.add("planner.pair_candidates", f"expected 'auto', 'all' or an integer >= 1 (mission "
+                f"points searched per UAV), got {_describe(v)}")
+        return None
+    return _integer(v, "planner.pair_candidates", err, minimum=1)
 
 
 def _optional(v, read):

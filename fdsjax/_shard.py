@@ -47,7 +47,7 @@ def _put(x, mesh: Mesh, split: bool):
 
 
 def shard_pairs_problem(problem: PairsProblem, mesh: Mesh) -> PairsProblem:
-    """``problem`` with its UAV axis (starts, vmax) split over ``mesh`` and every other leaf
+    """``problem`` with its UAV axis (starts, vmax, candidates) split over ``mesh`` and every other leaf
     replicated. The UAV count must be a multiple of the mesh size."""
     n, size = problem.n_uavs, mesh.devices.size
     if n % size:
@@ -55,8 +55,12 @@ def shard_pairs_problem(problem: PairsProblem, mesh: Mesh) -> PairsProblem:
     problem = jax.tree_util.tree_map(
         lambda x: _put(x, mesh, False) if isinstance(x, jax.Array) else x, problem
     )
-    return eqx.tree_at(lambda p: (p.starts, p.vmax), problem,
-                       (_put(problem.starts, mesh, True), _put(problem.vmax, mesh, True)))
+    problem = eqx.tree_at(lambda p: (p.starts, p.vmax), problem,
+                          (_put(problem.starts, mesh, True), _put(problem.vmax, mesh, True)))
+    if problem.candidates is not None:  # [N, K]: its UAV axis split the same way
+        problem = eqx.tree_at(lambda p: p.candidates, problem,
+                              _put(problem.candidates, mesh, True))
+    return problem
 
 
 def solve_pairs_sharded(problem: PairsProblem, solver, *, key, generations: int,
