@@ -220,10 +220,13 @@ prob = PairsProblem.from_scenario(Scenario.from_dict(data))
 solver = _BestOfSample()
 ref = solve_pairs(prob, solver, key=jr.key(2), generations=1)
 sh = solve_pairs_sharded(prob, solver, key=jr.key(2), generations=1, mesh=device_mesh())
+exact = ("genes", "fitness", "feasible", "length", "trajectory", "control_points", "searched",
+         "rung", "history")
 print(json.dumps({"devices": len(sh.fitness.sharding.device_set),
-                  "equal": all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(
-                      jax.tree_util.tree_leaves(eqx.filter(ref, eqx.is_array)),
-                      jax.tree_util.tree_leaves(eqx.filter(sh, eqx.is_array))))}))
+                  "differ": [f for f in exact if not np.array_equal(getattr(ref, f), getattr(sh, f))],
+                  # the device-side report's float32 values may round apart (another fusion)
+                  "close": all(np.allclose(a, b, rtol=1e-6, atol=1e-5) for a, b in zip(
+                      jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(sh)))}))
 """
 
 
@@ -235,4 +238,19 @@ def test_candidate_search_split_over_2_cpu_devices_equals_one_device():
                        capture_output=True, text=True, timeout=600, check=False)
     assert p.returncode == 0, p.stderr[-3000:]
     got = json.loads(p.stdout.strip().splitlines()[-1])
-    assert got == {"devices": 2, "equal": True}, got
+    assert got == {"devices": 2, "differ": [], "close": True}, got
+
+
+def test_bench_plan_rows_say_which_pairs_were_searched():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import bench
+
+    st = {"median": 1.0, "min": 1.0, "max": 1.0, "n": 1}
+    case = dict(uavs=32, compile_s=st, run_s=st, warm_wall_s=st, feasible=True, total=875.9,
+                chosen="de_local_search", gap_to_lower_bound=0.01, pair_candidates="auto")
+    res = {"cases": {"plan_row32": dict(case, candidates_per_uav=12, pairs_searched=384),
+                     "plan_row16": dict(case, uavs=16, candidates_per_uav=None)}}
+    md = bench.table(res)
+    assert "pairs: 12 of 32 per UAV (384 searched)" in md and "; all pairs" in md
+    with pytest.raises(SystemExit):
+        bench.main(["--pair-candidates", "0", "--cases"])
