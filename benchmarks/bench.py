@@ -144,6 +144,15 @@ def _scenario(name: str, quick: bool, gens: int | None = None):
     return s
 
 
+#: The demo's threats, used by the row and scatter scenarios.
+ROW_THREATS = {
+    "radar": [
+        {"center": [10, 15, 0.83], "radius": 4.0, "k": 4.0},
+        {"center": [21, 17, 0.34], "radius": 4.5, "k": 4.5},
+    ],
+    "nofly": [{"center": [15, 10], "radius": 2.0, "height": 2.0}],
+}
+
 #: Departure stagger of the row scenarios (hours): UAV i may leave from i x this to 0.2 h later.
 ROW_STAGGER_H = 0.005
 
@@ -163,8 +172,13 @@ def row_scenario(n: int, *, quick: bool = False):
     """
     import fdsjax
 
+    return fdsjax.Scenario.from_dict(_row_data(n, quick), base_dir=ROOT / "configs",
+                                     source=f"row{n}")
+
+
+def _row_data(n: int, quick: bool) -> dict:
     xs = [2 + 26 * i / max(n - 1, 1) for i in range(n)]
-    data = {
+    return {
         "name": f"row{n}",
         "unit": "km",
         "min_separation": 0.2,
@@ -187,13 +201,8 @@ def row_scenario(n: int, *, quick: bool = False):
             for i, x in enumerate(xs)
         ],
         "target": [{"position": [x, 29.0, 1.15], "payload": 1} for x in xs],
-        "radar": [
-            {"center": [10, 15, 0.83], "radius": 4.0, "k": 4.0},
-            {"center": [21, 17, 0.34], "radius": 4.5, "k": 4.5},
-        ],
-        "nofly": [{"center": [15, 10], "radius": 2.0, "height": 2.0}],
+        **ROW_THREATS,
     }
-    return fdsjax.Scenario.from_dict(data, base_dir=ROOT / "configs", source=f"row{n}")
 
 
 def scatter_scenario(n: int, *, seed: int = 0, quick: bool = False, pair_candidates="auto"):
@@ -208,7 +217,8 @@ def scatter_scenario(n: int, *, seed: int = 0, quick: bool = False, pair_candida
     import fdsjax
 
     rng = np.random.default_rng(seed)
-    threats = [((10, 15), 4.0), ((21, 17), 4.5), ((15, 10), 2.0)]
+    threats = [(tuple(z["center"][:2]), z["radius"])
+               for z in ROW_THREATS["radar"] + ROW_THREATS["nofly"]]
 
     def draw(k):
         pts = []
@@ -220,30 +230,13 @@ def scatter_scenario(n: int, *, seed: int = 0, quick: bool = False, pair_candida
         return pts
 
     starts, goals = draw(n), draw(n)
-    base = row_scenario(n, quick=quick)
-    data = {
-        "name": f"scatter{n}",
-        "unit": "km",
-        "min_separation": 0.2,
-        "terrain": {"source": "builtin"},
-        "airspace": {"min_clearance": 0.05},
-        "planner": {**{k: getattr(base.planner, k) for k in (
-            "population", "generations", "key_points", "ceiling", "samples", "seed")},
-            "pa": [2.0, 6.0, 0.3], "aux_offset": [1.0, 0.0, 0.1], "gradient_polish": False,
-            "pair_candidates": pair_candidates},
-        "uav": [
-            {"xy": list(xy), "agl": 0.3, "max_range": 80, "speed": [90, 150],
-             "max_time": 1.0, "payload": 1,
-             "wait": [ROW_STAGGER_H * i, ROW_STAGGER_H * i + 0.2]}
-            for i, xy in enumerate(starts)
-        ],
-        "target": [{"xy": list(xy), "agl": 0.3, "payload": 1} for xy in goals],
-        "radar": [
-            {"center": [10, 15, 0.83], "radius": 4.0, "k": 4.0},
-            {"center": [21, 17, 0.34], "radius": 4.5, "k": 4.5},
-        ],
-        "nofly": [{"center": [15, 10], "radius": 2.0, "height": 2.0}],
-    }
+    data = _row_data(n, quick)
+    data["name"] = f"scatter{n}"
+    data["planner"]["pair_candidates"] = pair_candidates
+    for i, (u, xy) in enumerate(zip(data["uav"], starts)):
+        del u["start"]
+        u.update(xy=list(xy), agl=0.3)
+    data["target"] = [{"xy": list(xy), "agl": 0.3, "payload": 1} for xy in goals]
     return fdsjax.Scenario.from_dict(data, base_dir=ROOT / "configs", source=f"scatter{n}")
 
 

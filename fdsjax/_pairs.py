@@ -425,6 +425,10 @@ def solve_pairs(problem: PairsProblem, solver, *, key: PRNGKeyArray, generations
     ctrl = jnp.concatenate(
         [doms.start[:, :, None], doms.aux[:, :, None], kp, doms.target[:, :, None]], axis=2
     )
+    return _solution(problem, best_x, hist, rep, kp, ctrl, traj, rung, jnp.ones((n, m), bool))
+
+
+def _solution(problem, best_x, hist, rep, kp, ctrl, traj, rung, searched) -> PairsSolution:
     return PairsSolution(
         genes=best_x,
         key_points=kp,
@@ -437,7 +441,7 @@ def solve_pairs(problem: PairsProblem, solver, *, key: PRNGKeyArray, generations
         report=rep,
         history=hist,
         rung=rung,
-        searched=jnp.ones((n, m), bool),
+        searched=searched,
     )
 
 
@@ -475,20 +479,8 @@ def _solve_candidates(problem: PairsProblem, solver, doms, flat, key, generation
     full = jax.tree_util.tree_map(lambda b, x: b.at[ids].set(x, unique_indices=True), base, got)
     best_x, hist, rep, kp, traj, rung, ctrl, searched = jax.tree_util.tree_map(
         lambda x: x.reshape((n, m) + x.shape[1:]), full)
-    return PairsSolution(
-        genes=best_x,
-        key_points=kp,
-        control_points=ctrl,
-        trajectory=traj,
-        length=rep.length,
-        time_h=rep.length / problem.vmax[:, None],
-        fitness=rep.fitness,
-        feasible=rep.feasible & searched,
-        report=eqx.tree_at(lambda r: r.feasible, rep, rep.feasible & searched),
-        history=hist,
-        rung=rung,
-        searched=searched,
-    )
+    rep = eqx.tree_at(lambda r: r.feasible, rep, rep.feasible & searched)
+    return _solution(problem, best_x, hist, rep, kp, ctrl, traj, rung, searched)
 
 
 @eqx.filter_jit
