@@ -429,21 +429,30 @@ def test_solve_runs_a_solver_own_step():
     np.testing.assert_allclose(sol.best_f, ref.best_f - 1.0)
 
 
+def _users_jit(fn):
+    """``fn`` compiled at XLA's default optimisation level (3), the level of a user's own jit;
+    the suite compiles at 0 (tests/conftest.py). At level 0 a vmapped and a single run of
+    the DE round apart (2e-5 relative after 20 generations of selection on P5), at 3 within
+    1e-6: the equality of vmap and loop is checked where users run it."""
+    return jax.jit(fn, compiler_options={"xla_backend_optimization_level": 3})
+
+
 def test_vmap_over_F_CR_equals_loop():
     p = P5
     Fs = jnp.array([[1.0, 0.8, 0.5], [0.6, 0.6, 0.6], [0.9, 0.3, 0.7]])
     CRs = jnp.array([[0.9, 0.5, 0.1], [0.2, 0.4, 0.6], [1.0, 0.0, 0.5]])
-    run = lambda F, CR: solve(
+    raw = lambda F, CR: solve(
         ADEA(population=20, groups=4, F=F, CR=CR), p, key=jr.key(4), generations=G
     )
-    batched = jax.vmap(run)(Fs, CRs)
+    run = _users_jit(raw)
+    batched = _users_jit(jax.vmap(raw))(Fs, CRs)
     for i in range(3):
         one = run(Fs[i], CRs[i])
         np.testing.assert_allclose(batched.history[i], one.history, rtol=1e-6)
         np.testing.assert_allclose(batched.best_x[i], one.best_x, rtol=1e-5, atol=1e-6)
     de_run = lambda F: solve(DE("rand1", population=10, F=F), p, key=jr.key(4), generations=G)
-    de_batched = jax.vmap(de_run)(jnp.array([0.4, 0.9]))
-    np.testing.assert_allclose(de_batched.history[1], de_run(0.9).history, rtol=1e-6)
+    de_batched = _users_jit(jax.vmap(de_run))(jnp.array([0.4, 0.9]))
+    np.testing.assert_allclose(de_batched.history[1], _users_jit(de_run)(0.9).history, rtol=1e-6)
 
 
 def test_vmap_over_seeds_and_problems_equals_loop():
