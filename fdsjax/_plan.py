@@ -1,7 +1,9 @@
 """`plan()`: the whole FDS-ADEA pipeline, scenario in, checked team plan out.
 
 1. `solve_pairs`: ADEA over every UAV–mission-point pair at once (feasible domain space,
-   path cost on the flown B-spline) → pair matrices d(i, j), t(i, j), feasibility.
+   path cost on the flown B-spline) → pair matrices d(i, j), t(i, j), feasibility; beyond 16
+   mission points only each UAV's candidate pairs (``planner.pair_candidates``), the others
+   infeasible.
 2. `solve_assignment`: permutation DE with code correction on Eq. (11) with the
    constraints of Eq. (12)–(24) and separation; the timing rule decides speeds and waits.
 3. For N ≤ 8, `exact_assignment` enumerates every permutation under the same objective,
