@@ -490,6 +490,15 @@ def _pair_route_checks(traj, threats):
     return jax.vmap(jax.vmap(lambda x: route_checks(x, threats)))(traj)
 
 
+def _spread(values, mask):
+    """``values`` of the pairs where ``mask`` ([N, M]) holds, in [N, M]; elsewhere the first
+    pair's values (finite stand-ins for pairs judged infeasible anyway)."""
+    full = np.empty(mask.shape + values.shape[1:], values.dtype)
+    full[mask] = values
+    full[~mask] = values[0]
+    return full
+
+
 def check_pairs(scenario, pairs: PairsSolution) -> PairsSolution:
     """Every pair judged by the plan's own final route checks; returns `pairs` with that verdict.
 
@@ -507,9 +516,16 @@ def check_pairs(scenario, pairs: PairsSolution) -> PairsSolution:
     rd, nd, zmax = (np.asarray(a) for a in _pair_route_checks(pairs.trajectory, scenario.threats()))
     air = scenario.airspace
     # Vectorised over every segment of every pair (the same float64 values as `route_band`
-    # of each route alone).
-    bv = route_bands(traj, scenario.terrain, air.min_clearance, air.max_agl)
-    turn = route_turns_deg(ctrl)
+    # of each route alone); with candidates, of the pairs searched only (the others are
+    # infeasible below whatever their placeholder measures: given a searched pair's values).
+    searched = None if pairs.searched is None else np.asarray(pairs.searched, bool)
+    if searched is None or searched.all():
+        bv = route_bands(traj, scenario.terrain, air.min_clearance, air.max_agl)
+        turn = route_turns_deg(ctrl)
+    else:
+        sub = route_bands(traj[searched], scenario.terrain, air.min_clearance, air.max_agl)
+        bv = {k: _spread(np.asarray(v), searched) for k, v in sub.items()}
+        turn = _spread(route_turns_deg(ctrl[searched]), searched)
     scale = plan_scale(scenario.terrain, traj, ctrl)
     ok = np.ones((n, m), bool)
     for j in range(m):

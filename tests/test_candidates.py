@@ -191,6 +191,10 @@ def test_pairs_not_searched_are_never_feasible_nor_chosen():
     # check_pairs does not re-judge a placeholder (a straight line may well pass the checks).
     forced = eqx.tree_at(lambda q: q.feasible, p, jnp.ones_like(p.feasible))
     assert np.asarray(check_pairs(s, forced).feasible)[~mask].sum() == 0
+    # It measures the pairs searched only, with the verdicts of measuring every pair.
+    every = eqx.tree_at(lambda q: q.searched, p, None)
+    np.testing.assert_array_equal(np.asarray(check_pairs(s, every).feasible)[mask],
+                                  np.asarray(p.feasible)[mask])
     # No method's assignment uses a pair not searched.
     for m, res in r.methods["methods"].items():
         perm = np.asarray(res.perm)
