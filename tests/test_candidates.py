@@ -236,8 +236,10 @@ print(json.dumps({"devices": len(sh.fitness.sharding.device_set),
 
 @pytest.mark.slow
 def test_candidate_search_split_over_2_cpu_devices_equals_one_device():
+    # The users' compile options (not the suite's FDSJAX_XLA_OPT_LEVEL, tests/conftest.py):
+    # the bit-for-bit equality of the split and the unsplit program is the users'.
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
+               JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), FDSJAX_XLA_OPT_LEVEL="")
     p = subprocess.run([sys.executable, "-c", SHARD_SNIPPET], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=600, check=False)
     assert p.returncode == 0, p.stderr[-3000:]
