@@ -367,10 +367,12 @@ def plan(
         took("polish", c_s, r_s)
         info = polish_info
         acc = np.asarray(info.accepted)
-        before = float(np.asarray(info.length_before).sum())
-        after = float(np.asarray(pairs.length).sum())
+        sel = Ellipsis if kc is None else np.asarray(pairs.searched)  # the pairs searched
+        before = float(np.asarray(info.length_before)[sel].sum())
+        after = float(np.asarray(pairs.length)[sel].sum())
         _say(progress, f"      gradient polish ({p.polish_steps} steps): {int(acc.sum())} of "
-                       f"{acc.size} pair routes replaced (shorter, or feasible where the DE's "
+                       f"{acc.size if kc is None else f'{n * kc} searched'} pair routes replaced "
+                       f"(shorter, or feasible where the DE's "
                        f"was not), total pair length {before:.6g} -> "
                        f"{after:.6g}; compiled in {c_s:.1f} s, ran in {r_s:.2f} s")
 
