@@ -382,9 +382,10 @@ def plan(
     t_check = time.perf_counter() - t0
     took("check_pairs", 0.0, t_check)
     nfeas = int(np.asarray(pairs.feasible).sum())
-    _say(progress, f"      {nfeas} of {n * m} pair paths feasible (final route checks, "
-                   f"{t_check:.2f} s)" + ("" if kc is None else
-                                          f"; the {n * (m - kc)} pairs not searched are not"))
+    _say(progress, (f"      {nfeas} of {n * m} pair paths feasible" if kc is None else
+                    f"      {nfeas} of the {n * kc} pairs searched feasible (the other "
+                    f"{n * (m - kc)} of {n * m}, not candidates, never are)")
+                   + f" (final route checks, {t_check:.2f} s)")
 
     t0 = time.perf_counter()
     aprob = assign_problem(scenario, pairs)
