@@ -109,6 +109,10 @@ def _order(x) -> Array:
     return jnp.asarray(x, dtype=jnp.int32).reshape(-1, 2)
 
 
+def _routes(x):
+    return None if x is None else jnp.asarray(x, dtype=jnp.int32)
+
+
 def _concrete(x) -> np.ndarray | None:
     try:
         return np.asarray(x)
@@ -140,6 +144,11 @@ class AssignProblem(eqx.Module):
         mu, lam, tau: Eq. (11) weights of distance, time and penalty.
         violation: the penalty of one violated constraint (1000 in Eq. 14-24).
         order_margin: the schedule's safety margin for a strict order constraint, hours.
+        routes: ``[N, K]`` or ``None`` (every pair): UAV ``i``'s pairs that have a route, the
+            mission points it searched (``planner.pair_candidates``; distinct, in ``[0, M)``).
+            A UAV assigned a mission point outside its row flies no route (a placeholder:
+            give it ``path_ok`` False): it takes no part in separation (C8), in the search and
+            in the checks alike, and only its path violation counts.
         n_time: instants of the separation lattice (static), see :func:`_lattice`.
     """
 
@@ -162,6 +171,7 @@ class AssignProblem(eqx.Module):
     tau: Float[Array, ""] = eqx.field(converter=_float, default=1.0)
     violation: Float[Array, ""] = eqx.field(converter=_float, default=1000.0)
     order_margin: Float[Array, ""] = eqx.field(converter=_float, default=1e-3)
+    routes: Int[Array, "N K"] | None = eqx.field(converter=_routes, default=None)
     n_time: int = eqx.field(static=True, default=128)
 
     @property
@@ -207,6 +217,10 @@ class AssignProblem(eqx.Module):
             raise ValueError(f"traj needs at least 2 samples per path, got S={s}")
         if self.arclen.shape != (n, m, s):
             raise ValueError(f"arclen must have shape [{n}, {m}, {s}], got {self.arclen.shape}")
+        if self.routes is not None and (self.routes.ndim != 2 or self.routes.shape[0] != n
+                                        or not 1 <= self.routes.shape[1] <= m):
+            raise ValueError(f"routes must have shape [N={n}, K] with 1 <= K <= M={m}, got "
+                             f"{list(self.routes.shape)}")
         self._check_values(n)
 
     def _check_values(self, n: int) -> None:
@@ -253,6 +267,14 @@ class AssignProblem(eqx.Module):
             )
         if np.any(np.diff(vals["arclen"], axis=-1) < 0):
             raise ValueError("arclen must be non-decreasing along each path")
+        routes = None if self.routes is None else _concrete(self.routes)
+        if routes is not None:
+            srt = np.sort(routes, axis=1)
+            if np.any(srt < 0) or np.any(srt >= n) or np.any(srt[:, 1:] == srt[:, :-1]):
+                i = int(np.argmax(np.any(srt < 0, 1) | np.any(srt >= n, 1)
+                                  | np.any(srt[:, 1:] == srt[:, :-1], 1)))
+                raise ValueError(f"routes must hold distinct mission points in [0, {n}) per "
+                                 f"UAV, but not for UAV {i}: {routes[i].tolist()}")
         order = vals["order"]
         if order.size and (np.any(order < 0) or np.any(order >= n)):
             raise ValueError(
@@ -554,6 +576,22 @@ def _ends(problem: AssignProblem, perm, sched: Schedule, ia, ib):
     return lo, hi, r_lo, r_hi
 
 
+def _on_route(problem: AssignProblem, perm) -> Array:
+    """``[N]`` bool: UAV ``i`` flies one of its ``routes`` under ``perm`` (not a placeholder)."""
+    return jnp.any(problem.routes == perm[:, None], axis=1)
+
+
+def _route_slots(problem: AssignProblem) -> Array:
+    """``[N, M]`` int32: the column of mission point ``j`` in UAV ``i``'s ``routes``, -1 where
+    it has none (the identity when ``routes`` is None)."""
+    n, m = problem.length.shape
+    if problem.routes is None:
+        return jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32), (n, m))
+    k = problem.routes.shape[1]
+    return jnp.full((n, m), -1, jnp.int32).at[jnp.arange(n)[:, None], problem.routes].set(
+        jnp.broadcast_to(jnp.arange(k, dtype=jnp.int32), (n, k)))
+
+
 def _separation(problem: AssignProblem, perm, sched: Schedule, with_time: bool = True):
     """C8 over every UAV pair: ``(violated, distance, time)``, each ``[N, N]`` (time zeros
     unless ``with_time``).
@@ -561,8 +599,8 @@ def _separation(problem: AssignProblem, perm, sched: Schedule, with_time: bool =
     A pair (i, j) is airborne together over ``[lo, hi] = [max(w_i, w_j), min(arrival_i,
     arrival_j)]`` (:func:`_cpa` on the problem's lattice plus those two ends), so its result
     depends on the two UAVs alone; each pair is computed once (i < j) and mirrored, so the
-    matrices are symmetric bit for bit. A pair never airborne together, and the diagonal,
-    give ``+inf``.
+    matrices are symmetric bit for bit. A pair never airborne together, a pair with a UAV on
+    a placeholder (a mission point outside its ``routes``), and the diagonal give ``+inf``.
     """
     n = problem.n
     dtype = problem.length.dtype
@@ -585,6 +623,9 @@ def _separation(problem: AssignProblem, perm, sched: Schedule, with_time: bool =
     sq, when = _cpa(times, pos, iu, ju, r_lo[:, iu, ju], r_hi[:, iu, ju], lo[iu, ju], hi[iu, ju],
                     with_time)
     d = jnp.where(lo[iu, ju] > hi[iu, ju], jnp.inf, jnp.sqrt(sq))
+    if problem.routes is not None:  # a UAV on a placeholder (no route) takes no part
+        on = _on_route(problem, perm)
+        d = jnp.where(on[iu] & on[ju], d, jnp.inf)
     dist = jnp.full((n, n), jnp.inf, dtype).at[iu, ju].set(d).at[ju, iu].set(d)
     time = jnp.zeros((n, n), dtype)
     if with_time:
@@ -601,7 +642,11 @@ def _rows(problem: AssignProblem, perm, sched: Schedule, times, pos, idx):
     ia = jnp.broadcast_to(idx[:, None], lo.shape)
     ib = jnp.broadcast_to(jnp.arange(n)[None, :], lo.shape)
     sq, _ = _cpa(times, pos, ia, ib, r_lo, r_hi, lo, hi, False)
-    return jnp.where((lo > hi) | (ia == ib), jnp.inf, jnp.sqrt(sq))
+    d = jnp.where((lo > hi) | (ia == ib), jnp.inf, jnp.sqrt(sq))
+    if problem.routes is not None:  # as in _separation: placeholders take no part
+        on = _on_route(problem, perm)
+        d = jnp.where(on[ia] & on[ib], d, jnp.inf)
+    return d
 
 
 def _given_timing(problem: AssignProblem, perm, speed, wait) -> Schedule:
@@ -770,13 +815,18 @@ class _SepTable(eqx.Module):
     With the timing rule a UAV leaves at ``wmin`` and flies at ``vmax`` unless an order
     constraint delays it, so its motion is fixed by its route alone; then a UAV pair's
     separation on the lattice depends on the two routes only, and the permutation DE's Eq. (11)
-    needs just a lookup (:func:`_table_totals`). ``viol[p, a, b]``: UAVs ``iu[p] < ju[p]``
-    flying to ``a`` and ``b`` on the lattice ``linspace(lo, hi)`` come closer than ``min_sep``
-    (the same numbers as :func:`_separation`). ``pos``: ``[N, M, T, 3]`` every undelayed UAV on
-    every route at the lattice instants; ``ft``: ``[N, M]`` its flight time.
+    needs just a lookup (:func:`_table_totals`). The routes of UAV ``i`` are its row of the
+    problem's ``routes`` (``K`` of them; every mission point when ``routes`` is None, ``K = M``):
+    a placeholder takes no part in separation, so it costs the table nothing.
+    ``viol[p, a, b]``: UAVs ``iu[p] < ju[p]`` flying their ``a``-th and ``b``-th routes on the
+    lattice ``linspace(lo, hi)`` come closer than ``min_sep`` (the same numbers as
+    :func:`_separation`). ``slot``: ``[N, M]`` the route column of each pair (-1: none, see
+    :func:`_route_slots`). ``pos``: ``[N, K, T, 3]`` every undelayed UAV on each of its routes at
+    the lattice instants; ``ft``: ``[N, M]`` its flight time on every pair.
     """
 
     viol: Array
+    slot: Array
     pos: Array
     ft: Array
     lo: Array
@@ -784,11 +834,16 @@ class _SepTable(eqx.Module):
     n_exact: Array  # quads whose closest approach was computed (the rest were pruned)
 
 
+def _n_routes(problem: AssignProblem) -> int:
+    """``K``: the routes per UAV (the columns of ``routes``; ``M`` when every pair has one)."""
+    return problem.length.shape[1] if problem.routes is None else problem.routes.shape[1]
+
+
 def _use_table(problem: AssignProblem) -> bool:
     """Whether the DE scores separation by :class:`_SepTable`: the rows it still computes per
     individual (UAVs an order constraint may delay) are fewer than the UAV pairs."""
-    n, o = problem.n, problem.order.shape[0]
-    return n >= 2 and min(n, o) * n < n * (n - 1) // 2 and n ** 4 // 2 <= _TABLE_MAX
+    n, o, k = problem.n, problem.order.shape[0], _n_routes(problem)
+    return n >= 2 and min(n, o) * n < n * (n - 1) // 2 and n * (n - 1) // 2 * k * k <= _TABLE_MAX
 
 
 def _undelayed(problem: AssignProblem) -> Schedule:
@@ -807,18 +862,28 @@ def _sep_table(problem: AssignProblem, chunk: int = 4096) -> _SepTable:
     middle instant, so when in every window both are airborne together the two balls are
     farther apart than ``min_sep`` (with a margin for rounding), the pair cannot conflict.
     Only the other quads get :func:`_cpa` (in chunks of ``chunk``, a ``while_loop`` over as
-    many as there are), with the same formulas and inputs as :func:`_separation`.
+    many as there are), with the same formulas and inputs as :func:`_separation`. Only each
+    UAV's ``routes`` enter (``N (N - 1) / 2 x K^2`` quads): with candidate pairs, the
+    placeholders of the pairs not searched are neither bounded nor scanned.
     """
     p = problem
     n = p.n
     nt = p.n_time
     und = _undelayed(p)
-    ft, arr = und.flight_time, und.arrival  # [N, M]
+    rows = jnp.arange(n)[:, None]
+    if p.routes is None:  # every pair: the routes are the mission points themselves
+        routes = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), (n, n))
+        arc, traj = p.arclen, p.traj
+    else:
+        routes = p.routes
+        arc, traj = p.arclen[rows, routes], p.traj[rows, routes]  # [N, K, S(, 3)]
+    k = routes.shape[1]
+    ft, arr = und.flight_time[rows, routes], und.arrival[rows, routes]  # [N, K]
     w = p.wmin
     lo0, hi0 = _lattice_span(p)
     times = jnp.linspace(lo0, hi0, nt)
-    pos = jax.vmap(lambda i: _points_on(p.arclen[i], p.traj[i], jnp.full(n, w[i]), ft[i],
-                                        jnp.broadcast_to(times, (n, nt))))(jnp.arange(n))
+    pos = jax.vmap(lambda i: _points_on(arc[i], traj[i], jnp.full(k, w[i]), ft[i],
+                                        jnp.broadcast_to(times, (k, nt))))(jnp.arange(n))
     # The bound: windows of consecutive instants [k0, k1] (shared ends). Flying at most
     # `speed` along its route, a UAV is within speed x (t - t_k0) of its position at t_k0 and
     # speed x (t_k1 - t) of that at t_k1, so within speed x (t_k1 - t_k0) / 2 of their midpoint.
@@ -826,9 +891,9 @@ def _sep_table(problem: AssignProblem, chunk: int = 4096) -> _SepTable:
     k0 = (np.arange(nw) * (nt - 1)) // nw
     k1 = (np.arange(1, nw + 1) * (nt - 1)) // nw
     t0, t1 = times[k0], times[k1]
-    speed = jnp.where(ft > 0, p.arclen[..., -1] / jnp.where(ft > 0, ft, 1), 0)  # [N, M]
-    radius = jnp.swapaxes(speed[..., None] * ((t1 - t0) * 0.5005), 1, 2)  # [N, W, M]
-    centre = jnp.transpose((pos[:, :, k0] + pos[:, :, k1]) * 0.5, (0, 3, 2, 1))  # [N, 3, W, M]
+    speed = jnp.where(ft > 0, arc[..., -1] / jnp.where(ft > 0, ft, 1), 0)  # [N, K]
+    radius = jnp.swapaxes(speed[..., None] * ((t1 - t0) * 0.5005), 1, 2)  # [N, W, K]
+    centre = jnp.transpose((pos[:, :, k0] + pos[:, :, k1]) * 0.5, (0, 3, 2, 1))  # [N, 3, W, K]
     scale = jnp.max(jnp.abs(p.traj)) + jnp.max(p.arclen)
     reach = p.min_sep * 1.001 + 1e-5 * scale  # farther than this: no conflict, rounding included
     iu, ju = (jnp.asarray(x) for x in np.triu_indices(n, 1))
@@ -837,54 +902,55 @@ def _sep_table(problem: AssignProblem, chunk: int = 4096) -> _SepTable:
     def candidates(q):
         i, j = iu[q], ju[q]
         lo = jnp.maximum(w[i], w[j])
-        hi = jnp.minimum(arr[i][:, None], arr[j][None, :])  # [M, M]
+        hi = jnp.minimum(arr[i][:, None], arr[j][None, :])  # [K, K]
         ci, cj = centre[i], centre[j]
-        sq = sum((ci[c][:, :, None] - cj[c][:, None, :]) ** 2 for c in range(3))  # [W, M, M]
+        sq = sum((ci[c][:, :, None] - cj[c][:, None, :]) ** 2 for c in range(3))  # [W, K, K]
         lim = reach + radius[i][:, :, None] + radius[j][:, None, :]
         live = (t1[:, None, None] >= lo) & (t0[:, None, None] <= hi)  # windows meeting [lo, hi]
         near = jnp.any(live & (sq <= lim * lim), axis=0)
-        return (lo <= hi) & near & ~jnp.eye(n, dtype=bool)
+        same = routes[i][:, None] == routes[j][None, :]  # one mission point: no permutation
+        return (lo <= hi) & near & ~same
 
     cand = jax.lax.map(candidates, jnp.arange(npairs),
-                       batch_size=max(1, min(npairs, 2 ** 14 // (n * n))))
+                       batch_size=max(1, min(npairs, 2 ** 14 // (k * k))))
     flat = cand.reshape(-1)
     size = flat.shape[0]
     count = jnp.sum(flat, dtype=jnp.int32)
     n_chunks = -(-size // chunk)
     (ids,) = jnp.nonzero(flat, size=n_chunks * chunk, fill_value=size)
-    m2 = n * n
+    k2 = k * k
 
-    flat_pos = jnp.transpose(pos.reshape(n * n, nt, 3), (1, 2, 0))  # [T, 3, N M]
+    flat_pos = jnp.transpose(pos.reshape(n * k, nt, 3), (1, 2, 0))  # [T, 3, N K]
 
     def quads(ids):
         valid = ids < size
         q = jnp.where(valid, ids, 0)
-        pr, ab = q // m2, q % m2
-        a, b = ab // n, ab % n
+        pr, ab = q // k2, q % k2
+        a, b = ab // k, ab % k
         i, j = iu[pr], ju[pr]
         lo = jnp.maximum(w[i], w[j])
         hi = jnp.minimum(arr[i, a], arr[j, b])
-        arcs = jnp.concatenate([p.arclen[i, a], p.arclen[j, b]])
-        pts = jnp.concatenate([p.traj[i, a], p.traj[j, b]])
+        arcs = jnp.concatenate([arc[i, a], arc[j, b]])
+        pts = jnp.concatenate([traj[i, a], traj[j, b]])
         ends = _points_on(arcs, pts, jnp.concatenate([w[i], w[j]]),
                           jnp.concatenate([ft[i, a], ft[j, b]]),
                           jnp.tile(jnp.stack([lo, hi], axis=1), (2, 1)))  # [2C, 2, 3]
         c = ids.shape[0]
         r_lo = (ends[:c, 0] - ends[c:, 0]).T
         r_hi = (ends[:c, 1] - ends[c:, 1]).T
-        sq, _ = _cpa(times, flat_pos, i * n + a, j * n + b, r_lo, r_hi, lo, hi, False)
+        sq, _ = _cpa(times, flat_pos, i * k + a, j * k + b, r_lo, r_hi, lo, hi, False)
         d = jnp.where(lo > hi, jnp.inf, jnp.sqrt(sq))
         return jnp.where(valid, ids, size), d < p.min_sep
 
     def body(c):
-        k, viol = c
-        at, v = quads(jax.lax.dynamic_slice(ids, (k * chunk,), (chunk,)))
-        return k + 1, viol.at[at].set(v, mode="drop")
+        step, viol = c
+        at, v = quads(jax.lax.dynamic_slice(ids, (step * chunk,), (chunk,)))
+        return step + 1, viol.at[at].set(v, mode="drop")
 
     _, viol = jax.lax.while_loop(lambda c: c[0] * chunk < count, body,
                                  (jnp.array(0), jnp.zeros(size, bool)))
-    return _SepTable(viol=viol.reshape(npairs, n, n), pos=pos, ft=ft, lo=lo0, hi=hi0,
-                     n_exact=count)
+    return _SepTable(viol=viol.reshape(npairs, k, k), slot=_route_slots(p), pos=pos,
+                     ft=und.flight_time, lo=lo0, hi=hi0, n_exact=count)
 
 
 def _maybe_table(problem: AssignProblem) -> _SepTable | None:
@@ -898,9 +964,9 @@ def _table_totals(problem: AssignProblem, table: _SepTable, perms) -> Array:
 
     UAVs whose timing differs from the undelayed one (at most ``min(N, O)``: those an order
     constraint delays) get their separation rows computed in full (:func:`_rows`); the other
-    UAV pairs are looked up. When some individual's lattice differs from the table's (a
-    schedule beyond :func:`_lattice_span`), or more UAVs are delayed, the whole batch is
-    scored in full instead.
+    UAV pairs are looked up (a UAV on a placeholder: no conflict, as in :func:`_separation`).
+    When some individual's lattice differs from the table's (a schedule beyond
+    :func:`_lattice_span`), or more UAVs are delayed, the whole batch is scored in full instead.
     """
     p = problem
     n = p.n
@@ -913,7 +979,11 @@ def _table_totals(problem: AssignProblem, table: _SepTable, perms) -> Array:
         base = _base(p, q, s)
         lo, hi = _lattice_ends(p, s)
         ok = (lo == table.lo) & (hi == table.hi)
-        hit = table.viol[jnp.arange(iu.shape[0]), q[iu], q[ju]]
+        col = table.slot[rows_n, q]  # [N] each UAV's route column, -1: a placeholder
+        at = jnp.maximum(col, 0)
+        hit = table.viol[jnp.arange(iu.shape[0]), at[iu], at[ju]]
+        if p.routes is not None:
+            hit &= (col[iu] >= 0) & (col[ju] >= 0)
         # UAVs not flying as the table has them (delayed; or an ulp apart, which two programs'
         # roundings of the timing rule can give): their rows are computed, or all of them.
         changed = (s.wait != p.wmin) | (s.flight_time != table.ft[rows_n, q])
@@ -921,7 +991,7 @@ def _table_totals(problem: AssignProblem, table: _SepTable, perms) -> Array:
         if kmax:
             idx = jnp.argsort(~changed, stable=True)[:kmax]
             times = jnp.linspace(lo, hi, p.n_time)
-            pos = jnp.transpose(table.pos[rows_n, q], (1, 2, 0))  # [T, 3, N]
+            pos = jnp.transpose(table.pos[rows_n, at], (1, 2, 0))  # [T, 3, N]
             pos = pos.at[:, :, idx].set(_positions(p, q, s, times, idx))
             d = _rows(p, q, s, times, pos, idx)  # [k, N]
             mine = jnp.zeros(n, bool).at[idx].set(True)

@@ -117,8 +117,25 @@ def _arclen(traj):
     return jnp.concatenate([jnp.zeros_like(seg[..., :1]), jnp.cumsum(seg, axis=-1)], axis=-1)
 
 
+def _routes(searched) -> np.ndarray | None:
+    """``AssignProblem.routes`` of the pairs searched (``[N, M]`` bool, or None: every pair):
+    each UAV's searched mission points, ascending; None when every pair was searched. A row
+    with fewer than the most is padded with its lowest mission points not searched (their
+    placeholders then count in separation, as without candidates: never fewer conflicts)."""
+    if searched is None:
+        return None
+    s = np.asarray(searched, bool)
+    if s.all():
+        return None
+    k = int(s.sum(axis=1).max())
+    # Searched first (stable: ascending), then the rest ascending; the first k, re-sorted.
+    order = np.argsort(~s, axis=1, kind="stable")[:, :k]
+    return np.sort(order, axis=1).astype(np.int32)
+
+
 def assign_problem(scenario, pairs: PairsSolution, *, n_time: int = 128) -> AssignProblem:
-    """The `AssignProblem` of a scenario's pair solutions."""
+    """The `AssignProblem` of a scenario's pair solutions (with candidate pairs, each UAV's
+    ``routes`` are the pairs it searched: a placeholder takes no part in separation)."""
     w = scenario.planner.weights
     order = np.array(scenario.order, dtype=np.int32).reshape(-1, 2)
     return AssignProblem(
@@ -140,6 +157,7 @@ def assign_problem(scenario, pairs: PairsSolution, *, n_time: int = 128) -> Assi
         lam=w.lam,
         tau=w.tau,
         violation=w.violation,
+        routes=_routes(pairs.searched),
         n_time=n_time,
     )
 

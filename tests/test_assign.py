@@ -864,6 +864,12 @@ def test_bad_inputs_raise_clear_errors():
         problem(dict(d, length=np.array([[np.inf, 1.0], [1.0, 1.0]])))
     with pytest.raises(ValueError, match="traj must have shape"):
         problem(dict(d, traj=d["traj"][..., :2]))
+    with pytest.raises(ValueError, match="routes must have shape"):
+        problem(dict(d, routes=np.zeros((2, 3), int)))
+    with pytest.raises(ValueError, match="routes must hold distinct.*UAV 1"):
+        problem(dict(d, routes=np.array([[0, 1], [1, 1]])))
+    with pytest.raises(ValueError, match="routes must hold distinct.*UAV 0"):
+        problem(dict(d, routes=np.array([[2], [1]])))
     p = problem(d)
     with pytest.raises(ValueError, match="permutation"):
         evaluate_assignment(p, jnp.array([0, 0]))
@@ -930,25 +936,112 @@ def test_redraw_permutations_are_uniform():
     assert counts.size == 6 and chisquare(counts).pvalue > 1e-3
 
 
-@pytest.mark.parametrize("seed,n,n_order", [(0, 7, 0), (4, 10, 2)])
-def test_separation_table_gives_the_full_evaluation_bit_for_bit(seed, n, n_order):
+def with_routes(d: dict, k: int, seed: int) -> tuple[dict, np.ndarray]:
+    """``d`` with candidate routes: each UAV's ``k`` random mission points (always its
+    identity one, so a permutation on routes exists), the others placeholders (path not ok)."""
+    rng = np.random.default_rng(seed)
+    n = len(d["vmin"])
+    routes = np.stack([np.sort(np.r_[i, rng.choice(np.delete(np.arange(n), i), k - 1,
+                                                    replace=False)]) for i in range(n)])
+    on = np.zeros((n, n), bool)
+    on[np.arange(n)[:, None], routes] = True
+    return dict(d, routes=routes, path_ok=d["path_ok"] & on), on
+
+
+def route_perms(on: np.ndarray, count: int, seed: int) -> np.ndarray:
+    """Random permutations, most of them on routes where the greedy draw finds one (UAVs in a
+    random order each take a random free mission point on its routes, else any free one)."""
+    rng = np.random.default_rng(seed)
+    n = on.shape[0]
+    out = []
+    for _ in range(count):
+        free, perm = set(range(n)), np.zeros(n, int)
+        for i in rng.permutation(n):
+            opts = sorted(j for j in free if on[i, j]) or sorted(free)
+            perm[i] = rng.choice(opts)
+            free.remove(perm[i])
+        out.append(perm)
+    return np.stack(out)
+
+
+def test_placeholders_take_no_part_in_separation():
+    """With ``routes`` (candidate pairs), a UAV on a mission point outside its routes flies a
+    placeholder: its path violation counts, its separation does not (the float64 reference
+    with those UAVs' rows of the separation matrix struck out); on routes the evaluation is
+    the one without ``routes``."""
+    from fdsjax._assign import _evaluate
+
+    from fdsjax._assign import _lattice, _positions, _rows
+
+    d0 = random_problem(21, 6, n_order=2, n_time=32)
+    d, on = with_routes(d0, 3, 21)
+    p, p0 = problem(d), problem(dict(d0, path_ok=d["path_ok"]))
+    perms = route_perms(on, 12, 21)
+
+    def rows(p, q):  # the incremental rows (local search) of every UAV
+        sched = schedule(p, q)
+        times = _lattice(p, sched)
+        return _rows(p, q, sched, times, _positions(p, q, sched, times, jnp.arange(6)),
+                     jnp.arange(6))
+
+    batch = jax.jit(jax.vmap(lambda p, q: (_evaluate(p, q), rows(p, q)), in_axes=(None, 0)))
+    (res, inc), (res0, _) = batch(p, jnp.asarray(perms)), batch(p0, jnp.asarray(perms))
+    placeholders = 0
+    for b, perm in enumerate(perms):
+        r = jax.tree_util.tree_map(lambda x: x[b], res)
+        ref_s = ref_schedule(d, perm)
+        sep = ref_separation_grid(d, perm, ref_s)
+        off = ~on[np.arange(6), perm]
+        placeholders += int(off.any())
+        sep[off, :] = sep[:, off] = np.inf
+        ref = ref_evaluate(d, perm, sep=sep)
+        got = [(i, j) for i in range(6) for j in range(i + 1, 6)
+               if r.violations.pair_violated[i, j]]
+        assert got == ref["pairs"]
+        assert np.isinf(np.asarray(r.violations.pair_distance)[off]).all()
+        assert int(r.n_violations) == ref["count"]
+        np.testing.assert_allclose(r.total, ref["total"], rtol=1e-5)
+        # The local search's incremental rows: the full evaluation's, placeholders included.
+        np.testing.assert_array_equal(inc[b], r.violations.pair_distance)
+        if not off.any():  # on routes: what the problem without routes gives
+            assert int(res0.n_violations[b]) == int(r.n_violations)
+            np.testing.assert_allclose(res0.total[b], r.total, rtol=1e-6)
+    assert 0 < placeholders < len(perms)
+
+
+@pytest.mark.parametrize("seed,n,n_order,k", [(0, 7, 0, None), (4, 10, 2, None), (4, 10, 2, 4)])
+def test_separation_table_gives_the_full_evaluation_bit_for_bit(seed, n, n_order, k):
     """The DE's Eq. (11) with separation looked up in the precomputed, pruned table (rows of
     the UAVs an order constraint delays recomputed) equals the full evaluation exactly, on
     random permutations; and on a table whose lattice does not match, the batch falls back
-    to the full evaluation."""
+    to the full evaluation. With candidate ``routes`` (k per UAV) the table holds only those
+    (placeholders neither bounded nor scanned) and still gives the full evaluation's totals,
+    on permutations on routes and on placeholders alike."""
     import equinox as eqx
 
     from fdsjax._assign import _evaluate, _sep_table, _table_totals, _use_table
 
-    p = problem(random_problem(seed, n, n_order=n_order, n_time=24))
+    d = random_problem(seed, n, n_order=n_order, n_time=24)
+    if k is None:
+        rng = np.random.default_rng(seed)
+        perms = np.stack([rng.permutation(n) for _ in range(300)])
+    else:
+        d, on = with_routes(d, k, seed)
+        perms = route_perms(on, 300, seed)
+        placeholder = (~on[np.arange(n), perms]).any(axis=1)
+        assert 50 < placeholder.sum() < 250  # both kinds
+    p = problem(d)
+    perms = jnp.asarray(perms, jnp.int32)
     assert _use_table(p)
     table = jax.jit(_sep_table)(p)
+    kk = n if k is None else k
+    assert table.viol.shape == (n * (n - 1) // 2, kk, kk)
     assert 0 < int(table.n_exact) < np.asarray(table.viol).size  # pruned, not everything
-    rng = np.random.default_rng(seed)
-    perms = jnp.asarray(np.stack([rng.permutation(n) for _ in range(300)]), jnp.int32)
     res = jax.jit(jax.vmap(lambda q: _evaluate(p, q, with_time=False)))(perms)
     full, n_sep = res.total, np.asarray(res.violations.pair_violated).sum(axis=(1, 2))
     assert 0 < np.sum(n_sep > 0) < perms.shape[0]  # separation matters on some
+    if k is not None:
+        assert 0 < np.sum(n_sep[~placeholder] > 0) < np.sum(~placeholder)
     totals = jax.jit(_table_totals)
     np.testing.assert_array_equal(totals(p, table, perms), full)
     off = eqx.tree_at(lambda t: t.hi, table, table.hi + 1)

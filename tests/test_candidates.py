@@ -260,3 +260,19 @@ def test_bench_plan_rows_say_which_pairs_were_searched():
     assert "pairs: 12 of 32 per UAV (384 searched)" in md and "; all pairs" in md
     with pytest.raises(SystemExit):
         bench.main(["--pair-candidates", "0", "--cases"])
+
+
+def test_assignment_routes_are_the_pairs_searched():
+    """`assign_problem`'s ``routes``: each UAV's searched mission points (None with every pair);
+    a row with fewer is padded with its lowest unsearched ones (counted in separation)."""
+    from fdsjax._plan import _routes
+
+    assert _routes(None) is None
+    assert _routes(np.ones((3, 3), bool)) is None
+    s = np.array([[True, False, True], [False, True, False], [True, True, False]])
+    np.testing.assert_array_equal(_routes(s), [[0, 2], [0, 1], [0, 1]])
+    s = np.array([[False, True, False, True], [True, False, True, False],
+                  [False, False, True, True], [True, True, False, False]])
+    r = _routes(s)
+    assert r.dtype == np.int32
+    np.testing.assert_array_equal(r, [[1, 3], [0, 2], [2, 3], [0, 1]])
