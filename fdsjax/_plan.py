@@ -501,10 +501,21 @@ def plan_violations(plan: Plan, scenario) -> list[dict]:
     The assignment's own list (range, speed, time, payload, order, wait, separation, all
     scored on the fine check grid) with its generic
     ``"path"`` entries replaced by what is wrong with the path, from the dense route checks
-    (``terrain_clearance``, ``radar``, ``nofly``, ``turn``, ``ceiling``).
+    (``terrain_clearance``, ``radar``, ``nofly``, ``turn``, ``ceiling``); an ``"assignment"``
+    entry for each UAV assigned a pair that was not searched (``pairs.searched``).
     """
     out = [v for v in list_violations(plan.problem, plan.assignment)
            if v["constraint"] != "path"]
+    # A pair not searched (candidates) holds a straight-line placeholder, never a plan: the
+    # route checks below could pass it, and its UAV takes no part in separation, so the
+    # assignment itself is the violation.
+    if plan.pairs.searched is not None:
+        searched = np.asarray(plan.pairs.searched)
+        for i, j in enumerate(np.asarray(plan.perm).tolist()):
+            if not searched[i, j]:
+                out.append(dict(constraint="assignment", uav=i, target=int(j), value=0.0,
+                                limit=1.0, reason="pair not searched (not among the UAV's "
+                                "planner.pair_candidates): its route is a placeholder"))
     # The scale of every pair's route, as `check_pairs` judged the pairs: same slack, same verdict.
     scale = plan_scale(scenario.terrain, plan.pairs.trajectory, plan.pairs.control_points)
     air = scenario.airspace

@@ -272,7 +272,8 @@ def _summary(doc: dict, out, wall: float) -> None:
               f"largest turn {r['max_heading_change_deg']:.3g} deg")
     for v in doc["violations"]:
         print(f"  VIOLATION {v['constraint']}: uav {v['uav']}, target {v['target']}: "
-              f"value {v['value']:.6g}, limit {v['limit']:.6g}")
+              f"value {v['value']:.6g}, limit {v['limit']:.6g}"
+              + (f" ({v['reason']})" if v.get("reason") else ""))
     t = doc["timing"]
     print(f"  time: compile {t['compile_s']:.1f} s, run {t['run_s']:.2f} s, wall {wall:.1f} s")
     print(f"  wrote {out}/")

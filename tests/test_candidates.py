@@ -22,6 +22,7 @@ import pytest
 from test_cli import TINY
 
 from fdsjax import PairsProblem, Scenario, ScenarioError, plan, plan_document, solve_pairs
+from fdsjax._plan import plan_violations
 from fdsjax._candidates import AUTO_ALL_UP_TO, AUTO_K, candidate_pairs, candidates_per_uav
 from fdsjax._contract import check_plan_document
 from fdsjax._pairs import check_pairs
@@ -208,6 +209,15 @@ def test_pairs_not_searched_are_never_feasible_nor_chosen():
     # The contract refuses a pair feasible but not searched.
     d["pairs"]["feasible"][0][1] = True
     assert any("not searched" in e for e in check_plan_document(d))
+    # A plan that flies a pair not searched is infeasible, whatever its placeholder's route
+    # checks say (its UAV takes no part in separation): an "assignment" violation.
+    off = jnp.asarray([[False, False], [False, True]])
+    forged = eqx.tree_at(lambda q: (q.pairs.searched, q.pairs.feasible), r,
+                         (off, p.feasible & off))
+    v = [x for x in plan_violations(forged, s) if x["constraint"] == "assignment"]
+    assert [(x["uav"], x["target"]) for x in v] == [(0, 0)]
+    dd = json.loads(json.dumps(plan_document(forged, s)))
+    assert not dd["feasible"] and check_plan_document(dd) == []
 
 
 SHARD_SNIPPET = """
