@@ -19,6 +19,8 @@
 from __future__ import annotations
 
 import math
+import os
+import threading
 import time
 from typing import Callable
 
@@ -133,6 +135,15 @@ def _routes(searched) -> np.ndarray | None:
     return np.sort(order, axis=1).astype(np.int32)
 
 
+# On the host's arrays: one program each instead of one per operation (the same values).
+_arclen_jit = jax.jit(_arclen)
+
+
+@jax.jit
+def _history_sum(history):
+    return jnp.sum(history.reshape(-1, history.shape[-1]), axis=0)
+
+
 def assign_problem(scenario, pairs: PairsSolution, *, n_time: int = 128) -> AssignProblem:
     """The `AssignProblem` of a scenario's pair solutions (with candidate pairs, each UAV's
     ``routes`` are the pairs it searched: a placeholder takes no part in separation)."""
@@ -142,7 +153,7 @@ def assign_problem(scenario, pairs: PairsSolution, *, n_time: int = 128) -> Assi
         length=pairs.length,
         path_ok=pairs.feasible,
         traj=pairs.trajectory,
-        arclen=_arclen(pairs.trajectory),
+        arclen=_arclen_jit(pairs.trajectory),
         vmin=[u.speed[0] for u in scenario.uavs],
         vmax=[u.speed[1] for u in scenario.uavs],
         wmin=[u.wait[0] for u in scenario.uavs],
@@ -250,21 +261,135 @@ def _keep_where(keep, new, old):
     return jax.tree_util.tree_map(pick, new, old)
 
 
-def _polish_stage(scenario, problem, pairs, steps):
+def _signature(args, kwargs):
+    """What a compiled stage is specialised on: the pytree structure, its static leaves and
+    every array's shape, dtype and weak type (`compile_stage`'s key, less the code)."""
+    dyn, static = eqx.partition((args, kwargs), eqx.is_array)
+    leaves, tree = jax.tree_util.tree_flatten(dyn)
+    return (tree, [(tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False)))
+                   for x in leaves], jax.tree_util.tree_flatten(static))
+
+
+def _same(a, b) -> bool:
+    try:
+        return bool(a == b)
+    except Exception:  # noqa: BLE001  (a static leaf without a plain equality: not the same)
+        return False
+
+
+def _stand_in(shapes):
+    """Zero arrays (numpy: no device program) of the shapes of `jax.eval_shape`'s output."""
+    def zero(x):
+        if getattr(x, "weak_type", False) or jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            raise TypeError("no stand-in for a weakly typed or key array")
+        return np.zeros(x.shape, x.dtype)
+
+    return jax.tree_util.tree_map(zero, shapes,
+                                  is_leaf=lambda x: isinstance(x, jax.ShapeDtypeStruct))
+
+
+class _Ahead:
+    """Stages compiled in a background thread while the pair stage compiles and runs.
+
+    XLA's compilation releases the GIL, so the later stages' compilation overlaps the pair
+    stage's (on a machine with more cores than one compilation keeps busy) and its tracing.
+    The polish's and the checks' inputs have the shapes of `solve_pairs`' output, known
+    before the pair search runs (`jax.eval_shape`, whose trace the pair stage's own lowering
+    then reuses), so `plan()` compiles them on zero arrays of those shapes (`_stand_in`):
+    the same program `compile_stage` builds from the real inputs. A background program is
+    used only for the same function and inputs of the same signature (`_signature`:
+    structure, static leaves, shapes, dtypes); otherwise, or if anything failed in the
+    thread, the stage is compiled when it is needed, as before. So results never depend on
+    it. ``FDSJAX_COMPILE_AHEAD=0`` turns it off.
+    """
+
+    def __init__(self, jobs):
+        # jobs: [(name, build)], build() -> (fn, args, kwargs), called in the thread.
+        self._done: dict = {}
+        #: Seconds each stage took to compile in the background, for those used.
+        self.seconds: dict[str, float] = {}
+        self._events = {name: threading.Event() for name, _ in jobs}
+        self._thread = threading.Thread(target=self._work, args=(jobs,), daemon=True,
+                                        name="fdsjax-compile-ahead")
+        self._thread.start()
+
+    def _work(self, jobs):
+        for name, build in jobs:
+            try:
+                fn, args, kwargs = build()
+                t0 = time.perf_counter()
+                run = compile_stage(fn, *args, **kwargs)
+                self._done[name] = (fn, _signature(args, kwargs), run, time.perf_counter() - t0)
+            except Exception:  # noqa: BLE001  the stage is then compiled when it is needed
+                pass
+            finally:
+                self._events[name].set()
+
+    @staticmethod
+    def get(ahead, name, fn, args, kwargs):
+        """`compile_stage(fn, *args, **kwargs)`, or the background program of stage `name`
+        where it was built from the same `fn` and inputs of the same signature. The caller
+        times it (the wait for the background compilation is compile time)."""
+        if ahead is not None and name in ahead._events:
+            ahead._events[name].wait()
+            got = ahead._done.pop(name, None)
+            if got is not None and got[0] is fn and _same(got[1], _signature(args, kwargs)):
+                ahead.seconds[name] = got[3]
+                return got[2]
+        return compile_stage(fn, *args, **kwargs)
+
+    @staticmethod
+    def start(scenario, problem, searched, solver, key, generations, polish_steps):
+        """The `_Ahead` of `plan()`'s polish (unless `polish_steps` is None) and check
+        stages, or None (``FDSJAX_COMPILE_AHEAD=0``, or the pair stage's shapes failed)."""
+        if os.environ.get("FDSJAX_COMPILE_AHEAD", "").strip().lower() in ("0", "false", "no",
+                                                                           "off"):
+            return None
+        try:
+            shapes = jax.eval_shape(
+                lambda pr, so, k: solve_pairs(pr, so, key=k, generations=generations),
+                searched, solver, key)
+        except Exception:  # noqa: BLE001  (the stages are then compiled when needed)
+            return None
+        box = {}
+
+        def pairs():
+            if "pairs" not in box:
+                box["pairs"] = _stand_in(shapes)
+            return box["pairs"]
+
+        def checks():
+            stand = pairs()
+            return _check, (assign_problem(scenario, stand, n_time=_CHECK_TIMES), stand,
+                            np.zeros(stand.length.shape[0], np.int32), scenario.threats()), {}
+
+        jobs = [("checks", checks)]
+        if polish_steps is not None:
+            jobs.insert(0, ("polish", lambda: (polish_pairs, (problem, pairs()),
+                                               _polish_kwargs(scenario, polish_steps))))
+        return _Ahead(jobs)
+
+
+def _polish_kwargs(scenario, steps):
+    airspace = getattr(scenario, "airspace", None)
+    return dict(steps=steps, max_agl=jnp.float32(getattr(airspace, "max_agl", math.inf)),
+                ceiling=jnp.float32(getattr(airspace, "ceiling", math.inf)))
+
+
+def _polish_stage(scenario, problem, pairs, steps, ahead=None):
     """Gradient polish of every pair, then the exact float64 clearance as the last gate.
 
     A polished route the JAX checks accepted still goes back to the DE's where its exact
     lowest clearance between samples (`route_clearances`) is below
     ``min(min_clearance, the DE route's exact clearance)`` (never worse) by more than the
-    contract's slack. Returns (pairs, PolishInfo with ``accepted`` final, compile_s, run_s).
+    contract's slack. `ahead`: the `_Ahead` compiling it in the background, if any.
+    Returns (pairs, PolishInfo with ``accepted`` final, compile_s, run_s).
     """
-    airspace = getattr(scenario, "airspace", None)
-    max_agl = jnp.float32(getattr(airspace, "max_agl", math.inf))
-    ceiling = jnp.float32(getattr(airspace, "ceiling", math.inf))
+    kw = _polish_kwargs(scenario, steps)
     t0 = time.perf_counter()
-    run = compile_stage(polish_pairs, problem, pairs, steps=steps, max_agl=max_agl, ceiling=ceiling)
+    run = _Ahead.get(ahead, "polish", polish_pairs, (problem, pairs), kw)
     t1 = time.perf_counter()
-    new, info = run(problem, pairs, steps=steps, max_agl=max_agl, ceiling=ceiling)
+    new, info = run(problem, pairs, **kw)
     acc = np.asarray(info.accepted)
     if acc.any():
         terrain = scenario.terrain
@@ -283,6 +408,12 @@ def _polish_stage(scenario, problem, pairs, steps):
     jax.block_until_ready(merged.length)
     t2 = time.perf_counter()
     return merged, eqx.tree_at(lambda i: i.accepted, info, keep_j), t1 - t0, t2 - t1
+
+
+def _behind(ahead, name) -> str:
+    # The progress line's note on a stage compiled in the background (`_Ahead`).
+    sec = None if ahead is None else ahead.seconds.get(name)
+    return "" if sec is None else f" (waited; compiled in {sec:.1f} s beside the stages before)"
 
 
 def _say(progress, msg):
@@ -322,7 +453,11 @@ def plan(
         timing: if a dict is given, ``compile_s`` and ``run_s`` are stored in it, and
             ``stages``: each stage's ``{"compile_s", "run_s"}`` (``pairs``, ``polish`` when
             it runs, ``check_pairs``, ``assignment`` (the compiled stage), ``assignment_host``
-            (building the assignment problem and its seed), ``checks``).
+            (building the assignment problem and its seed), ``checks``). The polish and
+            check stages compile in a background thread while the pair stage compiles and
+            runs (`_Ahead`; ``FDSJAX_COMPILE_AHEAD=0`` turns that off): their ``compile_s``
+            is then the time `plan()` still waited for them, and ``compile_ahead_s`` the
+            compilation's own time.
         polish: run the gradient polish on every pair after the DE (`fdsjax.polish`; a
             polished route replaces the DE's only where it passes the checks, the exact
             float64 terrain clearance included, and is shorter). Default
@@ -365,7 +500,11 @@ def plan(
                     f"mission points per UAV)")
                    + f", population {solver.population}, {gens} generations"
                    + (f", split over {mesh.devices.size} devices" if mesh is not None else ""))
+    do_polish = p.gradient_polish if polish is None else polish
     t0 = time.perf_counter()
+    # The polish and check stages compile in the background meanwhile (`_Ahead`).
+    ahead = _Ahead.start(scenario, problem, searched, solver, k_pairs, gens,
+                         p.polish_steps if do_polish else None)
     compiled = compile_stage(solve_pairs, searched, solver, key=k_pairs, generations=gens)
     t1 = time.perf_counter()
     pairs = compiled(searched, solver, key=k_pairs, generations=gens)
@@ -379,9 +518,9 @@ def plan(
     _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s"
                    + (f"; {grown} pair paths from a grown domain" if grown else ""))
     polish_info = None
-    if p.gradient_polish if polish is None else polish:
-        t0 = time.perf_counter()
-        pairs, polish_info, c_s, r_s = _polish_stage(scenario, problem, pairs, p.polish_steps)
+    if do_polish:
+        pairs, polish_info, c_s, r_s = _polish_stage(scenario, problem, pairs, p.polish_steps,
+                                                     ahead)
         took("polish", c_s, r_s)
         info = polish_info
         acc = np.asarray(info.accepted)
@@ -392,7 +531,8 @@ def plan(
                        f"{acc.size if kc is None else f'{n * kc} searched'} pair routes replaced "
                        f"(shorter, or feasible where the DE's "
                        f"was not), total pair length {before:.6g} -> "
-                       f"{after:.6g}; compiled in {c_s:.1f} s, ran in {r_s:.2f} s")
+                       f"{after:.6g}; compiled in {c_s:.1f} s{_behind(ahead, 'polish')}, "
+                       f"ran in {r_s:.2f} s")
 
     # Pair feasibility is the final route check itself, run on every pair.
     t0 = time.perf_counter()
@@ -453,15 +593,18 @@ def plan(
     check_problem = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
     t_host = time.perf_counter() - t0
     t0 = time.perf_counter()
-    check = compile_stage(_check, check_problem, pairs, perm, threats)
+    check = _Ahead.get(ahead, "checks", _check, (check_problem, pairs, perm, threats), {})
     t1 = time.perf_counter()
     result, traj, t, ctrl, length, rd, nd, zmax = check(check_problem, pairs, perm, threats)
     clear = jnp.asarray(route_clearances(np.asarray(traj), scenario.terrain))
     turn = jnp.asarray(route_turns_deg(np.asarray(ctrl)))
     t2 = time.perf_counter()
     took("checks", t1 - t0, t2 - t1 + t_host)
-    _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1 + t_host:.2f} s")
-    hist_pairs = jnp.sum(pairs.history.reshape(-1, pairs.history.shape[-1]), axis=0)
+    _say(progress, f"      compiled in {t1 - t0:.1f} s{_behind(ahead, 'checks')}, ran in "
+                   f"{t2 - t1 + t_host:.2f} s")
+    for name, sec in ({} if ahead is None else ahead.seconds).items():
+        stages[name]["compile_ahead_s"] = sec
+    hist_pairs = _history_sum(pairs.history)
     if timing is not None:
         timing["compile_s"] = sum(st["compile_s"] for st in stages.values())
         timing["run_s"] = sum(st["run_s"] for st in stages.values())
@@ -571,8 +714,14 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
     wait = np.asarray(a.wait)
     threats = scenario.threats()
     scale = plan_scale(scenario.terrain, plan.trajectory, plan.control_points)
+    # Host copies, indexed per route below (indexing a device array compiles a slice program
+    # for every shape; the values are the same).
+    trajs, ctrls, times = (np.asarray(x) for x in (plan.trajectory, plan.control_points,
+                                                   plan.time_h))
+    lengths, clears, turns = (np.asarray(x) for x in (plan.length, plan.min_clearance,
+                                                      plan.max_turn_deg))
     for i in range(scenario.n_uavs):
-        traj = np.asarray(plan.trajectory[i], np.float64)
+        traj = np.asarray(trajs[i], np.float64)
         # The mission's waypoints: trajectory samples whose straight legs keep every limit.
         samples = choose_waypoints(traj, scenario, scale=scale, threats=threats)
         legs = leg_report(np.concatenate([traj[:1], traj[samples]]), scenario, threats)
@@ -588,14 +737,14 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
             dict(
                 uav=i,
                 target=int(perm[i]),
-                control_points=_lst(plan.control_points[i]),
-                trajectory=_lst(plan.trajectory[i]),
-                time_h=_lst(plan.time_h[i]),
-                length=_f(plan.length[i]),
+                control_points=_lst(ctrls[i]),
+                trajectory=_lst(trajs[i]),
+                time_h=_lst(times[i]),
+                length=_f(lengths[i]),
                 speed=float(speed[i]),
                 wait_h=float(wait[i]),
-                min_terrain_clearance=_f(plan.min_clearance[i]),
-                max_heading_change_deg=_f(plan.max_turn_deg[i]),
+                min_terrain_clearance=_f(clears[i]),
+                max_heading_change_deg=_f(turns[i]),
                 mission=mission,
             )
         )

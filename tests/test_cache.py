@@ -111,3 +111,62 @@ def test_stage_cache_skips_tracing_on_a_second_run(tmp_path):
     second = run()
     assert second["same"] and second["n"] == 5 and second["k"] == 2
     assert second["traced"] == 0  # read from the stage cache: never traced
+
+
+def test_compile_ahead_is_used_and_gives_the_same_plan(monkeypatch):
+    """`plan()` compiles the polish and check stages in the background (`_plan._Ahead`) and
+    uses those programs (``compile_ahead_s`` in their timing), with the same plan as
+    compiling each stage when it is needed (``FDSJAX_COMPILE_AHEAD=0``)."""
+    import tomllib
+
+    from test_cli import TINY
+
+    from fdsjax import Scenario, plan, plan_document
+
+    scen = Scenario.from_dict(tomllib.loads(TINY.format(range0=500)))
+    assert scen.planner.gradient_polish
+    timing: dict = {}
+    ahead = plan_document(plan(scen, timing=timing), scen)
+    assert {k for k, v in timing["stages"].items() if "compile_ahead_s" in v} == {"polish",
+                                                                                  "checks"}
+    monkeypatch.setenv("FDSJAX_COMPILE_AHEAD", "0")
+    timing = {}
+    now = plan_document(plan(scen, timing=timing), scen)
+    assert not any("compile_ahead_s" in v for v in timing["stages"].values())
+    ahead.pop("timing"), now.pop("timing")
+    assert ahead == now
+
+
+def test_compile_ahead_falls_back_on_other_inputs():
+    """A background program is used only for the function and input signature it was
+    compiled for; anything else (other shapes, other static values, a failed build) is
+    compiled when asked, with its own result."""
+    import equinox as eqx
+    import numpy as np
+
+    from fdsjax._plan import _Ahead
+
+    @eqx.filter_jit
+    def f(x, k: int):
+        return x * k
+
+    def boom():
+        raise RuntimeError("no stand-in")
+
+    ahead = _Ahead([("f", lambda: (f, (np.zeros(3, np.float32), 2), {})), ("g", boom)])
+    # Other shape: compiled anew (and the right result).
+    assert np.asarray(_Ahead.get(ahead, "f", f, (np.ones(4, np.float32), 2), {})(
+        np.ones(4, np.float32), 2)).tolist() == [2.0] * 4
+    assert "f" not in ahead.seconds
+    ahead = _Ahead([("f", lambda: (f, (np.zeros(3, np.float32), 2), {}))])
+    # Another static value: compiled anew.
+    assert np.asarray(_Ahead.get(ahead, "f", f, (np.ones(3, np.float32), 3), {})(
+        np.ones(3, np.float32), 3)).tolist() == [3.0] * 3
+    assert "f" not in ahead.seconds
+    ahead = _Ahead([("f", lambda: (f, (np.zeros(3, np.float32), 2), {})), ("g", boom)])
+    x = np.arange(3, dtype=np.float32)
+    assert np.asarray(_Ahead.get(ahead, "f", f, (x, 2), {})(x, 2)).tolist() == [0.0, 2.0, 4.0]
+    assert "f" in ahead.seconds  # the same signature: the background program
+    assert np.asarray(_Ahead.get(ahead, "g", f, (x, 2), {})(x, 2)).tolist() == [0.0, 2.0, 4.0]
+    assert "g" not in ahead.seconds
+    assert _Ahead.get(None, "f", f, (x, 2), {})(x, 2).shape == (3,)
