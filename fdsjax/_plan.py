@@ -293,7 +293,8 @@ class _Ahead:
 
     XLA's compilation releases the GIL, so the later stages' compilation overlaps the pair
     stage's (on a machine with more cores than one compilation keeps busy) and its tracing.
-    The polish's and the checks' inputs have the shapes of `solve_pairs`' output, known
+    The polish's, the assignment's and the checks' inputs have the shapes of `solve_pairs`'
+    output (the pairs searched: the candidates), known
     before the pair search runs (`jax.eval_shape`, whose trace the pair stage's own lowering
     then reuses), so `plan()` compiles them on zero arrays of those shapes (`_stand_in`):
     the same program `compile_stage` builds from the real inputs. A background program is
@@ -339,9 +340,11 @@ class _Ahead:
         return compile_stage(fn, *args, **kwargs)
 
     @staticmethod
-    def start(scenario, problem, searched, solver, key, generations, polish_steps):
-        """The `_Ahead` of `plan()`'s polish (unless `polish_steps` is None) and check
-        stages, or None (``FDSJAX_COMPILE_AHEAD=0``, or the pair stage's shapes failed)."""
+    def start(scenario, problem, searched, solver, key, generations, polish_steps,
+              assignment=None):
+        """The `_Ahead` of `plan()`'s polish (unless `polish_steps` is None), assignment
+        (`assignment`: its arguments after the `AssignProblem`, or None) and check stages,
+        or None (``FDSJAX_COMPILE_AHEAD=0``, or the pair stage's shapes failed)."""
         if os.environ.get("FDSJAX_COMPILE_AHEAD", "").strip().lower() in ("0", "false", "no",
                                                                            "off"):
             return None
@@ -355,7 +358,17 @@ class _Ahead:
 
         def pairs():
             if "pairs" not in box:
-                box["pairs"] = _stand_in(shapes)
+                stand = _stand_in(shapes)
+                if stand.searched is not None:
+                    # The pairs searched: every pair, or the candidates (`solve_pairs`); the
+                    # assignment's `routes` take their shape from them.
+                    mask = np.ones(stand.searched.shape, bool)
+                    if problem.candidates is not None:
+                        cand = np.asarray(problem.candidates)
+                        mask[:] = False
+                        mask[np.arange(cand.shape[0])[:, None], cand] = True
+                    stand = eqx.tree_at(lambda q: q.searched, stand, mask)
+                box["pairs"] = stand
             return box["pairs"]
 
         def checks():
@@ -364,6 +377,9 @@ class _Ahead:
                             np.zeros(stand.length.shape[0], np.int32), scenario.threats()), {}
 
         jobs = [("checks", checks)]
+        if assignment is not None:
+            jobs.insert(0, ("assignment", lambda: (
+                _assign_stage, (assign_problem(scenario, pairs()),) + tuple(assignment), {})))
         if polish_steps is not None:
             jobs.insert(0, ("polish", lambda: (polish_pairs, (problem, pairs()),
                                                _polish_kwargs(scenario, polish_steps))))
@@ -453,8 +469,8 @@ def plan(
         timing: if a dict is given, ``compile_s`` and ``run_s`` are stored in it, and
             ``stages``: each stage's ``{"compile_s", "run_s"}`` (``pairs``, ``polish`` when
             it runs, ``check_pairs``, ``assignment`` (the compiled stage), ``assignment_host``
-            (building the assignment problem and its seed), ``checks``). The polish and
-            check stages compile in a background thread while the pair stage compiles and
+            (building the assignment problem and its seed), ``checks``). The polish,
+            assignment and check stages compile in a background thread while the pair stage compiles and
             runs (`_Ahead`; ``FDSJAX_COMPILE_AHEAD=0`` turns that off): their ``compile_s``
             is then the time `plan()` still waited for them, and ``compile_ahead_s`` the
             compilation's own time.
@@ -503,8 +519,12 @@ def plan(
     do_polish = p.gradient_polish if polish is None else polish
     t0 = time.perf_counter()
     # The polish and check stages compile in the background meanwhile (`_Ahead`).
+    use_exact = bool(exact and n > 1)
+    # The assignment stage's arguments after its problem (the seed: a permutation).
+    assign_args = (assignment_solver, k_assign, agens, p.polish, np.zeros(n, np.int32),
+                   use_exact, bool(all_methods))
     ahead = _Ahead.start(scenario, problem, searched, solver, k_pairs, gens,
-                         p.polish_steps if do_polish else None)
+                         p.polish_steps if do_polish else None, assign_args)
     compiled = compile_stage(solve_pairs, searched, solver, key=k_pairs, generations=gens)
     t1 = time.perf_counter()
     pairs = compiled(searched, solver, key=k_pairs, generations=gens)
@@ -549,7 +569,6 @@ def plan(
     aprob = assign_problem(scenario, pairs)
     seeded = assignment_seed(aprob)
     took("assignment_host", 0.0, time.perf_counter() - t0)
-    use_exact = bool(exact and n > 1)
     heuristics = not (use_exact and p.polish and not all_methods)
     _say(progress, "[2/3] assignment: " + (
                    f"optimal pair-cost assignment (scipy LSA) as seed, local search, seeded "
@@ -565,8 +584,9 @@ def plan(
     # Compiled ahead of time, so compilation and run are timed apart.
     seed = jnp.asarray(seeded["perm"])
     t0 = time.perf_counter()
-    stage = compile_stage(_assign_stage, aprob, assignment_solver, k_assign, agens, p.polish,
-                          seed, use_exact, bool(all_methods))
+    stage = _Ahead.get(ahead, "assignment", _assign_stage,
+                       (aprob, assignment_solver, k_assign, agens, p.polish, seed, use_exact,
+                        bool(all_methods)), {})
     t1 = time.perf_counter()
     perm, best_i, methods, ahist = stage(aprob, assignment_solver, k_assign, agens, p.polish,
                                          seed, use_exact, bool(all_methods))
@@ -578,7 +598,8 @@ def plan(
     best = methods.get("exact")
     summary = ", ".join(f"{m} {float(methods[m].total):.6g}" for m in names)
     _say(progress, f"      {summary}; chosen: {chosen}; lower bound {seeded['lower_bound']:.6g}: "
-                   f"compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s")
+                   f"compiled in {t1 - t0:.1f} s{_behind(ahead, 'assignment')}, "
+                   f"ran in {t2 - t1:.2f} s")
     assignment_info = {
         "chosen": chosen,
         "methods": {m: methods[m] for m in names},

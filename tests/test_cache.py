@@ -114,8 +114,8 @@ def test_stage_cache_skips_tracing_on_a_second_run(tmp_path):
 
 
 def test_compile_ahead_is_used_and_gives_the_same_plan(monkeypatch):
-    """`plan()` compiles the polish and check stages in the background (`_plan._Ahead`) and
-    uses those programs (``compile_ahead_s`` in their timing), with the same plan as
+    """`plan()` compiles the polish, assignment and check stages in the background
+    (`_plan._Ahead`) and uses those programs (``compile_ahead_s`` in their timing), with the same plan as
     compiling each stage when it is needed (``FDSJAX_COMPILE_AHEAD=0``)."""
     import tomllib
 
@@ -127,8 +127,8 @@ def test_compile_ahead_is_used_and_gives_the_same_plan(monkeypatch):
     assert scen.planner.gradient_polish
     timing: dict = {}
     ahead = plan_document(plan(scen, timing=timing), scen)
-    assert {k for k, v in timing["stages"].items() if "compile_ahead_s" in v} == {"polish",
-                                                                                  "checks"}
+    assert ({k for k, v in timing["stages"].items() if "compile_ahead_s" in v}
+            == {"polish", "assignment", "checks"})
     monkeypatch.setenv("FDSJAX_COMPILE_AHEAD", "0")
     timing = {}
     now = plan_document(plan(scen, timing=timing), scen)
