@@ -23,7 +23,7 @@ import os
 import pickle
 from pathlib import Path
 
-__all__ = ["cache_dir", "cache_disabled", "compile_stage", "enable_compile_cache"]
+__all__ = ["cache_dir", "cache_disabled", "compile_stage", "enable_compile_cache", "stage_shapes"]
 
 _FALSE = ("", "0", "false", "no", "off")
 # Where compile_stage keeps lowered programs; None: the cache is off (plain lower + compile).
@@ -107,6 +107,74 @@ def _is_key(x) -> bool:
     return jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
+def _stage_key(fn, args, kwargs):
+    """The stage cache's entry for ``fn(*args, **kwargs)``: (path, input tree, static part,
+    which leaves are PRNG keys, their implementations, the flat array inputs); None where
+    the key would not be stable (an object without a stable repr)."""
+    import equinox as eqx
+    import jax
+    import jax.random as jr
+
+    dyn, static = eqx.partition((args, kwargs), eqx.is_array)
+    leaves, in_tree = jax.tree_util.tree_flatten(dyn)
+    keys = [_is_key(x) for x in leaves]
+    impls = [jr.key_impl(x) if k else None for x, k in zip(leaves, keys)]
+    flat_in = [jr.key_data(x) if k else x for x, k in zip(leaves, keys)]
+    name = f"{getattr(fn, '__module__', '')}.{getattr(fn, '__qualname__', repr(fn))}"
+    key_src = repr((
+        _code_version(), name, jax.default_backend(), jax.config.jax_enable_x64, str(in_tree),
+        [(tuple(x.shape), str(x.dtype)) for x in flat_in], [str(i) for i in impls],
+        jax.tree_util.tree_flatten(static),
+    ))
+    if " at 0x" in key_src:
+        return None
+    digest = hashlib.sha256(key_src.encode()).hexdigest()[:32]
+    return _STAGES / f"{digest}.jaxexport", in_tree, static, keys, impls, flat_in
+
+
+#: Stage entries read in this process (path -> (exported, skeleton)), so reading the output
+#: shapes of a stage (`stage_shapes`) and then compiling it reads its file once.
+_READ: dict = {}
+
+
+def _load(path):
+    # (exported, skeleton) of a stage cache entry, or (None, None) where there is none or it
+    # is damaged or foreign (then rebuilt).
+    if path in _READ:
+        return _READ[path]
+    if not path.exists():
+        return None, None
+    try:
+        from jax import export
+
+        blob, skeleton = pickle.loads(path.read_bytes())
+        got = export.deserialize(blob), skeleton
+    except Exception:  # noqa: BLE001
+        return None, None
+    _READ[path] = got
+    return got
+
+
+def stage_shapes(fn, *args, **kwargs):
+    """The output of ``fn(*args, **kwargs)`` with every array a ``jax.ShapeDtypeStruct``,
+    read from the stage cache without tracing ``fn``; None where the cache is off or holds
+    no entry for these arguments (then ``jax.eval_shape`` tells, by tracing)."""
+    if _STAGES is None:
+        return None
+    import jax
+
+    got = _stage_key(fn, args, kwargs)
+    if got is None:
+        return None
+    exported, skeleton = _load(got[0])
+    if exported is None:
+        return None
+    avals = exported.out_avals
+    return jax.tree_util.tree_map(
+        lambda s: jax.ShapeDtypeStruct(avals[s.i].shape, avals[s.i].dtype)
+        if isinstance(s, _Slot) else s, skeleton, is_leaf=lambda x: isinstance(x, _Slot))
+
+
 def compile_stage(fn, *args, **kwargs):
     """``fn.lower(*args, **kwargs).compile()`` for an ``eqx.filter_jit`` function, through the
     stage cache when :func:`enable_compile_cache` turned it on.
@@ -124,33 +192,16 @@ def compile_stage(fn, *args, **kwargs):
     import jax.random as jr
     from jax import export
 
-    dyn, static = eqx.partition((args, kwargs), eqx.is_array)
-    leaves, in_tree = jax.tree_util.tree_flatten(dyn)
-    keys = [_is_key(x) for x in leaves]
-    impls = [jr.key_impl(x) if k else None for x, k in zip(leaves, keys)]
-    flat_in = [jr.key_data(x) if k else x for x, k in zip(leaves, keys)]
-    name = f"{getattr(fn, '__module__', '')}.{getattr(fn, '__qualname__', repr(fn))}"
-    key_src = repr((
-        _code_version(), name, jax.default_backend(), jax.config.jax_enable_x64, str(in_tree),
-        [(tuple(x.shape), str(x.dtype)) for x in flat_in], [str(i) for i in impls],
-        jax.tree_util.tree_flatten(static),
-    ))
-    if " at 0x" in key_src:  # an object without a stable repr (a function): no stable key
+    got = _stage_key(fn, args, kwargs)
+    if got is None:  # an object without a stable repr (a function): no stable key
         return fn.lower(*args, **kwargs).compile()
-    digest = hashlib.sha256(key_src.encode()).hexdigest()[:32]
-    path = _STAGES / f"{digest}.jaxexport"
+    path, in_tree, static, keys, impls, flat_in = got
 
     def unflat(xs):
         xs = [jr.wrap_key_data(x, impl=i) if k else x for x, k, i in zip(xs, keys, impls)]
         return eqx.combine(jax.tree_util.tree_unflatten(in_tree, xs), static)
 
-    exported = skeleton = None
-    if path.exists():
-        try:
-            blob, skeleton = pickle.loads(path.read_bytes())
-            exported = export.deserialize(blob)
-        except Exception:  # noqa: BLE001  a damaged or foreign entry: rebuild it
-            exported = None
+    exported, skeleton = _load(path)
     if exported is None:
         box = {}
 
@@ -170,6 +221,7 @@ def compile_stage(fn, *args, **kwargs):
             skeleton = box["skeleton"]
             blob = pickle.dumps((exported.serialize(), skeleton))
         except Exception as e:  # noqa: BLE001  not exportable: compile it the usual way
+            name = f"{getattr(fn, '__module__', '')}.{getattr(fn, '__qualname__', repr(fn))}"
             STAGE_ERRORS[name] = f"{type(e).__name__}: {e}"
             return fn.lower(*args, **kwargs).compile()
         try:

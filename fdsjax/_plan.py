@@ -31,7 +31,7 @@ import jax.random as jr
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._cache import compile_stage
+from ._cache import compile_stage, stage_shapes
 from ._xla import filter_jit
 from ._assign import (
     _DIRECT_MAX,
@@ -321,7 +321,7 @@ class _Ahead:
                 t0 = time.perf_counter()
                 run = compile_stage(fn, *args, **kwargs)
                 self._done[name] = (fn, _signature(args, kwargs), run, time.perf_counter() - t0)
-            except Exception:  # noqa: BLE001  the stage is then compiled when it is needed
+            except Exception:  # noqa: BLE001, S110  the stage is compiled when it is needed
                 pass
             finally:
                 self._events[name].set()
@@ -349,9 +349,12 @@ class _Ahead:
                                                                            "off"):
             return None
         try:
-            shapes = jax.eval_shape(
-                lambda pr, so, k: solve_pairs(pr, so, key=k, generations=generations),
-                searched, solver, key)
+            # From the stage cache where it holds the pair stage (no trace), else by tracing.
+            shapes = stage_shapes(solve_pairs, searched, solver, key=key, generations=generations)
+            if shapes is None:
+                shapes = jax.eval_shape(
+                    lambda pr, so, k: solve_pairs(pr, so, key=k, generations=generations),
+                    searched, solver, key)
         except Exception:  # noqa: BLE001  (the stages are then compiled when needed)
             return None
         box = {}
@@ -388,8 +391,8 @@ class _Ahead:
 
 def _polish_kwargs(scenario, steps):
     airspace = getattr(scenario, "airspace", None)
-    return dict(steps=steps, max_agl=jnp.float32(getattr(airspace, "max_agl", math.inf)),
-                ceiling=jnp.float32(getattr(airspace, "ceiling", math.inf)))
+    return {"steps": steps, "max_agl": jnp.float32(getattr(airspace, "max_agl", math.inf)),
+            "ceiling": jnp.float32(getattr(airspace, "ceiling", math.inf))}
 
 
 def _polish_stage(scenario, problem, pairs, steps, ahead=None):

@@ -67,7 +67,7 @@ def test_no_cache_flag_parses():
 STAGE_SNIPPET = """
 import json, sys
 import equinox as eqx, jax, jax.numpy as jnp, jax.random as jr
-from fdsjax._cache import STAGE_ERRORS, compile_stage, enable_compile_cache
+from fdsjax._cache import STAGE_ERRORS, compile_stage, enable_compile_cache, stage_shapes
 enable_compile_cache()
 traced = []
 
@@ -82,12 +82,17 @@ def f(m, key, n: int, flag: bool):
     return {"x": x if flag else -x, "n": n, "m": M(x.sum(), m.k)}
 
 args = (M(jnp.arange(3.0), 2), jr.key(0), 5, True)
+shapes = stage_shapes(f, *args)  # None before the entry exists; no trace either way
 c = compile_stage(f, *args)
 out = c(*args)
 n_traced = len(traced)
 ref = f(*args)
+got = stage_shapes(f, *args)
+want = eqx.filter_eval_shape(f, *args)  # by tracing, as plan() does without the entry
 print(json.dumps({"traced": n_traced, "errors": STAGE_ERRORS, "n": out["n"], "k": out["m"].k,
-                  "same": bool((out["x"] == ref["x"]).all() and out["m"].a == ref["m"].a)}))
+                  "same": bool((out["x"] == ref["x"]).all() and out["m"].a == ref["m"].a),
+                  "shapes_before": None if shapes is None else str(shapes),
+                  "shapes": str(got) == str(want) and got["n"] == 5 and got["m"].k == 2}))
 """
 
 
@@ -106,11 +111,13 @@ def test_stage_cache_skips_tracing_on_a_second_run(tmp_path):
     first = run()
     assert first["errors"] == {} and first["same"] and first["n"] == 5 and first["k"] == 2
     assert first["traced"] == 1  # traced to export it
+    assert first["shapes_before"] is None and first["shapes"]  # stage_shapes: from the entry
     stages = list((tmp_path / "xdg" / "fdsjax" / "jax" / "stages").iterdir())
     assert len(stages) == 1
     second = run()
     assert second["same"] and second["n"] == 5 and second["k"] == 2
     assert second["traced"] == 0  # read from the stage cache: never traced
+    assert second["shapes_before"] is not None and second["shapes"]
 
 
 def test_compile_ahead_is_used_and_gives_the_same_plan(monkeypatch):
