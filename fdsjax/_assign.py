@@ -120,6 +120,19 @@ def _concrete(x) -> np.ndarray | None:
         return None
 
 
+def _batched_map(f, xs, batch_size: int):
+    """``jax.lax.map(f, xs, batch_size=batch_size)`` with one traced copy of ``f``: where the
+    batches do not divide ``xs`` ([K, ...]), ``lax.map`` traces ``f`` again for the remainder;
+    here ``xs`` is padded with copies of its first row to whole batches instead, and the
+    padding's results dropped (each row's result is its own: the same values)."""
+    k = xs.shape[0]
+    pad = -k % batch_size
+    if k <= batch_size or pad == 0:
+        return jax.lax.map(f, xs, batch_size=batch_size)
+    xp = jnp.concatenate([xs, jnp.broadcast_to(xs[:1], (pad,) + xs.shape[1:])])
+    return jax.tree_util.tree_map(lambda y: y[:k], jax.lax.map(f, xp, batch_size=batch_size))
+
+
 class AssignProblem(eqx.Module):
     """Everything the assignment needs, built from the per-pair path planning (N = M).
 
@@ -911,8 +924,8 @@ def _sep_table(problem: AssignProblem, chunk: int = 4096) -> _SepTable:
         same = routes[i][:, None] == routes[j][None, :]  # one mission point: no permutation
         return (lo <= hi) & near & ~same
 
-    cand = jax.lax.map(candidates, jnp.arange(npairs),
-                       batch_size=max(1, min(npairs, 2 ** 14 // (k * k))))
+    cand = _batched_map(candidates, jnp.arange(npairs),
+                        max(1, min(npairs, 2 ** 14 // (k * k))))
     flat = cand.reshape(-1)
     size = flat.shape[0]
     count = jnp.sum(flat, dtype=jnp.int32)
@@ -1001,12 +1014,18 @@ def _table_totals(problem: AssignProblem, table: _SepTable, perms) -> Array:
         else:
             extra = jnp.array(0, jnp.int32)
         n_sep = jnp.sum(hit, dtype=jnp.int32) + extra
-        return _total(p, base, s, base.count + n_sep), ok
+        return _total(p, base, s, base.count + n_sep), ok, s, base
 
-    fast, ok = jax.vmap(one)(perms)
-    return jax.lax.cond(
-        jnp.all(ok), lambda: fast,
-        lambda: jax.vmap(lambda q: _evaluate(p, q, with_time=False).total)(perms))
+    fast, ok, sched, base = jax.vmap(one)(perms)
+
+    def full():  # `_evaluate`'s total: its schedule and base are the ones above
+        def total(q, s, b):
+            viol, _, _ = _separation(p, q, s, with_time=False)
+            return _total(p, b, s, b.count + jnp.sum(jnp.triu(viol, 1), dtype=jnp.int32))
+
+        return jax.vmap(total)(perms, sched, base)
+
+    return jax.lax.cond(jnp.all(ok), lambda: fast, full)
 
 
 # --------------------------------------------------------------------------- DE search
@@ -1233,12 +1252,18 @@ def _rows_total(p: AssignProblem, cand, perm, sched: Schedule, dist, pos, kmax: 
     return _total(p, base, s, base.count + n_sep)
 
 
-def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int):
+def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int, current=None):
     """Score candidates in increasing order of their lower bound ``lb``, a chunk at a time,
     until the next bound exceeds the best score found (or ``max_chunks`` chunks).
 
     ``score(ids) -> [chunk]`` totals of the candidates ``ids``. Ties between equal totals go
     to the smaller candidate index. Returns ``(best_f, best_i, chunks_scored)``.
+
+    With ``current`` (a bool scalar), when it is True a first pass scores ``score(-1s)``
+    (id -1: the incumbent, whose total then replaces ``best_f``) before the candidates,
+    with the same compiled ``score``; returns ``(best_f, best_i, chunks_scored, incumbent's
+    total)``. The local search with the separation table takes its incumbent's total so,
+    instead of tracing one more copy of Eq. (11).
     """
     k = lb.shape[0]
     n_chunks = -(-k // chunk)
@@ -1249,22 +1274,35 @@ def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int):
     real = jnp.arange(n_chunks * chunk) < k
 
     def cond(c):
-        i, f, _ = c
-        nxt = lb_sorted[jnp.minimum(i * chunk, n_chunks * chunk - 1)]
-        return (i < min(n_chunks, max_chunks)) & (nxt <= f)
+        i, f = c[0], c[1]
+        nxt = lb_sorted[jnp.clip(i * chunk, 0, n_chunks * chunk - 1)]
+        go = (i < min(n_chunks, max_chunks)) & (nxt <= f)
+        return go if current is None else go | (i < 0)
 
     def body(c):
-        i, f, b = c
-        ids = jax.lax.dynamic_slice(order, (i * chunk,), (chunk,))
-        ok = jax.lax.dynamic_slice(real, (i * chunk,), (chunk,))
+        i, f, b = c[:3]
+        at = jnp.maximum(i, 0) * chunk
+        ids = jax.lax.dynamic_slice(order, (at,), (chunk,))
+        ok = jax.lax.dynamic_slice(real, (at,), (chunk,))
+        if current is not None:
+            first = i < 0
+            ids = jnp.where(first, -1, ids)
+            ok = ok | first
         tot = jnp.where(ok, score(ids), jnp.inf)
         m = jnp.min(tot)
         j = jnp.min(jnp.where(tot == m, ids, k))
         take = (m < f) | ((m == f) & (j < b))
-        return i + 1, jnp.where(take, m, f), jnp.where(take, j, b)
+        f2, b2 = jnp.where(take, m, f), jnp.where(take, j, b)
+        if current is None:
+            return i + 1, f2, b2
+        return (i + 1, jnp.where(first, tot[0], f2), jnp.where(first, b, b2),
+                jnp.where(first, tot[0], c[3]))
 
-    i, f, b = jax.lax.while_loop(cond, body, (jnp.array(0), best_f, best_i))
-    return f, b, i
+    init = (jnp.array(0), best_f, best_i)
+    if current is not None:
+        init = (jnp.where(current, -1, 0), best_f, best_i, best_f)
+    out = jax.lax.while_loop(cond, body, init)
+    return (out[1], out[2], out[0]) + ((out[3],) if current is not None else ())
 
 
 def _light(p: AssignProblem, perm):
@@ -1300,30 +1338,49 @@ def _local_search_perm(problem: AssignProblem, perm, rounds: int, chunk: int = 6
     chunk = min(chunk, k)
     max_chunks = max(1, max_candidates // chunk)
     bound = jax.vmap(lambda q: _bound(p, q))
-    if table is None:
-        light = functools.partial(_light, p)
-    else:
-        def light(q):
-            return _table_totals(p, table, q[None])[0], None, None
+
+    def bounds(cands):
+        if k > 8192:  # bound memory: K x N x 6 values per candidate
+            return _batched_map(lambda x: _bound(p, x), cands, 2048)
+        return bound(cands)
 
     def cond(c):
         return (c[0] < rounds) & c[-1]
 
+    if table is not None:
+        # Every total from one traced `_table_totals` (the branch and bound's): the first
+        # round's pass over the incumbent gives its total, and a move's is the one the
+        # branch and bound scored (`_branch_and_bound`'s `current`).
+        def body_t(c):
+            r, q, total, _ = c
+            cands = q[moves]
+            ext = jnp.concatenate([cands, q[None]])  # id -1: the incumbent
+
+            def score(ids):
+                return _table_totals(p, table, ext[jnp.where(ids < 0, k, ids)])
+
+            f, b, _, cur = _branch_and_bound(bounds(cands), score, total, jnp.array(k), chunk,
+                                             max_chunks, current=r == 0)
+            better = (b < k) & (f < cur)
+            new = cands[jnp.minimum(b, k - 1)]
+            return (r + better.astype(r.dtype), jnp.where(better, new, q),
+                    jnp.where(better, f, cur), better)
+
+        dtype = p.length.dtype
+        out = jax.lax.while_loop(cond, body_t, (jnp.array(0), perm, jnp.array(jnp.inf, dtype),
+                                                jnp.array(True)))
+        return out[1], out[0]
+
+    light = functools.partial(_light, p)
+
     def body(c):
         r, q, total, sched, dist, _ = c
         cands = q[moves]
-        if k > 8192:  # bound memory: K x N x 6 values per candidate
-            lb = jax.lax.map(lambda x: _bound(p, x), cands, batch_size=2048)
-        else:
-            lb = bound(cands)
-        if table is None:
-            pos = _positions(p, q, sched, _lattice(p, sched), jnp.arange(n))
+        lb = bounds(cands)
+        pos = _positions(p, q, sched, _lattice(p, sched), jnp.arange(n))
 
-            def score(ids):
-                return jax.vmap(lambda x: _rows_total(p, x, q, sched, dist, pos, kmax))(cands[ids])
-        else:
-            def score(ids):
-                return _table_totals(p, table, cands[ids])
+        def score(ids):
+            return jax.vmap(lambda x: _rows_total(p, x, q, sched, dist, pos, kmax))(cands[ids])
 
         _, b, _ = _branch_and_bound(lb, score, total, jnp.array(k), chunk, max_chunks)
         new = cands[jnp.minimum(b, k - 1)]
@@ -1529,7 +1586,7 @@ def _exact_perm(problem: AssignProblem, table, chunk: int, sep: _SepTable | None
     # spend minutes constant-folding the N! table's argsorts.
     table = jax.lax.optimization_barrier(table)
     k = table.shape[0]
-    lb = jax.lax.map(lambda q: _bound(problem, q), table, batch_size=min(k, 8192))
+    lb = _batched_map(lambda q: _bound(problem, q), table, min(k, 8192))
     if sep is None:
         score = jax.vmap(lambda q: _evaluate(problem, q, with_time=False).total)
     else:

@@ -1046,3 +1046,29 @@ def test_separation_table_gives_the_full_evaluation_bit_for_bit(seed, n, n_order
     np.testing.assert_array_equal(totals(p, table, perms), full)
     off = eqx.tree_at(lambda t: t.hi, table, table.hi + 1)
     np.testing.assert_array_equal(totals(p, off, perms), full)
+
+
+def test_local_search_with_the_table_takes_the_moves_of_the_full_evaluation():
+    """The local search on the separation table (every total from the branch and bound's one
+    `_table_totals`, the incumbent's from its first pass) is best-improvement on Eq. (11):
+    each round it takes the move of least full-evaluation total (the first of equal ones)
+    while that beats the incumbent; with candidate routes and placeholders."""
+    from fdsjax._assign import _evaluate, _local_search_perm, _moves, _sep_table
+
+    d, on = with_routes(random_problem(4, 10, n_order=2, n_time=24), 4, 4)
+    p = problem(d)
+    start = jnp.asarray(route_perms(on, 1, 7)[0], jnp.int32)
+    table = jax.jit(_sep_table)(p)
+    got, moves = jax.jit(lambda q, t: _local_search_perm(p, q, 6, table=t))(start, table)
+    totals = jax.jit(jax.vmap(lambda q: _evaluate(p, q, with_time=False).total))
+    q, taken = np.asarray(start), 0
+    cur = float(totals(jnp.asarray(q)[None])[0])
+    for _ in range(6):
+        cands = q[_moves(10)]
+        tot = np.asarray(totals(jnp.asarray(cands)))
+        b = int(np.argmin(tot))
+        if not tot[b] < cur:
+            break
+        q, cur, taken = cands[b], float(tot[b]), taken + 1
+    np.testing.assert_array_equal(got, q)
+    assert int(moves) == taken > 0  # the same moves, and some were taken
