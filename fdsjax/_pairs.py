@@ -13,7 +13,9 @@ of `GROWTH_LADDER`: the cross-track and vertical half-widths grow), all rungs of
 pairs in one vmapped DE; each keeps the cheapest feasible path among its rungs' (the
 shortest: Eq. 11 charges a pair its length). Shapes are static (the batch and the ladder
 are fixed per scenario shape); both stages run the same DE inside one `lax.while_loop` (traced
-and compiled once), and the growth stage is skipped at run time when every pair is feasible.
+and compiled once) over chunks of the pairs (`_chunks`), stage 0 in n0 chunks and the growth in
+as many chunks as its rung searches fill, so a few grown pairs cost a chunk, not a second
+search of every pair; the growth is skipped at run time when every pair is feasible.
 
 `check_pairs` gives every pair the exact verdict of the plan's route checks (host side).
 """
@@ -74,6 +76,8 @@ class PairsProblem(eqx.Module):
     candidates: [N, K] the mission points each UAV's search considers
     (``planner.pair_candidates``, `fdsjax._candidates`; ascending, distinct per row), or None
     for all N·M pairs; the others are not searched (`PairsSolution.searched`).
+    growth_chunks (static; with domain growth): the chunks stage 0 runs in, a divisor of the
+    pairs per UAV, or None to choose from the shape (`_chunks`); the results do not depend on it.
     """
 
     starts: Float[Array, "N 3"]
@@ -99,6 +103,7 @@ class PairsProblem(eqx.Module):
     domain_growth: bool = eqx.field(static=True, default=False)
     growth_batch: int = eqx.field(static=True, default=0)
     candidates: Int[Array, "N K"] | None = None
+    growth_chunks: int | None = eqx.field(static=True, default=None)
 
     @classmethod
     def from_scenario(
@@ -298,12 +303,42 @@ def _take(tree, idx):
     return jax.tree_util.tree_map(lambda x: x[idx], tree)
 
 
+#: Stage 0 runs in chunks of at least this many DE problems (slots), when the pairs split so:
+#: a chunk is the slots of a growth iteration too, so a few grown pairs cost a chunk, not a
+#: second search of every pair. (The vmapped DE's time per slot is about the same from 16
+#: slots up, benchmarks: chunks of 64 lose nothing measurable to a single batch.)
+CHUNK_MIN = 64
+#: At most this many stage-0 chunks (each iteration also merges its results into every pair's).
+CHUNK_MAX = 8
+
+
+def _per_uav(problem: PairsProblem) -> int:
+    return problem.n_targets if problem.candidates is None else problem.candidates.shape[1]
+
+
+def _chunks(problem: PairsProblem) -> tuple[int, int]:
+    """(n0, c), static: stage 0 runs in n0 chunks of c slots, every growth iteration in one
+    chunk of c slots. n0 divides the pairs per UAV (M, or K with candidates), so that chunk t,
+    the pairs ≡ t (mod n0), holds the same number of every UAV's pairs: split over devices
+    along the UAV axis (`fdsjax._shard`), every device runs its share of every chunk.
+    ``problem.growth_chunks`` (None: chosen here) sets n0. n0 = 1 is one chunk of max(p, G)
+    slots (padding where the pairs are fewer than the rungs)."""
+    p, g, per = problem.n_searched, problem.growth.shape[0], _per_uav(problem)
+    n0 = problem.growth_chunks
+    if n0 is None:
+        n0 = max(d for d in range(1, min(per, CHUNK_MAX) + 1)
+                 if per % d == 0 and (d == 1 or p // d >= max(CHUNK_MIN, g)))
+    elif not (isinstance(n0, int) and n0 >= 1 and per % n0 == 0):
+        raise ValueError(f"growth_chunks: must be a positive divisor of the {per} pairs per UAV, "
+                         f"got {n0!r}")
+    return n0, (max(p, g) if n0 == 1 else p // n0)
+
+
 def _growth_slots(problem: PairsProblem) -> tuple[int, int]:
-    """(DE problems per stage, pairs re-searched in the growth rungs), both static. The
-    b·G rung searches run in ceil(b·G / slots) stages of `slots` DE problems each."""
-    p, g = problem.n_searched, problem.growth.shape[0]
-    slots = max(p, g)
-    return slots, max(1, min(p, problem.growth_batch))
+    """(slots of one chunk, pairs re-searched in the growth rungs), both static. The b·G rung
+    searches run in ceil(b·G / slots) growth iterations of `slots` DE problems each."""
+    p = problem.n_searched
+    return _chunks(problem)[1], max(1, min(p, problem.growth_batch))
 
 
 def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generations: int,
@@ -311,14 +346,18 @@ def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generat
     """Stage 0: every pair in its own domain; then (only if a pair is infeasible) the
     `growth_batch` infeasible pairs of lowest fitness in every rung of the ladder.
 
-    Every stage runs the same vmapped DE over the same number of slots inside one
-    `lax.while_loop`, so the DE is traced and compiled once. The b·G rung searches fill
-    ceil(b·G / slots) growth stages, pair-major; the loop stops after stage 0 when every
-    pair is feasible, and after the last stage holding a rung of a pair still infeasible
-    after stage 0. Each re-searched pair keeps the shortest feasible path among its rungs'
-    (its own when none is feasible): a pair costs the plan (Eq. 11) its length and its
-    length / speed, while the search's fitness (Algorithm 1 on key points) can favour a
-    wider rung's longer route.
+    Both run the same vmapped DE over chunks of c slots inside one `lax.while_loop`, so the
+    DE is traced and compiled once (`_chunks`): stage 0 is n0 chunk iterations (chunk t: the
+    pairs q·n0 + t, q < c), the growth as many as its rung searches need. The b·G rung
+    searches are pair-major, c per iteration; the loop stops after stage 0 when every pair is
+    feasible, and after the last iteration holding a rung of a pair still infeasible after
+    stage 0. Each re-searched pair keeps the shortest feasible path among its rungs' (its own
+    when none is feasible): a pair costs the plan (Eq. 11) its length and its length / speed,
+    while the search's fitness (Algorithm 1 on key points) can favour a wider rung's longer
+    route. A search's domain and key do not depend on the chunking (pair q: ``fold_in(key,
+    q)``; rung search r: ``fold_in(gkey, r)``), nor, XLA's vmapped DE giving each slot the
+    same floats at any batch size, its result (tests/test_growth.py checks chunked against one
+    chunk bit for bit).
 
     ``ids`` ([p] int, candidates only): the pairs' indices among all ``n_all`` = N·M, so
     stage 0 gives a pair the key it has without candidates (``fold_in(key, i·M + j)``) and
@@ -326,73 +365,97 @@ def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generat
     """
     p = flat.start.shape[0]
     g = problem.growth.shape[0]
-    slots, b = _growth_slots(problem)
-    pad = jnp.minimum(jnp.arange(slots), p - 1)
-    doms0 = _take(flat, pad)
-    owner0 = jnp.where(jnp.arange(slots) < p, jnp.arange(slots), -1)
+    n0, c = _chunks(problem)
+    _, b = _growth_slots(problem)
+    slots = n0 * c  # >= p; more only with one chunk and fewer pairs than rungs (padding)
+    if slots > p:
+        flat0 = _take(flat, jnp.minimum(jnp.arange(slots), p - 1))
+    else:
+        flat0 = flat
     gkey = jr.fold_in(key, p if n_all is None else n_all)
     if ids is None:
         ids0 = jnp.arange(slots)
     else:  # slots past p (only when p < rungs) are padding, with keys of no pair
         ids0 = jnp.concatenate([ids, n_all + 1 + jnp.arange(slots - p)]).astype(ids.dtype)
+    # Chunk t of stage 0 is column t of the [c, n0] view of the slots.
+    cols = lambda x: x.reshape((c, n0) + x.shape[1:])
+    col = lambda x, t: jax.lax.dynamic_index_in_dim(cols(x), t, axis=1, keepdims=False)
+    q = jnp.arange(c)
     shape = jax.eval_shape(lambda: _search(  # shapes only: nothing enters the program
-        problem, solver, doms0, jax.vmap(lambda i: jr.fold_in(key, i))(jnp.arange(slots)),
-        generations))
-    best = jax.tree_util.tree_map(lambda x: jnp.zeros((p,) + x.shape[1:], x.dtype), shape)
-    rung0 = jnp.zeros((slots,), jnp.int32)
-    q = jnp.arange(slots)
+        problem, solver, _take(flat0, q), jax.vmap(lambda i: jr.fold_in(key, i))(q), generations))
+    best = jax.tree_util.tree_map(lambda x: jnp.zeros((slots,) + x.shape[1:], x.dtype), shape)
+
+    qs = jnp.arange(slots)
+
+    def grown(it, sel):
+        # The domains of growth iteration j = it - n0 lie among rung searches S·slots ...
+        # S·slots + slots - 1 (S = j // n0) of the pair-major b·G list: built for all `slots`
+        # of them at the end of the iteration before (one batch of `slots` domains, as when the
+        # growth ran in stages of `slots`: XLA's rounding of a batch of domains may depend on
+        # its size and fusion) and carried; iteration j reads its c of them.
+        stage = jnp.maximum(it - n0, 0) // n0
+        idx = jnp.minimum(stage * slots + qs, b * g - 1)
+        pair = sel[idx // g]
+        mult = problem.growth[idx % g]
+        return jax.vmap(lambda u, v, m: _domain(problem, u, v, problem.pa * m))(
+            flat.start[pair], flat.target[pair], mult)
 
     def body(carry):
-        stage, doms, owner, rung_of, best, rung, sel, k = carry
-        # Stage s >= 1 runs rung searches (s - 1)·slots ... s·slots - 1.
-        # Stage 0: slot q has key fold_in(key, q); stage s >= 1: fold_in(gkey, (s-1)·slots + q).
+        it, rungs, best, rung, sel, k = carry
+        first = it < n0  # a stage-0 chunk, else growth iteration it - n0
+        t = jnp.minimum(it, n0 - 1)
+        off = (jnp.maximum(it - n0, 0) % n0) * c
+        doms = jax.tree_util.tree_map(
+            lambda x, z: jnp.where(first, col(x, t), jax.lax.dynamic_slice_in_dim(z, off, c)),
+            flat0, rungs)
+        r = jnp.maximum(it - n0, 0) * c + q
+        idx = jnp.minimum(r, b * g - 1)
+        pair = sel[idx // g]
+        # Stage 0: slot q of chunk t has key fold_in(key, ids0[q·n0 + t]); growth: fold_in(gkey, r).
         # One fold_in call site for both (each is a threefry program of its own).
-        k_data = jnp.where(stage == 0, jr.key_data(key), jr.key_data(gkey))
+        k_data = jnp.where(first, jr.key_data(key), jr.key_data(gkey))
         keys = jax.vmap(lambda i: jr.fold_in(jr.wrap_key_data(k_data, impl=jr.key_impl(key)), i))(
-            jnp.where(stage == 0, ids0, (stage - 1) * slots + q))
+            jnp.where(first, col(ids0, t), r))
         res = _search(problem, solver, doms, keys, generations)
-        rep = res[2]
-        # Among rungs, the shortest feasible path: the pair enters Eq. (11) by its length.
-        score = jnp.where(rep.feasible, rep.length, jnp.inf)
-        # Stage 0: slot q < p is pair q. Later: the shortest feasible rung of each pair
-        # (owners are only pairs infeasible after stage 0).
-        mine = owner[None, :] == jnp.arange(p)[:, None]  # [p, slots]
-        # (A pair with no feasible slot this stage must not take another pair's: its `cand`
-        # is the minimum over its own slots, +inf, never the score of argmin's slot 0.)
+        # Stage 0: the chunk's results are its pairs'.
+        put = jax.tree_util.tree_map(
+            lambda o, n: jax.lax.dynamic_update_index_in_dim(cols(o), n, t, axis=1).reshape(o.shape),
+            best, res)
+        # Growth: the shortest feasible rung of each pair (owners are only pairs infeasible
+        # after stage 0): the pair enters Eq. (11) by its length.
+        owner = jnp.where((r < b * g) & (idx // g < k), pair, -1)
+        score = jnp.where(res[2].feasible, res[2].length, jnp.inf)
+        mine = owner[None, :] == jnp.arange(slots)[:, None]  # [slots, c]
+        # (A pair with no feasible slot this iteration must not take another pair's: its
+        # `cand` is the minimum over its own slots, +inf, never the score of argmin's slot 0.)
         mine_score = jnp.where(mine, score[None, :], jnp.inf)
         pick = jnp.argmin(mine_score, axis=1)
         cand = jnp.min(mine_score, axis=1)
         cur = jnp.where(best[2].feasible, best[2].length, jnp.inf)
-        better = jnp.any(mine, axis=1) & (cand < cur)
-        take = jnp.where(stage == 0, jnp.arange(p), pick)
-        use = (stage == 0) | better
-        new = _take(res, take)
+        better = jnp.any(mine, axis=1) & (cand < cur) & ~first
+        new = _take(res, pick)
         best = jax.tree_util.tree_map(
-            lambda o, n: jnp.where(use.reshape((p,) + (1,) * (o.ndim - 1)), n, o), best, new)
-        rung = jnp.where(use, rung_of[take], rung)
+            lambda o, n, u: jnp.where(first, u, jnp.where(
+                better.reshape((slots,) + (1,) * (o.ndim - 1)), n, o)), best, new, put)
+        rung = jnp.where(better, (idx % g + 1).astype(jnp.int32)[pick], rung)
         # After stage 0: the b infeasible pairs of lowest fitness; the first k of them are
         # infeasible (feasible pairs sort last).
-        sel = jnp.where(stage == 0,
-                        jnp.argsort(jnp.where(best[2].feasible, jnp.inf, best[2].fitness))[:b], sel)
-        k = jnp.where(stage == 0, jnp.sum(~best[2].feasible[sel]), k)
-        # The next stage's rungs: searches stage·slots + q of the pair-major b·G list.
-        idx = jnp.minimum(stage * slots + q, b * g - 1)
-        pair = sel[idx // g]
-        mult = problem.growth[idx % g]
-        doms = jax.vmap(lambda u, t, m: _domain(problem, u, t, problem.pa * m))(
-            flat.start[pair], flat.target[pair], mult)
-        owner = jnp.where((stage * slots + q < b * g) & (idx // g < k), pair, -1)
-        rung_of = (idx % g + 1).astype(jnp.int32)
-        return stage + 1, doms, owner, rung_of, best, rung, sel, k
+        last0 = it == n0 - 1
+        fe, fi = best[2].feasible[:p], best[2].fitness[:p]
+        sel = jnp.where(last0, jnp.argsort(jnp.where(fe, jnp.inf, fi))[:b].astype(sel.dtype), sel)
+        k = jnp.where(last0, jnp.sum(~fe[sel]), k)
+        return it + 1, grown(it + 1, sel), best, rung, sel, k
 
     def cond(carry):
-        # Stage s >= 1 is needed while it holds a rung of one of the k pairs.
-        stage, k = carry[0], carry[7]
-        return (stage == 0) | ((stage - 1) * slots < k * g)
+        # Growth iteration j = it - n0 is needed while it holds a rung of one of the k pairs.
+        it, k = carry[0], carry[5]
+        return (it < n0) | ((it - n0) * c < k * g)
 
-    init = (jnp.int32(0), doms0, owner0, rung0, best, jnp.zeros((p,), jnp.int32),
-            jnp.zeros((b,), jnp.int32), jnp.int32(0))
-    *_, best, rung, _, _ = jax.lax.while_loop(cond, body, init)
+    sel0 = jnp.zeros((b,), jnp.int32)
+    init = (jnp.int32(0), grown(jnp.int32(0), sel0), best, jnp.zeros((slots,), jnp.int32), sel0,
+            jnp.int32(0))
+    _, _, best, rung, _, _ = jax.lax.while_loop(cond, body, init)
+    best, rung = (jax.tree_util.tree_map(lambda x: x[:p], best), rung[:p]) if slots > p else (best, rung)
     return best + (rung,)
 
 

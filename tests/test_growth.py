@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
@@ -251,3 +252,55 @@ def test_growth_batch_beyond_one_stage_re_searches_every_pair_in_every_rung():
         else:
             assert int(on.rung[i, 0]) == 0 and not bool(on.feasible[i, 0])
             np.testing.assert_allclose(np.asarray(on.genes[i, 0]), genes0[i], rtol=1e-5, atol=1e-6)
+
+
+def test_growth_in_chunks_equals_one_chunk_bit_for_bit():
+    """Stage 0 in n0 chunks of the pairs (chunk t: pairs t, t + n0, ...), growth in as many
+    chunk iterations as its rung searches need: every pair's result (every field) is the
+    one-chunk search's, with a DE, where every pair is re-searched in every rung (24 rung
+    searches: 12 iterations of 2 slots against 3 stages of 8)."""
+    import dataclasses
+
+    from fdsjax._pairs import _chunks, _growth_slots
+
+    s = fdsjax.load_scenario(ROOT / "configs" / "experiment1.toml")
+    s = dataclasses.replace(s, planner=dataclasses.replace(
+        s.planner, population=6, generations=2, key_points=2, candidates=2, samples=8))
+    base = PairsProblem.from_scenario(s, domain_growth=True)
+    # 2 UAVs x 4 mission points (copies of Experiment 1's pair): 4 pairs per UAV.
+    prob = eqx.tree_at(lambda p: (p.starts, p.vmax, p.targets), base,
+                       (jnp.repeat(base.starts, 2, 0), jnp.repeat(base.vmax, 2),
+                        jnp.repeat(base.targets, 4, 0)))
+    prob = dataclasses.replace(prob, growth_batch=8)
+    assert _chunks(prob) == (1, 8)  # the default at 8 pairs: one chunk
+    solver = ADEA(population=6, groups=3)
+    key = jr.key(5)
+    ref = solve_pairs(prob, solver, key=key, generations=2)
+    assert (np.asarray(ref.rung) > 0).any() and (np.asarray(ref.rung) == 0).any()
+    chunked = dataclasses.replace(prob, growth_chunks=4)
+    assert _growth_slots(chunked) == (2, 8)
+    got = solve_pairs(chunked, solver, key=key, generations=2)
+    paths = jax.tree_util.tree_flatten_with_path(ref)[0]
+    for (path, a), b in zip(paths, jax.tree_util.tree_leaves(got)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b),
+                                      err_msg=jax.tree_util.keystr(path))
+    with pytest.raises(ValueError, match="growth_chunks: must be a positive divisor of the 4"):
+        _chunks(dataclasses.replace(prob, growth_chunks=3))
+
+
+def test_auto_chunks_divide_the_pairs_per_uav():
+    """At least CHUNK_MIN slots a chunk, at most CHUNK_MAX chunks, a divisor of M (or K)."""
+    import dataclasses
+
+    from fdsjax._pairs import CHUNK_MAX, CHUNK_MIN, _chunks
+
+    d = {"name": "n", "unit": "km", "terrain": {"source": "flat", "fit_box": [0, 100, 0, 100]},
+         "uav": [{"start": [10 + i, 10, 5], "max_range": 500, "speed": [20, 30], "max_time": 10,
+                  "payload": 1} for i in range(16)],
+         "target": [{"position": [10 + j, 80, 6]} for j in range(16)],
+         "planner": {"population": 10, "generations": 6, "key_points": 3, "groups": 5}}
+    prob = PairsProblem.from_scenario(Scenario.from_dict(d))
+    assert _chunks(prob) == (4, 64) and CHUNK_MIN == 64 and CHUNK_MAX == 8
+    few = eqx.tree_at(lambda p: p.starts, prob, prob.starts[:3])
+    few = dataclasses.replace(few, vmax=prob.vmax[:3])
+    assert _chunks(few) == (1, 48)  # 48 pairs: one chunk
