@@ -177,6 +177,13 @@ def assign_problem(scenario, pairs: PairsSolution, *, n_time: int = 128) -> Assi
 METHODS = ("exact", "de_local_search", "local_search", "de", "seed")
 
 
+def _exact_alone(exact: bool, polish: int, all_methods: bool) -> bool:
+    """Whether the assignment stage runs the exact enumeration alone beside the LSA seed:
+    ``exact`` and ``polish > 0`` and not ``all_methods`` (see `_assign_stage`). One rule for
+    what runs and for what `plan` says runs."""
+    return bool(exact and polish > 0 and not all_methods)
+
+
 @filter_jit
 def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact: bool,
                   all_methods: bool = False):
@@ -194,7 +201,7 @@ def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact
     """
     n = aprob.n
     local = polish > 0
-    heuristics = not (exact and local and not all_methods)
+    heuristics = not _exact_alone(exact, polish, all_methods)
     if not heuristics and math.factorial(n) <= _DIRECT_MAX:
         # Small N: every permutation scored in one batch, exact and the seed read from it.
         full = jnp.asarray(_permutation_table(n))
@@ -572,7 +579,7 @@ def plan(
     aprob = assign_problem(scenario, pairs)
     seeded = assignment_seed(aprob)
     took("assignment_host", 0.0, time.perf_counter() - t0)
-    heuristics = not (use_exact and p.polish and not all_methods)
+    heuristics = not _exact_alone(use_exact, p.polish, all_methods)
     _say(progress, "[2/3] assignment: " + (
                    f"optimal pair-cost assignment (scipy LSA) as seed, local search, seeded "
                    f"permutation DE, {agens} generations, then up to {p.polish} swap/rotation "
