@@ -576,7 +576,7 @@ def check_pairs(scenario, pairs: PairsSolution) -> PairsSolution:
     n, m = pairs.length.shape
     traj = np.asarray(pairs.trajectory)
     ctrl = np.asarray(pairs.control_points)
-    rd, nd, zmax = (np.asarray(a) for a in _pair_route_checks(pairs.trajectory, scenario.threats()))
+    rd, nd, zmax = (np.asarray(a) for a in _pair_route_checks(traj, scenario.threats()))
     air = scenario.airspace
     # Vectorised over every segment of every pair (the same float64 values as `route_band`
     # of each route alone); with candidates, of the pairs searched only (the others are

@@ -52,7 +52,7 @@ from ._assign import (
 from ._contract import SCHEMA, length_slack
 from ._de import ADEA
 from ._de.select import solver_from_planner
-from ._pairs import PairsProblem, PairsSolution, check_pairs, solve_pairs
+from ._pairs import PairsProblem, PairsSolution, _pair_route_checks, check_pairs, solve_pairs
 from ._shard import pair_mesh, shard_pairs_problem
 from ._polish import PolishInfo
 from ._polish import polish as polish_pairs
@@ -64,7 +64,7 @@ from ._routecheck import (
     route_turns_deg,
     route_violations,
 )
-from ._waypoints import choose_waypoints, leg_report
+from ._waypoints import _legs_checks, choose_waypoints, leg_report
 
 __all__ = ["Plan", "plan", "plan_document"]
 
@@ -311,17 +311,18 @@ class _Ahead:
     it. ``FDSJAX_COMPILE_AHEAD=0`` turns it off.
     """
 
-    def __init__(self, jobs):
-        # jobs: [(name, build)], build() -> (fn, args, kwargs), called in the thread.
+    def __init__(self, jobs, warm=()):
+        # jobs: [(name, build)], build() -> (fn, args, kwargs), called in the thread; warm:
+        # calls made after them, for their jit caches only (small programs of the host side).
         self._done: dict = {}
         #: Seconds each stage took to compile in the background, for those used.
         self.seconds: dict[str, float] = {}
         self._events = {name: threading.Event() for name, _ in jobs}
-        self._thread = threading.Thread(target=self._work, args=(jobs,), daemon=True,
+        self._thread = threading.Thread(target=self._work, args=(jobs, warm), daemon=True,
                                         name="fdsjax-compile-ahead")
         self._thread.start()
 
-    def _work(self, jobs):
+    def _work(self, jobs, warm=()):
         for name, build in jobs:
             try:
                 fn, args, kwargs = build()
@@ -332,6 +333,11 @@ class _Ahead:
                 pass
             finally:
                 self._events[name].set()
+        for call in warm:
+            try:
+                call()
+            except Exception:  # noqa: BLE001, S110  (then compiled when first called)
+                pass
 
     @staticmethod
     def get(ahead, name, fn, args, kwargs):
@@ -393,7 +399,12 @@ class _Ahead:
         if polish_steps is not None:
             jobs.insert(0, ("polish", lambda: (polish_pairs, (problem, pairs()),
                                                _polish_kwargs(scenario, polish_steps))))
-        return _Ahead(jobs)
+        # The host side's small programs, for the shapes they take on every plan: the pairs'
+        # threat checks (`check_pairs`) and the mission legs' (`_waypoints`, 64 legs).
+        threats = scenario.threats()
+        warm = (lambda: _pair_route_checks(np.asarray(pairs().trajectory), threats),
+                lambda: _legs_checks(np.zeros((64, 2, 3)), threats))
+        return _Ahead(jobs, warm)
 
 
 def _polish_kwargs(scenario, steps):

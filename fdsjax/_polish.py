@@ -61,7 +61,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jaxtyping import Array, Bool, Float
 
 from ._contract import ANGLE_TOL_DEG, REL_TOL
@@ -214,6 +213,8 @@ def _polish_one(kp0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0,
         return _objective(kp, dom, basis, terrain, threats, c_req, cos_lim, max_agl, margin, mu) / D
 
     if method == "adam":
+        import optax  # only for the optax methods: the default BFGS does without its import
+
         sched = optax.exponential_decay(lr0, steps, lr1 / lr0)
         opt = optax.adam(sched)
         grad = jax.grad(objective)
@@ -285,6 +286,8 @@ def _polish_one(kp0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0,
                 jnp.asarray(_H0, x0.dtype) + z, z != 0.0)
         (x, *_), _ = jax.lax.scan(step, init, (mu_t, first))
     else:  # L-BFGS with a zoom line search, restarted at each penalty level
+        import optax
+
         opt = optax.lbfgs(memory_size=10)
         per = max(steps // stages, 1)
 
