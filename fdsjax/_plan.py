@@ -318,7 +318,9 @@ class _Ahead:
         #: Seconds each stage took to compile in the background, for those used.
         self.seconds: dict[str, float] = {}
         self._events = {name: threading.Event() for name, _ in jobs}
-        self._thread = threading.Thread(target=self._work, args=(jobs, warm), daemon=True,
+        # Not a daemon: a process that ends while the thread is inside XLA waits for it
+        # instead of tearing XLA down under it.
+        self._thread = threading.Thread(target=self._work, args=(jobs, warm), daemon=False,
                                         name="fdsjax-compile-ahead")
         self._thread.start()
 
