@@ -605,20 +605,10 @@ def _route_slots(problem: AssignProblem) -> Array:
         jnp.broadcast_to(jnp.arange(k, dtype=jnp.int32), (n, k)))
 
 
-def _separation(problem: AssignProblem, perm, sched: Schedule, with_time: bool = True):
-    """C8 over every UAV pair: ``(violated, distance, time)``, each ``[N, N]`` (time zeros
-    unless ``with_time``).
-
-    A pair (i, j) is airborne together over ``[lo, hi] = [max(w_i, w_j), min(arrival_i,
-    arrival_j)]`` (:func:`_cpa` on the problem's lattice plus those two ends), so its result
-    depends on the two UAVs alone; each pair is computed once (i < j) and mirrored, so the
-    matrices are symmetric bit for bit. A pair never airborne together, a pair with a UAV on
-    a placeholder (a mission point outside its ``routes``), and the diagonal give ``+inf``.
-    """
+def _cpa_inputs(problem: AssignProblem, perm, sched: Schedule):
+    """:func:`_cpa`'s inputs for every UAV pair ``i < j`` (``np.triu_indices`` order):
+    ``(times [T], pos [T, 3, N], r_lo, r_hi [3, P], lo, hi [P])``; ``N >= 2``."""
     n = problem.n
-    dtype = problem.length.dtype
-    if n < 2:
-        return jnp.zeros((n, n), bool), jnp.full((n, n), jnp.inf, dtype), jnp.zeros((n, n), dtype)
     times = _lattice(problem, sched)
     w, arr = sched.wait, sched.arrival
     lo = jnp.maximum(w[:, None], w[None, :])
@@ -633,9 +623,27 @@ def _separation(problem: AssignProblem, perm, sched: Schedule, with_time: bool =
     r_lo = jnp.moveaxis(e_lo - jnp.swapaxes(e_lo, 0, 1), -1, 0)
     r_hi = jnp.moveaxis(e_hi - jnp.swapaxes(e_hi, 0, 1), -1, 0)
     iu, ju = (jnp.asarray(x) for x in np.triu_indices(n, 1))
-    sq, when = _cpa(times, pos, iu, ju, r_lo[:, iu, ju], r_hi[:, iu, ju], lo[iu, ju], hi[iu, ju],
-                    with_time)
-    d = jnp.where(lo[iu, ju] > hi[iu, ju], jnp.inf, jnp.sqrt(sq))
+    return times, pos, r_lo[:, iu, ju], r_hi[:, iu, ju], lo[iu, ju], hi[iu, ju]
+
+
+def _separation(problem: AssignProblem, perm, sched: Schedule, with_time: bool = True):
+    """C8 over every UAV pair: ``(violated, distance, time)``, each ``[N, N]`` (time zeros
+    unless ``with_time``).
+
+    A pair (i, j) is airborne together over ``[lo, hi] = [max(w_i, w_j), min(arrival_i,
+    arrival_j)]`` (:func:`_cpa` on the problem's lattice plus those two ends), so its result
+    depends on the two UAVs alone; each pair is computed once (i < j) and mirrored, so the
+    matrices are symmetric bit for bit. A pair never airborne together, a pair with a UAV on
+    a placeholder (a mission point outside its ``routes``), and the diagonal give ``+inf``.
+    """
+    n = problem.n
+    dtype = problem.length.dtype
+    if n < 2:
+        return jnp.zeros((n, n), bool), jnp.full((n, n), jnp.inf, dtype), jnp.zeros((n, n), dtype)
+    iu, ju = (jnp.asarray(x) for x in np.triu_indices(n, 1))
+    times, pos, r_lo, r_hi, lo, hi = _cpa_inputs(problem, perm, sched)
+    sq, when = _cpa(times, pos, iu, ju, r_lo, r_hi, lo, hi, with_time)
+    d = jnp.where(lo > hi, jnp.inf, jnp.sqrt(sq))
     if problem.routes is not None:  # a UAV on a placeholder (no route) takes no part
         on = _on_route(problem, perm)
         d = jnp.where(on[iu] & on[ju], d, jnp.inf)
@@ -644,6 +652,33 @@ def _separation(problem: AssignProblem, perm, sched: Schedule, with_time: bool =
     if with_time:
         time = time.at[iu, ju].set(when).at[ju, iu].set(when)
     return dist < problem.min_sep, dist, time
+
+
+def _batch_totals(problem: AssignProblem, perms) -> Array:
+    """Eq. (11) totals of the permutations ``perms`` ([B, N]): each one's
+    ``_evaluate(problem, perm, with_time=False).total``, bit for bit, with one closest-approach
+    scan (:func:`_cpa`) for the whole batch, the batch on the arrays' inner axis: a vmapped scan
+    keeps its batch outermost, where each step's ``[3, P]`` pieces are too small to vectorise
+    well (on CPU this scan runs ~1.4x faster on Experiment 2's batches of 60)."""
+    p = problem
+    n = p.n
+    if n < 2:
+        return jax.vmap(lambda q: _evaluate(p, q, with_time=False).total)(perms)
+    iu, ju = (jnp.asarray(x) for x in np.triu_indices(n, 1))
+
+    def prep(q):  # `_separation`'s inputs to `_cpa`
+        s = schedule(p, q)
+        return (s, _base(p, q, s)) + _cpa_inputs(p, q, s)
+
+    s, base, times, pos, r_lo, r_hi, lo, hi = jax.vmap(prep)(perms)
+    last = lambda x: jnp.moveaxis(x, 0, -1)  # noqa: E731 (the batch axis last)
+    sq, _ = _cpa(times.T, last(pos), iu, ju, last(r_lo), last(r_hi), lo.T, hi.T, False)
+    d = jnp.where(lo.T > hi.T, jnp.inf, jnp.sqrt(sq))  # [P, B]
+    if p.routes is not None:
+        on = jax.vmap(lambda q: _on_route(p, q))(perms).T  # [N, B]
+        d = jnp.where(on[iu] & on[ju], d, jnp.inf)
+    n_sep = jnp.sum(d < p.min_sep, axis=0, dtype=jnp.int32)
+    return jax.vmap(lambda b, sc, k: _total(p, b, sc, b.count + k))(base, s, n_sep)
 
 
 def _rows(problem: AssignProblem, perm, sched: Schedule, times, pos, idx):
@@ -1127,6 +1162,14 @@ class _RuleTwo(AbstractSolver):
     def population(self) -> int:
         return self.inner.population
 
+    def evaluate(self, problem: Problem, x):
+        # The batch's Eq. (11) in one scan (`_batch_totals`: `_fitness`'s numbers).
+        if problem.fn is not _fitness:
+            return super().evaluate(problem, x)
+        f = _batch_totals(problem.args, jax.vmap(lambda c: decode(c, self.n))(x))
+        f = f.astype(x.dtype)  # as `evaluate`: non-finite values count as +inf
+        return jnp.where(jnp.isfinite(f), f, jnp.inf), None
+
     @property
     def fusable(self) -> bool:
         # `solve` runs the parts below (one evaluation per pass: the inner solver's trials
@@ -1588,7 +1631,7 @@ def _exact_perm(problem: AssignProblem, table, chunk: int, sep: _SepTable | None
     k = table.shape[0]
     lb = _batched_map(lambda q: _bound(problem, q), table, min(k, 8192))
     if sep is None:
-        score = jax.vmap(lambda q: _evaluate(problem, q, with_time=False).total)
+        score = functools.partial(_batch_totals, problem)
     else:
         score = functools.partial(_table_totals, problem, sep)
     _, b, _ = _branch_and_bound(

@@ -909,17 +909,15 @@ def test_rule_two_fused_equals_init_step_and_evaluates_once():
     np.testing.assert_array_equal(sol.state.population, state.population)
     np.testing.assert_allclose(sol.state.fitness, state.fitness, rtol=1e-6)
     np.testing.assert_allclose(sol.history, info.best_f, rtol=1e-6)
-    # Each call of the objective while tracing is one copy of Eq. (11) in the program
-    # (the wrapper's own init and step trace it four times: population, seed, trials, redraw).
-    calls = []
-
-    def counted(x, a):
-        calls.append(1)
+    # Each call of the objective in the program is one copy of Eq. (11) (the wrapper's own
+    # init and step hold four: population, seed, trials, redraw). Counted as the jitted
+    # objective's calls in the program's jaxpr (a shape-only trace, `jax.eval_shape`, adds none).
+    def eq11_objective(x, a):
         return _fitness(x, a)
 
-    cprob = Problem(counted, *code_bounds(5), p)
-    jax.make_jaxpr(lambda k: solve(run, cprob, key=k, generations=gens).best_f)(jr.key(0))
-    assert len(calls) == 1
+    cprob = Problem(jax.jit(eq11_objective), *code_bounds(5), p)
+    jaxpr = jax.make_jaxpr(lambda k: solve(run, cprob, key=k, generations=gens).best_f)(jr.key(0))
+    assert str(jaxpr).count("name=eq11_objective") == 1
 
 
 def test_redraw_permutations_are_uniform():
@@ -1019,7 +1017,7 @@ def test_separation_table_gives_the_full_evaluation_bit_for_bit(seed, n, n_order
     on permutations on routes and on placeholders alike."""
     import equinox as eqx
 
-    from fdsjax._assign import _evaluate, _sep_table, _table_totals, _use_table
+    from fdsjax._assign import _batch_totals, _evaluate, _sep_table, _table_totals, _use_table
 
     d = random_problem(seed, n, n_order=n_order, n_time=24)
     if k is None:
@@ -1044,6 +1042,8 @@ def test_separation_table_gives_the_full_evaluation_bit_for_bit(seed, n, n_order
         assert 0 < np.sum(n_sep[~placeholder] > 0) < np.sum(~placeholder)
     totals = jax.jit(_table_totals)
     np.testing.assert_array_equal(totals(p, table, perms), full)
+    # The DE's batch evaluation without the table (one scan, the batch inner): the same.
+    np.testing.assert_array_equal(jax.jit(_batch_totals)(p, perms), full)
     off = eqx.tree_at(lambda t: t.hi, table, table.hi + 1)
     np.testing.assert_array_equal(totals(p, off, perms), full)
 
