@@ -137,20 +137,26 @@ class _LazyJit:
     # eqx.filter_jit with `compiler_options()` for top-level calls, built at the first use
     # (not at import: the check compiles, and the backend must not be chosen at import
     # time); a plain eqx.filter_jit when called inside a caller's trace.
+    # One jit per set of options (each with its own trace/compile cache): the options are
+    # those of the first use, unless FDSJAX_XLA_OPT_LEVEL changes between calls (the test
+    # suite's per-test level, tests/conftest.py), which then reaches stages already built.
     def __init__(self, fn, kwargs, options=None):
         self._fn = fn
         self._kwargs = kwargs
         self._extra = tuple(sorted((options or {}).items()))
-        self._jit = None
+        self._jits = {}
         self._nested = eqx.filter_jit(fn, **kwargs)
         functools.update_wrapper(self, fn)
 
     def _get(self):
-        if self._jit is None:
-            opts = _with_extra(self._extra)
-            self._jit = (eqx.filter_jit(self._fn, **self._kwargs, compiler_options=opts)
-                         if opts else self._nested)
-        return self._jit
+        opts = _with_extra(self._extra)
+        key = tuple(sorted(opts.items()))
+        jit = self._jits.get(key)
+        if jit is None:
+            jit = self._jits[key] = (
+                eqx.filter_jit(self._fn, **self._kwargs, compiler_options=opts)
+                if opts else self._nested)
+        return jit
 
     @property
     def xla_options(self) -> dict:

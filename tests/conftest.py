@@ -17,6 +17,12 @@ os.environ["FDSJAX_NO_CACHE"] = "1"
 # jits from XLA_FLAGS; subprocesses inherit both. Results may differ from the users' options by
 # float rounding only; every test that compares two programs compiles both the same way.
 # ``FDSJAX_XLA_OPT_LEVEL= python -m pytest`` (set, empty) runs on the users' options.
+# A test or module marked ``@pytest.mark.xla_level(N)`` (N: 1-3, or None for the users' own
+# levels) compiles fdsjax's stages at N instead, while it runs (its setup, module fixtures set
+# up for it included): for the tests whose time is running compiled programs, not compiling
+# them (level 0 runs the DE ~4x slower). The tests' own jits stay at XLA_FLAGS' level. A level
+# given in the environment (``FDSJAX_XLA_OPT_LEVEL=...``) holds for every test, markers aside.
+_LEVEL_GIVEN = "FDSJAX_XLA_OPT_LEVEL" in os.environ
 os.environ.setdefault("FDSJAX_XLA_OPT_LEVEL", "0")
 if (os.environ["FDSJAX_XLA_OPT_LEVEL"].strip()
         and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", "")):
@@ -153,13 +159,30 @@ def pytest_sessionstart(session):
     jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 
+def _marked_level(item):
+    # The FDSJAX_XLA_OPT_LEVEL value an xla_level marker asks for ("" = the users' levels).
+    mark = item.get_closest_marker("xla_level")
+    if mark is None or _LEVEL_GIVEN:
+        return None
+    if len(mark.args) != 1 or mark.kwargs or mark.args[0] not in (None, 0, 1, 2, 3):
+        raise pytest.UsageError(f"{item.nodeid}: xla_level takes one level, 0-3 or None, "
+                                f"got {mark.args} {mark.kwargs}")
+    return "" if mark.args[0] is None else str(mark.args[0])
+
+
 @pytest.hookimpl(wrapper=True)
 def pytest_runtest_protocol(item, nextitem):
     _current["module"] = item.nodeid.split("::")[0]
+    level = _marked_level(item)
+    old = os.environ.get("FDSJAX_XLA_OPT_LEVEL")
+    if level is not None:
+        os.environ["FDSJAX_XLA_OPT_LEVEL"] = level
     try:
         return (yield)
     finally:
         _current["module"] = "(between tests)"
+        if level is not None:
+            os.environ["FDSJAX_XLA_OPT_LEVEL"] = old
 
 
 def pytest_runtest_logreport(report):
