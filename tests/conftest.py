@@ -132,6 +132,12 @@ _modules: dict = {}
 _current = {"module": "(collection)"}
 
 
+# Backend compilations by jitted function name (jax's fun_name): compiles, seconds, the test
+# modules that compiled it; the costliest are printed at the end (programs that several
+# modules compile with different shapes are the candidates for a shared fixture/shape).
+_functions: dict = {}
+
+
 def _module_tally(name):
     return _modules.setdefault(name, dict.fromkeys(_KEYS + ("wall_s", "tests"), 0))
 
@@ -147,6 +153,12 @@ def _on_duration(name, secs, **kw):
         tally[key] += secs
         if key == "s":
             tally["n"] += 1
+    if key == "s":
+        f = _functions.setdefault(str(kw.get("fun_name", "?")), [0, 0.0, []])
+        f[0] += 1
+        f[1] += secs
+        if _current["module"] not in f[2]:
+            f[2].append(_current["module"])
         elif key == "saved_s":
             tally["hits"] += 1
 
@@ -196,7 +208,8 @@ def pytest_runtest_logreport(report):
 def pytest_sessionfinish(session):
     workeroutput = getattr(session.config, "workeroutput", None)
     if workeroutput is not None:  # a pytest-xdist worker hands its tallies to the controller
-        workeroutput["fdsjax_compile"] = {"total": _compile, "modules": _modules}
+        workeroutput["fdsjax_compile"] = {"total": _compile, "modules": _modules,
+                                          "functions": _functions}
 
 
 @pytest.hookimpl(optionalhook=True)
@@ -210,6 +223,11 @@ def pytest_testnodedown(node, error):
         mine = _module_tally(name)
         for k, v in t.items():
             mine[k] += v
+    for name, (n, secs, mods) in got.get("functions", {}).items():
+        f = _functions.setdefault(name, [0, 0.0, []])
+        f[0] += n
+        f[1] += secs
+        f[2].extend(m for m in mods if m not in f[2])
 
 
 def pytest_terminal_summary(terminalreporter):
@@ -222,6 +240,11 @@ def pytest_terminal_summary(terminalreporter):
         for name, t in sorted(_modules.items(), key=lambda kv: -kv[1]["wall_s"]):
             w(f"{name:<42} {t['tests']:>5} {t['wall_s']:>7.1f} {t['n']:>8} {t['s']:>9.1f} "
               f"{t['trace_s']:>7.1f} {t['hits']:>10}")
+    if _functions:
+        w("jax backend compilations by function, the costliest 15 (modules: where compiled):")
+        for name, (n, secs, mods) in sorted(_functions.items(), key=lambda kv: -kv[1][1])[:15]:
+            short = ", ".join(m.removeprefix("tests/").removesuffix(".py") for m in mods)
+            w(f"  {secs:7.1f} s {n:5d}x  {name[:40]:<40} {short[:120]}")
     w(f"jax: {c['n']} backend compilations, {c['s']:.0f} s; tracing {c['trace_s']:.0f} s, "
       f"lowering {c['lower_s']:.0f} s; persistent-cache hits {c['hits']} "
       f"(compile time saved {c['saved_s']:.0f} s)")

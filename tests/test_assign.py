@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment, linprog
 
+from fdsjax import _xla
 from fdsjax._assign import (
     UAV_CONSTRAINTS,
     AssignProblem,
@@ -759,7 +760,9 @@ def de_runs(n: int, generations: int, polish: int):
     def one(p, key):
         return solve_assignment(p, DE_SOLVER, key=key, generations=generations, polish=polish)
 
-    run = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, None)))
+    # Compiled as a stage (its XLA level follows the tests' xla_level marker: these tests run
+    # their program far longer than they compile it; level 0 runs the DE ~4x slower).
+    run = _xla.filter_jit(jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, None)))
     res, hist = run(stacked, keys)
     assert hist.shape == (3, 10, generations)
     assert np.all(np.diff(np.asarray(hist), axis=-1) <= 0)  # best-so-far
@@ -774,6 +777,7 @@ def de_runs(n: int, generations: int, polish: int):
 
 
 @pytest.mark.slow
+@pytest.mark.xla_level(1)
 def test_de_reaches_enumerated_optimum_6x6():
     """ADEA (NP 40, 4 groups, 60 generations) with code correction and Rule 2, no polish:
     the enumerated optimum in at least 9 of 10 seeds on each of three random instances."""
@@ -783,6 +787,7 @@ def test_de_reaches_enumerated_optimum_6x6():
 
 
 @pytest.mark.slow
+@pytest.mark.xla_level(1)
 def test_de_reaches_enumerated_optimum_8x8():
     """8 x 8 (NP 40, 100 generations): DE + polish reaches the optimum in at least 9 of 10
     seeds on each instance; DE alone in most runs (86 % measured over 12 instances)."""
