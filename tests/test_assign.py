@@ -760,8 +760,10 @@ def de_runs(n: int, generations: int, polish: int):
     def one(p, key):
         return solve_assignment(p, DE_SOLVER, key=key, generations=generations, polish=polish)
 
-    # Compiled as a stage (its XLA level follows the tests' xla_level marker: these tests run
-    # their program far longer than they compile it; level 0 runs the DE ~4x slower).
+    # Compiled as a stage: its XLA level follows the tests' xla_level marker. The 6x6 test runs
+    # its program longer than it compiles it (level 0 runs the DE ~4x slower): level 1. The
+    # 8x8 one (polish, 100 generations) compiles longer: level 0 (loaded A/B, level 0 / 1:
+    # 6x6 80 / 40 s and 52.5 / 50.2 s, 8x8 97 / 117 s).
     run = _xla.filter_jit(jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, None)))
     res, hist = run(stacked, keys)
     assert hist.shape == (3, 10, generations)
@@ -787,7 +789,6 @@ def test_de_reaches_enumerated_optimum_6x6():
 
 
 @pytest.mark.slow
-@pytest.mark.xla_level(1)
 def test_de_reaches_enumerated_optimum_8x8():
     """8 x 8 (NP 40, 100 generations): DE + polish reaches the optimum in at least 9 of 10
     seeds on each instance; DE alone in most runs (86 % measured over 12 instances)."""
