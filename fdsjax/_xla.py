@@ -152,10 +152,10 @@ class _LazyJit:
         opts = _with_extra(self._extra)
         key = tuple(sorted(opts.items()))
         jit = self._jits.get(key)
-        if jit is None:
-            jit = self._jits[key] = (
+        if jit is None:  # setdefault: two threads (plan()'s background compile) get one jit
+            jit = self._jits.setdefault(key, (
                 eqx.filter_jit(self._fn, **self._kwargs, compiler_options=opts)
-                if opts else self._nested)
+                if opts else self._nested))
         return jit
 
     @property
