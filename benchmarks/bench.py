@@ -15,6 +15,11 @@ Cases:
 - ``pairs_exp2_sharded`` (not in the default set; ``--cases pairs_exp2_sharded``): ``pairs_exp2``
   with the pair axis split over the machine's cores as host devices, against the one-device
   program in the same process (compile, run, bit-identical results);
+- ``pairs_growth`` (not in the default set): ``solve_pairs`` with domain growth on 16 UAVs and
+  16 mission points at random places (`scatter_scenario`, 256 pairs, population 30, 150
+  generations), where a few pairs are infeasible after stage 0: the growth in chunks (the
+  default, `fdsjax._pairs._chunks`) against one chunk of all the pairs
+  (``growth_chunks = 1``), alternated in one process, and whether the results are bit-identical;
 - ``plan_exp2``: ``plan()`` on Experiment 2 (pairs, assignment, checks);
 - ``plan_rowN``: N UAVs in a row flying to N mission points in a row across the built-in DEM
   (the demo's threats, population 30, 150 generations, launches staggered by 18 s: see
@@ -541,6 +546,58 @@ def case_pairs_exp2_sharded(args, ceil) -> dict:
     }
 
 
+def case_pairs_growth(args, ceil) -> dict:
+    """Domain growth in chunks against one chunk (`growth_chunks = 1`: every growth stage a
+    DE over as many slots as there are pairs), compile and run times alternated."""
+    import jax
+    import jax.random as jr
+    import numpy as np
+
+    from fdsjax import ADEA, PairsProblem, solve_pairs
+    from fdsjax._pairs import _chunks
+
+    s = scatter_scenario(16, quick=args.quick)
+    p = s.planner
+    chunked = PairsProblem.from_scenario(s, domain_growth=True)
+    probs = {"chunked": chunked, "one_chunk": dataclasses.replace(chunked, growth_chunks=1)}
+    solver = ADEA(population=p.population, groups=p.groups)
+    gens = p.generations
+    comp = {n: [] for n in probs}
+    compiled = {}
+    for _ in range(args.repeats):
+        for n, prob in probs.items():
+            jax.clear_caches()
+            t0 = time.perf_counter()
+            compiled[n] = solve_pairs.lower(prob, solver, key=jr.key(0), generations=gens).compile()
+            comp[n].append(time.perf_counter() - t0)
+    call = lambda n, r: compiled[n](probs[n], solver, key=jr.key(r), generations=gens)
+    first = {n: jax.block_until_ready(call(n, 1)) for n in probs}
+    equal = all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(
+        jax.tree_util.tree_leaves(first["chunked"]), jax.tree_util.tree_leaves(first["one_chunk"])))
+    runs = {n: [] for n in probs}
+    for r in range(args.repeats):
+        for n in probs:
+            t0 = time.perf_counter()
+            jax.block_until_ready(call(n, 1).fitness)
+            runs[n].append(time.perf_counter() - t0)
+    n0, c = _chunks(chunked)
+    n_pairs = chunked.n_searched
+    evals = n_pairs * p.population * (gens + 1)
+    fit = np.asarray(first["chunked"].fitness)
+    return {
+        "pairs": n_pairs, "population": p.population, "generations": gens, "evals": evals,
+        "chunks": n0, "chunk_slots": c, "grown": int((np.asarray(first["chunked"].rung) > 0).sum()),
+        "compile_s": _stats(comp["chunked"]), "compile_one_chunk_s": _stats(comp["one_chunk"]),
+        "run_s": _stats(runs["chunked"]), "run_one_chunk_s": _stats(runs["one_chunk"]),
+        "evals_per_s": _stats([evals / t for t in runs["chunked"]]),
+        "run_over_one_chunk": statistics.median(
+            [a / b for a, b in zip(runs["chunked"], runs["one_chunk"])]),
+        "equal_to_one_chunk": equal,
+        "mean_best": float(np.mean(fit[np.isfinite(fit)])) if np.isfinite(fit).any() else None,
+        "feasible_pairs": int(np.asarray(first["chunked"].feasible).sum()),
+    }
+
+
 def case_pairs_exp1_re52(args, ceil) -> dict:
     import equinox as eqx
     import jax.numpy as jnp
@@ -621,6 +678,7 @@ CASES = {
     "pairs_exp2": case_pairs_exp2,
     "pairs_exp2_sharded": case_pairs_exp2_sharded,
     "pairs_exp1_re52": case_pairs_exp1_re52,
+    "pairs_growth": case_pairs_growth,
     "plan_exp2": case_plan_exp2,
     "plan_row8": _row(8),
     "plan_row16": _row(16),
@@ -661,6 +719,11 @@ def table(results: dict) -> str:
                         f"one-device run ({_fmt(r['run_single_s'])}, compile "
                         f"{_fmt(r['compile_single_s'])}), "
                         f"{'bit-identical' if r['equal_to_single'] else 'RESULTS DIFFER'}")
+            if "run_over_one_chunk" in r:
+                res += (f"; {r['grown']} pairs grown; {r['chunks']} chunks of "
+                        f"{r['chunk_slots']}: {r['run_over_one_chunk']:.3g}x the one-chunk run "
+                        f"({_fmt(r['run_one_chunk_s'])}, compile {_fmt(r['compile_one_chunk_s'])}),"
+                        f" {'bit-identical' if r['equal_to_one_chunk'] else 'RESULTS DIFFER'}")
             sc = f"{r['evals_per_s_over_scipy']:.3g}x" if "scipy" in r else "-"
             ev = f"{r['time_per_gen_over_evosax']:.3g}x" if "evosax" in r else "-"
             of = f"{r['over_floor']:.3g}x" if r.get("over_floor") else "-"
