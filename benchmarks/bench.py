@@ -483,6 +483,37 @@ def case_pairs_exp2(args, ceil) -> dict:
                        args, ceil)
 
 
+def _alternate(probs: dict, solver, gens: int, repeats: int):
+    """Compile (after ``jax.clear_caches()``) and run `solve_pairs` on each of ``probs``,
+    alternated: (first results, compile times, run times), each a dict by name. The first
+    call of each (it also moves the inputs) is not timed."""
+    import jax
+    import jax.random as jr
+
+    from fdsjax import solve_pairs
+
+    comp = {n: [] for n in probs}
+    compiled = {}
+    for _ in range(repeats):
+        for n, prob in probs.items():
+            jax.clear_caches()
+            t0 = time.perf_counter()
+            compiled[n] = solve_pairs.lower(prob, solver, key=jr.key(0), generations=gens).compile()
+            comp[n].append(time.perf_counter() - t0)
+
+    def call(n, r):
+        return compiled[n](probs[n], solver, key=jr.key(r), generations=gens)
+
+    first = {n: jax.block_until_ready(call(n, 1)) for n in probs}
+    runs = {n: [] for n in probs}
+    for r in range(repeats):
+        for n in probs:
+            t0 = time.perf_counter()
+            jax.block_until_ready(call(n, r + 2).fitness)
+            runs[n].append(time.perf_counter() - t0)
+    return first, comp, runs
+
+
 def case_pairs_exp2_sharded(args, ceil) -> dict:
     """``pairs_exp2`` with the pair axis split over this machine's cores, each a host device
     (`fdsjax._shard.solve_pairs_sharded`; the case's subprocess gets
@@ -490,10 +521,9 @@ def case_pairs_exp2_sharded(args, ceil) -> dict:
     one-device program in the same process: compile and run times alternated, and whether
     the results are bit-identical."""
     import jax
-    import jax.random as jr
     import numpy as np
 
-    from fdsjax import ADEA, PairsProblem, solve_pairs
+    from fdsjax import ADEA, PairsProblem
     from fdsjax._shard import device_mesh, shard_pairs_problem
 
     s = _scenario("experiment2", args.quick)
@@ -507,28 +537,10 @@ def case_pairs_exp2_sharded(args, ceil) -> dict:
              "sharded": shard_pairs_problem(problem, device_mesh(jax.devices()[:k]))}
     solver = ADEA(population=p.population, groups=p.groups)
     gens = p.generations
-    comp = {n: [] for n in probs}
-    compiled = {}
-    for _ in range(args.repeats):
-        for n, prob in probs.items():
-            jax.clear_caches()
-            t0 = time.perf_counter()
-            compiled[n] = solve_pairs.lower(prob, solver, key=jr.key(0), generations=gens).compile()
-            comp[n].append(time.perf_counter() - t0)
-
-    def call(n, r):
-        return compiled[n](probs[n], solver, key=jr.key(r), generations=gens)
-
-    first = {n: jax.block_until_ready(call(n, 1)) for n in probs}  # moves the inputs
+    first, comp, runs = _alternate(probs, solver, gens, args.repeats)
     equal = all(np.array_equal(np.asarray(getattr(first["single"], f)),
                                np.asarray(getattr(first["sharded"], f)))
                 for f in ("fitness", "genes", "feasible"))
-    runs = {n: [] for n in probs}
-    for r in range(args.repeats):
-        for n in probs:
-            t0 = time.perf_counter()
-            jax.block_until_ready(call(n, r + 2).fitness)
-            runs[n].append(time.perf_counter() - t0)
     n_pairs = problem.n_uavs * problem.n_targets
     evals = n_pairs * p.population * (gens + 1)
     fit = np.asarray(first["sharded"].fitness)
@@ -550,10 +562,9 @@ def case_pairs_growth(args, ceil) -> dict:
     """Domain growth in chunks against one chunk (`growth_chunks = 1`: every growth stage a
     DE over as many slots as there are pairs), compile and run times alternated."""
     import jax
-    import jax.random as jr
     import numpy as np
 
-    from fdsjax import ADEA, PairsProblem, solve_pairs
+    from fdsjax import ADEA, PairsProblem
     from fdsjax._pairs import _chunks
 
     s = scatter_scenario(16, quick=args.quick)
@@ -562,24 +573,9 @@ def case_pairs_growth(args, ceil) -> dict:
     probs = {"chunked": chunked, "one_chunk": dataclasses.replace(chunked, growth_chunks=1)}
     solver = ADEA(population=p.population, groups=p.groups)
     gens = p.generations
-    comp = {n: [] for n in probs}
-    compiled = {}
-    for _ in range(args.repeats):
-        for n, prob in probs.items():
-            jax.clear_caches()
-            t0 = time.perf_counter()
-            compiled[n] = solve_pairs.lower(prob, solver, key=jr.key(0), generations=gens).compile()
-            comp[n].append(time.perf_counter() - t0)
-    call = lambda n, r: compiled[n](probs[n], solver, key=jr.key(r), generations=gens)
-    first = {n: jax.block_until_ready(call(n, 1)) for n in probs}
+    first, comp, runs = _alternate(probs, solver, gens, args.repeats)
     equal = all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(
         jax.tree_util.tree_leaves(first["chunked"]), jax.tree_util.tree_leaves(first["one_chunk"])))
-    runs = {n: [] for n in probs}
-    for r in range(args.repeats):
-        for n in probs:
-            t0 = time.perf_counter()
-            jax.block_until_ready(call(n, 1).fitness)
-            runs[n].append(time.perf_counter() - t0)
     n0, c = _chunks(chunked)
     n_pairs = chunked.n_searched
     evals = n_pairs * p.population * (gens + 1)
