@@ -305,9 +305,9 @@ def _take(tree, idx):
 
 #: Stage 0 runs in chunks of at least this many DE problems (slots), when the pairs split so:
 #: a chunk is the slots of a growth iteration too, so a few grown pairs cost a chunk, not a
-#: second search of every pair. (The vmapped DE's time per slot is about the same from 16
-#: slots up, benchmarks: chunks of 64 lose nothing measurable to a single batch.)
-CHUNK_MIN = 64
+#: second search of every pair. (row16, 256 pairs, population 30, no pair grown, old and new
+#: code alternated: 2 chunks of 128 cost the same CPU time as one batch, 4 of 64 about 5 %.)
+CHUNK_MIN = 128
 #: At most this many stage-0 chunks (each iteration also merges its results into every pair's).
 CHUNK_MAX = 8
 
