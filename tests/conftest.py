@@ -153,14 +153,14 @@ def _on_duration(name, secs, **kw):
         tally[key] += secs
         if key == "s":
             tally["n"] += 1
+        elif key == "saved_s":
+            tally["hits"] += 1
     if key == "s":
         f = _functions.setdefault(str(kw.get("fun_name", "?")), [0, 0.0, []])
         f[0] += 1
         f[1] += secs
         if _current["module"] not in f[2]:
             f[2].append(_current["module"])
-        elif key == "saved_s":
-            tally["hits"] += 1
 
 
 def pytest_sessionstart(session):
