@@ -308,7 +308,8 @@ class _Ahead:
     used only for the same function and inputs of the same signature (`_signature`:
     structure, static leaves, shapes, dtypes); otherwise, or if anything failed in the
     thread, the stage is compiled when it is needed, as before. So results never depend on
-    it. ``FDSJAX_COMPILE_AHEAD=0`` turns it off.
+    it. Opt-in: ``FDSJAX_COMPILE_AHEAD=1`` turns it on (off by default: on 2 cores it
+    slowed the pair search it overlaps more than it saved; README's Speed section).
     """
 
     def __init__(self, jobs, warm=()):
@@ -318,14 +319,23 @@ class _Ahead:
         #: Seconds each stage took to compile in the background, for those used.
         self.seconds: dict[str, float] = {}
         self._events = {name: threading.Event() for name, _ in jobs}
+        self._stop = threading.Event()
         # Not a daemon: a process that ends while the thread is inside XLA waits for it
         # instead of tearing XLA down under it.
         self._thread = threading.Thread(target=self._work, args=(jobs, warm), daemon=False,
                                         name="fdsjax-compile-ahead")
         self._thread.start()
 
+    def cancel(self):
+        """Skip the jobs not yet started (`plan()` raised or was interrupted): a process that
+        ends then waits for the one compilation in progress at most, not for every stage."""
+        self._stop.set()
+
     def _work(self, jobs, warm=()):
         for name, build in jobs:
+            if self._stop.is_set():
+                self._events[name].set()
+                continue
             try:
                 fn, args, kwargs = build()
                 t0 = time.perf_counter()
@@ -336,6 +346,8 @@ class _Ahead:
             finally:
                 self._events[name].set()
         for call in warm:
+            if self._stop.is_set():
+                return
             try:
                 call()
             except Exception:  # noqa: BLE001, S110  (then compiled when first called)
@@ -359,9 +371,9 @@ class _Ahead:
               assignment=None):
         """The `_Ahead` of `plan()`'s polish (unless `polish_steps` is None), assignment
         (`assignment`: its arguments after the `AssignProblem`, or None) and check stages,
-        or None (``FDSJAX_COMPILE_AHEAD=0``, or the pair stage's shapes failed)."""
-        if os.environ.get("FDSJAX_COMPILE_AHEAD", "").strip().lower() in ("0", "false", "no",
-                                                                           "off"):
+        or None (``FDSJAX_COMPILE_AHEAD`` not set to 1, or the pair stage's shapes failed)."""
+        if os.environ.get("FDSJAX_COMPILE_AHEAD", "").strip().lower() not in ("1", "true",
+                                                                               "yes", "on"):
             return None
         try:
             # From the stage cache where it holds the pair stage (no trace), else by tracing.
@@ -492,11 +504,11 @@ def plan(
         timing: if a dict is given, ``compile_s`` and ``run_s`` are stored in it, and
             ``stages``: each stage's ``{"compile_s", "run_s"}`` (``pairs``, ``polish`` when
             it runs, ``check_pairs``, ``assignment`` (the compiled stage), ``assignment_host``
-            (building the assignment problem and its seed), ``checks``). The polish,
-            assignment and check stages compile in a background thread while the pair stage compiles and
-            runs (`_Ahead`; ``FDSJAX_COMPILE_AHEAD=0`` turns that off): their ``compile_s``
-            is then the time `plan()` still waited for them, and ``compile_ahead_s`` the
-            compilation's own time.
+            (building the assignment problem and its seed), ``checks``). With
+            ``FDSJAX_COMPILE_AHEAD=1`` the polish, assignment and check stages compile in a
+            background thread while the pair stage compiles and runs (`_Ahead`): their
+            ``compile_s`` is then the time `plan()` still waited for them, and
+            ``compile_ahead_s`` the compilation's own time.
         polish: run the gradient polish on every pair after the DE (`fdsjax.polish`; a
             polished route replaces the DE's only where it passes the checks, the exact
             float64 terrain clearance included, and is shorter). Default
@@ -548,131 +560,138 @@ def plan(
                    use_exact, bool(all_methods))
     ahead = _Ahead.start(scenario, problem, searched, solver, k_pairs, gens,
                          p.polish_steps if do_polish else None, assign_args)
-    compiled = compile_stage(solve_pairs, searched, solver, key=k_pairs, generations=gens)
-    t1 = time.perf_counter()
-    pairs = compiled(searched, solver, key=k_pairs, generations=gens)
-    jax.block_until_ready(pairs.fitness)
-    t2 = time.perf_counter()
-    took("pairs", t1 - t0, t2 - t1)
-    if mesh is not None:  # the later stages on one device, as without the split
-        first = mesh.devices.reshape(-1)[0]
-        pairs = jax.device_put(pairs, first)
-    grown = int(np.count_nonzero(np.asarray(pairs.rung) > 0))  # -1: not searched
-    _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s"
-                   + (f"; {grown} pair paths from a grown domain" if grown else ""))
-    polish_info = None
-    if do_polish:
-        pairs, polish_info, c_s, r_s = _polish_stage(scenario, problem, pairs, p.polish_steps,
-                                                     ahead)
-        took("polish", c_s, r_s)
-        info = polish_info
-        acc = np.asarray(info.accepted)
-        sel = Ellipsis if kc is None else np.asarray(pairs.searched)  # the pairs searched
-        before = float(np.asarray(info.length_before)[sel].sum())
-        after = float(np.asarray(pairs.length)[sel].sum())
-        _say(progress, f"      gradient polish ({p.polish_steps} steps): {int(acc.sum())} of "
-                       f"{acc.size if kc is None else f'{n * kc} searched'} pair routes replaced "
-                       f"(shorter, or feasible where the DE's "
-                       f"was not), total pair length {before:.6g} -> "
-                       f"{after:.6g}; compiled in {c_s:.1f} s{_behind(ahead, 'polish')}, "
-                       f"ran in {r_s:.2f} s")
+    try:
+        compiled = compile_stage(solve_pairs, searched, solver, key=k_pairs, generations=gens)
+        t1 = time.perf_counter()
+        pairs = compiled(searched, solver, key=k_pairs, generations=gens)
+        jax.block_until_ready(pairs.fitness)
+        t2 = time.perf_counter()
+        took("pairs", t1 - t0, t2 - t1)
+        if mesh is not None:  # the later stages on one device, as without the split
+            first = mesh.devices.reshape(-1)[0]
+            pairs = jax.device_put(pairs, first)
+        grown = int(np.count_nonzero(np.asarray(pairs.rung) > 0))  # -1: not searched
+        _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s"
+                       + (f"; {grown} pair paths from a grown domain" if grown else ""))
+        polish_info = None
+        if do_polish:
+            pairs, polish_info, c_s, r_s = _polish_stage(scenario, problem, pairs, p.polish_steps,
+                                                         ahead)
+            took("polish", c_s, r_s)
+            info = polish_info
+            acc = np.asarray(info.accepted)
+            sel = Ellipsis if kc is None else np.asarray(pairs.searched)  # the pairs searched
+            before = float(np.asarray(info.length_before)[sel].sum())
+            after = float(np.asarray(pairs.length)[sel].sum())
+            of = acc.size if kc is None else f"{n * kc} searched"
+            _say(progress, f"      gradient polish ({p.polish_steps} steps): {int(acc.sum())} of "
+                           f"{of} pair routes replaced "
+                           f"(shorter, or feasible where the DE's "
+                           f"was not), total pair length {before:.6g} -> "
+                           f"{after:.6g}; compiled in {c_s:.1f} s{_behind(ahead, 'polish')}, "
+                           f"ran in {r_s:.2f} s")
 
-    # Pair feasibility is the final route check itself, run on every pair.
-    t0 = time.perf_counter()
-    pairs = check_pairs(scenario, pairs)
-    t_check = time.perf_counter() - t0
-    took("check_pairs", 0.0, t_check)
-    nfeas = int(np.asarray(pairs.feasible).sum())
-    _say(progress, (f"      {nfeas} of {n * m} pair paths feasible" if kc is None else
-                    f"      {nfeas} of the {n * kc} pairs searched feasible (the other "
-                    f"{n * (m - kc)} of {n * m}, not candidates, never are)")
-                   + f" (final route checks, {t_check:.2f} s)")
+        # Pair feasibility is the final route check itself, run on every pair.
+        t0 = time.perf_counter()
+        pairs = check_pairs(scenario, pairs)
+        t_check = time.perf_counter() - t0
+        took("check_pairs", 0.0, t_check)
+        nfeas = int(np.asarray(pairs.feasible).sum())
+        _say(progress, (f"      {nfeas} of {n * m} pair paths feasible" if kc is None else
+                        f"      {nfeas} of the {n * kc} pairs searched feasible (the other "
+                        f"{n * (m - kc)} of {n * m}, not candidates, never are)")
+                       + f" (final route checks, {t_check:.2f} s)")
 
-    t0 = time.perf_counter()
-    aprob = assign_problem(scenario, pairs)
-    seeded = assignment_seed(aprob)
-    took("assignment_host", 0.0, time.perf_counter() - t0)
-    heuristics = not _exact_alone(use_exact, p.polish, all_methods)
-    _say(progress, "[2/3] assignment: " + (
-                   f"optimal pair-cost assignment (scipy LSA) as seed, local search, seeded "
-                   f"permutation DE, {agens} generations, then up to {p.polish} swap/rotation "
-                   f"moves" if p.polish else f"permutation DE, {agens} generations")
-                   + (" + exact enumeration of "
-                   f"{math.factorial(n)} assignments (branch and bound)" if use_exact else "")
-                   if heuristics else
-                   f"exact enumeration of {math.factorial(n)} assignments ("
-                   + ("all scored at once" if math.factorial(n) <= _DIRECT_MAX else
-                      "branch and bound")
-                   + "), beside the optimal pair-cost assignment (scipy LSA)")
-    # Compiled ahead of time, so compilation and run are timed apart.
-    seed = jnp.asarray(seeded["perm"])
-    t0 = time.perf_counter()
-    stage = _Ahead.get(ahead, "assignment", _assign_stage,
-                       (aprob, assignment_solver, k_assign, agens, p.polish, seed, use_exact,
-                        bool(all_methods)), {})
-    t1 = time.perf_counter()
-    perm, best_i, methods, ahist = stage(aprob, assignment_solver, k_assign, agens, p.polish,
-                                         seed, use_exact, bool(all_methods))
-    jax.block_until_ready(perm)
-    t2 = time.perf_counter()
-    took("assignment", t1 - t0, t2 - t1)
-    names = [m for m in METHODS if m in methods]
-    chosen = names[int(best_i)]
-    best = methods.get("exact")
-    summary = ", ".join(f"{m} {float(methods[m].total):.6g}" for m in names)
-    _say(progress, f"      {summary}; chosen: {chosen}; lower bound {seeded['lower_bound']:.6g}: "
-                   f"compiled in {t1 - t0:.1f} s{_behind(ahead, 'assignment')}, "
-                   f"ran in {t2 - t1:.2f} s")
-    assignment_info = {
-        "chosen": chosen,
-        "methods": {m: methods[m] for m in names},
-        "lower_bound": seeded["lower_bound"],
-        "distance_lower_bound": seeded["distance_lower_bound"],
-    }
+        t0 = time.perf_counter()
+        aprob = assign_problem(scenario, pairs)
+        seeded = assignment_seed(aprob)
+        took("assignment_host", 0.0, time.perf_counter() - t0)
+        heuristics = not _exact_alone(use_exact, p.polish, all_methods)
+        _say(progress, "[2/3] assignment: " + (
+                       f"optimal pair-cost assignment (scipy LSA) as seed, local search, seeded "
+                       f"permutation DE, {agens} generations, then up to {p.polish} swap/rotation "
+                       f"moves" if p.polish else f"permutation DE, {agens} generations")
+                       + (" + exact enumeration of "
+                       f"{math.factorial(n)} assignments (branch and bound)" if use_exact else "")
+                       if heuristics else
+                       f"exact enumeration of {math.factorial(n)} assignments ("
+                       + ("all scored at once" if math.factorial(n) <= _DIRECT_MAX else
+                          "branch and bound")
+                       + "), beside the optimal pair-cost assignment (scipy LSA)")
+        # Compiled ahead of time, so compilation and run are timed apart.
+        seed = jnp.asarray(seeded["perm"])
+        t0 = time.perf_counter()
+        stage = _Ahead.get(ahead, "assignment", _assign_stage,
+                           (aprob, assignment_solver, k_assign, agens, p.polish, seed, use_exact,
+                            bool(all_methods)), {})
+        t1 = time.perf_counter()
+        perm, best_i, methods, ahist = stage(aprob, assignment_solver, k_assign, agens, p.polish,
+                                             seed, use_exact, bool(all_methods))
+        jax.block_until_ready(perm)
+        t2 = time.perf_counter()
+        took("assignment", t1 - t0, t2 - t1)
+        names = [m for m in METHODS if m in methods]
+        chosen = names[int(best_i)]
+        best = methods.get("exact")
+        summary = ", ".join(f"{m} {float(methods[m].total):.6g}" for m in names)
+        lb = seeded["lower_bound"]
+        _say(progress, f"      {summary}; chosen: {chosen}; lower bound {lb:.6g}: "
+                       f"compiled in {t1 - t0:.1f} s{_behind(ahead, 'assignment')}, "
+                       f"ran in {t2 - t1:.2f} s")
+        assignment_info = {
+            "chosen": chosen,
+            "methods": {m: methods[m] for m in names},
+            "lower_bound": seeded["lower_bound"],
+            "distance_lower_bound": seeded["distance_lower_bound"],
+        }
 
-    _say(progress, "[3/3] route checks")
-    threats = scenario.threats()
-    # The search scored separation on a coarse grid; the plan reports the fine one.
-    t0 = time.perf_counter()
-    check_problem = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
-    t_host = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    check = _Ahead.get(ahead, "checks", _check, (check_problem, pairs, perm, threats), {})
-    t1 = time.perf_counter()
-    result, traj, t, ctrl, length, rd, nd, zmax = check(check_problem, pairs, perm, threats)
-    clear = jnp.asarray(route_clearances(np.asarray(traj), scenario.terrain))
-    turn = jnp.asarray(route_turns_deg(np.asarray(ctrl)))
-    t2 = time.perf_counter()
-    took("checks", t1 - t0, t2 - t1 + t_host)
-    _say(progress, f"      compiled in {t1 - t0:.1f} s{_behind(ahead, 'checks')}, ran in "
-                   f"{t2 - t1 + t_host:.2f} s")
-    for name, sec in ({} if ahead is None else ahead.seconds).items():
-        stages[name]["compile_ahead_s"] = sec
-    hist_pairs = _history_sum(pairs.history)
-    if timing is not None:
-        timing["compile_s"] = sum(st["compile_s"] for st in stages.values())
-        timing["run_s"] = sum(st["run_s"] for st in stages.values())
-        timing["stages"] = stages
-    return Plan(
-        pairs=pairs,
-        problem=check_problem,
-        assignment=result,
-        exact=best,
-        methods=assignment_info,
-        assignment_history=ahist,
-        pairs_history=hist_pairs,
-        trajectory=traj,
-        time_h=t,
-        control_points=ctrl,
-        length=length,
-        min_clearance=clear,
-        max_turn_deg=turn,
-        radar_distance=rd,
-        nofly_distance=nd,
-        max_z=zmax,
-        perm=result.perm,
-        polish=polish_info,
-    )
+        _say(progress, "[3/3] route checks")
+        threats = scenario.threats()
+        # The search scored separation on a coarse grid; the plan reports the fine one.
+        t0 = time.perf_counter()
+        check_problem = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
+        t_host = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        check = _Ahead.get(ahead, "checks", _check, (check_problem, pairs, perm, threats), {})
+        t1 = time.perf_counter()
+        result, traj, t, ctrl, length, rd, nd, zmax = check(check_problem, pairs, perm, threats)
+        clear = jnp.asarray(route_clearances(np.asarray(traj), scenario.terrain))
+        turn = jnp.asarray(route_turns_deg(np.asarray(ctrl)))
+        t2 = time.perf_counter()
+        took("checks", t1 - t0, t2 - t1 + t_host)
+        _say(progress, f"      compiled in {t1 - t0:.1f} s{_behind(ahead, 'checks')}, ran in "
+                       f"{t2 - t1 + t_host:.2f} s")
+        for name, sec in ({} if ahead is None else ahead.seconds).items():
+            stages[name]["compile_ahead_s"] = sec
+        hist_pairs = _history_sum(pairs.history)
+        if timing is not None:
+            timing["compile_s"] = sum(st["compile_s"] for st in stages.values())
+            timing["run_s"] = sum(st["run_s"] for st in stages.values())
+            timing["stages"] = stages
+        return Plan(
+            pairs=pairs,
+            problem=check_problem,
+            assignment=result,
+            exact=best,
+            methods=assignment_info,
+            assignment_history=ahist,
+            pairs_history=hist_pairs,
+            trajectory=traj,
+            time_h=t,
+            control_points=ctrl,
+            length=length,
+            min_clearance=clear,
+            max_turn_deg=turn,
+            radar_distance=rd,
+            nofly_distance=nd,
+            max_z=zmax,
+            perm=result.perm,
+            polish=polish_info,
+        )
+    except BaseException:  # an error or Ctrl-C: do not compile the stages still queued
+        if ahead is not None:
+            ahead.cancel()
+        raise
 
 
 # --------------------------------------------------------------------------- plan.json

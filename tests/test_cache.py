@@ -121,9 +121,10 @@ def test_stage_cache_skips_tracing_on_a_second_run(tmp_path):
 
 
 def test_compile_ahead_is_used_and_gives_the_same_plan(monkeypatch):
-    """`plan()` compiles the polish, assignment and check stages in the background
-    (`_plan._Ahead`) and uses those programs (``compile_ahead_s`` in their timing), with the same plan as
-    compiling each stage when it is needed (``FDSJAX_COMPILE_AHEAD=0``)."""
+    """With ``FDSJAX_COMPILE_AHEAD=1`` `plan()` compiles the polish, assignment and check
+    stages in the background (`_plan._Ahead`) and uses those programs (``compile_ahead_s`` in
+    their timing), with the same plan as compiling each stage when it is needed (the
+    default)."""
     import tomllib
 
     from test_cli import TINY
@@ -132,11 +133,12 @@ def test_compile_ahead_is_used_and_gives_the_same_plan(monkeypatch):
 
     scen = Scenario.from_dict(tomllib.loads(TINY.format(range0=500)))
     assert scen.planner.gradient_polish
+    monkeypatch.setenv("FDSJAX_COMPILE_AHEAD", "1")
     timing: dict = {}
     ahead = plan_document(plan(scen, timing=timing), scen)
     assert ({k for k, v in timing["stages"].items() if "compile_ahead_s" in v}
             == {"polish", "assignment", "checks"})
-    monkeypatch.setenv("FDSJAX_COMPILE_AHEAD", "0")
+    monkeypatch.delenv("FDSJAX_COMPILE_AHEAD")  # the default: off
     timing = {}
     now = plan_document(plan(scen, timing=timing), scen)
     assert not any("compile_ahead_s" in v for v in timing["stages"].values())
@@ -177,3 +179,40 @@ def test_compile_ahead_falls_back_on_other_inputs():
     assert np.asarray(_Ahead.get(ahead, "g", f, (x, 2), {})(x, 2)).tolist() == [0.0, 2.0, 4.0]
     assert "g" not in ahead.seconds
     assert _Ahead.get(None, "f", f, (x, 2), {})(x, 2).shape == (3,)
+
+
+def test_compile_ahead_cancel_skips_the_jobs_not_started():
+    """After `cancel` (plan() raised or was interrupted) the thread starts no further job,
+    so the process does not wait for every queued stage's compilation before it ends; a
+    cancelled stage is compiled when asked, as without the thread."""
+    import threading
+
+    import equinox as eqx
+    import numpy as np
+
+    from fdsjax._plan import _Ahead
+
+    @eqx.filter_jit
+    def f(x, k: int):
+        return x * k
+
+    gate, built = threading.Event(), []
+
+    def first():
+        gate.wait(30)
+        built.append("a")
+        return f, (np.zeros(2, np.float32), 1), {}
+
+    def second():
+        built.append("b")
+        return f, (np.zeros(2, np.float32), 2), {}
+
+    ahead = _Ahead([("a", first), ("b", second)], warm=[lambda: built.append("warm")])
+    ahead.cancel()
+    gate.set()
+    ahead._thread.join(30)
+    assert not ahead._thread.is_alive()
+    assert "b" not in built and "warm" not in built
+    x = np.ones(2, np.float32)
+    assert np.asarray(_Ahead.get(ahead, "b", f, (x, 2), {})(x, 2)).tolist() == [2.0, 2.0]
+    assert "b" not in ahead.seconds
