@@ -23,7 +23,7 @@ import os
 import pickle
 from pathlib import Path
 
-__all__ = ["cache_dir", "cache_disabled", "compile_stage", "enable_compile_cache", "stage_shapes"]
+__all__ = ["cache_dir", "cache_disabled", "compile_stage", "enable_compile_cache"]
 
 _FALSE = ("", "0", "false", "no", "off")
 # Where compile_stage keeps lowered programs; None: the cache is off (plain lower + compile).
@@ -132,8 +132,8 @@ def _stage_key(fn, args, kwargs):
     return _STAGES / f"{digest}.jaxexport", in_tree, static, keys, impls, flat_in
 
 
-#: Stage entries read in this process (path -> (exported, skeleton)), so reading the output
-#: shapes of a stage (`stage_shapes`) and then compiling it reads its file once.
+#: Stage entries read in this process (path -> (exported, skeleton)), so a stage compiled
+#: again in the same process (a second `plan()`) reads its file once.
 _READ: dict = {}
 
 
@@ -153,26 +153,6 @@ def _load(path):
         return None, None
     _READ[path] = got
     return got
-
-
-def stage_shapes(fn, *args, **kwargs):
-    """The output of ``fn(*args, **kwargs)`` with every array a ``jax.ShapeDtypeStruct``,
-    read from the stage cache without tracing ``fn``; None where the cache is off or holds
-    no entry for these arguments (then ``jax.eval_shape`` tells, by tracing)."""
-    if _STAGES is None:
-        return None
-    import jax
-
-    got = _stage_key(fn, args, kwargs)
-    if got is None:
-        return None
-    exported, skeleton = _load(got[0])
-    if exported is None:
-        return None
-    avals = exported.out_avals
-    return jax.tree_util.tree_map(
-        lambda s: jax.ShapeDtypeStruct(avals[s.i].shape, avals[s.i].dtype)
-        if isinstance(s, _Slot) else s, skeleton, is_leaf=lambda x: isinstance(x, _Slot))
 
 
 def compile_stage(fn, *args, **kwargs):

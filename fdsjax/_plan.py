@@ -19,8 +19,6 @@
 from __future__ import annotations
 
 import math
-import os
-import threading
 import time
 from typing import Callable
 
@@ -31,7 +29,7 @@ import jax.random as jr
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._cache import compile_stage, stage_shapes
+from ._cache import compile_stage
 from ._xla import filter_jit
 from ._assign import (
     _DIRECT_MAX,
@@ -52,7 +50,7 @@ from ._assign import (
 from ._contract import SCHEMA, length_slack
 from ._de import ADEA
 from ._de.select import solver_from_planner
-from ._pairs import PairsProblem, PairsSolution, _pair_route_checks, check_pairs, solve_pairs
+from ._pairs import PairsProblem, PairsSolution, check_pairs, solve_pairs
 from ._shard import pair_mesh, shard_pairs_problem
 from ._polish import PolishInfo
 from ._polish import polish as polish_pairs
@@ -64,7 +62,7 @@ from ._routecheck import (
     route_turns_deg,
     route_violations,
 )
-from ._waypoints import _legs_checks, choose_waypoints, leg_report
+from ._waypoints import choose_waypoints, leg_report
 
 __all__ = ["Plan", "plan", "plan_document"]
 
@@ -268,177 +266,24 @@ def _keep_where(keep, new, old):
     return jax.tree_util.tree_map(pick, new, old)
 
 
-def _signature(args, kwargs):
-    """What a compiled stage is specialised on: the pytree structure, its static leaves and
-    every array's shape, dtype and weak type (`compile_stage`'s key, less the code)."""
-    dyn, static = eqx.partition((args, kwargs), eqx.is_array)
-    leaves, tree = jax.tree_util.tree_flatten(dyn)
-    return (tree, [(tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False)))
-                   for x in leaves], jax.tree_util.tree_flatten(static))
-
-
-def _same(a, b) -> bool:
-    try:
-        return bool(a == b)
-    except Exception:  # noqa: BLE001  (a static leaf without a plain equality: not the same)
-        return False
-
-
-def _stand_in(shapes):
-    """Zero arrays (numpy: no device program) of the shapes of `jax.eval_shape`'s output."""
-    def zero(x):
-        if getattr(x, "weak_type", False) or jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
-            raise TypeError("no stand-in for a weakly typed or key array")
-        return np.zeros(x.shape, x.dtype)
-
-    return jax.tree_util.tree_map(zero, shapes,
-                                  is_leaf=lambda x: isinstance(x, jax.ShapeDtypeStruct))
-
-
-class _Ahead:
-    """Stages compiled in a background thread while the pair stage compiles and runs.
-
-    XLA's compilation releases the GIL, so the later stages' compilation overlaps the pair
-    stage's (on a machine with more cores than one compilation keeps busy) and its tracing.
-    The polish's, the assignment's and the checks' inputs have the shapes of `solve_pairs`'
-    output (the pairs searched: the candidates), known
-    before the pair search runs (`jax.eval_shape`, whose trace the pair stage's own lowering
-    then reuses), so `plan()` compiles them on zero arrays of those shapes (`_stand_in`):
-    the same program `compile_stage` builds from the real inputs. A background program is
-    used only for the same function and inputs of the same signature (`_signature`:
-    structure, static leaves, shapes, dtypes); otherwise, or if anything failed in the
-    thread, the stage is compiled when it is needed, as before. So results never depend on
-    it. Opt-in: ``FDSJAX_COMPILE_AHEAD=1`` turns it on (off by default: on 2 cores it
-    slowed the pair search it overlaps more than it saved; README's Speed section).
-    """
-
-    def __init__(self, jobs, warm=()):
-        # jobs: [(name, build)], build() -> (fn, args, kwargs), called in the thread; warm:
-        # calls made after them, for their jit caches only (small programs of the host side).
-        self._done: dict = {}
-        #: Seconds each stage took to compile in the background, for those used.
-        self.seconds: dict[str, float] = {}
-        self._events = {name: threading.Event() for name, _ in jobs}
-        self._stop = threading.Event()
-        # Not a daemon: a process that ends while the thread is inside XLA waits for it
-        # instead of tearing XLA down under it.
-        self._thread = threading.Thread(target=self._work, args=(jobs, warm), daemon=False,
-                                        name="fdsjax-compile-ahead")
-        self._thread.start()
-
-    def cancel(self):
-        """Skip the jobs not yet started (`plan()` raised or was interrupted): a process that
-        ends then waits for the one compilation in progress at most, not for every stage."""
-        self._stop.set()
-
-    def _work(self, jobs, warm=()):
-        for name, build in jobs:
-            if self._stop.is_set():
-                self._events[name].set()
-                continue
-            try:
-                fn, args, kwargs = build()
-                t0 = time.perf_counter()
-                run = compile_stage(fn, *args, **kwargs)
-                self._done[name] = (fn, _signature(args, kwargs), run, time.perf_counter() - t0)
-            except Exception:  # noqa: BLE001, S110  the stage is compiled when it is needed
-                pass
-            finally:
-                self._events[name].set()
-        for call in warm:
-            if self._stop.is_set():
-                return
-            try:
-                call()
-            except Exception:  # noqa: BLE001, S110  (then compiled when first called)
-                pass
-
-    @staticmethod
-    def get(ahead, name, fn, args, kwargs):
-        """`compile_stage(fn, *args, **kwargs)`, or the background program of stage `name`
-        where it was built from the same `fn` and inputs of the same signature. The caller
-        times it (the wait for the background compilation is compile time)."""
-        if ahead is not None and name in ahead._events:
-            ahead._events[name].wait()
-            got = ahead._done.pop(name, None)
-            if got is not None and got[0] is fn and _same(got[1], _signature(args, kwargs)):
-                ahead.seconds[name] = got[3]
-                return got[2]
-        return compile_stage(fn, *args, **kwargs)
-
-    @staticmethod
-    def start(scenario, problem, searched, solver, key, generations, polish_steps,
-              assignment=None):
-        """The `_Ahead` of `plan()`'s polish (unless `polish_steps` is None), assignment
-        (`assignment`: its arguments after the `AssignProblem`, or None) and check stages,
-        or None (``FDSJAX_COMPILE_AHEAD`` not set to 1, or the pair stage's shapes failed)."""
-        if os.environ.get("FDSJAX_COMPILE_AHEAD", "").strip().lower() not in ("1", "true",
-                                                                               "yes", "on"):
-            return None
-        try:
-            # From the stage cache where it holds the pair stage (no trace), else by tracing.
-            shapes = stage_shapes(solve_pairs, searched, solver, key=key, generations=generations)
-            if shapes is None:
-                shapes = jax.eval_shape(
-                    lambda pr, so, k: solve_pairs(pr, so, key=k, generations=generations),
-                    searched, solver, key)
-        except Exception:  # noqa: BLE001  (the stages are then compiled when needed)
-            return None
-        box = {}
-
-        def pairs():
-            if "pairs" not in box:
-                stand = _stand_in(shapes)
-                if stand.searched is not None:
-                    # The pairs searched: every pair, or the candidates (`solve_pairs`); the
-                    # assignment's `routes` take their shape from them.
-                    mask = np.ones(stand.searched.shape, bool)
-                    if problem.candidates is not None:
-                        cand = np.asarray(problem.candidates)
-                        mask[:] = False
-                        mask[np.arange(cand.shape[0])[:, None], cand] = True
-                    stand = eqx.tree_at(lambda q: q.searched, stand, mask)
-                box["pairs"] = stand
-            return box["pairs"]
-
-        def checks():
-            stand = pairs()
-            return _check, (assign_problem(scenario, stand, n_time=_CHECK_TIMES), stand,
-                            np.zeros(stand.length.shape[0], np.int32), scenario.threats()), {}
-
-        jobs = [("checks", checks)]
-        if assignment is not None:
-            jobs.insert(0, ("assignment", lambda: (
-                _assign_stage, (assign_problem(scenario, pairs()),) + tuple(assignment), {})))
-        if polish_steps is not None:
-            jobs.insert(0, ("polish", lambda: (polish_pairs, (problem, pairs()),
-                                               _polish_kwargs(scenario, polish_steps))))
-        # The host side's small programs, for the shapes they take on every plan: the pairs'
-        # threat checks (`check_pairs`) and the mission legs' (`_waypoints`, 64 legs).
-        threats = scenario.threats()
-        warm = (lambda: _pair_route_checks(np.asarray(pairs().trajectory), threats),
-                lambda: _legs_checks(np.zeros((64, 2, 3)), threats))
-        return _Ahead(jobs, warm)
-
-
 def _polish_kwargs(scenario, steps):
     airspace = getattr(scenario, "airspace", None)
     return {"steps": steps, "max_agl": jnp.float32(getattr(airspace, "max_agl", math.inf)),
             "ceiling": jnp.float32(getattr(airspace, "ceiling", math.inf))}
 
 
-def _polish_stage(scenario, problem, pairs, steps, ahead=None):
+def _polish_stage(scenario, problem, pairs, steps):
     """Gradient polish of every pair, then the exact float64 clearance as the last gate.
 
     A polished route the JAX checks accepted still goes back to the DE's where its exact
     lowest clearance between samples (`route_clearances`) is below
     ``min(min_clearance, the DE route's exact clearance)`` (never worse) by more than the
-    contract's slack. `ahead`: the `_Ahead` compiling it in the background, if any.
+    contract's slack.
     Returns (pairs, PolishInfo with ``accepted`` final, compile_s, run_s).
     """
     kw = _polish_kwargs(scenario, steps)
     t0 = time.perf_counter()
-    run = _Ahead.get(ahead, "polish", polish_pairs, (problem, pairs), kw)
+    run = compile_stage(polish_pairs, problem, pairs, **kw)
     t1 = time.perf_counter()
     new, info = run(problem, pairs, **kw)
     acc = np.asarray(info.accepted)
@@ -459,12 +304,6 @@ def _polish_stage(scenario, problem, pairs, steps, ahead=None):
     jax.block_until_ready(merged.length)
     t2 = time.perf_counter()
     return merged, eqx.tree_at(lambda i: i.accepted, info, keep_j), t1 - t0, t2 - t1
-
-
-def _behind(ahead, name) -> str:
-    # The progress line's note on a stage compiled in the background (`_Ahead`).
-    sec = None if ahead is None else ahead.seconds.get(name)
-    return "" if sec is None else f" (waited; compiled in {sec:.1f} s beside the stages before)"
 
 
 def _say(progress, msg):
@@ -504,11 +343,7 @@ def plan(
         timing: if a dict is given, ``compile_s`` and ``run_s`` are stored in it, and
             ``stages``: each stage's ``{"compile_s", "run_s"}`` (``pairs``, ``polish`` when
             it runs, ``check_pairs``, ``assignment`` (the compiled stage), ``assignment_host``
-            (building the assignment problem and its seed), ``checks``). With
-            ``FDSJAX_COMPILE_AHEAD=1`` the polish, assignment and check stages compile in a
-            background thread while the pair stage compiles and runs (`_Ahead`): their
-            ``compile_s`` is then the time `plan()` still waited for them, and
-            ``compile_ahead_s`` the compilation's own time.
+            (building the assignment problem and its seed), ``checks``).
         polish: run the gradient polish on every pair after the DE (`fdsjax.polish`; a
             polished route replaces the DE's only where it passes the checks, the exact
             float64 terrain clearance included, and is shorter). Default
@@ -552,146 +387,131 @@ def plan(
                    + f", population {solver.population}, {gens} generations"
                    + (f", split over {mesh.devices.size} devices" if mesh is not None else ""))
     do_polish = p.gradient_polish if polish is None else polish
-    t0 = time.perf_counter()
-    # The polish and check stages compile in the background meanwhile (`_Ahead`).
     use_exact = bool(exact and n > 1)
-    # The assignment stage's arguments after its problem (the seed: a permutation).
-    assign_args = (assignment_solver, k_assign, agens, p.polish, np.zeros(n, np.int32),
-                   use_exact, bool(all_methods))
-    ahead = _Ahead.start(scenario, problem, searched, solver, k_pairs, gens,
-                         p.polish_steps if do_polish else None, assign_args)
-    try:
-        compiled = compile_stage(solve_pairs, searched, solver, key=k_pairs, generations=gens)
-        t1 = time.perf_counter()
-        pairs = compiled(searched, solver, key=k_pairs, generations=gens)
-        jax.block_until_ready(pairs.fitness)
-        t2 = time.perf_counter()
-        took("pairs", t1 - t0, t2 - t1)
-        if mesh is not None:  # the later stages on one device, as without the split
-            first = mesh.devices.reshape(-1)[0]
-            pairs = jax.device_put(pairs, first)
-        grown = int(np.count_nonzero(np.asarray(pairs.rung) > 0))  # -1: not searched
-        _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s"
-                       + (f"; {grown} pair paths from a grown domain" if grown else ""))
-        polish_info = None
-        if do_polish:
-            pairs, polish_info, c_s, r_s = _polish_stage(scenario, problem, pairs, p.polish_steps,
-                                                         ahead)
-            took("polish", c_s, r_s)
-            info = polish_info
-            acc = np.asarray(info.accepted)
-            sel = Ellipsis if kc is None else np.asarray(pairs.searched)  # the pairs searched
-            before = float(np.asarray(info.length_before)[sel].sum())
-            after = float(np.asarray(pairs.length)[sel].sum())
-            of = acc.size if kc is None else f"{n * kc} searched"
-            _say(progress, f"      gradient polish ({p.polish_steps} steps): {int(acc.sum())} of "
-                           f"{of} pair routes replaced "
-                           f"(shorter, or feasible where the DE's "
-                           f"was not), total pair length {before:.6g} -> "
-                           f"{after:.6g}; compiled in {c_s:.1f} s{_behind(ahead, 'polish')}, "
-                           f"ran in {r_s:.2f} s")
+    t0 = time.perf_counter()
+    compiled = compile_stage(solve_pairs, searched, solver, key=k_pairs, generations=gens)
+    t1 = time.perf_counter()
+    pairs = compiled(searched, solver, key=k_pairs, generations=gens)
+    jax.block_until_ready(pairs.fitness)
+    t2 = time.perf_counter()
+    took("pairs", t1 - t0, t2 - t1)
+    if mesh is not None:  # the later stages on one device, as without the split
+        first = mesh.devices.reshape(-1)[0]
+        pairs = jax.device_put(pairs, first)
+    grown = int(np.count_nonzero(np.asarray(pairs.rung) > 0))  # -1: not searched
+    _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s"
+                   + (f"; {grown} pair paths from a grown domain" if grown else ""))
+    polish_info = None
+    if do_polish:
+        pairs, polish_info, c_s, r_s = _polish_stage(scenario, problem, pairs, p.polish_steps)
+        took("polish", c_s, r_s)
+        info = polish_info
+        acc = np.asarray(info.accepted)
+        sel = Ellipsis if kc is None else np.asarray(pairs.searched)  # the pairs searched
+        before = float(np.asarray(info.length_before)[sel].sum())
+        after = float(np.asarray(pairs.length)[sel].sum())
+        of = acc.size if kc is None else f"{n * kc} searched"
+        _say(progress, f"      gradient polish ({p.polish_steps} steps): {int(acc.sum())} of "
+                       f"{of} pair routes replaced "
+                       f"(shorter, or feasible where the DE's "
+                       f"was not), total pair length {before:.6g} -> "
+                       f"{after:.6g}; compiled in {c_s:.1f} s, "
+                       f"ran in {r_s:.2f} s")
 
-        # Pair feasibility is the final route check itself, run on every pair.
-        t0 = time.perf_counter()
-        pairs = check_pairs(scenario, pairs)
-        t_check = time.perf_counter() - t0
-        took("check_pairs", 0.0, t_check)
-        nfeas = int(np.asarray(pairs.feasible).sum())
-        _say(progress, (f"      {nfeas} of {n * m} pair paths feasible" if kc is None else
-                        f"      {nfeas} of the {n * kc} pairs searched feasible (the other "
-                        f"{n * (m - kc)} of {n * m}, not candidates, never are)")
-                       + f" (final route checks, {t_check:.2f} s)")
+    # Pair feasibility is the final route check itself, run on every pair.
+    t0 = time.perf_counter()
+    pairs = check_pairs(scenario, pairs)
+    t_check = time.perf_counter() - t0
+    took("check_pairs", 0.0, t_check)
+    nfeas = int(np.asarray(pairs.feasible).sum())
+    _say(progress, (f"      {nfeas} of {n * m} pair paths feasible" if kc is None else
+                    f"      {nfeas} of the {n * kc} pairs searched feasible (the other "
+                    f"{n * (m - kc)} of {n * m}, not candidates, never are)")
+                   + f" (final route checks, {t_check:.2f} s)")
 
-        t0 = time.perf_counter()
-        aprob = assign_problem(scenario, pairs)
-        seeded = assignment_seed(aprob)
-        took("assignment_host", 0.0, time.perf_counter() - t0)
-        heuristics = not _exact_alone(use_exact, p.polish, all_methods)
-        _say(progress, "[2/3] assignment: " + (
-                       f"optimal pair-cost assignment (scipy LSA) as seed, local search, seeded "
-                       f"permutation DE, {agens} generations, then up to {p.polish} swap/rotation "
-                       f"moves" if p.polish else f"permutation DE, {agens} generations")
-                       + (" + exact enumeration of "
-                       f"{math.factorial(n)} assignments (branch and bound)" if use_exact else "")
-                       if heuristics else
-                       f"exact enumeration of {math.factorial(n)} assignments ("
-                       + ("all scored at once" if math.factorial(n) <= _DIRECT_MAX else
-                          "branch and bound")
-                       + "), beside the optimal pair-cost assignment (scipy LSA)")
-        # Compiled ahead of time, so compilation and run are timed apart.
-        seed = jnp.asarray(seeded["perm"])
-        t0 = time.perf_counter()
-        stage = _Ahead.get(ahead, "assignment", _assign_stage,
-                           (aprob, assignment_solver, k_assign, agens, p.polish, seed, use_exact,
-                            bool(all_methods)), {})
-        t1 = time.perf_counter()
-        perm, best_i, methods, ahist = stage(aprob, assignment_solver, k_assign, agens, p.polish,
-                                             seed, use_exact, bool(all_methods))
-        jax.block_until_ready(perm)
-        t2 = time.perf_counter()
-        took("assignment", t1 - t0, t2 - t1)
-        names = [m for m in METHODS if m in methods]
-        chosen = names[int(best_i)]
-        best = methods.get("exact")
-        summary = ", ".join(f"{m} {float(methods[m].total):.6g}" for m in names)
-        lb = seeded["lower_bound"]
-        _say(progress, f"      {summary}; chosen: {chosen}; lower bound {lb:.6g}: "
-                       f"compiled in {t1 - t0:.1f} s{_behind(ahead, 'assignment')}, "
-                       f"ran in {t2 - t1:.2f} s")
-        assignment_info = {
-            "chosen": chosen,
-            "methods": {m: methods[m] for m in names},
-            "lower_bound": seeded["lower_bound"],
-            "distance_lower_bound": seeded["distance_lower_bound"],
-        }
+    t0 = time.perf_counter()
+    aprob = assign_problem(scenario, pairs)
+    seeded = assignment_seed(aprob)
+    took("assignment_host", 0.0, time.perf_counter() - t0)
+    heuristics = not _exact_alone(use_exact, p.polish, all_methods)
+    _say(progress, "[2/3] assignment: " + (
+                   f"optimal pair-cost assignment (scipy LSA) as seed, local search, seeded "
+                   f"permutation DE, {agens} generations, then up to {p.polish} swap/rotation "
+                   f"moves" if p.polish else f"permutation DE, {agens} generations")
+                   + (" + exact enumeration of "
+                   f"{math.factorial(n)} assignments (branch and bound)" if use_exact else "")
+                   if heuristics else
+                   f"exact enumeration of {math.factorial(n)} assignments ("
+                   + ("all scored at once" if math.factorial(n) <= _DIRECT_MAX else
+                      "branch and bound")
+                   + "), beside the optimal pair-cost assignment (scipy LSA)")
+    # Compiled ahead of time, so compilation and run are timed apart.
+    seed = jnp.asarray(seeded["perm"])
+    t0 = time.perf_counter()
+    stage = compile_stage(_assign_stage, aprob, assignment_solver, k_assign, agens, p.polish,
+                          seed, use_exact, bool(all_methods))
+    t1 = time.perf_counter()
+    perm, best_i, methods, ahist = stage(aprob, assignment_solver, k_assign, agens, p.polish,
+                                         seed, use_exact, bool(all_methods))
+    jax.block_until_ready(perm)
+    t2 = time.perf_counter()
+    took("assignment", t1 - t0, t2 - t1)
+    names = [m for m in METHODS if m in methods]
+    chosen = names[int(best_i)]
+    best = methods.get("exact")
+    summary = ", ".join(f"{m} {float(methods[m].total):.6g}" for m in names)
+    lb = seeded["lower_bound"]
+    _say(progress, f"      {summary}; chosen: {chosen}; lower bound {lb:.6g}: "
+                   f"compiled in {t1 - t0:.1f} s, "
+                   f"ran in {t2 - t1:.2f} s")
+    assignment_info = {
+        "chosen": chosen,
+        "methods": {m: methods[m] for m in names},
+        "lower_bound": seeded["lower_bound"],
+        "distance_lower_bound": seeded["distance_lower_bound"],
+    }
 
-        _say(progress, "[3/3] route checks")
-        threats = scenario.threats()
-        # The search scored separation on a coarse grid; the plan reports the fine one.
-        t0 = time.perf_counter()
-        check_problem = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
-        t_host = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        check = _Ahead.get(ahead, "checks", _check, (check_problem, pairs, perm, threats), {})
-        t1 = time.perf_counter()
-        result, traj, t, ctrl, length, rd, nd, zmax = check(check_problem, pairs, perm, threats)
-        clear = jnp.asarray(route_clearances(np.asarray(traj), scenario.terrain))
-        turn = jnp.asarray(route_turns_deg(np.asarray(ctrl)))
-        t2 = time.perf_counter()
-        took("checks", t1 - t0, t2 - t1 + t_host)
-        _say(progress, f"      compiled in {t1 - t0:.1f} s{_behind(ahead, 'checks')}, ran in "
-                       f"{t2 - t1 + t_host:.2f} s")
-        for name, sec in ({} if ahead is None else ahead.seconds).items():
-            stages[name]["compile_ahead_s"] = sec
-        hist_pairs = _history_sum(pairs.history)
-        if timing is not None:
-            timing["compile_s"] = sum(st["compile_s"] for st in stages.values())
-            timing["run_s"] = sum(st["run_s"] for st in stages.values())
-            timing["stages"] = stages
-        return Plan(
-            pairs=pairs,
-            problem=check_problem,
-            assignment=result,
-            exact=best,
-            methods=assignment_info,
-            assignment_history=ahist,
-            pairs_history=hist_pairs,
-            trajectory=traj,
-            time_h=t,
-            control_points=ctrl,
-            length=length,
-            min_clearance=clear,
-            max_turn_deg=turn,
-            radar_distance=rd,
-            nofly_distance=nd,
-            max_z=zmax,
-            perm=result.perm,
-            polish=polish_info,
-        )
-    except BaseException:  # an error or Ctrl-C: do not compile the stages still queued
-        if ahead is not None:
-            ahead.cancel()
-        raise
+    _say(progress, "[3/3] route checks")
+    threats = scenario.threats()
+    # The search scored separation on a coarse grid; the plan reports the fine one.
+    t0 = time.perf_counter()
+    check_problem = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
+    t_host = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    check = compile_stage(_check, check_problem, pairs, perm, threats)
+    t1 = time.perf_counter()
+    result, traj, t, ctrl, length, rd, nd, zmax = check(check_problem, pairs, perm, threats)
+    clear = jnp.asarray(route_clearances(np.asarray(traj), scenario.terrain))
+    turn = jnp.asarray(route_turns_deg(np.asarray(ctrl)))
+    t2 = time.perf_counter()
+    took("checks", t1 - t0, t2 - t1 + t_host)
+    _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in "
+                   f"{t2 - t1 + t_host:.2f} s")
+    hist_pairs = _history_sum(pairs.history)
+    if timing is not None:
+        timing["compile_s"] = sum(st["compile_s"] for st in stages.values())
+        timing["run_s"] = sum(st["run_s"] for st in stages.values())
+        timing["stages"] = stages
+    return Plan(
+        pairs=pairs,
+        problem=check_problem,
+        assignment=result,
+        exact=best,
+        methods=assignment_info,
+        assignment_history=ahist,
+        pairs_history=hist_pairs,
+        trajectory=traj,
+        time_h=t,
+        control_points=ctrl,
+        length=length,
+        min_clearance=clear,
+        max_turn_deg=turn,
+        radar_distance=rd,
+        nofly_distance=nd,
+        max_z=zmax,
+        perm=result.perm,
+        polish=polish_info,
+    )
 
 
 # --------------------------------------------------------------------------- plan.json
