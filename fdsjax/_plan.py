@@ -256,12 +256,16 @@ def _check(check_problem: AssignProblem, pairs: PairsSolution, perm, threats):
     return result, traj, t, ctrl, arc[:, -1], rd, nd, zmax
 
 
-@jax.jit
 def _keep_where(keep, new, old):
-    # Per pair [N, M]: the polished route where kept, else the DE's (one program for every
-    # leaf instead of one dispatch each).
+    """Per pair [N, M]: the polished route where kept, else the DE's. A selection on host
+    copies (exact: the values of ``jnp.where``), put back on the device: no program to
+    compile (a jitted ``where`` over every leaf cost a compile on each cold run)."""
+    keep = np.asarray(keep, bool)
+
     def pick(a, b):
-        return jnp.where(keep.reshape(keep.shape + (1,) * (a.ndim - 2)), a, b)
+        a, b = np.asarray(a), np.asarray(b)
+        out = np.where(keep.reshape(keep.shape + (1,) * (b.ndim - 2)), a, b)
+        return jax.device_put(out.astype(np.result_type(a, b), copy=False))
 
     return jax.tree_util.tree_map(pick, new, old)
 
