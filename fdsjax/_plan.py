@@ -30,7 +30,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._cache import compile_stage
-from ._xla import filter_jit
+from ._xla import CHECK_OPTIONS, filter_jit
 from ._assign import (
     _DIRECT_MAX,
     EXACT_MAX_N,
@@ -241,7 +241,7 @@ def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact
     return batch.perm[best], best, res, hist
 
 
-@filter_jit
+@filter_jit(options=CHECK_OPTIONS)  # the classic emitters: the same floats, a cheaper compile
 def _check(check_problem: AssignProblem, pairs: PairsSolution, perm, threats):
     """Re-score the chosen assignment on the fine grid and gather its routes' checks."""
     result = evaluate_assignment(check_problem, perm)

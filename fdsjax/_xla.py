@@ -26,6 +26,19 @@ assignment stage compiles in 19.9 / 17.2 s and runs in 3.58 / 3.65 s; the demo's
 compiles in 12.7 / 12.1 s and runs in 0.40 / 0.42 s; `solve_pairs` on Experiment 2 would
 compile in 13.1 / 10.8 s but run in 7.15 / 8.15 s (+14 %), so it keeps level 3.
 
+The check stage (`fdsjax._plan._check`) adds `CHECK_OPTIONS`: ``xla_cpu_use_fusion_emitters
+=False``, XLA's classic CPU emitters instead of its MLIR fusion emitters (about a quarter of a
+stage's compile is those emitters). Its program is only +, -, x, /, sqrt, min/max, selects,
+gathers and sums (no transcendental function): both emitters gave the same outputs bit for
+bit on the demo, Experiments 1-4 and the geo example, each on its own inputs and on 20 to 40
+random perturbations of them with random assignments, and a test checks it
+(tests/test_xla.py). It compiled in 1.48 / 1.40 s of CPU instead of 2.57 / 2.36 s on the
+demo and 1.78 / 1.73 s instead of 2.77 / 2.79 s on Experiment 2 (A/B in one process, the
+machine shared, load 7); the run is 1-5 ms either way. The polish and the assignment stage
+would compile ~1/3 faster too (the demo's polish 11.4 -> 7.8 s, Experiment 2's assignment
+14.5 -> 9.0 s of CPU) but with other floats (their programs have atan2, cos, powers, rsqrt and
+dots), so they keep the fusion emitters: that is for a round that may change results.
+
 The options are passed per compilation (``jax.jit(..., compiler_options=...)``), so a user's
 own programs keep XLA's defaults. JAX accepts them only on a top-level jit: called inside
 a caller's jit/vmap, a stage is traced into the caller's program and compiled with the
@@ -50,7 +63,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-__all__ = ["CPU_OPTIONS", "SEARCH_OPTIONS", "compiler_options", "filter_jit"]
+__all__ = ["CHECK_OPTIONS", "CPU_OPTIONS", "SEARCH_OPTIONS", "compiler_options", "filter_jit"]
 
 #: The options fdsjax's stages compile with on CPU.
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_backend_optimization_level": 2}
@@ -58,6 +71,10 @@ CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_backend_optimiza
 #: Added to `CPU_OPTIONS` for the pair search (`filter_jit(options=SEARCH_OPTIONS)`); it keeps
 #: XLA's default optimisation level 3, whose loops run ~14 % faster there.
 SEARCH_OPTIONS = {"xla_cpu_enable_fast_min_max": True, "xla_backend_optimization_level": 3}
+
+#: Added to `CPU_OPTIONS` for the check stage (`fdsjax._plan._check`): the classic emitters,
+#: the same floats there and a cheaper compile (module docstring).
+CHECK_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
 _LEVEL_ENV = "FDSJAX_XLA_OPT_LEVEL"

@@ -175,3 +175,43 @@ def test_opt_level_env_overrides_every_stage_level_and_rejects_bad_values(monkey
     monkeypatch.setenv("FDSJAX_XLA_OPT_LEVEL", "")
     assert _xla.compiler_options() == _xla.CPU_OPTIONS
     assert solve_pairs.xla_options["xla_backend_optimization_level"] == 3
+
+
+def test_check_options_give_the_check_stage_the_same_floats():
+    # The check stage compiles with CHECK_OPTIONS (XLA's classic CPU emitters: a cheaper
+    # compile) on the claim that its outputs are the same bit for bit as with the stage
+    # defaults. Checked here on random routes of the demo's scenario and random assignments;
+    # a jaxlib whose emitters came to differ would fail this test.
+    from collections import namedtuple
+    from pathlib import Path
+
+    import numpy as np
+
+    from fdsjax import _plan, load_scenario
+
+    _xla.compiler_options.cache_clear()
+    if jax.default_backend() != "cpu":
+        pytest.skip("CPU-only options")
+    tuned = _plan._check
+    assert tuned.xla_options == {**_xla.CPU_OPTIONS, **_xla.CHECK_OPTIONS}
+    plain = _xla.filter_jit(tuned._fn)  # the same stage with the stage defaults
+    assert plain.xla_options == _xla.CPU_OPTIONS
+    s = load_scenario(Path(__file__).resolve().parents[1] / "configs" / "demo.toml")
+    n, m, n_s, n_c = s.n_uavs, s.n_targets, 40, 7
+    Pairs = namedtuple("Pairs", "length feasible trajectory control_points searched")
+    rng = np.random.default_rng(0)
+    start = np.array([u.start for u in s.uavs], np.float32)[:, None, None]
+    goal = np.array([t.position for t in s.targets], np.float32)[None, :, None]
+    for trial in range(3):
+        f = np.linspace(0.0, 1.0, n_s, dtype=np.float32)[None, None, :, None]
+        traj = start + f * (goal - start) + rng.normal(0, 2, (n, m, n_s, 3)).astype(np.float32)
+        traj[..., 0, :], traj[..., -1, :] = start[:, :, 0], goal[:, :, 0]
+        ctrl = traj[:, :, :: (n_s - 1) // (n_c - 1)][:, :, :n_c]
+        length = np.sqrt((np.diff(traj, axis=2) ** 2).sum(-1)).sum(-1).astype(np.float32)
+        pairs = Pairs(length, np.ones((n, m), bool), traj, ctrl, None)
+        prob = _plan.assign_problem(s, pairs, n_time=_plan._CHECK_TIMES)
+        perm = rng.permutation(n).astype(np.int32)
+        a, b = (jax.tree_util.tree_leaves(g(prob, pairs, perm, s.threats())) for g in (tuned, plain))
+        assert len(a) == len(b) > 8
+        for x, y in zip(a, b):
+            assert np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True), trial
