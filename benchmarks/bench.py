@@ -20,6 +20,9 @@ Cases:
   generations), where a few pairs are infeasible after stage 0: the growth in chunks (the
   default, `fdsjax._pairs._chunks`) against one chunk of all the pairs
   (``growth_chunks = 1``), alternated in one process, and whether the results are bit-identical;
+- ``pairs_chunks_row32`` (not in the default set): the same comparison on row32's pair stage
+  (12 candidate pairs per UAV, 384 searched in 3 chunks of 128, no pair grown): what the
+  chunks cost where nothing grows;
 - ``plan_exp2``: ``plan()`` on Experiment 2 (pairs, assignment, checks);
 - ``plan_rowN``: N UAVs in a row flying to N mission points in a row across the built-in DEM
   (the demo's threats, population 30, 150 generations, launches staggered by 18 s: see
@@ -558,18 +561,18 @@ def case_pairs_exp2_sharded(args, ceil) -> dict:
     }
 
 
-def case_pairs_growth(args, ceil) -> dict:
-    """Domain growth in chunks against one chunk (`growth_chunks = 1`: every growth stage a
-    DE over as many slots as there are pairs), compile and run times alternated."""
+def _chunks_case(s, args, **kw) -> dict:
+    """`solve_pairs` on scenario ``s`` (``PairsProblem.from_scenario(s, **kw)``) in its
+    automatic chunks (`fdsjax._pairs._chunks`) against one chunk (``growth_chunks = 1``),
+    compile and run times alternated in one process, and whether the results are bit-identical."""
     import jax
     import numpy as np
 
     from fdsjax import ADEA, PairsProblem
     from fdsjax._pairs import _chunks
 
-    s = scatter_scenario(16, quick=args.quick)
     p = s.planner
-    chunked = PairsProblem.from_scenario(s, domain_growth=True)
+    chunked = PairsProblem.from_scenario(s, **kw)
     probs = {"chunked": chunked, "one_chunk": dataclasses.replace(chunked, growth_chunks=1)}
     solver = ADEA(population=p.population, groups=p.groups)
     gens = p.generations
@@ -579,10 +582,12 @@ def case_pairs_growth(args, ceil) -> dict:
     n0, c = _chunks(chunked)
     n_pairs = chunked.n_searched
     evals = n_pairs * p.population * (gens + 1)
-    fit = np.asarray(first["chunked"].fitness)
+    sol = first["chunked"]
+    searched = np.ones(sol.fitness.shape, bool) if sol.searched is None else np.asarray(sol.searched)
+    fit = np.asarray(sol.fitness)[searched]
     return {
         "pairs": n_pairs, "population": p.population, "generations": gens, "evals": evals,
-        "chunks": n0, "chunk_slots": c, "grown": int((np.asarray(first["chunked"].rung) > 0).sum()),
+        "chunks": n0, "chunk_slots": c, "grown": int((np.asarray(sol.rung) > 0).sum()),
         "compile_s": _stats(comp["chunked"]), "compile_one_chunk_s": _stats(comp["one_chunk"]),
         "run_s": _stats(runs["chunked"]), "run_one_chunk_s": _stats(runs["one_chunk"]),
         "evals_per_s": _stats([evals / t for t in runs["chunked"]]),
@@ -590,8 +595,21 @@ def case_pairs_growth(args, ceil) -> dict:
             [a / b for a, b in zip(runs["chunked"], runs["one_chunk"])]),
         "equal_to_one_chunk": equal,
         "mean_best": float(np.mean(fit[np.isfinite(fit)])) if np.isfinite(fit).any() else None,
-        "feasible_pairs": int(np.asarray(first["chunked"].feasible).sum()),
+        "feasible_pairs": int(np.asarray(sol.feasible).sum()),
     }
+
+
+def case_pairs_growth(args, ceil) -> dict:
+    """Domain growth in chunks against one chunk (`growth_chunks = 1`: every growth stage a
+    DE over as many slots as there are pairs), compile and run times alternated."""
+    return _chunks_case(scatter_scenario(16, quick=args.quick), args, domain_growth=True)
+
+
+def case_pairs_chunks_row32(args, ceil) -> dict:
+    """row32's pair stage (its 12 candidate pairs per UAV, 384 searched, no pair grown) in
+    its automatic chunks (3 of 128) against one chunk of 384: what the chunking costs where
+    nothing grows."""
+    return _chunks_case(row_scenario(32, quick=args.quick), args)
 
 
 def case_pairs_exp1_re52(args, ceil) -> dict:
@@ -675,6 +693,7 @@ CASES = {
     "pairs_exp2_sharded": case_pairs_exp2_sharded,
     "pairs_exp1_re52": case_pairs_exp1_re52,
     "pairs_growth": case_pairs_growth,
+    "pairs_chunks_row32": case_pairs_chunks_row32,
     "plan_exp2": case_plan_exp2,
     "plan_row8": _row(8),
     "plan_row16": _row(16),
