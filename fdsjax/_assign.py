@@ -424,7 +424,6 @@ def schedule(problem: AssignProblem, perm: Int[Array, " N"]) -> Schedule:
     p = problem
     n = p.n
     d = p.length[jnp.arange(n), perm]
-    positive = d > 0
     t_fast = d / p.vmax
     t_cap = jnp.maximum(t_fast, jnp.minimum(d / p.vmin, p.max_time))
     earliest = p.wmin + t_fast
@@ -441,13 +440,23 @@ def schedule(problem: AssignProblem, perm: Int[Array, " N"]) -> Schedule:
             return jnp.maximum(earliest, jnp.full_like(a, -jnp.inf).at[ub].max(push))
 
         arrival = jax.lax.fori_loop(0, min(n_order, n - 1), relax, arrival)
-    delay = arrival - earliest
-    wait = jnp.minimum(p.wmin + jnp.minimum(delay, p.wmax - p.wmin), p.wmax)  # rounding
-    t = t_fast + (delay - (wait - p.wmin))
-    # Rounding may put d / t a hair outside the range; the range is the constraint.
-    speed = jnp.where(positive, jnp.clip(d / jnp.where(positive, t, 1), p.vmin, p.vmax), p.vmax)
-    flight_time = jnp.where(positive, d / speed, 0)
+    speed, wait, flight_time = _timing(d, t_fast, earliest, arrival, p.vmin, p.vmax, p.wmin,
+                                       p.wmax)
     return Schedule(speed=speed, wait=wait, flight_time=flight_time, arrival=wait + flight_time)
+
+
+def _timing(d, t_fast, earliest, arrival, vmin, vmax, wmin, wmax):
+    """Step 3 of :func:`schedule` (elementwise, broadcasting): ``(speed, wait, flight_time)``
+    of UAVs flying ``d`` that arrive at ``arrival`` (``earliest = wmin + t_fast``,
+    ``t_fast = d / vmax``). One expression for :func:`schedule` and :func:`_timed_table`."""
+    positive = d > 0
+    delay = arrival - earliest
+    wait = jnp.minimum(wmin + jnp.minimum(delay, wmax - wmin), wmax)  # rounding
+    t = t_fast + (delay - (wait - wmin))
+    # Rounding may put d / t a hair outside the range; the range is the constraint.
+    speed = jnp.where(positive, jnp.clip(d / jnp.where(positive, t, 1), vmin, vmax), vmax)
+    flight_time = jnp.where(positive, d / speed, 0)
+    return speed, wait, flight_time
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -664,21 +673,34 @@ def _batch_totals(problem: AssignProblem, perms) -> Array:
     n = p.n
     if n < 2:
         return jax.vmap(lambda q: _evaluate(p, q, with_time=False).total)(perms)
-    iu, ju = (jnp.asarray(x) for x in np.triu_indices(n, 1))
 
-    def prep(q):  # `_separation`'s inputs to `_cpa`
+    def prep(q):
         s = schedule(p, q)
-        return (s, _base(p, q, s)) + _cpa_inputs(p, q, s)
+        return s, _base(p, q, s)
 
-    s, base, times, pos, r_lo, r_hi, lo, hi = jax.vmap(prep)(perms)
+    s, base = jax.vmap(prep)(perms)
+    return _batch_total(p, base, s, _batch_n_sep(p, perms, s))
+
+
+def _batch_total(p: AssignProblem, base: _Base, sched: Schedule, n_sep) -> Array:
+    """:func:`_total` of a batch (``base``, ``sched`` batched) with ``n_sep`` [B] separation
+    violations."""
+    return jax.vmap(lambda b, sc, k: _total(p, b, sc, b.count + k))(base, sched, n_sep)
+
+
+def _batch_n_sep(p: AssignProblem, perms, sched: Schedule) -> Array:
+    """``[B]`` separation violations (C8) of the permutations ``perms`` ([B, N], ``N >= 2``)
+    under their schedules ``sched`` (batched): :func:`_separation`'s count, with one
+    closest-approach scan for the whole batch (see :func:`_batch_totals`)."""
+    iu, ju = (jnp.asarray(x) for x in np.triu_indices(p.n, 1))
+    times, pos, r_lo, r_hi, lo, hi = jax.vmap(lambda q, s: _cpa_inputs(p, q, s))(perms, sched)
     last = lambda x: jnp.moveaxis(x, 0, -1)  # noqa: E731 (the batch axis last)
     sq, _ = _cpa(times.T, last(pos), iu, ju, last(r_lo), last(r_hi), lo.T, hi.T, False)
     d = jnp.where(lo.T > hi.T, jnp.inf, jnp.sqrt(sq))  # [P, B]
     if p.routes is not None:
         on = jax.vmap(lambda q: _on_route(p, q))(perms).T  # [N, B]
         d = jnp.where(on[iu] & on[ju], d, jnp.inf)
-    n_sep = jnp.sum(d < p.min_sep, axis=0, dtype=jnp.int32)
-    return jax.vmap(lambda b, sc, k: _total(p, b, sc, b.count + k))(base, s, n_sep)
+    return jnp.sum(d < p.min_sep, axis=0, dtype=jnp.int32)
 
 
 def _rows(problem: AssignProblem, perm, sched: Schedule, times, pos, idx):
@@ -903,34 +925,52 @@ def _undelayed(problem: AssignProblem) -> Schedule:
 
 
 def _sep_table(problem: AssignProblem, chunk: int = 4096) -> _SepTable:
-    """:class:`_SepTable` of ``problem``.
-
-    Each quad (UAV pair, route pair) is first bounded: over ``_TABLE_WINDOWS`` windows of the
-    lattice, a UAV stays within ``speed x half the window`` of its position at the window's
-    middle instant, so when in every window both are airborne together the two balls are
-    farther apart than ``min_sep`` (with a margin for rounding), the pair cannot conflict.
-    Only the other quads get :func:`_cpa` (in chunks of ``chunk``, a ``while_loop`` over as
-    many as there are), with the same formulas and inputs as :func:`_separation`. Only each
-    UAV's ``routes`` enter (``N (N - 1) / 2 x K^2`` quads): with candidate pairs, the
-    placeholders of the pairs not searched are neither bounded nor scanned.
-    """
+    """:class:`_SepTable` of ``problem``: :func:`_motion_table` of every UAV's undelayed motion
+    on each of its ``routes`` (``N (N - 1) / 2 x K^2`` quads: with candidate pairs, the
+    placeholders of the pairs not searched are neither bounded nor scanned)."""
     p = problem
     n = p.n
-    nt = p.n_time
     und = _undelayed(p)
     rows = jnp.arange(n)[:, None]
     if p.routes is None:  # every pair: the routes are the mission points themselves
         routes = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), (n, n))
-        arc, traj = p.arclen, p.traj
     else:
         routes = p.routes
-        arc, traj = p.arclen[rows, routes], p.traj[rows, routes]  # [N, K, S(, 3)]
     k = routes.shape[1]
     ft, arr = und.flight_time[rows, routes], und.arrival[rows, routes]  # [N, K]
-    w = p.wmin
+    viol, pos, lo0, hi0, count = _motion_table(p, routes, jnp.broadcast_to(p.wmin[:, None],
+                                                                           (n, k)), ft, arr, chunk)
+    return _SepTable(viol=viol, slot=_route_slots(p), pos=pos, ft=und.flight_time, lo=lo0,
+                     hi=hi0, n_exact=count)
+
+
+def _motion_table(problem: AssignProblem, route, wait, ft, arr, chunk: int = 4096):
+    """C8 of every UAV pair for every pair of their listed motions, on the problem's lattice
+    ``linspace(*_lattice_span)``: ``(viol [P, R, R], pos [N, R, T, 3], lo, hi, n_exact)``.
+
+    UAV ``i``'s motion ``r`` flies its path to mission point ``route[i, r]``, leaving at
+    ``wait[i, r]`` for a flight of ``ft[i, r]`` (arriving at ``arr[i, r] = wait + ft``), all
+    ``[N, R]``. ``viol[p, a, b]``: UAVs ``iu[p] < ju[p]`` (``np.triu_indices`` order) in their
+    motions ``a`` and ``b`` come closer than ``min_sep`` (the same numbers as
+    :func:`_separation` for that timing); ``pos``: each motion at the lattice instants.
+
+    Each quad (UAV pair, motion pair) is first bounded: over ``_TABLE_WINDOWS`` windows of the
+    lattice, a UAV stays within ``speed x half the window`` of its position at the window's
+    middle instant, so when in every window both are airborne together the two balls are
+    farther apart than ``min_sep`` (with a margin for rounding), the pair cannot conflict.
+    Only the other quads get :func:`_cpa` (in chunks of ``chunk``, a ``while_loop`` over as
+    many as there are), with the same formulas and inputs as :func:`_separation`. Quads of
+    two motions to one mission point (no permutation flies them) are skipped.
+    """
+    p = problem
+    n = p.n
+    nt = p.n_time
+    rows = jnp.arange(n)[:, None]
+    arc, traj = p.arclen[rows, route], p.traj[rows, route]  # [N, R, S(, 3)]
+    k = route.shape[1]
     lo0, hi0 = _lattice_span(p)
     times = jnp.linspace(lo0, hi0, nt)
-    pos = jax.vmap(lambda i: _points_on(arc[i], traj[i], jnp.full(k, w[i]), ft[i],
+    pos = jax.vmap(lambda i: _points_on(arc[i], traj[i], wait[i], ft[i],
                                         jnp.broadcast_to(times, (k, nt))))(jnp.arange(n))
     # The bound: windows of consecutive instants [k0, k1] (shared ends). Flying at most
     # `speed` along its route, a UAV is within speed x (t - t_k0) of its position at t_k0 and
@@ -939,9 +979,9 @@ def _sep_table(problem: AssignProblem, chunk: int = 4096) -> _SepTable:
     k0 = (np.arange(nw) * (nt - 1)) // nw
     k1 = (np.arange(1, nw + 1) * (nt - 1)) // nw
     t0, t1 = times[k0], times[k1]
-    speed = jnp.where(ft > 0, arc[..., -1] / jnp.where(ft > 0, ft, 1), 0)  # [N, K]
-    radius = jnp.swapaxes(speed[..., None] * ((t1 - t0) * 0.5005), 1, 2)  # [N, W, K]
-    centre = jnp.transpose((pos[:, :, k0] + pos[:, :, k1]) * 0.5, (0, 3, 2, 1))  # [N, 3, W, K]
+    speed = jnp.where(ft > 0, arc[..., -1] / jnp.where(ft > 0, ft, 1), 0)  # [N, R]
+    radius = jnp.swapaxes(speed[..., None] * ((t1 - t0) * 0.5005), 1, 2)  # [N, W, R]
+    centre = jnp.transpose((pos[:, :, k0] + pos[:, :, k1]) * 0.5, (0, 3, 2, 1))  # [N, 3, W, R]
     scale = jnp.max(jnp.abs(p.traj)) + jnp.max(p.arclen)
     reach = p.min_sep * 1.001 + 1e-5 * scale  # farther than this: no conflict, rounding included
     iu, ju = (jnp.asarray(x) for x in np.triu_indices(n, 1))
@@ -949,14 +989,14 @@ def _sep_table(problem: AssignProblem, chunk: int = 4096) -> _SepTable:
 
     def candidates(q):
         i, j = iu[q], ju[q]
-        lo = jnp.maximum(w[i], w[j])
-        hi = jnp.minimum(arr[i][:, None], arr[j][None, :])  # [K, K]
+        lo = jnp.maximum(wait[i][:, None], wait[j][None, :])  # [R, R]
+        hi = jnp.minimum(arr[i][:, None], arr[j][None, :])
         ci, cj = centre[i], centre[j]
-        sq = sum((ci[c][:, :, None] - cj[c][:, None, :]) ** 2 for c in range(3))  # [W, K, K]
+        sq = sum((ci[c][:, :, None] - cj[c][:, None, :]) ** 2 for c in range(3))  # [W, R, R]
         lim = reach + radius[i][:, :, None] + radius[j][:, None, :]
         live = (t1[:, None, None] >= lo) & (t0[:, None, None] <= hi)  # windows meeting [lo, hi]
         near = jnp.any(live & (sq <= lim * lim), axis=0)
-        same = routes[i][:, None] == routes[j][None, :]  # one mission point: no permutation
+        same = route[i][:, None] == route[j][None, :]  # one mission point: no permutation
         return (lo <= hi) & near & ~same
 
     cand = _batched_map(candidates, jnp.arange(npairs),
@@ -968,7 +1008,7 @@ def _sep_table(problem: AssignProblem, chunk: int = 4096) -> _SepTable:
     (ids,) = jnp.nonzero(flat, size=n_chunks * chunk, fill_value=size)
     k2 = k * k
 
-    flat_pos = jnp.transpose(pos.reshape(n * k, nt, 3), (1, 2, 0))  # [T, 3, N K]
+    flat_pos = jnp.transpose(pos.reshape(n * k, nt, 3), (1, 2, 0))  # [T, 3, N R]
 
     def quads(ids):
         valid = ids < size
@@ -976,11 +1016,11 @@ def _sep_table(problem: AssignProblem, chunk: int = 4096) -> _SepTable:
         pr, ab = q // k2, q % k2
         a, b = ab // k, ab % k
         i, j = iu[pr], ju[pr]
-        lo = jnp.maximum(w[i], w[j])
+        lo = jnp.maximum(wait[i, a], wait[j, b])
         hi = jnp.minimum(arr[i, a], arr[j, b])
         arcs = jnp.concatenate([arc[i, a], arc[j, b]])
         pts = jnp.concatenate([traj[i, a], traj[j, b]])
-        ends = _points_on(arcs, pts, jnp.concatenate([w[i], w[j]]),
+        ends = _points_on(arcs, pts, jnp.concatenate([wait[i, a], wait[j, b]]),
                           jnp.concatenate([ft[i, a], ft[j, b]]),
                           jnp.tile(jnp.stack([lo, hi], axis=1), (2, 1)))  # [2C, 2, 3]
         c = ids.shape[0]
@@ -997,16 +1037,92 @@ def _sep_table(problem: AssignProblem, chunk: int = 4096) -> _SepTable:
 
     _, viol = jax.lax.while_loop(lambda c: c[0] * chunk < count, body,
                                  (jnp.array(0), jnp.zeros(size, bool)))
-    return _SepTable(viol=viol.reshape(npairs, k, k), slot=_route_slots(p), pos=pos,
-                     ft=und.flight_time, lo=lo0, hi=hi0, n_exact=count)
+    return viol.reshape(npairs, k, k), pos, lo0, hi0, count
 
 
-def _maybe_table(problem: AssignProblem) -> _SepTable | None:
-    """:func:`_sep_table` where :func:`_use_table` says it pays, else ``None``."""
-    return _sep_table(problem) if _use_table(problem) else None
+#: Largest ``C(N, 2) R^2`` (UAV pairs x motion pairs) a :class:`_TimedTable` holds.
+_TIMED_MAX = 1 << 18
 
 
-def _table_totals(problem: AssignProblem, table: _SepTable, perms) -> Array:
+class _TimedTable(eqx.Module):
+    """C8 of every UAV pair for every pair of the motions the timing rule can give them, where
+    order constraints delay UAVs (Experiment 2), precomputed (:func:`_motion_table`).
+
+    A UAV's motion is its route, wait and flight time. With the timing rule, UAV ``i`` flying
+    to ``j`` arrives at its earliest ``E(i, j)``, or, delayed by an order pair ``o = (a, b)``
+    with ``j = b`` whose mission point ``a`` UAV ``u`` strikes undelayed, at
+    ``E(u, a) + order_margin``. So its motions are listed as ``R = M + O N`` rows:
+    ``r = j`` undelayed to ``j``; ``r = M + o N + u`` delayed by ``(o, u)``, to ``b_o``
+    (:func:`_timing`'s speed, wait and flight time for that arrival). An individual's UAV is
+    looked up by value (:func:`_timed_totals`): the row with its route and the same wait and
+    flight time, bit for bit; an individual with a UAV in none of them (an order chain delays
+    an ``a``, or the ulp of another program's rounding) is scored in full, so every total is
+    ``_evaluate``'s. ``viol``: ``[P, R, R]``; ``route``, ``wait``, ``ft``: ``[N, R]``.
+    """
+
+    viol: Array
+    route: Array
+    wait: Array
+    ft: Array
+    lo: Array
+    hi: Array
+    n_exact: Array  # quads whose closest approach was computed (the rest were pruned)
+
+
+def _n_motions(problem: AssignProblem) -> int:
+    """``R`` of :class:`_TimedTable`: ``M + O N``."""
+    return problem.length.shape[1] + problem.order.shape[0] * problem.n
+
+
+def _use_timed(problem: AssignProblem) -> bool:
+    """Whether the DE scores separation by :class:`_TimedTable`: order constraints, every pair
+    searched, no :class:`_SepTable`, and at most ``_TIMED_MAX`` quads."""
+    n, o = problem.n, problem.order.shape[0]
+    return (n >= 2 and o > 0 and problem.routes is None and not _use_table(problem)
+            and n * (n - 1) // 2 * _n_motions(problem) ** 2 <= _TIMED_MAX)
+
+
+def _timed_table(problem: AssignProblem, chunk: int = 4096) -> _TimedTable:
+    """:class:`_TimedTable` of ``problem`` (``routes`` None).
+
+    The timing is :func:`schedule`'s expressions on arrays whose last axis is the UAV, as in
+    :func:`schedule` (``[..., N]``): XLA's CPU code can round ``wmin + d / vmax`` an ulp apart
+    where ``vmax`` is constant along the inner loop, and a motion found an ulp apart is not
+    found (the batch is scored in full)."""
+    p = problem
+    n, m, o = p.n, p.length.shape[1], p.order.shape[0]
+    d = p.length.T  # [M, N]: d[j, i] = d(i, j)
+    t_fast = d / p.vmax
+    t_cap = jnp.maximum(t_fast, jnp.minimum(d / p.vmin, p.max_time))
+    earliest = p.wmin + t_fast
+    latest = p.wmax + t_cap
+    a, b = p.order[:, 0], p.order[:, 1]
+    # Delayed by (o, u): UAV i flies to b_o, pushed to E(u, a_o) + margin when that is <= L.
+    want = (earliest[a] + p.order_margin)[:, :, None]  # [O, N (u), 1]
+    e_b, l_b = earliest[b][:, None], latest[b][:, None]  # [O, 1, N (i)]
+    arr_d = jnp.maximum(e_b, jnp.where(want <= l_b, want, -jnp.inf))  # [O, N (u), N (i)]
+    full = lambda x: jnp.broadcast_to(x[b][:, None], (o, n, n)).reshape(o * n, n)  # noqa: E731
+    _, wait, ft = _timing(jnp.concatenate([d, full(d)]), jnp.concatenate([t_fast, full(t_fast)]),
+                          jnp.concatenate([earliest, full(earliest)]),
+                          jnp.concatenate([earliest, arr_d.reshape(o * n, n)]),
+                          p.vmin, p.vmax, p.wmin, p.wmax)  # [R, N]
+    wait, ft = wait.T, ft.T  # [N, R]
+    route = jnp.concatenate([jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32), (n, m)),
+                             jnp.broadcast_to(b[None, :, None], (n, o, n)).reshape(n, o * n)],
+                            axis=1)  # [N, R]: row M + o N + u flies to b_o
+    viol, _, lo0, hi0, count = _motion_table(p, route, wait, ft, wait + ft, chunk)
+    return _TimedTable(viol=viol, route=route, wait=wait, ft=ft, lo=lo0, hi=hi0, n_exact=count)
+
+
+def _maybe_table(problem: AssignProblem) -> _SepTable | _TimedTable | None:
+    """:func:`_sep_table` where :func:`_use_table` says it pays, :func:`_timed_table` where
+    :func:`_use_timed` does, else ``None``."""
+    if _use_table(problem):
+        return _sep_table(problem)
+    return _timed_table(problem) if _use_timed(problem) else None
+
+
+def _table_totals(problem: AssignProblem, table: _SepTable | _TimedTable, perms) -> Array:
     """Eq. (11) totals of the permutations ``perms`` ([B, N]) with separation from ``table``,
     the same numbers as ``_evaluate(problem, perm, with_time=False).total``.
 
@@ -1015,8 +1131,11 @@ def _table_totals(problem: AssignProblem, table: _SepTable, perms) -> Array:
     UAV pairs are looked up (a UAV on a placeholder: no conflict, as in :func:`_separation`).
     When some individual's lattice differs from the table's (a schedule beyond
     :func:`_lattice_span`), or more UAVs are delayed, the whole batch is scored in full instead.
+    A :class:`_TimedTable` is read by :func:`_timed_totals`.
     """
     p = problem
+    if isinstance(table, _TimedTable):
+        return _timed_totals(p, table, perms)
     n = p.n
     kmax = min(n, p.order.shape[0])
     iu, ju = (jnp.asarray(x) for x in np.triu_indices(n, 1))
@@ -1052,8 +1171,13 @@ def _table_totals(problem: AssignProblem, table: _SepTable, perms) -> Array:
         return _total(p, base, s, base.count + n_sep), ok, s, base
 
     fast, ok, sched, base = jax.vmap(one)(perms)
+    return _or_in_full(p, perms, fast, ok, sched, base)
 
-    def full():  # `_evaluate`'s total: its schedule and base are the ones above
+
+def _or_in_full(p: AssignProblem, perms, fast, ok, sched, base):
+    """``fast`` (totals looked up) if every ``ok``, else the batch's totals in full
+    (`_evaluate`'s: its schedule and base are ``sched`` and ``base``)."""
+    def full():
         def total(q, s, b):
             viol, _, _ = _separation(p, q, s, with_time=False)
             return _total(p, b, s, b.count + jnp.sum(jnp.triu(viol, 1), dtype=jnp.int32))
@@ -1061,6 +1185,40 @@ def _table_totals(problem: AssignProblem, table: _SepTable, perms) -> Array:
         return jax.vmap(total)(perms, sched, base)
 
     return jax.lax.cond(jnp.all(ok), lambda: fast, full)
+
+
+def _timed_totals(problem: AssignProblem, table: _TimedTable, perms) -> Array:
+    """Eq. (11) totals of the permutations ``perms`` ([B, N]) with separation from a
+    :class:`_TimedTable`, the same numbers as ``_evaluate(problem, perm, with_time=False).total``
+    (:func:`_timed_lookup`). When some UAV's motion is not listed, or an individual's lattice
+    differs from the table's, the whole batch's separation is computed in full instead
+    (:func:`_batch_n_sep`, the DE's evaluation without a table)."""
+    n_sep, ok, sched, base = _timed_lookup(problem, table, perms)
+    n_sep = jax.lax.cond(jnp.all(ok), lambda: n_sep,
+                         lambda: _batch_n_sep(problem, perms, sched))
+    return _batch_total(problem, base, sched, n_sep)
+
+
+def _timed_lookup(problem: AssignProblem, table: _TimedTable, perms):
+    """``(n_sep [B], ok [B], schedules, bases)`` of the permutations ``perms`` ([B, N]): each
+    UAV pair's C8 looked up at the two UAVs' motions, found by value (the row of its route
+    with its wait and flight time, bit for bit); ``ok``: every UAV's motion was found and the
+    lattice is the table's (else ``n_sep`` is meaningless)."""
+    p = problem
+    iu, ju = (jnp.asarray(x) for x in np.triu_indices(p.n, 1))
+    pairs = jnp.arange(iu.shape[0])
+
+    def one(q):
+        s = schedule(p, q)
+        base = _base(p, q, s)
+        lo, hi = _lattice_ends(p, s)
+        match = ((table.route == q[:, None]) & (table.wait == s.wait[:, None])
+                 & (table.ft == s.flight_time[:, None]))  # [N, R]
+        ok = (lo == table.lo) & (hi == table.hi) & jnp.all(jnp.any(match, axis=1))
+        r = jnp.argmax(match, axis=1)
+        return jnp.sum(table.viol[pairs, r[iu], r[ju]], dtype=jnp.int32), ok, s, base
+
+    return jax.vmap(one)(perms)
 
 
 # --------------------------------------------------------------------------- DE search

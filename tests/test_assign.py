@@ -1054,6 +1054,63 @@ def test_separation_table_gives_the_full_evaluation_bit_for_bit(seed, n, n_order
     np.testing.assert_array_equal(totals(p, off, perms), full)
 
 
+@pytest.mark.parametrize("seed", [4, 1])
+def test_timed_table_gives_the_full_evaluation_bit_for_bit(seed):
+    """Where order constraints delay UAVs and no `_SepTable` is built (Experiment 2's case),
+    the DE's Eq. (11) with separation looked up per pair of the UAVs' motions (`_TimedTable`)
+    equals the full evaluation exactly, on every permutation (N = 6, exhaustive). The table's
+    motions are the float64 reference schedule's, delayed UAVs included. An individual whose
+    motions were all found gets the full evaluation's separation count from the lookup alone
+    (on delayed UAVs that conflict too); a batch with a motion not found (an ulp apart, or
+    delayed through an order chain) or on another lattice falls back to the full scan."""
+    import equinox as eqx
+
+    from fdsjax._assign import (_evaluate, _timed_lookup, _timed_table, _timed_totals,
+                                _use_table, _use_timed)
+
+    d = random_problem(seed, 6, n_order=3, n_time=24)
+    p = problem(d)
+    assert not _use_table(p) and _use_timed(p)
+    table = jax.jit(_timed_table)(p)
+    r_rows = 6 + 3 * 6  # M + O N motions per UAV
+    assert table.viol.shape == (15, r_rows, r_rows)
+    assert 0 < int(table.n_exact) < np.asarray(table.viol).size  # pruned, not everything
+    perms = jnp.asarray(list(itertools.permutations(range(6))), jnp.int32)
+    res = jax.jit(jax.vmap(lambda q: _evaluate(p, q, with_time=False)))(perms)
+    full = np.asarray(res.total)
+    pv = np.asarray(res.violations.pair_violated)
+    n_sep, ok, sched, _ = jax.jit(_timed_lookup)(p, table, perms)
+    n_sep, ok = np.asarray(n_sep), np.asarray(ok)
+    route, wait, ft = (np.asarray(x) for x in (table.route, table.wait, table.ft))
+    delayed = np.asarray(sched.wait) != d["wmin"]
+    for b in range(0, 720, 7):  # the table lists the reference schedule's motions
+        q = np.asarray(perms[b])
+        ref = ref_schedule(d, q)
+        for i in range(6):
+            rows = route[i] == q[i]
+            near = (np.abs(wait[i] - ref["wait"][i]) <= 1e-5 * (1 + ref["wait"][i]))
+            near &= np.abs(ft[i] - ref["flight"][i]) <= 1e-5 * (1 + ref["flight"][i])
+            assert np.any(rows & near)
+    # The lookup alone, where every motion was found: the full evaluation's count.
+    np.testing.assert_array_equal(n_sep[ok], pv[ok].sum(axis=(1, 2)) // 2)
+    hard = ok & np.array([pv[b][delayed[b]].any() for b in range(720)])
+    assert hard.sum() > 0  # delayed UAVs that conflict, decided by the lookup
+    assert ok.mean() > 0.7
+    totals = jax.jit(_timed_totals)
+    np.testing.assert_array_equal(totals(p, table, perms), full)
+    # A batch of the DE's size that the lookup decides alone, and the same batch falling back
+    # (the reference at the same batch shape: XLA's CPU division rounds by the program).
+    some = perms[np.flatnonzero(ok)[:60]]
+    ref = jax.jit(jax.vmap(lambda q: _evaluate(p, q, with_time=False).total))(some)
+    np.testing.assert_array_equal(totals(p, table, some), ref)
+    off = eqx.tree_at(lambda t: t.hi, table, table.hi + 1)
+    np.testing.assert_array_equal(totals(p, off, some), ref)
+    # Motions an ulp apart are not found: the batch falls back to the full scan.
+    nudged = eqx.tree_at(lambda t: t.ft, table, jnp.nextafter(table.ft, jnp.inf))
+    assert not np.asarray(jax.jit(_timed_lookup)(p, nudged, some)[1]).any()
+    np.testing.assert_array_equal(totals(p, nudged, some), ref)
+
+
 def test_local_search_with_the_table_takes_the_moves_of_the_full_evaluation():
     """The local search on the separation table (every total from the branch and bound's one
     `_table_totals`, the incumbent's from its first pass) is best-improvement on Eq. (11):
