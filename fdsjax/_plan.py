@@ -30,7 +30,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._cache import compile_stage
-from ._xla import CHECK_OPTIONS, filter_jit
+from ._xla import ASSIGN_OPTIONS, CHECK_OPTIONS, filter_jit
 from ._assign import (
     _DIRECT_MAX,
     EXACT_MAX_N,
@@ -182,7 +182,7 @@ def _exact_alone(exact: bool, polish: int, all_methods: bool) -> bool:
     return bool(exact and polish > 0 and not all_methods)
 
 
-@filter_jit
+@filter_jit(options=ASSIGN_OPTIONS)  # the classic emitters: a cheaper compile (fdsjax._xla)
 def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact: bool,
                   all_methods: bool = False):
     """The assignment methods in one compiled stage; the best total wins.

@@ -67,7 +67,7 @@ from ._contract import ANGLE_TOL_DEG, REL_TOL
 from ._domain import control_points, turn_cosines
 from ._pairs import PairsProblem, PairsSolution, pair_domains
 from ._path_cost import path_terms
-from ._xla import filter_jit
+from ._xla import POLISH_OPTIONS, filter_jit
 
 __all__ = ["PolishInfo", "polish", "polish_cost"]
 
@@ -331,7 +331,7 @@ def _checks(kp, dom, basis, terrain, threats, c_req, cos_lim_deg, max_agl):
     return ok, length, ctrl, traj, worst
 
 
-@filter_jit
+@filter_jit(options=POLISH_OPTIONS)  # the classic emitters: a cheaper compile (fdsjax._xla)
 def polish(
     problem: PairsProblem,
     pairs: PairsSolution,

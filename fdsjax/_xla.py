@@ -37,7 +37,15 @@ demo and 1.78 / 1.73 s instead of 2.77 / 2.79 s on Experiment 2 (A/B in one proc
 machine shared, load 7); the run is 1-5 ms either way. The polish and the assignment stage
 would compile ~1/3 faster too (the demo's polish 11.4 -> 7.8 s, Experiment 2's assignment
 14.5 -> 9.0 s of CPU) but with other floats (their programs have atan2, cos, powers, rsqrt and
-dots), so they keep the fusion emitters: that is for a round that may change results.
+dots), so the classic emitters change their floats (by rounding: the demo's polished key
+points by up to ~1e-5 relative). Taken anyway, as a results-changing change approved for
+round 8: `POLISH_OPTIONS` (on `fdsjax.polish`, which `plan()` compiles as its polish stage)
+and `ASSIGN_OPTIONS` (on `fdsjax._plan._assign_stage`), the same option, named per purpose
+(the check stage keeps it for the same floats, these two for the compile alone). Their
+measured effect on compile, run and plan quality is in README's Speed section.
+`fdsjax.polish` traced inside a caller's jit (experiments/sensitivity.py) is compiled with the
+caller's options as before. The pair search keeps the fusion emitters: with the classic ones
+it compiled faster (11.7 -> 8.7 CPU-s on Experiment 2) but ran 1.6x slower (5.2 -> 8.5 CPU-s).
 
 The options are passed per compilation (``jax.jit(..., compiler_options=...)``), so a user's
 own programs keep XLA's defaults. JAX accepts them only on a top-level jit: called inside
@@ -63,7 +71,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-__all__ = ["CHECK_OPTIONS", "CPU_OPTIONS", "SEARCH_OPTIONS", "compiler_options", "filter_jit"]
+__all__ = ["ASSIGN_OPTIONS", "CHECK_OPTIONS", "CPU_OPTIONS", "POLISH_OPTIONS", "SEARCH_OPTIONS",
+           "compiler_options", "filter_jit"]
 
 #: The options fdsjax's stages compile with on CPU.
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_backend_optimization_level": 2}
@@ -75,6 +84,14 @@ SEARCH_OPTIONS = {"xla_cpu_enable_fast_min_max": True, "xla_backend_optimization
 #: Added to `CPU_OPTIONS` for the check stage (`fdsjax._plan._check`): the classic emitters,
 #: the same floats there and a cheaper compile (module docstring).
 CHECK_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+#: Added to `CPU_OPTIONS` for the gradient polish (`fdsjax.polish`, `plan()`'s polish stage):
+#: the classic emitters, a cheaper compile, floats changed by rounding (module docstring).
+POLISH_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+#: Added to `CPU_OPTIONS` for the assignment stage (`fdsjax._plan._assign_stage`): the classic
+#: emitters, a cheaper compile, floats changed by rounding (module docstring).
+ASSIGN_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
 _LEVEL_ENV = "FDSJAX_XLA_OPT_LEVEL"

@@ -112,3 +112,32 @@ def test_coarse_needs_two_samples(solved):
     _, prob, sol = solved
     with pytest.raises(ValueError, match="coarse"):
         polish(prob, sol, steps=3, coarse=1)
+
+
+def test_classic_emitters_give_the_same_polish_to_rounding(solved):
+    """`polish` compiles with POLISH_OPTIONS (XLA's classic CPU emitters: a cheaper compile,
+    floats changed by rounding). Against the fusion emitters, named explicitly (the suite's
+    XLA_FLAGS may set either): the same routes accepted and refused, every accepted route of
+    both passing the float64 checks, lengths within 1e-3 relative. Not closer: 300 descent
+    steps against penalties up to 1e7 amplify the first rounding difference (measured here:
+    up to 3.2e-4 per pair, the totals 410.74 / 410.77 km)."""
+    import jax
+
+    from fdsjax import _xla
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("CPU-only options")
+    s, prob, sol = solved
+    assert polish.xla_options["xla_cpu_use_fusion_emitters"] is False
+    fused = _xla.filter_jit(polish._fn, options={"xla_cpu_use_fusion_emitters": True})
+    assert fused.xla_options["xla_cpu_use_fusion_emitters"] is True
+    mu = jnp.asarray([1e2, 1e7])
+    (a, ia), (b, ib) = (f(prob, sol, steps=300, mu=mu) for f in (polish, fused))
+    np.testing.assert_array_equal(np.asarray(ia.accepted), np.asarray(ib.accepted))
+    np.testing.assert_array_equal(np.asarray(ia.checks_ok), np.asarray(ib.checks_ok))
+    np.testing.assert_allclose(np.asarray(a.length), np.asarray(b.length), rtol=1e-3)
+    acc = np.asarray(ia.accepted)
+    assert acc.sum() >= 3
+    for i, j in zip(*np.nonzero(acc)):
+        for r in (a, b):
+            assert _independent_ok(s, r.trajectory[i, j], r.control_points[i, j])

@@ -215,3 +215,20 @@ def test_check_options_give_the_check_stage_the_same_floats():
         assert len(a) == len(b) > 8
         for x, y in zip(a, b):
             assert np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True), trial
+
+
+def test_polish_and_assignment_stages_take_the_classic_emitters():
+    # plan()'s polish and assignment stages compile with XLA's classic CPU emitters (a cheaper
+    # compile; floats changed by rounding, approved); the pair search keeps the fusion ones.
+    if jax.default_backend() != "cpu":
+        pytest.skip("CPU-only options")
+    from fdsjax._pairs import solve_pairs
+    from fdsjax._plan import _assign_stage
+    from fdsjax._polish import polish
+
+    _xla.compiler_options.cache_clear()
+    assert polish.xla_options == {**_xla.CPU_OPTIONS, **_xla.POLISH_OPTIONS}
+    assert _assign_stage.xla_options == {**_xla.CPU_OPTIONS, **_xla.ASSIGN_OPTIONS}
+    for opts in (_xla.POLISH_OPTIONS, _xla.ASSIGN_OPTIONS):
+        assert opts == {"xla_cpu_use_fusion_emitters": False}
+    assert "xla_cpu_use_fusion_emitters" not in solve_pairs.xla_options
