@@ -93,6 +93,14 @@ CASES = {
 }
 
 
+def _run_heavy_jit(fn):
+    """``fn`` compiled at XLA level 1: for the tests whose time is running a long solve, not
+    compiling it (the suite's own jits compile at 0, tests/conftest.py, where these runs took
+    ~1.4x as long; level 1 costs ~1 s more compile per program). Only float rounding differs,
+    and these tests check statistics over seeds, not values."""
+    return jax.jit(fn, compiler_options={"xla_backend_optimization_level": 1})
+
+
 @pytest.mark.parametrize("name", list(CASES))
 def test_reaches_known_minimum(name):
     solver, settings_ = CASES[name]
@@ -109,7 +117,7 @@ def test_reaches_known_minimum(name):
         p = Problem(benchmark, -box * jnp.ones(D), box * jnp.ones(D), args=which)
         return solve(s, p, key=key, generations=g_max).history
 
-    run = jax.vmap(jax.vmap(run, (None, None, None, None, 0)), (0, 0, 0, 0, None))
+    run = _run_heavy_jit(jax.vmap(jax.vmap(run, (None, None, None, None, 0)), (0, 0, 0, 0, None)))
     history = np.asarray(run(F, CR, jnp.arange(3), jnp.array(BOXES), SEEDS))  # [3, 10, G]
     for f, ((*_, g), tol) in enumerate(zip(settings_, TOL)):
         best = history[f, :, g - 1]
