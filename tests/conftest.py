@@ -22,12 +22,18 @@ os.environ["FDSJAX_NO_CACHE"] = "1"
 # up for it included): for the tests whose time is running compiled programs, not compiling
 # them (level 0 runs the DE ~4x slower). The tests' own jits stay at XLA_FLAGS' level. A level
 # given in the environment (``FDSJAX_XLA_OPT_LEVEL=...``) holds for every test, markers aside.
+# The tests also compile with XLA's classic CPU emitters (``--xla_cpu_use_fusion_emitters=false``
+# in XLA_FLAGS, so every program, fdsjax's stages and the tests' own jits alike, and markers
+# aside): the fusion emitters' code generation is most of what is left of a compile at level 0
+# (test_polish + test_jax_compose, one process each, load ~7: compile 76 -> 33 s, wall 146 ->
+# 96 s). Float rounding only, as with the level; a test that compares the two emitters names
+# them in its own compiler options (tests/test_xla.py). Off with the level (set, empty).
 _LEVEL_GIVEN = "FDSJAX_XLA_OPT_LEVEL" in os.environ
 os.environ.setdefault("FDSJAX_XLA_OPT_LEVEL", "0")
-if (os.environ["FDSJAX_XLA_OPT_LEVEL"].strip()
-        and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", "")):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level="
-                               + os.environ["FDSJAX_XLA_OPT_LEVEL"].strip()).strip()
+for _flag, _value in (("xla_backend_optimization_level", os.environ["FDSJAX_XLA_OPT_LEVEL"].strip()),
+                      ("xla_cpu_use_fusion_emitters", "false")):
+    if os.environ["FDSJAX_XLA_OPT_LEVEL"].strip() and _flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_flag}={_value}".strip()
 
 _CACHE_NAMES = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
                 "jax_persistent_cache_min_entry_size_bytes", "jax_compilation_cache_max_size")

@@ -194,8 +194,11 @@ def test_check_options_give_the_check_stage_the_same_floats():
         pytest.skip("CPU-only options")
     tuned = _plan._check
     assert tuned.xla_options == {**_xla.CPU_OPTIONS, **_xla.CHECK_OPTIONS}
-    plain = _xla.filter_jit(tuned._fn)  # the same stage with the stage defaults
-    assert plain.xla_options == _xla.CPU_OPTIONS
+    # The same stage with the stage defaults, the fusion emitters named explicitly: the suite
+    # turns them off for every program through XLA_FLAGS (tests/conftest.py), which would
+    # otherwise make this comparison one of two equal programs.
+    plain = _xla.filter_jit(tuned._fn, options={"xla_cpu_use_fusion_emitters": True})
+    assert plain.xla_options == {**_xla.CPU_OPTIONS, "xla_cpu_use_fusion_emitters": True}
     s = load_scenario(Path(__file__).resolve().parents[1] / "configs" / "demo.toml")
     n, m, n_s, n_c = s.n_uavs, s.n_targets, 40, 7
     Pairs = namedtuple("Pairs", "length feasible trajectory control_points searched")
