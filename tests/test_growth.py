@@ -275,11 +275,17 @@ def test_growth_in_chunks_equals_one_chunk_bit_for_bit():
     assert _chunks(prob) == (1, 8)  # the default at 8 pairs: one chunk
     solver = ADEA(population=6, groups=3)
     key = jr.key(5)
-    ref = solve_pairs(prob, solver, key=key, generations=2)
+    # The users' fusion emitters (the suite compiles with the classic ones, tests/conftest.py,
+    # under which the two programs round apart): the bit-for-bit claim is the users' program's.
+    from fdsjax import _xla
+
+    search = _xla.filter_jit(solve_pairs._fn, options={**_xla.SEARCH_OPTIONS,
+                                                        "xla_cpu_use_fusion_emitters": True})
+    ref = search(prob, solver, key=key, generations=2)
     assert (np.asarray(ref.rung) > 0).any() and (np.asarray(ref.rung) == 0).any()
     chunked = dataclasses.replace(prob, growth_chunks=4)
     assert _growth_slots(chunked) == (2, 8)
-    got = solve_pairs(chunked, solver, key=key, generations=2)
+    got = search(chunked, solver, key=key, generations=2)
     paths = jax.tree_util.tree_flatten_with_path(ref)[0]
     for (path, a), b in zip(paths, jax.tree_util.tree_leaves(got)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b),
