@@ -34,8 +34,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from ._bound import TerrainBound
 from ._candidates import candidate_pairs, candidates_per_uav
-from ._de import Problem
-from ._de.base import solve_inline
+from ._de import Problem, solve
 from ._domain import PairDomain, make_domain, sample_genes
 from ._path_cost import (
     PathReport,
@@ -292,7 +291,7 @@ def _search(problem: PairsProblem, solver, flat: PairDomain, keys, generations: 
     def one(dom, k):
         prob = Problem(fn=_fitness, lower=lower, upper=upper, args=(dom, shared), sample=sample,
                        objectives=_objectives)
-        sol = solve_inline(solver, prob, key=k, generations=generations)
+        sol = solve(solver, prob, key=k, generations=generations)
         rep, kp, traj = path_report(sol.best_x, dom, problem.report_basis, problem.terrain,
                                     problem.threats, problem.weights, report_geom)
         return sol.best_x, sol.history, rep, kp, traj

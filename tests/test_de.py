@@ -581,7 +581,7 @@ def test_bad_solve_arguments():
 
 # ---------------------------------------------------------------- MSFDE and MOGA (Experiment 4)
 from fdsjax._de import MOGA, MSFDE  # noqa: E402
-from fdsjax._de.base import State, draw_distinct, random_words, solve_inline  # noqa: E402
+from fdsjax._de.base import State, draw_distinct, random_words  # noqa: E402
 from fdsjax._de.ga import niche_counts, pareto_ranks, sbx  # noqa: E402
 from fdsjax._de.msfde import MSFDEMemory, msfde_mutants  # noqa: E402
 from fdsjax._de.select import SOLVERS, make_solver  # noqa: E402
@@ -835,24 +835,3 @@ def test_random_words_are_jax_bits():
     got = jax.jit(jax.vmap(lambda k: random_words(k, (4, 9))))(ks)
     want = jax.vmap(lambda k: jr.bits(k, (36,), jnp.uint32).reshape(4, 9))(ks)
     assert np.array_equal(np.asarray(got), np.asarray(want))
-
-
-@pytest.mark.parametrize("name", ["ADEA", "MOGA"])
-def test_solve_inline_is_solve_inside_a_jit(name):
-    """`solve_inline` (solve_pairs' entry: the DE traced straight into the caller's jit and
-    vmap) gives what `solve` (a nested jit, batched by the vmap) gives there, bit for bit,
-    and checks its arguments the same way."""
-    solver = _fused_solvers()[name]
-    p = _cosh_problem()
-    keys = jr.split(jr.key(5), 3)
-
-    def run(f):
-        sol = jax.jit(jax.vmap(lambda k: f(solver, p, key=k, generations=6)))(keys)
-        return jax.tree_util.tree_leaves(sol)
-
-    for a, b in zip(run(solve), run(solve_inline), strict=True):
-        assert np.array_equal(np.asarray(a), np.asarray(b))
-    with pytest.raises(ValueError, match="generations"):
-        solve_inline(solver, p, key=keys[0], generations=0)
-    with pytest.raises(ValueError, match="solver must be"):
-        solve_inline(object(), p, key=keys[0], generations=2)

@@ -65,7 +65,6 @@ __all__ = [
     "random_words",
     "reflect",
     "solve",
-    "solve_inline",
     "stable_ranks",
     "words_to_int",
     "words_to_normal",
@@ -775,7 +774,8 @@ def _solve_fused(solver: AbstractSolver, problem: Problem, keys, generations: in
     return state, jax.tree_util.tree_map(lambda a: a[1:], info)
 
 
-def _solve_body(solver: AbstractSolver, problem: Problem, key: PRNGKeyArray, generations: int):
+@eqx.filter_jit
+def _solve(solver: AbstractSolver, problem: Problem, key: PRNGKeyArray, generations: int):
     # One split for the initial population and every generation: each random-number call
     # site is a threefry program of its own, compiled for a fraction of a second or more.
     keys = jr.split(key, generations + 1)
@@ -790,11 +790,6 @@ def _solve_body(solver: AbstractSolver, problem: Problem, key: PRNGKeyArray, gen
     return Solution(
         best_x=state.best_x, best_f=state.best_f, history=info.best_f, info=info, state=state
     )
-
-
-@eqx.filter_jit
-def _solve(solver: AbstractSolver, problem: Problem, key: PRNGKeyArray, generations: int):
-    return _solve_body(solver, problem, key, generations)
 
 
 def solve(
@@ -826,25 +821,10 @@ def solve(
     Returns:
         a :class:`Solution`.
     """
-    return _solve(solver, problem, key, _checked(solver, problem, generations))
-
-
-def _checked(solver, problem, generations):
     if not isinstance(solver, AbstractSolver):
         kind = type(solver).__name__
         raise ValueError(f"solver must be an AbstractSolver, got {kind}")  # noqa: TRY004
     if not isinstance(problem, Problem):
         raise ValueError(f"problem must be a Problem, got {type(problem).__name__}")  # noqa: TRY004
-    return check_int("generations", generations, 1)
-
-
-def solve_inline(
-    solver: AbstractSolver, problem: Problem, *, key: PRNGKeyArray, generations: int
-) -> Solution:
-    """:func:`solve` for a caller that traces it inside its own jit (`fdsjax.solve_pairs`,
-    under its vmap over pairs): the DE is traced into the caller's program directly, not as
-    a nested jit, whose jaxpr a vmap traces once and then batches in a second pass over the
-    whole DE. The same program (solve_pairs' results bit for bit on the demo, Experiments
-    1-4 with every solver, row16); about 0.3 CPU-s less tracing on Experiment 2. Outside a
-    jit it would run op by op: call :func:`solve` there."""
-    return _solve_body(solver, problem, key, _checked(solver, problem, generations))
+    generations = check_int("generations", generations, 1)
+    return _solve(solver, problem, key, generations)
