@@ -988,10 +988,13 @@ def test_placeholders_take_no_part_in_separation():
         return _rows(p, q, sched, times, _positions(p, q, sched, times, jnp.arange(6)),
                      jnp.arange(6))
 
-    # The users' fusion emitters (the suite compiles with the classic ones, tests/conftest.py):
-    # the rows' equality with the full evaluation, bit for bit, is the users' program's.
+    # The users' options for the assignment stage (CPU_OPTIONS + ASSIGN_OPTIONS: level 2, the
+    # classic emitters), not the suite's level 0 (tests/conftest.py): the rows' equality with
+    # the full evaluation, bit for bit, is the users' program's.
+    from fdsjax._xla import ASSIGN_OPTIONS, CPU_OPTIONS
+
     batch = jax.jit(jax.vmap(lambda p, q: (_evaluate(p, q), rows(p, q)), in_axes=(None, 0)),
-                    compiler_options={"xla_cpu_use_fusion_emitters": True})
+                    compiler_options={**CPU_OPTIONS, **ASSIGN_OPTIONS})
     (res, inc), (res0, _) = batch(p, jnp.asarray(perms)), batch(p0, jnp.asarray(perms))
     placeholders = 0
     for b, perm in enumerate(perms):
