@@ -1780,9 +1780,10 @@ def _permutation_table(n: int) -> np.ndarray:
     return table
 
 
-def _exact_perm(problem: AssignProblem, table, chunk: int, sep: _SepTable | None = None):
+def _exact_perm(problem: AssignProblem, table, chunk: int,
+                sep: _SepTable | _TimedTable | None = None):
     """The optimal permutation of ``table`` (branch and bound, see :func:`exact_assignment`;
-    with a separation table ``sep``, totals from :func:`_table_totals`, the same numbers)."""
+    with a separation table ``sep`` (either kind), totals from :func:`_table_totals`, the same numbers)."""
     # Not a foldable constant even when this runs inside a caller's jit: XLA would otherwise
     # spend minutes constant-folding the N! table's argsorts.
     table = jax.lax.optimization_barrier(table)

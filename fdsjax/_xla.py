@@ -44,8 +44,10 @@ and `ASSIGN_OPTIONS` (on `fdsjax._plan._assign_stage`), the same option, named p
 (the check stage keeps it for the same floats, these two for the compile alone). Their
 measured effect on compile, run and plan quality is in README's Speed section.
 `fdsjax.polish` traced inside a caller's jit (experiments/sensitivity.py) is compiled with the
-caller's options as before. The pair search keeps the fusion emitters: with the classic ones
-it compiled faster (11.7 -> 8.7 CPU-s on Experiment 2) but ran 1.6x slower (5.2 -> 8.5 CPU-s).
+caller's options as before. The pair search keeps the fusion emitters: two measurements of
+the classic ones there disagree (shared machine, round 8: compile 11.7 -> 8.7 CPU-s on
+Experiment 2 with the run 1.6x slower, 5.2 -> 8.5 CPU-s; and, in another A/B, bit-identical
+with compile 0.985x and run 1.001x), so it waits for an idle A/B.
 
 The options are passed per compilation (``jax.jit(..., compiler_options=...)``), so a user's
 own programs keep XLA's defaults. JAX accepts them only on a top-level jit: called inside
@@ -186,7 +188,7 @@ class _LazyJit:
         opts = _with_extra(self._extra)
         key = tuple(sorted(opts.items()))
         jit = self._jits.get(key)
-        if jit is None:  # setdefault: two threads (plan()'s background compile) get one jit
+        if jit is None:
             jit = self._jits.setdefault(key, (
                 eqx.filter_jit(self._fn, **self._kwargs, compiler_options=opts)
                 if opts else self._nested))
