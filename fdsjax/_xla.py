@@ -44,10 +44,10 @@ and `ASSIGN_OPTIONS` (on `fdsjax._plan._assign_stage`), the same option, named p
 (the check stage keeps it for the same floats, these two for the compile alone). Their
 measured effect on compile, run and plan quality is in README's Speed section.
 `fdsjax.polish` traced inside a caller's jit (experiments/sensitivity.py) is compiled with the
-caller's options as before. The pair search keeps the fusion emitters: two measurements of
-the classic ones there disagree (shared machine, round 8: compile 11.7 -> 8.7 CPU-s on
-Experiment 2 with the run 1.6x slower, 5.2 -> 8.5 CPU-s; and, in another A/B, bit-identical
-with compile 0.985x and run 1.001x), so it waits for an idle A/B.
+caller's options as before. The pair search keeps the fusion emitters: with the classic ones its run is
+1.6-1.7x slower (round 9, Experiment 2, 500 generations, one process, alternated, medians of
+5: run 8.23 against 4.86 CPU-s, compile 11.7 against 14.6 CPU-s; other floats), a loss on
+every run for a compile saving paid once. Round 8's A/B that saw no difference was wrong.
 
 The options are passed per compilation (``jax.jit(..., compiler_options=...)``), so a user's
 own programs keep XLA's defaults. JAX accepts them only on a top-level jit: called inside
