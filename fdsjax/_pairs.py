@@ -290,7 +290,7 @@ def _search(problem: PairsProblem, solver, flat: PairDomain, keys, generations: 
 
     def one(dom, k):
         prob = Problem(fn=_fitness, lower=lower, upper=upper, args=(dom, shared), sample=sample,
-                       objectives=_objectives)
+                       objectives=_objectives, unit_box=True)
         sol = solve(solver, prob, key=k, generations=generations)
         rep, kp, traj = path_report(sol.best_x, dom, problem.report_basis, problem.terrain,
                                     problem.threats, problem.weights, report_geom)

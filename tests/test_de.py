@@ -201,6 +201,56 @@ def test_reflect_non_finite_and_far():
     np.testing.assert_allclose(got[2], [0.75, -0.5, 2.0])
 
 
+def _floats_between(a, b):
+    """Every float32 in [a, b) (a, b of the same sign), ascending by magnitude."""
+    ua, ub = (int(np.float32(v).view(np.uint32)) for v in (a, b))
+    lo, hi = min(ua, ub), max(ua, ub)
+    return np.arange(lo, hi, dtype=np.uint32).view(np.float32)
+
+
+_USERS_SEARCH = {**__import__("fdsjax._xla", fromlist=["x"]).CPU_OPTIONS,
+                 **__import__("fdsjax._xla", fromlist=["x"]).SEARCH_OPTIONS,
+                 "xla_cpu_use_fusion_emitters": True}
+
+
+@pytest.mark.parametrize("opts", [None, _USERS_SEARCH], ids=["test_flags", "users_search"])
+def test_unit_box_fold_is_jnp_mod_bit_for_bit(opts):
+    # reflect(unit=True) folds with a floor (`_mod2`) instead of jnp.mod's fmodf: the same
+    # floats on every float32 of these ranges (the DE's mutants lie in about (-3, 4)), and
+    # the value of the float64 reference (np.mod, exact there, rounded once to float32).
+    # Subnormals (XLA's CPU code flushes them, differently per program) only through reflect,
+    # which returns every in-box gene unchanged.
+    from fdsjax._de.base import _mod2
+
+    x = np.concatenate([_floats_between(1.875, 2.125), _floats_between(-1.875, -2.125),
+                        _floats_between(-0.25, -0.28125), _floats_between(3.875, 4.125),
+                        _floats_between(-2.0**-20, -1.125 * 2.0**-20),
+                        _floats_between(2.0**-126, 1.125 * 2.0**-126),
+                        np.float32([0.0, -0.0, -2.0, -4.0, -6.0, 2.0, 4.0, 1.0, -1.0,
+                                    np.inf, -np.inf, np.nan, 1e30, -1e30, 3e38, -3e38])])
+    sub = np.concatenate([_floats_between(0.0, 2.0**-146), _floats_between(-0.0, -(2.0**-146)),
+                          _floats_between(0.5 * 2.0**-126, 0.5625 * 2.0**-126)])
+    kw = {} if opts is None else {"compiler_options": opts}
+    lo, hi = jnp.zeros(1), jnp.ones(1)
+    fold = np.asarray(jax.jit(_mod2, **kw)(x))
+    ref_mod = np.asarray(jax.jit(lambda a: jnp.mod(a, 2.0), **kw)(x))
+    finite = np.isfinite(x)
+    np.testing.assert_array_equal(fold[finite].view(np.uint32), ref_mod[finite].view(np.uint32))
+    assert np.isnan(fold[~finite]).all() and np.isnan(ref_mod[~finite]).all()
+    ref64 = np.mod(x[finite].astype(np.float64), 2.0).astype(np.float32)
+    np.testing.assert_array_equal(fold[finite], ref64)  # by value: +-0 alike
+    x = np.concatenate([x, sub])
+    got = np.asarray(jax.jit(lambda a: reflect(a[:, None], lo, hi, unit=True), **kw)(x))
+    want = np.asarray(jax.jit(lambda a: reflect(a[:, None], lo, hi), **kw)(x))
+    np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
+
+
+def test_unit_box_must_be_the_unit_box():
+    with pytest.raises(ValueError, match="unit_box"):
+        Problem(sphere, jnp.zeros(3), 2 * jnp.ones(3), unit_box=True)
+    Problem(sphere, jnp.zeros(3), jnp.ones(3), unit_box=True)
+
+
 _draw_indices = jax.jit(draw_indices)
 
 

@@ -271,6 +271,9 @@ class Problem(eqx.Module):
             (f: scalar, o: [M])``; the scalar must be ``fn(x, args)``. ``None``: a
             multi-objective solver ranks on ``fn`` alone (``M = 1``). Single-objective
             solvers ignore it.
+        unit_box: static; ``True`` promises ``lower = 0`` and ``upper = 1`` (checked where they
+            are concrete; the pair search's genes): :func:`reflect` then folds genes with a
+            floor instead of ``jnp.mod``'s libm ``fmodf``, the same floats (`reflect`).
     """
 
     fn: Callable[[Float[Array, " D"], PyTree], Float[Array, ""]] = eqx.field(static=True)
@@ -283,6 +286,7 @@ class Problem(eqx.Module):
     objectives: Callable[[Float[Array, " D"], PyTree], tuple[Array, Array]] | None = eqx.field(
         static=True, default=None
     )
+    unit_box: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if self.objectives is not None and not callable(self.objectives):
@@ -306,6 +310,8 @@ class Problem(eqx.Module):
             if np.any(lo > hi):
                 where = np.argwhere(lo > hi)[0].tolist()
                 raise ValueError(f"lower must be <= upper, but not at index {where}")
+            if self.unit_box and not (np.all(lo == 0) and np.all(hi == 1)):
+                raise ValueError("unit_box=True needs lower = 0 and upper = 1 everywhere")
 
 
 class State(eqx.Module):
@@ -463,7 +469,8 @@ def evaluate(problem: Problem, population: Float[Array, "NP D"]) -> Float[Array,
 
 
 def reflect(
-    x: Float[Array, "*shape D"], lower: Float[Array, " D"], upper: Float[Array, " D"]
+    x: Float[Array, "*shape D"], lower: Float[Array, " D"], upper: Float[Array, " D"], *,
+    unit: bool = False,
 ) -> Float[Array, "*shape D"]:
     """Bound handling: mirror out-of-box genes back into ``[lower, upper]``.
 
@@ -476,19 +483,49 @@ def reflect(
     Args:
         x: genes, any leading shape, last axis ``D``.
         lower, upper: the box, ``[D]`` (broadcast against ``x``).
+        unit: static; the caller promises ``lower = 0``, ``upper = 1`` (`Problem.unit_box`):
+            the period is then 2 and the fold is `_mod2`, the same floats as ``jnp.mod``
+            without its libm ``fmodf`` call per gene.
 
     Returns:
         genes of the same shape inside ``[lower, upper]``.
     """
     width = upper - lower
     period = 2 * width
-    y = jnp.mod(x - lower, jnp.where(period > 0, period, 1))
+    if unit:
+        y = _mod2(x - lower)
+    else:
+        y = jnp.mod(x - lower, jnp.where(period > 0, period, 1))
     y = jnp.where(y > width, period - y, y)
     out = jnp.clip(lower + y, lower, upper)
     out = jnp.where((x >= lower) & (x <= upper), x, out)
     out = jnp.where(x == jnp.inf, upper, out)
     out = jnp.where(x == -jnp.inf, lower, out)
     return jnp.where(jnp.isnan(x), jnp.clip((lower + upper) / 2, lower, upper), out)
+
+
+def _mod2(a: Float[Array, "*s"]) -> Float[Array, "*s"]:
+    """``jnp.mod(a, 2)`` bit for bit, with a floor instead of ``fmodf``.
+
+    ``jnp.mod`` is ``r = fmod(a, 2)`` (exact, the sign of ``a``), then ``r + 2`` where ``r < 0``.
+    Here ``k = floor(a · 0.5)`` (``a · 0.5`` is exact for normal ``a``), and ``a − 2k`` is the
+    same real number as that result, rounded once, so the same float:
+    - ``a >= 0``: ``a − 2k`` lies in ``[0, 2)`` and is a multiple of ``a``'s ulp (``2k`` is an
+      integer; ulp >= 2 makes ``a`` even and the result 0), so exact, as ``fmod``;
+    - ``a < 0``, ``a / 2`` not an integer: ``2k = 2 trunc(a / 2) − 2``, so ``a − 2k`` is
+      ``fmod(a, 2) + 2``, rounded once in both;
+    - ``a · 0.5`` rounding to ``−0`` (a subnormal ``a``): ``a − 2k = a < 0``, and the fix-up
+      ``+ 2`` gives ``fmod``'s ``a + 2``;
+    - a zero result takes ``a``'s sign, as ``fmod`` (``−4`` gives ``−0``, ``a − 2k`` ``+0``);
+    - NaN and ±inf give NaN in both (+inf: a NaN of the other sign; `reflect` maps ±inf and
+      NaN to a bound or the centre anyway).
+    Checked against ``jnp.mod`` under the search's options on every float32 in (−8, 8) and
+    every 97th beyond (2.2e9 values; only +inf's NaN sign differs), and tests/test_de.py
+    checks several ranges in full.
+    """
+    r = a - 2.0 * jnp.floor(a * 0.5)
+    r = jnp.where(r < 0, r + 2.0, r)
+    return jnp.where(r == 0, jnp.copysign(jnp.zeros_like(r), a), r)
 
 
 def draw_indices(words: UInt32[Array, "NP 3"]) -> Int[Array, "NP 3"]:
@@ -656,7 +693,7 @@ def initial_population(key: PRNGKeyArray, problem: Problem, population: int) -> 
                 f"problem.sample must return one individual of shape ({d},), got {x.shape[1:]}"
             )
         x = x.astype(lower.dtype)
-    return reflect(x, lower, upper)
+    return reflect(x, lower, upper, unit=problem.unit_box)
 
 
 def init_state(key: PRNGKeyArray, problem: Problem, population: int) -> State:
@@ -700,7 +737,8 @@ def de_trials(
     _check_box(problem)
     x = state.population
     v = mutate(x, state.best_x, draw_indices(words[:, :3]), strategy, F)
-    return reflect(binomial_crossover(words[:, 3:], x, v, CR), problem.lower, problem.upper)
+    return reflect(binomial_crossover(words[:, 3:], x, v, CR), problem.lower, problem.upper,
+                   unit=problem.unit_box)
 
 
 def de_accept(

@@ -162,7 +162,8 @@ class MOGA(AbstractSolver):
         kids = jnp.stack([c1, c2], axis=1).reshape(n, d)
         mut = words_to_uniform(w[:, 3 + d : 3 + 2 * d], x.dtype) < self.mutation
         noise = self.sigma * (problem.upper - problem.lower) * words_to_normal(w[:, 3 + 2 * d :], x.dtype)
-        kids = reflect(jnp.where(mut, kids + noise, kids), problem.lower, problem.upper)
+        kids = reflect(jnp.where(mut, kids + noise, kids), problem.lower, problem.upper,
+                       unit=problem.unit_box)
         counts = jnp.stack(
             [2 * jnp.sum(cross, dtype=jnp.int32), jnp.sum(jnp.any(mut, axis=1), dtype=jnp.int32)]
         )

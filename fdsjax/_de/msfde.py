@@ -165,7 +165,7 @@ class MSFDE(AbstractSolver):
         v = msfde_mutants(x, state.best_x, idx, strategy, F, K)
         crossed = binomial_crossover(words[:, 7 : 8 + d], x, v, CR)
         trial = jnp.where((strategy == CURRENT_TO_RAND_1)[:, None], v, crossed)
-        return reflect(trial, problem.lower, problem.upper), (strategy, CR)
+        return reflect(trial, problem.lower, problem.upper, unit=problem.unit_box), (strategy, CR)
 
     def accept(self, state: State, trial, tf, e, aux, problem: Problem) -> tuple[State, Info]:
         strategy, CR = aux
