@@ -87,7 +87,9 @@ def fdsjax_runs(discs, seeds, key_points=10):
     return out, compile_s
 
 
-def ompl_runs(discs, seeds, budget):
+def ompl_runs(discs, seeds, budget, *, start=START, goal=GOAL, box=BOX, planner="InformedRRTstar"):
+    """[(length, s)] per seed: OMPL's `planner` (a class of ``ompl.geometric``) from `start` to
+    `goal` in the 2-D `box` (xmin, xmax, ymin, ymax) around the `discs` (inf: no path found)."""
     from ompl import base as ob
     from ompl import geometric as og
     from ompl import util as ou
@@ -98,26 +100,25 @@ def ompl_runs(discs, seeds, budget):
         ou.RNG.setSeed(seed + 1)
         space = ob.RealVectorStateSpace(2)
         b = ob.RealVectorBounds(2)
-        b.setLow(0, BOX[0]); b.setHigh(0, BOX[1]); b.setLow(1, BOX[2]); b.setHigh(1, BOX[3])
+        b.setLow(0, box[0]); b.setHigh(0, box[1]); b.setLow(1, box[2]); b.setHigh(1, box[3])
         space.setBounds(b)
         ss = og.SimpleSetup(space)
         ss.setStateValidityChecker(lambda st: all(
             math.hypot(st[0] - x, st[1] - y) >= r for x, y, r in discs))
         ss.getSpaceInformation().setStateValidityCheckingResolution(0.0005)
-        start, goal = space.allocState(), space.allocState()
-        start[0], start[1] = START
-        goal[0], goal[1] = GOAL
-        ss.setStartAndGoalStates(start, goal)
+        s0, g0 = space.allocState(), space.allocState()
+        s0[0], s0[1] = start
+        g0[0], g0[1] = goal
+        ss.setStartAndGoalStates(s0, g0)
         si = ss.getSpaceInformation()
-        planner = og.InformedRRTstar(si)
-        ss.setPlanner(planner)
+        ss.setPlanner(getattr(og, planner)(si))
         obj = ob.PathLengthOptimizationObjective(si)
         ss.getProblemDefinition().setOptimizationObjective(obj)
         t0 = time.perf_counter()
         solved = ss.solve(budget)
         ss.simplifySolution()
         dt = time.perf_counter() - t0
-        if not solved:
+        if not solved or not ss.haveExactSolutionPath():  # an approximate path misses the goal
             out.append((math.inf, dt))
             continue
         path = ss.getSolutionPath()

@@ -908,6 +908,31 @@ def make_terrain(spec: TerrainSpec, unit: str):
     )
 
 
+def _lonlat_hint(terrain, x: float, y: float) -> str:
+    """For a point outside a geo-referenced terrain: its lon/lat and the terrain's, and a hint
+    when the point given as [lat, lon] would have been inside (``""`` without a CRS)."""
+    geo = terrain.georef
+    if geo is None or not geo.crs_wkt:
+        return ""
+    xmin, xmax, ymin, ymax = terrain.extent
+    try:
+        corners = geo.local_to_lonlat(np.array([[xmin, ymin], [xmin, ymax], [xmax, ymin],
+                                                [xmax, ymax]]))
+        lon, lat = (float(v) for v in geo.local_to_lonlat(np.array([x, y])))
+        if not (np.all(np.isfinite(corners)) and math.isfinite(lon) and math.isfinite(lat)):
+            return ""
+        hint = (f"; as lon/lat [{lon:.6g}, {lat:.6g}], where the terrain spans lon "
+                f"[{corners[:, 0].min():.6g}, {corners[:, 0].max():.6g}], lat "
+                f"[{corners[:, 1].min():.6g}, {corners[:, 1].max():.6g}]")
+        if -90.0 <= lon <= 90.0:
+            sx, sy = (float(v) for v in geo.lonlat_to_local(np.array([lat, lon])))
+            if xmin <= sx <= xmax and ymin <= sy <= ymax:
+                hint += " (longitude and latitude swapped? lonlat is [lon, lat])"
+        return hint
+    except Exception:  # PROJ refusing a far point: the local coordinates still say it
+        return ""
+
+
 def _geometry_problems(s: Scenario) -> list[str]:
     """Points under the terrain, outside it, inside no-fly zones, above a ceiling or the AGL band.
 
@@ -932,6 +957,7 @@ def _geometry_problems(s: Scenario) -> list[str]:
             out.append(
                 f"{field}: ({_fmt(x)}, {_fmt(y)}) is outside the terrain "
                 f"x [{_fmt(xmin)}, {_fmt(xmax)}], y [{_fmt(ymin)}, {_fmt(ymax)}]"
+                + _lonlat_hint(s.terrain, x, y)
             )
         elif z < g - tol:
             out.append(f"{field}: z = {_fmt(z)} is under the terrain (ground height {g:.4g} there)")

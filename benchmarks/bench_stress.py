@@ -1,0 +1,603 @@
+"""Stress harness: seeded users' scenarios of four classes, each planned by the real CLI.
+
+    python benchmarks/bench_stress.py [--quick] [--seed 0] [--out out/stress] [--cases NAME ...]
+
+The classes (each case a TOML file written under ``--out``, then ``fdsjax run`` and
+``fdsjax verify`` in a fresh process each, sharing one compilation cache in ``--out``):
+
+- ``geo``: positions as ``lonlat`` with ``agl`` heights and an ``[airspace]`` band, starts
+  picked in valleys (low cells) and mission points on slopes (steep cells); over the built-in
+  DEM (EPSG:4326), in km and in metres, and over a synthetic GeoTIFF in UTM zone 33N
+  (EPSG:32633, written here with rasterio);
+- ``swarm``: 16, 32 and 64 UAVs, random starts in the south of the built-in DEM and mission
+  points in its north, 3 radars and 2 no-fly zones;
+- ``tight``: a wall of no-fly zones with a narrow gap, mission points just outside a radar and
+  a no-fly zone, a no-fly zone on the straight line, overlapping radars and no-fly zones
+  (every tight case has the same counts, so they share one compiled program);
+- ``single``: 1 UAV, 1 mission point among tall no-fly cylinders over flat ground; the flown
+  length beside the 2-D floor (`tests/oracle.py`) and OMPL's best of RRT*, Informed RRT* and
+  BIT* (`benchmarks/bench_ompl.py`'s setup, ``--ompl-time`` s each).
+
+Planner settings are left to the scenario's defaults (what a user gets), except ``--quick``,
+which plans a handful of small cases with population 20 for 50 generations.
+
+Per case: exit code, verdict and violations, ``verify``'s agreement, wall time, compile/run
+(plan.json's ``timing``), flown length over the straight line (sum over routes, and the worst
+route), over OMPL and the floor where run, and a NaN/inf scan of plan.json and
+trajectories.csv. A SAFETY finding is a plan reported feasible that ``verify`` rejects, a
+non-finite number in an output, or a traceback (exit code other than 0, 2, 3). The table goes
+to ``benchmarks/stress_results.md`` and ``.json`` (``--quick`` to ``--out`` only), the length
+ratios to ``stress_lengths.png``; the scenarios of failing cases are copied to ``--keep``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import re
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DEM = ROOT / "fdsjax" / "data" / "jacksboro_fault_dem.tif"
+OMPL_PLANNERS = ("RRTstar", "InformedRRTstar", "BITstar")
+
+
+# ---------------------------------------------------------------------------------------------
+# TOML
+# ---------------------------------------------------------------------------------------------
+
+def toml_text(d: dict, prefix: str = "") -> str:
+    """TOML for a scenario dict: scalars, arrays, tables and arrays of tables (nested)."""
+
+    def val(v):
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        if isinstance(v, float):
+            return repr(round(v, 7))
+        return repr(v)
+
+    lines, tables = [], []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            tables.append((k, v, False))
+        elif isinstance(v, list) and v and isinstance(v[0], dict):
+            tables.extend((k, x, True) for x in v)
+        else:
+            lines.append(f"{k} = {val(v)}")
+    for k, t, many in tables:
+        name = prefix + k
+        lines.append(f"\n[[{name}]]" if many else f"\n[{name}]")
+        lines.append(toml_text(t, name + "."))
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Terrain helpers (host side, for choosing points: valleys and slopes)
+# ---------------------------------------------------------------------------------------------
+
+class Raster:
+    """A DEM read with rasterio: heights (m) and slopes per cell, lon/lat of cells."""
+
+    def __init__(self, path: Path):
+        import rasterio
+        from rasterio.warp import transform as warp
+
+        with rasterio.open(path) as ds:
+            self.z = ds.read(1).astype(np.float64)
+            self.tf, self.crs = ds.transform, ds.crs
+        self._warp = warp
+        rows = self.z.shape[0]
+        if self.crs.is_geographic:
+            lat = self.tf.f + self.tf.e * rows / 2
+            dx = abs(self.tf.a) * 111_320.0 * math.cos(math.radians(lat))
+            dy = abs(self.tf.e) * 110_574.0
+        else:
+            dx, dy = abs(self.tf.a), abs(self.tf.e)
+        gy, gx = np.gradient(self.z, dy, dx)
+        self.slope = np.hypot(gx, gy)
+
+    def lonlat(self, r: int, c: int) -> list[float]:
+        x, y = self.tf @ (c + 0.5, r + 0.5)
+        if self.crs.is_geographic:
+            return [float(x), float(y)]
+        lon, lat = self._warp(self.crs, "EPSG:4326", [x], [y])
+        return [float(lon[0]), float(lat[0])]
+
+    def km_xy(self, r: int, c: int) -> np.ndarray:
+        """Approximate local km of a cell (for spacing points apart only)."""
+        rows = self.z.shape[0]
+        if self.crs.is_geographic:
+            lat = self.tf.f + self.tf.e * rows / 2
+            return np.array([c * abs(self.tf.a) * 111.32 * math.cos(math.radians(lat)),
+                             (rows - r) * abs(self.tf.e) * 110.574])
+        return np.array([c * abs(self.tf.a), (rows - r) * abs(self.tf.e)]) / 1000.0
+
+    def pick(self, rng, n, rows: tuple[float, float], cols: tuple[float, float], *, by: str,
+             spacing_km: float, avoid=()) -> list[tuple[int, int]]:
+        """n cells in the band of rows/cols (fractions, row 0 = north) among the lowest
+        (``by="valley"``) or steepest (``"slope"``) fifth, at least spacing_km apart."""
+        R, C = self.z.shape
+        r0, r1 = int(rows[0] * (R - 1)), int(rows[1] * (R - 1))
+        c0, c1 = int(cols[0] * (C - 1)), int(cols[1] * (C - 1))
+        score = (self.z if by == "valley" else -self.slope)[r0:r1, c0:c1]
+        cut = np.quantile(score, 0.2)
+        cand = np.argwhere(score <= cut) + [r0, c0]
+        rng.shuffle(cand)
+        chosen: list[tuple[int, int]] = []
+        taken = [self.km_xy(*a) for a in avoid]
+        for r, c in cand:
+            p = self.km_xy(r, c)
+            if all(np.linalg.norm(p - q) >= spacing_km for q in taken):
+                chosen.append((int(r), int(c)))
+                taken.append(p)
+                if len(chosen) == n:
+                    return chosen
+        # Not enough far-apart cells: relax the spacing (never fewer points than asked).
+        return chosen + self.pick(rng, n - len(chosen), rows, cols, by=by,
+                                  spacing_km=spacing_km / 2, avoid=avoid + tuple(chosen)) \
+            if spacing_km > 1e-3 else chosen
+
+
+def write_synthetic_geotiff(path: Path, seed: int, pixel: float = 60.0) -> None:
+    """A 300 x 300 DEM at `pixel` m in UTM 33N (EPSG:32633), ridges and valleys, 300-2100 m."""
+    import rasterio
+    from rasterio.transform import Affine
+
+    rng = np.random.default_rng(seed)
+    n = 300
+    y, x = np.mgrid[0:n, 0:n] / n
+    z = 900 + 500 * np.sin(2 * np.pi * (1.5 * x + 0.4 * y)) * np.cos(2 * np.pi * 0.8 * y)
+    for _ in range(8):
+        cx, cy, s, h = rng.uniform(0, 1), rng.uniform(0, 1), rng.uniform(0.04, 0.12), rng.uniform(200, 700)
+        z += h * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * s * s))
+    z = 300 + (z - z.min()) / (z.max() - z.min()) * 1800
+    with rasterio.open(path, "w", driver="GTiff", width=n, height=n, count=1, dtype="float32",
+                       crs="EPSG:32633", transform=Affine(pixel, 0, 480_000.0, 0, -pixel, 5_230_000.0)) as ds:
+        ds.write(z.astype(np.float32), 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Case generators
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class Case:
+    name: str
+    cls: str
+    scenario: dict
+    files: dict = field(default_factory=dict)    # name -> writer(path)
+    single: dict | None = None                   # start, goal, discs, box (single routes)
+
+
+def _uav(p: dict, *, rng_range=150.0, speed=(80.0, 150.0), max_time=1.5) -> dict:
+    return {**p, "max_range": rng_range, "speed": list(speed), "max_time": max_time, "payload": 1}
+
+
+def _planner(quick: bool, tiny: bool) -> dict:
+    if tiny:  # the test suite's shared small shapes (tests/test_hard_scenarios.py)
+        return {"population": 10, "generations": 1, "key_points": 1, "samples": 16,
+                "groups": 5, "polish": 0, "gradient_polish": False}
+    return {"population": 20, "generations": 50} if quick else {}
+
+
+def gen_geo(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
+    """lon/lat + agl over the built-in DEM (km or m) or a synthetic UTM GeoTIFF."""
+    rng = np.random.default_rng(seed)
+    files = {}
+    big = variant == "large"  # 120 km square at 400 m: long routes over rough ground
+    if variant in ("utm", "large"):
+        pixel = 400.0 if big else 60.0
+        tif = Path(f"/tmp/fdsjax-stress-{os.getpid()}-{seed}.tif")
+        write_synthetic_geotiff(tif, seed, pixel)
+        ras = Raster(tif)
+        tif.unlink()
+        files["terrain.tif"] = lambda p, s=seed, px=pixel: write_synthetic_geotiff(p, s, px)
+        source = "terrain.tif"
+    else:
+        ras, source = Raster(DEM), "builtin"
+    n_u, n_t = (2, 2) if tiny else (3, 3)
+    n_r, n_z = (1, 1) if tiny else (2, 2)
+    starts = ras.pick(rng, n_u, (0.75, 0.95), (0.1, 0.9), by="valley", spacing_km=1.0)
+    targets = ras.pick(rng, n_t, (0.08, 0.35), (0.1, 0.9), by="slope", spacing_km=1.0)
+    threats = ras.pick(rng, n_r + n_z, (0.4, 0.65), (0.15, 0.85), by="slope",
+                       spacing_km=20.0 if big else 3.0)
+    f = 1000.0 if variant == "metres" else 1.0
+    reach, hours, rad = (400.0, 4.0, (4.0, 8.0)) if big else (120.0, 1.5, (1.5, 3.0))
+    scen = {
+        "name": f"geo-{variant}", "unit": "m" if variant == "metres" else "km",
+        "min_separation": 0.3 * f,
+        "terrain": {"source": source},
+        "airspace": {"min_clearance": 0.08 * f, "max_agl": 1.2 * f},
+        "uav": [_uav({"lonlat": ras.lonlat(*c), "agl": 0.12 * f}, rng_range=reach * f,
+                     speed=(80 * f, 150 * f), max_time=hours) for c in starts],
+        "target": [{"lonlat": ras.lonlat(*c), "agl": 0.25 * f} for c in targets],
+        "radar": [{"lonlat": ras.lonlat(*c), "agl": 0.0, "radius": float(rng.uniform(*rad)) * f}
+                  for c in threats[:n_r]],
+        "nofly": [{"lonlat": ras.lonlat(*c), "radius": float(rng.uniform(0.6 * rad[0], 0.7 * rad[1])) * f,
+                   "height": float(ras.z[c] / 1000 + 2.0) * f} for c in threats[n_r:]],
+    }
+    if (p := _planner(quick, tiny)):
+        scen["planner"] = p
+    return Case(f"geo-{variant}", "geo", scen, files)
+
+
+def gen_swarm(n: int, seed: int, *, quick=False, tiny=False) -> Case:
+    """n UAVs from the south of the built-in DEM to n mission points in its north."""
+    rng = np.random.default_rng(seed)
+    ras = Raster(DEM)
+    starts = ras.pick(rng, n, (0.8, 0.97), (0.03, 0.97), by="valley", spacing_km=0.8)
+    targets = ras.pick(rng, n, (0.03, 0.45), (0.03, 0.97), by="slope", spacing_km=0.8)
+    n_r, n_z = (1, 1) if tiny else (3, 2)
+    threats = ras.pick(rng, n_r + n_z, (0.5, 0.72), (0.1, 0.9), by="slope", spacing_km=4.0)
+    scen = {
+        "name": f"swarm{n}", "unit": "km", "min_separation": 0.2,
+        "terrain": {"source": "builtin"},
+        "airspace": {"min_clearance": 0.1, "max_agl": 1.5},
+        "uav": [_uav({"lonlat": ras.lonlat(*c), "agl": 0.15}) for c in starts],
+        "target": [{"lonlat": ras.lonlat(*c), "agl": 0.3} for c in targets],
+        "radar": [{"lonlat": ras.lonlat(*c), "agl": 0.0, "radius": float(rng.uniform(1.5, 2.5))}
+                  for c in threats[:n_r]],
+        "nofly": [{"lonlat": ras.lonlat(*c), "radius": float(rng.uniform(1.0, 1.8)),
+                   "height": float(ras.z[c] / 1000 + 2.0)} for c in threats[n_r:]],
+    }
+    if (p := _planner(quick, tiny)):
+        scen["planner"] = p
+    return Case(f"swarm{n}", "swarm", scen)
+
+
+#: Tight cases: every one has 2 UAVs, 2 mission points, 3 radars and 4 no-fly zones (unused
+#: ones parked in a far corner), over the built-in DEM in local km (about 29.6 x 31.8 km).
+_TIGHT_COUNTS = (3, 4)
+_PARK = [(1.0, 30.5), (3.5, 30.5), (1.0, 28.0), (3.5, 28.0), (6.0, 30.5), (6.0, 28.0), (8.5, 30.5)]
+
+
+def gen_tight(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
+    rng = np.random.default_rng(seed)
+    j = lambda s=0.3: float(rng.uniform(-s, s))
+    tall = 3.0  # km, above any ground of the built-in DEM (its highest ~1.1 km)
+    radars, nofly = [], []
+    uavs = [[4.0 + j(), 6.0 + j()], [4.0 + j(), 9.0 + j()]]
+    targets = [[25.0 + j(), 20.0 + j()], [25.0 + j(), 23.0 + j()]]
+    if variant == "corridor":
+        # A north-south wall of no-fly zones at x = 15 with one gap of 0.6 km at y ~ 14.5.
+        gap_y, gap, r = 14.5 + j(1.0), 0.6, 1.6
+        nofly = [(15.0, gap_y - gap / 2 - r, r), (15.0, gap_y + gap / 2 + r, r),
+                 (15.0, gap_y - gap / 2 - 3 * r, r), (15.0, gap_y + gap / 2 + 3 * r, r)]
+        radars = [(15.0, gap_y - gap / 2 - 5 * r - 1.0, 2.0), (15.0, gap_y + gap / 2 + 5 * r + 1.0, 2.0)]
+    elif variant == "edge":
+        # Each mission point 2 % outside a threat: a radar (at its altitude) and a no-fly zone.
+        rr, rz = 2.0, 1.5
+        radars = [(targets[0][0] - 1.02 * rr, targets[0][1], rr)]
+        nofly = [(targets[1][0] - 1.02 * rz, targets[1][1], rz)]
+    elif variant == "blocked":
+        # A no-fly zone on each straight line, halfway.
+        for u, t in zip(uavs, targets):
+            nofly.append(((u[0] + t[0]) / 2, (u[1] + t[1]) / 2, 1.5 + j(0.2)))
+        radars = [(15.0, 4.0, 1.5)]
+    elif variant == "overlap":
+        # Overlapping radars and no-fly zones across both lines.
+        cx, cy = 14.5 + j(), 14.5 + j()
+        radars = [(cx - 1.5, cy, 2.2), (cx + 1.2, cy + 1.0, 2.0), (cx, cy - 1.8, 1.8)]
+        nofly = [(cx, cy, 1.4), (cx + 2.0, cy - 1.5, 1.2), (cx - 1.8, cy + 1.8, 1.3)]
+    else:
+        raise ValueError(variant)
+    n_r, n_z = (1, 1) if tiny else _TIGHT_COUNTS
+    radars, nofly = radars[:n_r], nofly[:n_z]
+    park = iter(_PARK)
+    while len(radars) < n_r:
+        radars.append((*next(park), 0.5))
+    while len(nofly) < n_z:
+        nofly.append((*next(park), 0.5))
+    agl_t = 0.25
+    scen = {
+        "name": f"tight-{variant}", "unit": "km", "min_separation": 0.2,
+        "terrain": {"source": "builtin"},
+        "airspace": {"min_clearance": 0.05, "max_agl": 1.5},
+        "uav": [_uav({"xy": u, "agl": 0.15}) for u in uavs],
+        "target": [{"xy": t, "agl": agl_t} for t in targets],
+        # Radars centred at their mission point's flight level (agl), so "2 % outside" holds in 3-D.
+        "radar": [{"xy": [x, y], "agl": agl_t, "radius": r} for x, y, r in radars],
+        "nofly": [{"xy": [x, y], "radius": r, "height": tall} for x, y, r in nofly],
+    }
+    if (p := _planner(quick, tiny)):
+        scen["planner"] = p
+    return Case(f"tight-{variant}", "tight", scen)
+
+
+#: Single routes: flat ground, the box of bench_ompl.py, 5 tall disjoint no-fly cylinders.
+_SINGLE_BOX = (0.0, 100.0, 0.0, 60.0)
+
+
+def gen_single(seed: int, *, quick=False, tiny=False) -> Case:
+    rng = np.random.default_rng(seed)
+    start = (5.0, float(rng.uniform(15, 45)))
+    goal = (95.0, float(rng.uniform(15, 45)))
+    n = 1 if tiny else 5
+    discs = []
+    s, g = np.array(start), np.array(goal)
+    while len(discs) < n:
+        t = rng.uniform(0.15, 0.85)
+        c = s + t * (g - s) + rng.normal(0, 6, 2)
+        r = float(rng.uniform(4, 9))
+        if (np.linalg.norm(c - s) > r + 3 and np.linalg.norm(c - g) > r + 3
+                and all(np.linalg.norm(c - d[:2]) > r + d[2] + 1.0 for d in discs)
+                and r < c[1] < 60 - r):
+            discs.append((float(c[0]), float(c[1]), r))
+    scen = {
+        "name": f"single{seed}", "unit": "km",
+        "terrain": {"source": "flat", "height": 0.0, "fit_box": list(_SINGLE_BOX)},
+        "airspace": {"ceiling": 3.0},
+        "uav": [_uav({"start": [*start, 1.0]}, rng_range=500, speed=(20, 30), max_time=10)],
+        "target": [{"position": [*goal, 1.0]}],
+        "nofly": [{"center": [x, y], "radius": r, "height": 100.0} for x, y, r in discs],
+    }
+    if (p := _planner(quick, tiny)):
+        scen["planner"] = p
+    return Case(f"single{seed}", "single", scen,
+                single={"start": start, "goal": goal, "discs": discs, "box": _SINGLE_BOX})
+
+
+def cases(seed: int, quick: bool) -> list[Case]:
+    if quick:
+        return [gen_geo("builtin", seed, quick=True), gen_swarm(16, seed, quick=True),
+                gen_tight("corridor", seed, quick=True), gen_single(seed, quick=True)]
+    out = [gen_geo(v, seed + i, quick=False) for i, v in enumerate(("builtin", "metres", "utm", "large"))]
+    out += [gen_tight(v, seed + i) for i, v in enumerate(("corridor", "edge", "blocked", "overlap"))]
+    out += [gen_single(seed + i) for i in range(3)]
+    out += [gen_swarm(n, seed + n) for n in (16, 32, 64)]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Running a case through the CLI
+# ---------------------------------------------------------------------------------------------
+
+_NONFINITE = re.compile(r"\b(NaN|-?Infinity|nan|-?inf)\b")
+
+
+def cli_subprocess(args, env, timeout):
+    """``fdsjax ARGS`` in a fresh process: (exit code or None on timeout, stdout, stderr, s)."""
+    t0 = time.perf_counter()
+    try:
+        p = subprocess.run([sys.executable, "-m", "fdsjax.cli", *args], capture_output=True,
+                           text=True, env=env, timeout=timeout, cwd=ROOT, check=False)
+        return p.returncode, p.stdout, p.stderr, time.perf_counter() - t0
+    except subprocess.TimeoutExpired as e:
+        return None, e.stdout or "", e.stderr or "", time.perf_counter() - t0
+
+
+def cli_inprocess(args, env=None, timeout=None):
+    """``fdsjax.cli.main(ARGS)`` in this process, as `cli_subprocess` reports it (an exception
+    out of main is exit code 1 with its traceback on stderr, as a user would see it)."""
+    import contextlib
+    import io
+    import traceback
+
+    from fdsjax.cli import main as cli_main
+
+    out, err = io.StringIO(), io.StringIO()
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = cli_main(list(args))
+        except SystemExit as e:
+            rc = e.code if isinstance(e.code, int) else 1
+        except Exception:  # noqa: BLE001  (what a user would see: the traceback)
+            traceback.print_exc()
+            rc = 1
+    return rc, out.getvalue(), err.getvalue(), time.perf_counter() - t0
+
+
+def ompl_best(single: dict, budget: float, seed: int) -> dict:
+    """OMPL's shortest path of each planner (bench_ompl.py's setup) and the best."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_ompl import ompl_runs
+
+    kw = {"start": single["start"], "goal": single["goal"], "box": single["box"]}
+    lengths = {p: ompl_runs(single["discs"], [seed], budget, planner=p, **kw)[0][0]
+               for p in OMPL_PLANNERS}
+    return {"per_planner": lengths, "best": min(lengths.values())}
+
+
+def run_case(case: Case, out: Path, env: dict, *, timeout: float, ompl_time: float | None,
+             seed: int, cli=cli_subprocess) -> dict:
+    """Write the case under out/NAME, plan it and verify it with `cli`; one result row."""
+    d = out / case.name
+    if d.exists():
+        shutil.rmtree(d)
+    d.mkdir(parents=True)
+    for name, writer in case.files.items():
+        writer(d / name)
+    cfg = d / "scenario.toml"
+    cfg.write_text(toml_text(case.scenario) + "\n")
+    plan_dir = d / "plan"
+    rc, _so, se, wall = cli(["run", str(cfg), "--out", str(plan_dir), "--no-figures"], env, timeout)
+    row = {"case": case.name, "class": case.cls, "n_uav": len(case.scenario["uav"]),
+           "n_target": len(case.scenario["target"]), "n_radar": len(case.scenario.get("radar", [])),
+           "n_nofly": len(case.scenario.get("nofly", [])), "exit": rc, "wall_s": wall,
+           "warnings": [ln.split("warning: ", 1)[1] for ln in se.splitlines() if "warning: " in ln],
+           "traceback": rc not in (0, 2, 3) or "Traceback" in se}
+    if rc == 2 or row["traceback"]:
+        row["error"] = (se.strip().splitlines() or ["(no message)"])[-5:]
+    pj = plan_dir / "plan.json"
+    if rc in (0, 3) and pj.exists():
+        text = pj.read_text()
+        csv = (plan_dir / "trajectories.csv").read_text()
+        row["nonfinite"] = bool(_NONFINITE.search(text) or _NONFINITE.search(csv))
+        doc = json.loads(text)
+        row["verdict"] = "FEASIBLE" if doc["feasible"] else "INFEASIBLE"
+        row["violations"] = sorted({v["constraint"] for v in doc["violations"]})
+        row["n_violations"] = len(doc["violations"])
+        t = doc["timing"]
+        row["compile_s"], row["run_s"] = t["compile_s"], t["run_s"]
+        row["stages"] = {k: [v["compile_s"], v["run_s"]] for k, v in t.get("stages", {}).items()}
+        lengths, straight = [], []
+        for r in doc["routes"]:
+            tr = np.asarray(r["trajectory"], float)
+            lengths.append(float(r["length"]))
+            straight.append(float(np.linalg.norm(tr[-1] - tr[0])))
+        L, S = np.array(lengths), np.array(straight)
+        row["length"] = float(L.sum())
+        row["ratio_straight"] = float(L.sum() / S.sum()) if S.sum() > 0 else None
+        row["worst_ratio_straight"] = float(np.max(L / np.maximum(S, 1e-9))) if len(L) else None
+        row["objective"] = doc["objective"]["total"]
+        row["gap_to_lower_bound"] = doc["objective"].get("gap_to_lower_bound")
+        vrc, vso, vse, _ = cli(["verify", str(plan_dir)], env, timeout)
+        m = re.search(r"(\d+) violation\(s\), (\d+) not reported", vso)
+        row["verify_exit"] = vrc
+        row["verify_found"] = int(m.group(1)) if m else None
+        row["verify_unreported"] = int(m.group(2)) if m else None
+        row["verify_agrees"] = bool(m) and vrc in (0, 3) and int(m.group(2)) == 0 and (
+            (vrc == 0) == doc["feasible"])
+        if not m:
+            row["verify_error"] = (vse.strip().splitlines() or ["(no message)"])[-3:]
+        row["safety"] = bool(row["nonfinite"] or row["traceback"]
+                             or (doc["feasible"] and (row["verify_found"] or 0) > 0)
+                             or (row["verify_unreported"] or 0) > 0)
+        if case.single is not None:
+            sys.path.insert(0, str(ROOT / "tests"))
+            from oracle import shortest_path_around_discs
+
+            sg = case.single
+            row["floor"] = shortest_path_around_discs(sg["start"], sg["goal"], sg["discs"])
+            row["ratio_floor"] = row["length"] / row["floor"]
+            if ompl_time:
+                try:
+                    o = ompl_best(sg, ompl_time, seed)
+                    row["ompl"] = o["per_planner"]
+                    row["ompl_best"] = o["best"]
+                    row["ratio_ompl"] = row["length"] / o["best"]
+                except ImportError as e:
+                    row["ompl_error"] = f"ompl not installed ({e}): pip install -e .[bench]"
+    else:
+        row["safety"] = bool(row["traceback"])
+    return row
+
+
+# ---------------------------------------------------------------------------------------------
+# Report
+# ---------------------------------------------------------------------------------------------
+
+def _f(x, fmt="{:.3f}"):
+    return "" if x is None else fmt.format(x)
+
+
+def table(rows: list[dict]) -> str:
+    head = ("| case | UAVs × points, radars, no-fly | exit | verdict (violations) | verify agrees | "
+            "wall s | compile s | run s | length / straight (worst route) | / OMPL best | / floor | "
+            "non-finite | SAFETY |")
+    lines = [head, "|" + " --- |" * head.count("|")[:-1] if False else "|" + " --- |" * (head.count("|") - 1)]
+    for r in rows:
+        verdict = r.get("verdict", "")
+        if r.get("violations"):
+            verdict += f" ({r['n_violations']}: {', '.join(r['violations'])})"
+        if r.get("error"):
+            verdict += " " + r["error"][-1][:120]
+        lines.append(
+            f"| {r['case']} | {r['n_uav']} × {r['n_target']}, {r['n_radar']}, {r['n_nofly']} | {r['exit']} "
+            f"| {verdict} | {'' if 'verify_agrees' not in r else ('yes' if r['verify_agrees'] else 'NO')} "
+            f"| {r['wall_s']:.1f} | {_f(r.get('compile_s'), '{:.1f}')} | {_f(r.get('run_s'), '{:.2f}')} "
+            f"| {_f(r.get('ratio_straight'), '{:.4f}')} ({_f(r.get('worst_ratio_straight'), '{:.3f}')}) "
+            f"| {_f(r.get('ratio_ompl'), '{:.4f}')} | {_f(r.get('ratio_floor'), '{:.4f}')} "
+            f"| {'YES' if r.get('nonfinite') else 'no' if 'nonfinite' in r else ''} "
+            f"| {'**YES**' if r['safety'] else 'no'} |")
+    return "\n".join(lines)
+
+
+def figure(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rs = [r for r in rows if r.get("ratio_straight")]
+    if not rs:
+        return
+    fig, ax = plt.subplots(figsize=(max(6, 0.6 * len(rs) + 2), 4))
+    x = np.arange(len(rs))
+    col = ["tab:green" if r.get("verdict") == "FEASIBLE" else "tab:red" for r in rs]
+    ax.bar(x - 0.2, [r["ratio_straight"] for r in rs], 0.4, color=col, label="length / straight line")
+    ax.bar(x + 0.2, [r.get("ratio_ompl") or 0 for r in rs], 0.4, color="tab:blue", label="length / OMPL best")
+    ax.axhline(1.0, color="k", lw=0.8)
+    ax.set_xticks(x, [r["case"] for r in rs], rotation=45, ha="right")
+    ax.set_ylim(0.9, max(1.3, max(r["ratio_straight"] for r in rs) * 1.05))
+    ax.set_ylabel("flown length ratio")
+    ax.set_title("fdsjax stress cases (green: feasible, red: infeasible)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="a handful of small cases, small budgets")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="out/stress", help="work folder (scenarios, plans, cache)")
+    ap.add_argument("--cases", nargs="+", default=None, help="only these case names")
+    ap.add_argument("--ompl-time", type=float, default=None,
+                    help="OMPL planning budget per planner, s (default 1.0; --quick 0.5; 0: no OMPL)")
+    ap.add_argument("--timeout", type=float, default=1800, help="per CLI call, s")
+    ap.add_argument("--keep", default=None, help="copy failing cases' scenarios here")
+    ap.add_argument("--results", default=None, help="results stem (default benchmarks/stress_results;"
+                    " --quick: OUT/stress_results)")
+    args = ap.parse_args(argv)
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    ompl_time = args.ompl_time if args.ompl_time is not None else (0.5 if args.quick else 1.0)
+    env = {**os.environ, "FDSJAX_CACHE_DIR": str(out / "cache"),
+           "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
+    todo = [c for c in cases(args.seed, args.quick) if not args.cases or c.name in args.cases]
+    rows = []
+    t_all = time.perf_counter()
+    for c in todo:
+        print(f"== {c.name} ({c.cls}: {len(c.scenario['uav'])} UAVs, {len(c.scenario['target'])} points)",
+              flush=True)
+        row = run_case(c, out, env, timeout=args.timeout, ompl_time=ompl_time, seed=args.seed)
+        rows.append(row)
+        print("   " + json.dumps({k: row.get(k) for k in (
+            "exit", "verdict", "violations", "verify_agrees", "wall_s", "compile_s", "run_s",
+            "ratio_straight", "ratio_ompl", "ratio_floor", "nonfinite", "safety", "error")}), flush=True)
+        if args.keep and (row["safety"] or row["exit"] not in (0,) or not row.get("verify_agrees", True)):
+            k = Path(args.keep) / f"{c.name}-seed{args.seed}"
+            k.mkdir(parents=True, exist_ok=True)
+            for p in (out / c.name).iterdir():
+                if p.is_file():
+                    shutil.copy(p, k / p.name)
+    total = time.perf_counter() - t_all
+    stem = Path(args.results) if args.results else (
+        out / "stress_results" if args.quick else ROOT / "benchmarks" / "stress_results")
+    meta = {"seed": args.seed, "quick": args.quick, "ompl_time_s": ompl_time,
+            "total_s": total, "machine": f"{platform.node()} {platform.machine()}, "
+            f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f} at the end",
+            "python": sys.version.split()[0]}
+    stem.with_suffix(".json").write_text(json.dumps({"meta": meta, "cases": rows}, indent=1) + "\n")
+    md = (f"# fdsjax stress run\n\n`python benchmarks/bench_stress.py{' --quick' if args.quick else ''}"
+          f" --seed {args.seed}`: {len(rows)} cases in {total / 60:.1f} min; {meta['machine']}.\n"
+          "Ratios are flown length over the straight line (sum over the plan's routes; the worst "
+          "route in brackets), over OMPL's best of RRT*, Informed RRT* and BIT* "
+          f"({ompl_time} s each) and over the 2-D floor.\n\n" + table(rows) + "\n")
+    stem.with_suffix(".md").write_text(md)
+    figure(rows, stem.parent / (stem.name.replace("results", "lengths") + ".png"))
+    print(table(rows))
+    bad = [r["case"] for r in rows if r["safety"]]
+    print(f"{len(rows)} cases, {total:.0f} s; SAFETY findings: {bad or 'none'}")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

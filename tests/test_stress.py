@@ -1,0 +1,133 @@
+"""The stress harness (benchmarks/bench_stress.py) itself: its generators and its result rows.
+
+One tiny generated case per class (2 UAVs, 2 mission points, 1 radar, 1 no-fly zone; the
+single route 1 UAV and 1 cylinder; 1 key point, 16 samples, one generation, as
+tests/test_hard_scenarios.py) validates, plans through `fdsjax.cli.main` and `fdsjax verify`
+in this process, and its row is what the files say.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import sys
+
+import numpy as np
+import pytest
+from _load import ROOT
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import bench_stress as bench  # a script: its dataclasses need a real module
+
+TINY = {
+    "geo": lambda: bench.gen_geo("builtin", 3, tiny=True),
+    "geo-utm": lambda: bench.gen_geo("utm", 3, tiny=True),
+    "swarm": lambda: bench.gen_swarm(2, 4, tiny=True),
+    "tight": lambda: bench.gen_tight("corridor", 5, tiny=True),
+    "single": lambda: bench.gen_single(6, tiny=True),
+}
+
+
+def test_generators_are_seeded_and_valid(tmp_path):
+    import fdsjax
+
+    for name, make in TINY.items():
+        a, b = make(), make()
+        assert bench.toml_text(a.scenario) == bench.toml_text(b.scenario), name
+        d = tmp_path / name
+        d.mkdir()
+        for fname, writer in a.files.items():
+            writer(d / fname)
+        (d / "scenario.toml").write_text(bench.toml_text(a.scenario))
+        s = fdsjax.load_scenario(d / "scenario.toml")
+        assert s.n_uavs == s.n_targets == len(a.scenario["uav"]), name
+    assert bench.toml_text(bench.gen_swarm(2, 4, tiny=True).scenario) != \
+        bench.toml_text(bench.gen_swarm(2, 5, tiny=True).scenario)
+
+
+def test_valleys_and_slopes():
+    """Starts are picked among the lowest fifth of cells, mission points among the steepest."""
+    ras = bench.Raster(bench.DEM)
+    rng = np.random.default_rng(0)
+    low = ras.pick(rng, 5, (0.7, 0.95), (0.1, 0.9), by="valley", spacing_km=1.0)
+    steep = ras.pick(rng, 5, (0.05, 0.3), (0.1, 0.9), by="slope", spacing_km=1.0)
+    band = ras.z[int(0.7 * 343):int(0.95 * 343), int(0.1 * 402):int(0.9 * 402)]
+    assert all(ras.z[c] <= np.quantile(band, 0.2) for c in low)
+    sband = ras.slope[int(0.05 * 343):int(0.3 * 343), int(0.1 * 402):int(0.9 * 402)]
+    assert all(ras.slope[c] >= np.quantile(sband, 0.8) for c in steep)
+    pts = [ras.km_xy(*c) for c in low]
+    assert min(np.linalg.norm(p - q) for i, p in enumerate(pts) for q in pts[:i]) >= 1.0
+
+
+def test_tight_edge_points_are_just_outside():
+    c = bench.gen_tight("edge", 0)
+    (r0, *_), (z0, *_) = c.scenario["radar"], c.scenario["nofly"]
+    t0, t1 = (np.array(t["xy"]) for t in c.scenario["target"])
+    assert math.isclose(np.linalg.norm(t0 - r0["xy"]), 1.02 * r0["radius"], rel_tol=1e-9)
+    assert math.isclose(np.linalg.norm(t1 - z0["xy"]), 1.02 * z0["radius"], rel_tol=1e-9)
+    counts = {(len(k.scenario["radar"]), len(k.scenario["nofly"]))
+              for k in (bench.gen_tight(v, 1) for v in ("corridor", "edge", "blocked", "overlap"))}
+    assert counts == {bench._TIGHT_COUNTS}  # one compiled shape for the whole class
+
+
+@pytest.mark.parametrize("name", ["geo", "swarm", "tight", "single"])
+def test_a_tiny_case_per_class_plans_and_verifies(name, tmp_path):
+    case = TINY[name]()
+    row = bench.run_case(case, tmp_path, {}, timeout=None, ompl_time=None, seed=0,
+                         cli=bench.cli_inprocess)
+    assert row["exit"] in (0, 3), row
+    assert not row["traceback"] and not row["safety"] and row["nonfinite"] is False, row
+    assert row["verify_agrees"], row
+    doc = json.loads((tmp_path / case.name / "plan" / "plan.json").read_text())
+    assert row["verdict"] == ("FEASIBLE" if doc["feasible"] else "INFEASIBLE")
+    lengths = [r["length"] for r in doc["routes"]]
+    assert row["length"] == pytest.approx(sum(lengths))
+    straight = sum(np.linalg.norm(np.subtract(r["trajectory"][-1], r["trajectory"][0]))
+                   for r in doc["routes"])
+    assert row["ratio_straight"] == pytest.approx(sum(lengths) / straight)
+    assert row["ratio_straight"] >= 1 - 1e-6
+    if name == "single":
+        # Any route is at least the 2-D floor around the cylinders (flat ground).
+        assert row["ratio_floor"] >= 1 - 1e-6
+    assert set(row["stages"]) >= {"pairs"}
+
+
+def test_a_traceback_is_a_safety_finding(tmp_path, monkeypatch):
+    """An exception out of the CLI is recorded as exit 1, a traceback and a SAFETY row."""
+    from fdsjax import cli
+
+    def boom(args):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(cli, "main", boom)
+    row = bench.run_case(TINY["single"](), tmp_path, {}, timeout=None, ompl_time=None, seed=0,
+                         cli=bench.cli_inprocess)
+    assert row["exit"] == 1 and row["traceback"] and row["safety"]
+    assert "RuntimeError: boom" in row["error"][-1]
+
+
+def test_a_lonlat_point_off_the_terrain_is_named_in_lonlat():
+    """A point outside a geo-referenced terrain is reported with its lon/lat and the terrain's
+    lon/lat span (a lonlat user never wrote the local x, y), and [lat, lon] earns a hint."""
+    import fdsjax
+
+    d = bench.gen_geo("builtin", 0, tiny=True).scenario
+    d["target"][0]["lonlat"] = [-83.5, 36.6]             # east of the DEM
+    d["target"][1]["lonlat"] = [36.6, -84.2]             # latitude and longitude swapped
+    with pytest.raises(fdsjax.ScenarioError) as e:
+        fdsjax.Scenario.from_dict(d)
+    msg = str(e.value)
+    line0 = next(s for s in msg.splitlines() if "target[0]" in s)
+    line1 = next(s for s in msg.splitlines() if "target[1]" in s)
+    # The builtin DEM's pixel-centre span (fdsjax/data: lon -84.41375 + 0.5 px .. -84.0779 - 0.5 px).
+    assert "as lon/lat [-83.5, 36.6], where the terrain spans lon [-84.4133, -84.0783], " \
+        "lat [36.4467, 36.7325]" in line0
+    assert "swapped" not in line0
+    assert "as lon/lat [36.6, -84.2]" in line1 and "longitude and latitude swapped?" in line1
+    # A terrain without a CRS keeps the local message alone.
+    flat = copy.deepcopy(bench.gen_single(0, tiny=True).scenario)
+    flat["target"][0]["position"] = [150.0, 30.0, 1.0]
+    with pytest.raises(fdsjax.ScenarioError) as e:
+        fdsjax.Scenario.from_dict(flat)
+    assert "is outside the terrain" in str(e.value) and "lon/lat" not in str(e.value)
