@@ -355,7 +355,8 @@ def plan(
         devices: the devices the pair search is split over (its UAV axis, `jax.sharding`;
             bit-identical to one device): default every local device of the default backend,
             as many of them as divide the UAV count (`fdsjax.pair_mesh`). Everything after the
-            pair search runs on the first. ``fdsjax run`` makes one CPU device per core.
+            pair search runs on the first. ``fdsjax run`` makes several CPU devices only when
+            asked (``--cpu-devices``: XLA's CPU collectives can deadlock on a busy machine).
         all_methods: run every assignment method even where the exact enumeration makes
             the heuristics redundant (``polish > 0`` and ``exact``); the chosen assignment is
             the same (ties go to exact), plan.json's ``objective.methods`` lists them all

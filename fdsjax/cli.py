@@ -63,9 +63,11 @@ def _parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         metavar="N",
-        help="CPU devices the pair search is split over (also: FDSJAX_CPU_DEVICES; default one "
-        "per core; 1 turns the split off; no effect when XLA_FLAGS sets "
-        "--xla_force_host_platform_device_count). The split is bit-identical to one device",
+        help="CPU devices the pair search is split over (also: FDSJAX_CPU_DEVICES; default 1: "
+        "no split; no effect when XLA_FLAGS sets --xla_force_host_platform_device_count). "
+        "The split is bit-identical to one device and about 1.4x faster on an idle machine, "
+        "but XLA's CPU collectives can deadlock and abort the process when the machine is "
+        "busy (2 of ~10 split runs on a loaded 2-core machine), so it is opt-in",
     )
     rn.add_argument(
         "--no-cache",
@@ -178,10 +180,19 @@ def _cmd_scenario(args) -> int:
 
 
 def _cpu_devices(requested: int | None) -> int | None:
-    """Make the CPU backend ``requested`` devices (default ``FDSJAX_CPU_DEVICES``, else one per
-    core this process may run on), before JAX starts it, so `plan()` splits the pair search over
-    them (`fdsjax.pair_mesh`). Returns the count set, or None where the user's XLA_FLAGS or JAX
-    configuration already chose one. Raises ValueError for a count below 1."""
+    """Make the CPU backend ``requested`` devices (default ``FDSJAX_CPU_DEVICES``), before JAX
+    starts it, so `plan()` splits the pair search over them (`fdsjax.pair_mesh`). Returns the
+    count set, or None where nothing was asked for (JAX's one CPU device: no split) or the
+    user's XLA_FLAGS or JAX configuration already chose one. Raises ValueError for a count
+    below 1.
+
+    The split is opt-in. Split over host devices, the pair search is one GSPMD program whose
+    all-reduces and all-gathers (the growth loop's condition and its selection of the pairs to
+    re-search) run as XLA CPU collectives. On a busy machine XLA aborted the process after its
+    40 s rendezvous timeout, with two different all-reduces each waiting for the other device
+    (2 of ~10 two-device runs on a 2-core machine at load ~7, round 9). The log points to a
+    deadlock on XLA's CPU thread pool rather than a slow device, so a longer timeout would
+    likely turn the abort into a hang."""
     import os
 
     if requested is None:
@@ -191,18 +202,15 @@ def _cpu_devices(requested: int | None) -> int | None:
                 requested = int(env)
             except ValueError:
                 raise ValueError(f"FDSJAX_CPU_DEVICES: must be an integer, got {env!r}") from None
-    if requested is not None and requested < 1:
+    if requested is None:
+        return None
+    if requested < 1:
         raise ValueError(f"must be >= 1, got {requested}")
     import jax
 
     if ("xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
             or jax.config.jax_num_cpu_devices != -1):
         return None
-    if requested is None:
-        try:
-            requested = len(os.sched_getaffinity(0))
-        except AttributeError:  # pragma: no cover (not Linux)
-            requested = os.cpu_count() or 1
     try:
         jax.config.update("jax_num_cpu_devices", requested)
     except RuntimeError:  # the CPU backend already started (fdsjax called in-process)

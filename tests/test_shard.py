@@ -77,6 +77,7 @@ print(json.dumps([n, jax.device_count()]))
 
 
 @pytest.mark.parametrize("argv, env, want", [
+    ([], {}, [None, 1]),  # default: JAX's one CPU device, no split (the split is opt-in)
     (["3"], {}, [3, 3]),  # --cpu-devices 3
     ([], {"FDSJAX_CPU_DEVICES": "2"}, [2, 2]),
     ([], {"FDSJAX_CPU_DEVICES": "1"}, [1, 1]),
