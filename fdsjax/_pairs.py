@@ -140,7 +140,7 @@ class PairsProblem(eqx.Module):
         xmin, xmax, ymin, ymax = terrain.extent
         zmin = float(np.min(np.asarray(terrain.z)))
         f32 = jnp.float32
-        w = p.weights
+        w = scenario.unit_weights()  # per km, converted to the unit
         max_agl = float(scenario.airspace.max_agl)
         min_clear = float(scenario.airspace.min_clearance)
         growth = p.domain_growth if domain_growth is None else domain_growth

@@ -145,7 +145,7 @@ def _history_sum(history):
 def assign_problem(scenario, pairs: PairsSolution, *, n_time: int = 128) -> AssignProblem:
     """The `AssignProblem` of a scenario's pair solutions (with candidate pairs, each UAV's
     ``routes`` are the pairs it searched: a placeholder takes no part in separation)."""
-    w = scenario.planner.weights
+    w = scenario.unit_weights()  # per km, converted to the unit
     order = np.array(scenario.order, dtype=np.int32).reshape(-1, 2)
     return AssignProblem(
         length=pairs.length,

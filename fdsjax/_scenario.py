@@ -215,6 +215,26 @@ class Scenario:
     def target_positions(self) -> np.ndarray:
         return np.array([t.position for t in self.targets], dtype=np.float64).reshape(-1, 3)
 
+    def unit_weights(self) -> Weights:
+        """``planner.weights`` converted to this scenario's length unit.
+
+        The weights are given per km (the paper's unit, in which the defaults were chosen).
+        The terms they weigh have different dimensions: the range cost, the threat integral
+        and Eq. (11)'s distance are lengths; the terrain penalty (segment length x depth) is
+        a length squared; the turn penalty, Eq. (11)'s time and the violation count have no
+        length. So in a scenario in metres ``terrain`` is multiplied by 0.001 and ``turn``,
+        ``lam`` and ``violation`` by 1000: every term of the path fitness and of Eq. (11) is
+        then 1000 times its value for the same scenario in km, so the search and the
+        assignment rank every candidate the same way in either unit. In km they are returned
+        as given.
+        """
+        per_km = _UNITS[self.unit] / _UNITS["km"]
+        w = self.planner.weights
+        if per_km == 1.0:
+            return w
+        return dataclasses.replace(w, terrain=w.terrain * per_km, turn=w.turn / per_km,
+                                   lam=w.lam / per_km, violation=w.violation / per_km)
+
     def threats(self, *, margin: float = 0.0):
         """The JAX-side `Threats` pytree of this scenario's radars and no-fly zones.
 
