@@ -369,6 +369,18 @@ def cases(seed: int, quick: bool) -> list[Case]:
 _NONFINITE = re.compile(r"\b(NaN|-?Infinity|nan|-?inf)\b")
 
 
+def _error_lines(stderr: str) -> list[str]:
+    """What a user reads of a failure: fdsjax's error lines, else XLA's fatal (``F...``) log
+    lines (an abort prints a C++ stack after them), else the traceback's or stream's tail."""
+    lines = stderr.strip().splitlines()
+    for pick in (lambda ln: ln.startswith("fdsjax: error:") or ln.startswith("  - "),
+                 lambda ln: re.match(r"F\d{4} ", ln) is not None):
+        got = [ln for ln in lines if pick(ln)]
+        if got:
+            return got[-5:]
+    return lines[-5:] or ["(no message)"]
+
+
 def cli_subprocess(args, env, timeout):
     """``fdsjax ARGS`` in a fresh process: (exit code or None on timeout, stdout, stderr, s)."""
     t0 = time.perf_counter()
@@ -425,14 +437,15 @@ def run_case(case: Case, out: Path, env: dict, *, timeout: float, ompl_time: flo
     cfg = d / "scenario.toml"
     cfg.write_text(toml_text(case.scenario) + "\n")
     plan_dir = d / "plan"
-    rc, _so, se, wall = cli(["run", str(cfg), "--out", str(plan_dir), "--no-figures"], env, timeout)
+    rc, so, se, wall = cli(["run", str(cfg), "--out", str(plan_dir), "--no-figures"], env, timeout)
+    (d / "run.log").write_text(f"exit {rc}\n--- stdout\n{so}\n--- stderr\n{se}\n")
     row = {"case": case.name, "class": case.cls, "n_uav": len(case.scenario["uav"]),
            "n_target": len(case.scenario["target"]), "n_radar": len(case.scenario.get("radar", [])),
            "n_nofly": len(case.scenario.get("nofly", [])), "exit": rc, "wall_s": wall,
            "warnings": [ln.split("warning: ", 1)[1] for ln in se.splitlines() if "warning: " in ln],
            "traceback": rc not in (0, 2, 3) or "Traceback" in se}
     if rc == 2 or row["traceback"]:
-        row["error"] = (se.strip().splitlines() or ["(no message)"])[-5:]
+        row["error"] = _error_lines(se)
     pj = plan_dir / "plan.json"
     if rc in (0, 3) and pj.exists():
         text = pj.read_text()

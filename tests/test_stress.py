@@ -131,3 +131,15 @@ def test_a_lonlat_point_off_the_terrain_is_named_in_lonlat():
     with pytest.raises(fdsjax.ScenarioError) as e:
         fdsjax.Scenario.from_dict(flat)
     assert "is outside the terrain" in str(e.value) and "lon/lat" not in str(e.value)
+
+
+def test_error_lines_pick_what_a_user_reads():
+    """fdsjax's own error lines first; for an abort, XLA's fatal log lines, not the C++ stack."""
+    abort = ("[1/3] pair planning\nE1214 14:33:30.8 rendezvous.cc:116] waiting\n"
+             "F1214 14:34:10.8 rendezvous.cc:161] Termination timeout for `all reduce`\n"
+             "*** Check failure stack trace: ***\n    @     0x7f  (unknown)\n")
+    assert bench._error_lines(abort) == ["F1214 14:34:10.8 rendezvous.cc:161] Termination timeout "
+                                         "for `all reduce`"]
+    bad = "fdsjax: error: x.toml: 1 problem in scenario:\n  - uav[0].speed: bad\n"
+    assert bench._error_lines(bad) == ["fdsjax: error: x.toml: 1 problem in scenario:",
+                                       "  - uav[0].speed: bad"]
