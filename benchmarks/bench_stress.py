@@ -373,7 +373,7 @@ def _error_lines(stderr: str) -> list[str]:
     """What a user reads of a failure: fdsjax's error lines, else XLA's fatal (``F...``) log
     lines (an abort prints a C++ stack after them), else the traceback's or stream's tail."""
     lines = stderr.strip().splitlines()
-    for pick in (lambda ln: ln.startswith("fdsjax: error:") or ln.startswith("  - "),
+    for pick in (lambda ln: ln.startswith(("fdsjax: error:", "  - ")),
                  lambda ln: re.match(r"F\d{4} ", ln) is not None):
         got = [ln for ln in lines if pick(ln)]
         if got:
@@ -577,6 +577,8 @@ def main(argv=None) -> int:
     todo = [c for c in cases(args.seed, args.quick) if not args.cases or c.name in args.cases]
     rows = []
     t_all = time.perf_counter()
+    stem = Path(args.results) if args.results else (
+        out / "stress_results" if args.quick else ROOT / "benchmarks" / "stress_results")
     for c in todo:
         print(f"== {c.name} ({c.cls}: {len(c.scenario['uav'])} UAVs, {len(c.scenario['target'])} points)",
               flush=True)
@@ -591,9 +593,10 @@ def main(argv=None) -> int:
             for p in (out / c.name).iterdir():
                 if p.is_file():
                     shutil.copy(p, k / p.name)
+        # The rows so far, after every case (a long run stopped early keeps them).
+        stem.with_suffix(".partial.json").write_text(json.dumps(rows, indent=1) + "\n")
     total = time.perf_counter() - t_all
-    stem = Path(args.results) if args.results else (
-        out / "stress_results" if args.quick else ROOT / "benchmarks" / "stress_results")
+    stem.with_suffix(".partial.json").unlink(missing_ok=True)
     meta = {"seed": args.seed, "quick": args.quick, "ompl_time_s": ompl_time,
             "total_s": total, "machine": f"{platform.node()} {platform.machine()}, "
             f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f} at the end",

@@ -133,10 +133,51 @@ def derive_planner(s):
     return dataclasses.replace(p, **{n: d[n] for n in missing}, derived=missing)
 
 
+_SCALE_TOL = 0.02  # the local frame may be this far off true scale before a warning
+_EARTH_R_M = 6371008.8  # the mean radius the terrain's equirectangular map uses too
+
+
+def _scale_warning(s) -> list[str]:
+    """A geo-referenced terrain whose local frame is not true to scale at its centre (e.g. a
+    Web Mercator raster, whose metres are 1/cos(lat) ground metres): every distance, range,
+    speed, radius and separation is then planned in the CRS's units, not on the ground.
+    Measured by great-circle distances between local points 1 % of the extent apart; skipped
+    under ``terrain.fit_box`` (nominal units on purpose)."""
+    geo = getattr(s.terrain, "georef", None)
+    if geo is None or not geo.crs_wkt or s.terrain_spec.fit_box is not None:
+        return []
+    xmin, xmax, ymin, ymax = s.terrain.extent
+    c = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2])
+    step = 0.01 * max(xmax - xmin, ymax - ymin)
+    try:
+        ll = np.radians(geo.local_to_lonlat(np.array([c, c + [step, 0.0], c + [0.0, step]])))
+    except Exception:  # noqa: BLE001  (PROJ refusing: nothing to say about the scale)
+        return []
+    lon, lat = ll[:, 0], ll[:, 1]
+    h = (np.sin((lat[1:] - lat[0]) / 2) ** 2
+         + np.cos(lat[0]) * np.cos(lat[1:]) * np.sin((lon[1:] - lon[0]) / 2) ** 2)
+    ground = 2 * _EARTH_R_M * np.arcsin(np.sqrt(h))          # metres, east and north
+    metre = 1000.0 if s.unit == "km" else 1.0
+    scale = ground / (step * metre)                          # ground length of one local unit
+    if not np.all(np.isfinite(scale)) or np.all(np.abs(scale - 1) <= _SCALE_TOL):
+        return []
+    from rasterio.crs import CRS
+
+    crs = CRS.from_wkt(geo.crs_wkt)
+    name = crs.to_string() if crs.to_epsg() is None else f"EPSG:{crs.to_epsg()}"
+    return [(f"terrain: the raster's CRS ({name}) is not true to scale here: 1 {s.unit} of the "
+             f"local frame is {scale[0]:.3g} {s.unit} on the ground east-west and "
+             f"{scale[1]:.3g} {s.unit} north-south at the terrain's centre "
+             f"(lat {np.degrees(lat[0]):.4g}), so distances, ranges, speeds, radii and "
+             "separations are planned in the CRS's units, not on the ground; reproject the "
+             "raster to a local metric CRS (e.g. its UTM zone: gdalwarp -t_srs EPSG:326NN "
+             "in.tif out.tif)")]
+
+
 def domain_warnings(s) -> list[str]:
     """What is valid but will not plan well; each line names the setting to change."""
     p = s.planner
-    out = []
+    out = _scale_warning(s)
     unit = s.unit
     for r, radar in enumerate(s.radars):
         if radar.k < _WEAK_RADAR_K * radar.radius:

@@ -143,3 +143,49 @@ def test_error_lines_pick_what_a_user_reads():
     bad = "fdsjax: error: x.toml: 1 problem in scenario:\n  - uav[0].speed: bad\n"
     assert bench._error_lines(bad) == ["fdsjax: error: x.toml: 1 problem in scenario:",
                                        "  - uav[0].speed: bad"]
+
+
+def _raster(path, crs, lon, lat, px, n=60):
+    import rasterio
+    from rasterio.transform import Affine
+    from rasterio.warp import transform
+
+    X, Y = transform("EPSG:4326", crs, [lon], [lat])
+    z = (300 + 50 * np.sin(np.arange(n * n).reshape(n, n) / 40.0)).astype(np.float32)
+    with rasterio.open(path, "w", driver="GTiff", width=n, height=n, count=1, dtype="float32",
+                       crs=crs, transform=Affine(px, 0, X[0], 0, -px, Y[0])) as ds:
+        ds.write(z, 1)
+
+
+def test_a_raster_off_true_scale_earns_a_warning(tmp_path):
+    """Web Mercator metres are 1/cos(lat) ground metres: at 60 N the local frame's 1 km is
+    0.5 km on the ground (checked against the spherical great-circle distance of two lon/lat
+    points), so the scenario warns; UTM (true to 0.04 % on the sphere's 0.3 %) and a fit_box
+    scenario (nominal units on purpose) do not."""
+    import math
+
+    import fdsjax
+
+    def scen(src, extra=None):
+        return fdsjax.Scenario.from_dict({
+            "name": "scale", "unit": "km", "terrain": {"source": str(src), **(extra or {})},
+            "uav": [{"xy": [1.0, 1.0], "agl": 0.1, "max_range": 100, "speed": [50, 100],
+                     "max_time": 2, "payload": 1}],
+            "target": [{"xy": [5.0, 5.0], "agl": 0.1}]})
+
+    _raster(tmp_path / "merc.tif", "EPSG:3857", 10.0, 60.2, 200.0)
+    s = scen(tmp_path / "merc.tif")
+    (w,) = [w for w in s.warnings if w.startswith("terrain:")]
+    geo = s.terrain.georef
+    (lo0, la0), (lo1, _) = geo.local_to_lonlat(np.array([[1.0, 1.0], [5.0, 1.0]]))
+    ground = 2 * 6371.0088 * math.asin(math.sqrt(
+        math.cos(math.radians(la0)) ** 2 * math.sin(math.radians(lo1 - lo0) / 2) ** 2))
+    assert ground / 4.0 == pytest.approx(math.cos(math.radians(60.0)), abs=0.01)
+    import re
+
+    said = float(re.search(r"1 km of the local frame is ([0-9.]+) km on the ground", w).group(1))
+    assert "EPSG:3857" in w and said == pytest.approx(ground / 4.0, abs=0.01)
+    _raster(tmp_path / "utm.tif", "EPSG:32632", 9.0, 60.2, 100.0)
+    assert not [w for w in scen(tmp_path / "utm.tif").warnings if w.startswith("terrain:")]
+    boxed = scen(tmp_path / "merc.tif", {"fit_box": [0, 12, 0, 12]})
+    assert not [w for w in boxed.warnings if w.startswith("terrain:")]
