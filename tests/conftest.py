@@ -59,9 +59,11 @@ def pytest_configure(config):
     A test that counts compilations turns it off for itself (the `no_compile_cache` fixture).
 
     Under pytest-xdist the controller makes the folder and hands it to every worker
-    (`pytest_configure_node`), so the workers share it too; JAX then takes a file lock around
-    each cache read and write (its size-capped mode, with a cap no session reaches), so no
-    worker reads an entry another is still writing."""
+    (`pytest_configure_node`); each worker keeps its own subfolder. (A folder shared by the
+    workers needs JAX's size-capped mode, for its file lock; that mode lists and stats every
+    entry of the folder on each write, and with the suite's ~3000 programs the full suite at
+    -n 2 took 1303 CPU-s against 887 CPU-s in one process: sensitivity_launch's 439 small
+    compiles went from 24 to 159 s.)"""
     if os.environ.get("FDSJAX_TEST_CACHE", "1").strip().lower() in ("0", "false", "no", "off"):
         return
     workerinput = getattr(config, "workerinput", {})
@@ -72,13 +74,7 @@ def pytest_configure(config):
 
     _session["old"] = {n: getattr(jax.config, n) for n in _CACHE_NAMES}
     if "fdsjax_test_cache_dir" in workerinput:
-        folder = workerinput["fdsjax_test_cache_dir"]
-        try:
-            import filelock  # noqa: F401  (JAX's locked cache needs it)
-
-            jax.config.update("jax_compilation_cache_max_size", 1 << 40)
-        except ImportError:  # no lock: each worker keeps its own part of the folder
-            folder = os.path.join(folder, workerinput["workerid"])
+        folder = os.path.join(workerinput["fdsjax_test_cache_dir"], workerinput["workerid"])
     else:
         folder = _session["dir"] = tempfile.mkdtemp(prefix="fdsjax-test-jaxcache-")
     jax.config.update("jax_compilation_cache_dir", folder)
@@ -107,7 +103,9 @@ def pytest_unconfigure(config):
 def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist (``--dist loadfile``: a module's tests stay in one worker, so they share
     its fixtures and compiled programs) the modules with slow-marked tests go first, so the
-    longest modules start early and the workers finish together. Otherwise the order is kept."""
+    longest modules start early and the workers finish together (pyproject's
+    --no-loadscope-reorder keeps this order: xdist's own hands out the modules with the most
+    tests first). Otherwise the order is kept."""
     if not hasattr(config, "workerinput"):
         return
     slow = {item.nodeid.split("::")[0] for item in items if item.get_closest_marker("slow")}
