@@ -1122,7 +1122,8 @@ def _maybe_table(problem: AssignProblem) -> _SepTable | _TimedTable | None:
     return _timed_table(problem) if _use_timed(problem) else None
 
 
-def _table_totals(problem: AssignProblem, table: _SepTable | _TimedTable, perms) -> Array:
+def _table_totals(problem: AssignProblem, table: _SepTable | _TimedTable, perms,
+                  strict: bool = True):
     """Eq. (11) totals of the permutations ``perms`` ([B, N]) with separation from ``table``,
     the same numbers as ``_evaluate(problem, perm, with_time=False).total``.
 
@@ -1132,10 +1133,15 @@ def _table_totals(problem: AssignProblem, table: _SepTable | _TimedTable, perms)
     When some individual's lattice differs from the table's (a schedule beyond
     :func:`_lattice_span`), or more UAVs are delayed, the whole batch is scored in full instead.
     A :class:`_TimedTable` is read by :func:`_timed_totals`.
+
+    ``strict=False``: no fallback is traced; returns ``(totals, found)``, ``found`` a bool
+    scalar: every individual was looked up (then ``totals`` are the strict ones, bit for bit
+    the same program up to the fallback); else ``totals`` are meaningless and the caller must
+    run again strictly (see `fdsjax._plan._assign_stage`).
     """
     p = problem
     if isinstance(table, _TimedTable):
-        return _timed_totals(p, table, perms)
+        return _timed_totals(p, table, perms, strict)
     n = p.n
     kmax = min(n, p.order.shape[0])
     iu, ju = (jnp.asarray(x) for x in np.triu_indices(n, 1))
@@ -1171,6 +1177,8 @@ def _table_totals(problem: AssignProblem, table: _SepTable | _TimedTable, perms)
         return _total(p, base, s, base.count + n_sep), ok, s, base
 
     fast, ok, sched, base = jax.vmap(one)(perms)
+    if not strict:
+        return fast, jnp.all(ok)
     return _or_in_full(p, perms, fast, ok, sched, base)
 
 
@@ -1187,13 +1195,16 @@ def _or_in_full(p: AssignProblem, perms, fast, ok, sched, base):
     return jax.lax.cond(jnp.all(ok), lambda: fast, full)
 
 
-def _timed_totals(problem: AssignProblem, table: _TimedTable, perms) -> Array:
+def _timed_totals(problem: AssignProblem, table: _TimedTable, perms, strict: bool = True):
     """Eq. (11) totals of the permutations ``perms`` ([B, N]) with separation from a
     :class:`_TimedTable`, the same numbers as ``_evaluate(problem, perm, with_time=False).total``
     (:func:`_timed_lookup`). When some UAV's motion is not listed, or an individual's lattice
     differs from the table's, the whole batch's separation is computed in full instead
-    (:func:`_batch_n_sep`, the DE's evaluation without a table)."""
+    (:func:`_batch_n_sep`, the DE's evaluation without a table). ``strict=False``:
+    ``(totals, found)`` without the fallback, as :func:`_table_totals`."""
     n_sep, ok, sched, base = _timed_lookup(problem, table, perms)
+    if not strict:
+        return _batch_total(problem, base, sched, n_sep), jnp.all(ok)
     n_sep = jax.lax.cond(jnp.all(ok), lambda: n_sep,
                          lambda: _batch_n_sep(problem, perms, sched))
     return _batch_total(problem, base, sched, n_sep)
@@ -1395,16 +1406,47 @@ class _RuleTwo(AbstractSolver):
 
 class _RuleTwoTable(_RuleTwo):
     """:class:`_RuleTwo` whose batch evaluation takes separation from a :class:`_SepTable`
-    (:func:`_table_totals`: the same fitness as ``_fitness``, looked up)."""
+    (:func:`_table_totals`: the same fitness as ``_fitness``, looked up).
+
+    ``strict=False`` (a fusable inner solver only, see :func:`_de_perm`): the evaluation has no
+    fallback (:func:`_table_totals`' ``strict``), and the state's ``extra`` is ``(the inner
+    solver's extra, missed)``, ``missed`` a bool scalar: some batch was not found in the table
+    (the run is then meaningless and must be repeated strictly)."""
 
     table: _SepTable = None
+    strict: bool = eqx.field(static=True, default=True)
 
     def evaluate(self, problem: Problem, x):
         if problem.fn is not _fitness:
             return super().evaluate(problem, x)
-        f = _table_totals(problem.args, self.table, jax.vmap(lambda c: decode(c, self.n))(x))
+        out = _table_totals(problem.args, self.table, jax.vmap(lambda c: decode(c, self.n))(x),
+                            self.strict)
+        f, found = (out, None) if self.strict else out
         f = f.astype(x.dtype)  # as `evaluate`: non-finite values count as +inf
-        return jnp.where(jnp.isfinite(f), f, jnp.inf), None
+        return jnp.where(jnp.isfinite(f), f, jnp.inf), found
+
+    def _inner(self, state: State) -> State:
+        return state if self.strict else eqx.tree_at(lambda s: s.extra, state, state.extra[0],
+                                                     is_leaf=lambda v: v is None)
+
+    def _mark(self, state: State, found, missed) -> State:
+        if self.strict:
+            return state
+        missed = missed | (False if found is None else ~found)
+        return State(state.population, state.fitness, state.best_x, state.best_f,
+                     state.generation, (state.extra, jnp.asarray(missed)))
+
+    def start(self, x, f, e) -> State:
+        return self._mark(super().start(x, f, None if not self.strict else e), e, False)
+
+    def propose(self, key: PRNGKeyArray, state: State, problem: Problem):
+        return super().propose(key, self._inner(state), problem)
+
+    def accept(self, state: State, x, f, e, aux, problem: Problem) -> tuple[State, Info]:
+        if self.strict:
+            return super().accept(state, x, f, e, aux, problem)
+        new, info = super().accept(self._inner(state), x, f, None, aux, problem)
+        return self._mark(new, e, state.extra[1]), info
 
 
 # --------------------------------------------------------------------------- local search
@@ -1453,7 +1495,8 @@ def _rows_total(p: AssignProblem, cand, perm, sched: Schedule, dist, pos, kmax: 
     return _total(p, base, s, base.count + n_sep)
 
 
-def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int, current=None):
+def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int, current=None,
+                      flagged: bool = False):
     """Score candidates in increasing order of their lower bound ``lb``, a chunk at a time,
     until the next bound exceeds the best score found (or ``max_chunks`` chunks).
 
@@ -1465,6 +1508,10 @@ def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int, cu
     with the same compiled ``score``; returns ``(best_f, best_i, chunks_scored, incumbent's
     total)``. The local search with the separation table takes its incumbent's total so,
     instead of tracing one more copy of Eq. (11).
+
+    With ``flagged``, ``score(ids)`` returns ``(totals, found)`` (:func:`_table_totals`
+    without its fallback) and the result gets one more element: whether every pass's
+    ``found`` was True.
     """
     k = lb.shape[0]
     n_chunks = -(-k // chunk)
@@ -1489,21 +1536,29 @@ def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int, cu
             first = i < 0
             ids = jnp.where(first, -1, ids)
             ok = ok | first
-        tot = jnp.where(ok, score(ids), jnp.inf)
+        got = score(ids)
+        if flagged:
+            got, found = got
+        tot = jnp.where(ok, got, jnp.inf)
         m = jnp.min(tot)
         j = jnp.min(jnp.where(tot == m, ids, k))
         take = (m < f) | ((m == f) & (j < b))
         f2, b2 = jnp.where(take, m, f), jnp.where(take, j, b)
         if current is None:
-            return i + 1, f2, b2
-        return (i + 1, jnp.where(first, tot[0], f2), jnp.where(first, b, b2),
-                jnp.where(first, tot[0], c[3]))
+            new = (i + 1, f2, b2)
+        else:
+            new = (i + 1, jnp.where(first, tot[0], f2), jnp.where(first, b, b2),
+                   jnp.where(first, tot[0], c[3]))
+        return new + ((c[-1] & found,) if flagged else ())
 
     init = (jnp.array(0), best_f, best_i)
     if current is not None:
         init = (jnp.where(current, -1, 0), best_f, best_i, best_f)
+    if flagged:
+        init = init + (jnp.array(True),)
     out = jax.lax.while_loop(cond, body, init)
-    return (out[1], out[2], out[0]) + ((out[3],) if current is not None else ())
+    return ((out[1], out[2], out[0]) + ((out[3],) if current is not None else ())
+            + ((out[-1],) if flagged else ()))
 
 
 def _light(p: AssignProblem, perm):
@@ -1516,7 +1571,8 @@ def _light(p: AssignProblem, perm):
 
 
 def _local_search_perm(problem: AssignProblem, perm, rounds: int, chunk: int = 64,
-                       max_candidates: int = 4096, table: _SepTable | None = None):
+                       max_candidates: int = 4096, table: _SepTable | None = None,
+                       strict: bool = True):
     """Best-improvement local search over swaps and 3-rotations, at most ``rounds`` moves.
 
     Each round bounds every move by Eq. (11) without separation (:func:`_bound`, cheap and
@@ -1526,13 +1582,16 @@ def _local_search_perm(problem: AssignProblem, perm, rounds: int, chunk: int = 6
     full and taken if it lowers the total. With a separation ``table`` (:func:`_sep_table`)
     every total is :func:`_table_totals`' instead (the same numbers, looked up). Returns
     ``(perm, moves_taken)`` (the caller scores the result, so a stage that runs several
-    methods evaluates them all in one batch).
+    methods evaluates them all in one batch). ``strict=False`` with a table: its lookups have
+    no fallback, and the result is ``(perm, moves_taken, found)``, ``found`` a bool scalar:
+    every lookup was found (else the result must be discarded and the search run strictly).
     """
     p = problem
     n = p.n
     perm = jnp.asarray(perm, jnp.int32)
+    flagged = table is not None and not strict
     if n < 2 or rounds == 0:
-        return perm, jnp.array(0)
+        return (perm, jnp.array(0)) + ((jnp.array(True),) if flagged else ())
     moves = jax.lax.optimization_barrier(jnp.asarray(_moves(n)))
     k = moves.shape[0]
     kmax = min(n, 3 + p.order.shape[0])
@@ -1553,24 +1612,25 @@ def _local_search_perm(problem: AssignProblem, perm, rounds: int, chunk: int = 6
         # round's pass over the incumbent gives its total, and a move's is the one the
         # branch and bound scored (`_branch_and_bound`'s `current`).
         def body_t(c):
-            r, q, total, _ = c
+            r, q, total, found, _ = c
             cands = q[moves]
             ext = jnp.concatenate([cands, q[None]])  # id -1: the incumbent
 
             def score(ids):
-                return _table_totals(p, table, ext[jnp.where(ids < 0, k, ids)])
+                return _table_totals(p, table, ext[jnp.where(ids < 0, k, ids)], strict)
 
-            f, b, _, cur = _branch_and_bound(bounds(cands), score, total, jnp.array(k), chunk,
-                                             max_chunks, current=r == 0)
+            f, b, _, cur, *got = _branch_and_bound(bounds(cands), score, total, jnp.array(k),
+                                                   chunk, max_chunks, current=r == 0,
+                                                   flagged=flagged)
             better = (b < k) & (f < cur)
             new = cands[jnp.minimum(b, k - 1)]
             return (r + better.astype(r.dtype), jnp.where(better, new, q),
-                    jnp.where(better, f, cur), better)
+                    jnp.where(better, f, cur), found & got[0] if flagged else found, better)
 
         dtype = p.length.dtype
         out = jax.lax.while_loop(cond, body_t, (jnp.array(0), perm, jnp.array(jnp.inf, dtype),
-                                                jnp.array(True)))
-        return out[1], out[0]
+                                                jnp.array(True), jnp.array(True)))
+        return (out[1], out[0]) + ((out[3],) if flagged else ())
 
     light = functools.partial(_light, p)
 
@@ -1698,16 +1758,20 @@ def solve_assignment(
         return result, jnp.full(int(generations), result.total)
     if not write_back and (seed is not None or redraw):
         raise ValueError("seed and redraw need write_back=True (they act on corrected codes)")
-    perm, history = _de_perm(problem, solver, key, generations, seed, write_back=write_back,
-                             redraw=redraw)
+    perm, history, _ = _de_perm(problem, solver, key, generations, seed,
+                                write_back=write_back, redraw=redraw)
     return _finish(problem, perm, int(polish)), history
 
 
 def _de_perm(problem: AssignProblem, solver: AbstractSolver, key, generations: int, seed=None,
-             *, write_back: bool = True, redraw: bool = True, table: _SepTable | None = None):
+             *, write_back: bool = True, redraw: bool = True, table: _SepTable | None = None,
+             strict: bool = True):
     """:func:`solve_assignment`'s DE (Rule 2 write-back, duplicates redrawn, optional seed),
-    unscored: ``(best permutation, history)``; ``N >= 2``. Separation comes from ``table``
-    when given (:func:`_sep_table`, the same fitness), else from :func:`_maybe_table`."""
+    unscored: ``(best permutation, history, found)``; ``N >= 2``. Separation comes from
+    ``table`` when given (:func:`_sep_table`, the same fitness), else from :func:`_maybe_table`.
+    ``strict=False``: the table's lookups have no fallback, and ``found`` (a bool scalar) says
+    whether every batch was found (else the result must be discarded); with ``strict``, or
+    without a table or a fusable solver, ``found`` is True."""
     n = problem.n
     lower, upper = code_bounds(n)
     if table is None and write_back:
@@ -1718,9 +1782,14 @@ def _de_perm(problem: AssignProblem, solver: AbstractSolver, key, generations: i
     elif table is None:
         run = _RuleTwo(solver, n, redraws, seed)
     else:
-        run = _RuleTwoTable(solver, n, redraws, seed, table)
+        # Without the fallback only where `solve` fuses the passes (the wrapper's start,
+        # propose and accept carry the flag; `init`/`step` never use the table).
+        run = _RuleTwoTable(solver, n, redraws, seed, table, strict or not solver.fusable)
     sol = solve(run, Problem(_fitness, lower, upper, problem), key=key, generations=generations)
-    return decode(sol.best_x, n), sol.history
+    found = jnp.array(True)
+    if isinstance(run, _RuleTwoTable) and not run.strict:
+        found = ~sol.state.extra[1]
+    return decode(sol.best_x, n), sol.history, found
 
 
 # --------------------------------------------------------------------------- seed and bound
@@ -1781,23 +1850,27 @@ def _permutation_table(n: int) -> np.ndarray:
 
 
 def _exact_perm(problem: AssignProblem, table, chunk: int,
-                sep: _SepTable | _TimedTable | None = None):
+                sep: _SepTable | _TimedTable | None = None, strict: bool = True):
     """The optimal permutation of ``table`` (branch and bound, see :func:`exact_assignment`;
-    with a separation table ``sep`` (either kind), totals from :func:`_table_totals`, the same numbers)."""
+    with a separation table ``sep`` (either kind), totals from :func:`_table_totals`, the same
+    numbers). ``strict=False`` with ``sep``: ``(perm, found)``, the lookups without their
+    fallback (:func:`_table_totals`), ``found`` whether every one was found."""
     # Not a foldable constant even when this runs inside a caller's jit: XLA would otherwise
     # spend minutes constant-folding the N! table's argsorts.
     table = jax.lax.optimization_barrier(table)
     k = table.shape[0]
     lb = _batched_map(lambda q: _bound(problem, q), table, min(k, 8192))
+    flagged = sep is not None and not strict
     if sep is None:
         score = functools.partial(_batch_totals, problem)
     else:
-        score = functools.partial(_table_totals, problem, sep)
-    _, b, _ = _branch_and_bound(
+        score = functools.partial(_table_totals, problem, sep, strict=strict)
+    _, b, _, *found = _branch_and_bound(
         lb, lambda ids: score(table[ids]), jnp.array(jnp.inf, lb.dtype), jnp.array(k),
-        min(chunk, k), -(-k // min(chunk, k))
+        min(chunk, k), -(-k // min(chunk, k)), flagged=flagged
     )
-    return table[jnp.minimum(b, k - 1)]
+    best = table[jnp.minimum(b, k - 1)]
+    return (best, found[0]) if flagged else best
 
 
 #: Largest ``N!`` that :func:`_exact_all` scores in one batch (no branch and bound).

@@ -184,7 +184,7 @@ def _exact_alone(exact: bool, polish: int, all_methods: bool) -> bool:
 
 @filter_jit(options=ASSIGN_OPTIONS)  # the classic emitters: a cheaper compile (fdsjax._xla)
 def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact: bool,
-                  all_methods: bool = False):
+                  all_methods: bool = False, strict: bool = True):
     """The assignment methods in one compiled stage; the best total wins.
 
     With ``polish > 0``: seed (the LSA seed as is), de (the permutation DE seeded with it),
@@ -196,6 +196,16 @@ def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact
     to exact). The methods return permutations; all are scored in one batched Eq. (11)
     evaluation (one compiled copy instead of one per method). The history is the DE's, empty
     when the DE does not run.
+
+    Returns ``(perm, index of the chosen method, results, history, found)``. ``strict=False``:
+    where a separation table is used, its lookups (in the DE, the local search and the branch
+    and bound) have no fallback to the full evaluation (a fifth of the stage's compile, and a
+    branch that no run of Experiment 2, swarm24 or row64 took); ``found`` says whether every
+    lookup was found. When it was, the searches scored every individual as the strict stage
+    does (the same lookups, the fallback not taken): on the users' options every output was
+    the strict stage's bit for bit there (XLA may still round the final evaluation's reported
+    fields an ulp apart in the other program: seen at level 0). When not, the outputs are
+    meaningless and `plan` runs the strict stage (whose ``found`` is always True).
     """
     n = aprob.n
     local = polish > 0
@@ -209,28 +219,38 @@ def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact
         res = {"exact": jax.tree_util.tree_map(lambda x: x[0], batch),
                "seed": jax.tree_util.tree_map(lambda x: x[1], batch)}
         best = jnp.argmin(batch.total)  # exact: the first minimum (the seed can only tie it)
-        return batch.perm[best], best, res, jnp.zeros(0, batch.total.dtype)
+        return batch.perm[best], best, res, jnp.zeros(0, batch.total.dtype), jnp.array(True)
     # Separation of every UAV pair on every route pair, once, where it pays: the searches
     # below then look it up (the same totals).
     table = _maybe_table(aprob)
+    strict = strict or table is None
+    found = [jnp.array(True)]
     hist = None
     perms = {}
     if n < 2:
         perms["de"] = jnp.zeros(1, jnp.int32)
     elif heuristics:
-        de, hist = _de_perm(aprob, solver, key, generations, seed if local else None, table=table)
+        de, hist, got = _de_perm(aprob, solver, key, generations, seed if local else None,
+                                 table=table, strict=strict)
         perms["de"] = de
+        found.append(got)
     if local:
         perms["seed"] = seed
         if n >= 2 and heuristics:
-            search = lambda q: _local_search_perm(aprob, q, polish, table=table)
+            search = lambda q: _local_search_perm(aprob, q, polish, table=table, strict=strict)
             # One compiled search for both starts; a map, not a vmap, with the table (its
             # fallback branch must stay a branch, which a batched predicate would not).
             starts = jnp.stack([seed, de])
-            ls, _ = jax.vmap(search)(starts) if table is None else jax.lax.map(search, starts)
+            ls, _, *got = (jax.vmap(search)(starts) if table is None
+                           else jax.lax.map(search, starts))
             perms["local_search"], perms["de_local_search"] = ls[0], ls[1]
+            found += [jnp.all(g) for g in got]
     if exact:
-        perms["exact"] = _exact_perm(aprob, jnp.asarray(_permutation_table(n)), 256, table)
+        ex = _exact_perm(aprob, jnp.asarray(_permutation_table(n)), 256, table, strict)
+        if not strict:
+            ex, got = ex
+            found.append(got)
+        perms["exact"] = ex
     names = [m for m in METHODS if m in perms]
     batch = jax.vmap(lambda q: _evaluate(aprob, q))(jnp.stack([perms[m] for m in names]))
     res = {m: jax.tree_util.tree_map(lambda x, i=i: x[i], batch) for i, m in enumerate(names)}
@@ -238,7 +258,7 @@ def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact
         hist = (jnp.full(generations, res["de"].total) if "de" in res
                 else jnp.zeros(0, batch.total.dtype))
     best = jnp.argmin(batch.total)  # first minimum: the earlier method in METHODS wins ties
-    return batch.perm[best], best, res, hist
+    return batch.perm[best], best, res, hist, jnp.all(jnp.stack(found))
 
 
 @filter_jit(options=CHECK_OPTIONS)  # the classic emitters: the same floats, a cheaper compile
@@ -453,22 +473,31 @@ def plan(
     # Compiled ahead of time, so compilation and run are timed apart.
     seed = jnp.asarray(seeded["perm"])
     t0 = time.perf_counter()
-    stage = compile_stage(_assign_stage, aprob, assignment_solver, k_assign, agens, p.polish,
-                          seed, use_exact, bool(all_methods))
-    t1 = time.perf_counter()
-    perm, best_i, methods, ahist = stage(aprob, assignment_solver, k_assign, agens, p.polish,
-                                         seed, use_exact, bool(all_methods))
-    jax.block_until_ready(perm)
-    t2 = time.perf_counter()
-    took("assignment", t1 - t0, t2 - t1)
+    # First without the table's fallback (a cheaper compile); strictly only if some lookup
+    # missed (the same outputs either way, see `_assign_stage`).
+    args = (aprob, assignment_solver, k_assign, agens, p.polish, seed, use_exact,
+            bool(all_methods))
+    c_s = r_s = 0.0
+    for strict in (False, True):
+        stage = compile_stage(_assign_stage, *args, strict)
+        t1 = time.perf_counter()
+        perm, best_i, methods, ahist, found = stage(*args, strict)
+        jax.block_until_ready(perm)
+        t2 = time.perf_counter()
+        c_s, r_s = c_s + t1 - t0, r_s + t2 - t1
+        t0 = t2
+        if bool(found):
+            break
+        _say(progress, "      a separation lookup missed: the assignment runs again with the "
+                       "full evaluation as fallback")
+    took("assignment", c_s, r_s)
     names = [m for m in METHODS if m in methods]
     chosen = names[int(best_i)]
     best = methods.get("exact")
     summary = ", ".join(f"{m} {float(methods[m].total):.6g}" for m in names)
     lb = seeded["lower_bound"]
     _say(progress, f"      {summary}; chosen: {chosen}; lower bound {lb:.6g}: "
-                   f"compiled in {t1 - t0:.1f} s, "
-                   f"ran in {t2 - t1:.2f} s")
+                   f"compiled in {c_s:.1f} s, ran in {r_s:.2f} s")
     assignment_info = {
         "chosen": chosen,
         "methods": {m: methods[m] for m in names},

@@ -683,8 +683,9 @@ def test_exact_all_is_the_branch_and_bound_optimum_bit_for_bit(seed, n):
     np.testing.assert_allclose(res.total[i], want_total, rtol=1e-5)
     # The stage with polish > 0 and exact: exact and the seed only, read from that batch.
     seed_perm = jnp.asarray(np.roll(np.arange(n), 1), jnp.int32)
-    perm, best, methods, hist = _assign_stage(p, ADEA(population=5), jr.key(0), 3, 2, seed_perm,
-                                              True)
+    perm, best, methods, hist, found = _assign_stage(p, ADEA(population=5), jr.key(0), 3, 2,
+                                                     seed_perm, True)
+    assert bool(found)
     assert set(methods) == {"exact", "seed"} and int(best) == 0 and hist.shape == (0,)
     assert np.array_equal(np.asarray(perm), np.asarray(bnb.perm))
     one = evaluate_assignment(p, seed_perm)
@@ -1141,3 +1142,57 @@ def test_local_search_with_the_table_takes_the_moves_of_the_full_evaluation():
         q, cur, taken = cands[b], float(tot[b]), taken + 1
     np.testing.assert_array_equal(got, q)
     assert int(moves) == taken > 0  # the same moves, and some were taken
+
+
+@pytest.mark.parametrize("case", ["sep", "timed"])
+def test_assign_stage_without_the_fallback_is_the_strict_stage(case):
+    """`plan` first runs the assignment stage without the separation table's fallback to the
+    full evaluation (``strict=False``). Where it says every lookup was found, its searches are
+    the strict stage's bit for bit (the chosen permutation, every method's permutation and
+    total, the DE's history): on a `_SepTable` problem with candidate routes (DE and local
+    search) and on a `_TimedTable` one (DE and the exact branch and bound). The flag is the
+    lookups' own: `_table_totals` without the fallback reports a batch of found motions as
+    found, with the strict totals, and one with a motion an ulp apart as not found. (At the
+    tests' level 0 one reported arrival of the sep case is an ulp apart, XLA rounding the
+    final evaluation by the program around it; on the users' options, level 2, every leaf
+    was equal, as on Experiment 2, swarm24 and row64.)"""
+    import equinox as eqx
+
+    from fdsjax._assign import _maybe_table, _table_totals, _timed_lookup, _use_table, _use_timed
+    from fdsjax._plan import _assign_stage
+
+    if case == "sep":
+        d, on = with_routes(random_problem(4, 10, n_order=2, n_time=24), 4, 4)
+        seed_perm = jnp.asarray(route_perms(on, 1, 7)[0], jnp.int32)
+        polish, exact = 2, False
+    else:
+        d = random_problem(4, 6, n_order=3, n_time=24)
+        seed_perm = jnp.arange(6, dtype=jnp.int32)
+        polish, exact = 0, True  # the paper's DE beside the branch and bound, as Experiment 2
+    p = problem(d)
+    assert _use_table(p) if case == "sep" else _use_timed(p)
+    args = (p, ADEA(population=10), jr.key(3), 3, polish, seed_perm, exact, False)
+    strict = _assign_stage(*args, True)
+    lookup = _assign_stage(*args, False)
+    assert bool(strict[4]) and bool(lookup[4])  # the strict stage always stands
+    for x, y in ((strict[0], lookup[0]), (strict[1], lookup[1]), (strict[3], lookup[3])):
+        np.testing.assert_array_equal(x, y)
+    assert set(strict[2]) == set(lookup[2]) == ({"de", "seed", "local_search", "de_local_search"}
+                                                if case == "sep" else {"de", "exact"})
+    for m in strict[2]:
+        np.testing.assert_array_equal(strict[2][m].perm, lookup[2][m].perm)
+        np.testing.assert_array_equal(strict[2][m].total, lookup[2][m].total)
+        for x, y in zip(jax.tree_util.tree_leaves(strict[2][m]),
+                        jax.tree_util.tree_leaves(lookup[2][m])):
+            np.testing.assert_allclose(x, y, rtol=1e-6)
+    if case == "timed":
+        table = jax.jit(_maybe_table)(p)
+        perms = jnp.asarray(list(itertools.permutations(range(6))), jnp.int32)
+        ok = np.asarray(jax.jit(_timed_lookup)(p, table, perms)[1])
+        look = jax.jit(lambda t, q: _table_totals(p, t, q, False))
+        some = perms[np.flatnonzero(ok)[:60]]
+        tot, found = look(table, some)
+        assert bool(found)
+        np.testing.assert_array_equal(tot, jax.jit(lambda q: _table_totals(p, table, q))(some))
+        nudged = eqx.tree_at(lambda t: t.ft, table, jnp.nextafter(table.ft, jnp.inf))
+        assert not bool(look(nudged, some)[1])
