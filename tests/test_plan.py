@@ -86,3 +86,37 @@ def test_plan_timing_splits_the_stages(scenario):
     assert st["pairs"]["run_s"] > 0 and st["assignment"]["run_s"] > 0
     doc = plan_document(plan(scenario), scenario, timing=timing)
     assert doc["timing"]["stages"]["check_pairs"] == st["check_pairs"]
+
+
+def test_plan_runs_the_strict_assignment_stage_when_a_lookup_missed(scenario, monkeypatch):
+    """`plan` compiles the assignment stage without the separation table's fallback first
+    (``strict=False``); when that stage says some lookup was not found, its outputs are
+    discarded and the strict stage runs: here a stand-in for the first stage reports a miss
+    with a wrong assignment, and the plan is still the strict one."""
+    import fdsjax._plan as plan_mod
+
+    want = _doc(scenario)
+    real = plan_mod.compile_stage
+    calls = []
+
+    def stage_spy(fn, *args, **kwargs):
+        run = real(fn, *args, **kwargs)
+        if fn is not plan_mod._assign_stage:
+            return run
+        calls.append(args[-1])
+        if args[-1]:  # strict
+            return run
+
+        def missed(*a, **k):
+            perm, best, methods, hist, _ = run(*a, **k)
+            return perm[::-1], best, methods, hist, jax.numpy.array(False)
+
+        return missed
+
+    monkeypatch.setattr(plan_mod, "compile_stage", stage_spy)
+    said = []
+    got = plan_document(plan(scenario, progress=said.append), scenario)
+    got.pop("timing")
+    assert calls == [False, True]
+    assert any("lookup missed" in s for s in said)
+    assert got == want
