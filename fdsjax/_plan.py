@@ -182,6 +182,15 @@ def _exact_alone(exact: bool, polish: int, all_methods: bool) -> bool:
     return bool(exact and polish > 0 and not all_methods)
 
 
+def _chained(order) -> bool:
+    """Whether some mission point is the later one of an order pair and the earlier one of
+    another (``order`` [O, 2]): then a UAV can be delayed through a chain, a motion the timed
+    table does not list, so `plan` runs the strict assignment stage straight away instead of
+    the lookup-only one first (which would miss and cost both compiles)."""
+    order = np.asarray(order).reshape(-1, 2)
+    return bool(np.isin(order[:, 0], order[:, 1]).any())
+
+
 @filter_jit(options=ASSIGN_OPTIONS)  # the classic emitters: a cheaper compile (fdsjax._xla)
 def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact: bool,
                   all_methods: bool = False, strict: bool = True):
@@ -478,7 +487,7 @@ def plan(
     args = (aprob, assignment_solver, k_assign, agens, p.polish, seed, use_exact,
             bool(all_methods))
     c_s = r_s = 0.0
-    for strict in (False, True):
+    for strict in (True,) if _chained(aprob.order) else (False, True):
         stage = compile_stage(_assign_stage, *args, strict)
         t1 = time.perf_counter()
         perm, best_i, methods, ahist, found = stage(*args, strict)

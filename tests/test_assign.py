@@ -1196,3 +1196,15 @@ def test_assign_stage_without_the_fallback_is_the_strict_stage(case):
         np.testing.assert_array_equal(tot, jax.jit(lambda q: _table_totals(p, table, q))(some))
         nudged = eqx.tree_at(lambda t: t.ft, table, jnp.nextafter(table.ft, jnp.inf))
         assert not bool(look(nudged, some)[1])
+
+
+def test_order_chains_run_the_strict_assignment_stage_first():
+    """`plan` skips the lookup-only assignment stage where order pairs form a chain (a UAV
+    delayed through it flies a motion the timed table does not list): a mission point that
+    is the later of one pair and the earlier of another."""
+    from fdsjax._plan import _chained
+
+    assert not _chained(np.zeros((0, 2), int))
+    assert not _chained([[2, 1], [4, 1], [7, 0], [6, 3]])  # Experiment 2's: no chain
+    assert _chained([[0, 1], [1, 2]])
+    assert _chained([[3, 0], [5, 4], [0, 2]])
