@@ -388,8 +388,11 @@ def cli_subprocess(args, env, timeout):
         p = subprocess.run([sys.executable, "-m", "fdsjax.cli", *args], capture_output=True,
                            text=True, env=env, timeout=timeout, cwd=ROOT, check=False)
         return p.returncode, p.stdout, p.stderr, time.perf_counter() - t0
-    except subprocess.TimeoutExpired as e:
-        return None, e.stdout or "", e.stderr or "", time.perf_counter() - t0
+    except subprocess.TimeoutExpired as e:  # its output comes as bytes, whatever text= says
+        text = [x.decode(errors="replace") if isinstance(x, bytes) else (x or "")
+                for x in (e.stdout, e.stderr)]
+        return None, text[0], text[1] + f"\nfdsjax-stress: timed out after {timeout} s\n", \
+            time.perf_counter() - t0
 
 
 def cli_inprocess(args, env=None, timeout=None):
@@ -443,8 +446,9 @@ def run_case(case: Case, out: Path, env: dict, *, timeout: float, ompl_time: flo
            "n_target": len(case.scenario["target"]), "n_radar": len(case.scenario.get("radar", [])),
            "n_nofly": len(case.scenario.get("nofly", [])), "exit": rc, "wall_s": wall,
            "warnings": [ln.split("warning: ", 1)[1] for ln in se.splitlines() if "warning: " in ln],
-           "traceback": rc not in (0, 2, 3) or "Traceback" in se}
-    if rc == 2 or row["traceback"]:
+           "traceback": rc is not None and (rc not in (0, 2, 3) or "Traceback" in se),
+           "timed_out": rc is None}
+    if rc == 2 or row["traceback"] or rc is None:
         row["error"] = _error_lines(se)
     pj = plan_dir / "plan.json"
     if rc in (0, 3) and pj.exists():
@@ -521,7 +525,8 @@ def table(rows: list[dict]) -> str:
         if r.get("error"):
             verdict += " " + r["error"][-1][:120]
         lines.append(
-            f"| {r['case']} | {r['n_uav']} × {r['n_target']}, {r['n_radar']}, {r['n_nofly']} | {r['exit']} "
+            f"| {r['case']} | {r['n_uav']} × {r['n_target']}, {r['n_radar']}, {r['n_nofly']} "
+            f"| {'timeout' if r.get('timed_out') else r['exit']} "
             f"| {verdict} | {'' if 'verify_agrees' not in r else ('yes' if r['verify_agrees'] else 'NO')} "
             f"| {r['wall_s']:.1f} | {_f(r.get('compile_s'), '{:.1f}')} | {_f(r.get('run_s'), '{:.2f}')} "
             f"| {_f(r.get('ratio_straight'), '{:.4f}')} ({_f(r.get('worst_ratio_straight'), '{:.3f}')}) "

@@ -189,3 +189,11 @@ def test_a_raster_off_true_scale_earns_a_warning(tmp_path):
     assert not [w for w in scen(tmp_path / "utm.tif").warnings if w.startswith("terrain:")]
     boxed = scen(tmp_path / "merc.tif", {"fit_box": [0, 12, 0, 12]})
     assert not [w for w in boxed.warnings if w.startswith("terrain:")]
+
+
+def test_a_timeout_is_a_row_not_a_crash():
+    """A CLI call past --timeout comes back as text (subprocess gives bytes) and exit None."""
+    import os
+
+    rc, out, err, _ = bench.cli_subprocess(["--version"], dict(os.environ), 0.001)
+    assert rc is None and isinstance(out, str) and "timed out after 0.001 s" in err
