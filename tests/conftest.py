@@ -28,7 +28,11 @@ os.environ["FDSJAX_NO_CACHE"] = "1"
 # (test_polish + test_jax_compose, one process each, load ~7: compile 76 -> 33 s, wall 146 ->
 # 96 s). Float rounding only, as with the level; a test that compares the two emitters names
 # them in its own compiler options (tests/test_xla.py). Off with the level (set, empty).
-_LEVEL_GIVEN = "FDSJAX_XLA_OPT_LEVEL" in os.environ
+# Whether the level was given (markers then ignored) is decided once, in the process pytest
+# started: pytest-xdist's workers inherit its environment, FDSJAX_XLA_OPT_LEVEL set below
+# included, so they read the decision from _FDSJAX_TEST_LEVEL_GIVEN instead.
+os.environ.setdefault("_FDSJAX_TEST_LEVEL_GIVEN", str(int("FDSJAX_XLA_OPT_LEVEL" in os.environ)))
+_LEVEL_GIVEN = os.environ["_FDSJAX_TEST_LEVEL_GIVEN"] == "1"
 os.environ.setdefault("FDSJAX_XLA_OPT_LEVEL", "0")
 for _flag, _value in (("xla_backend_optimization_level", os.environ["FDSJAX_XLA_OPT_LEVEL"].strip()),
                       ("xla_cpu_use_fusion_emitters", "false")):
