@@ -5,9 +5,10 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
+from fdsjax._de.base import random_words, words_to_uniform
 from fdsjax._domain import _place, _sort_rows, control_points, genes_to_key_points, make_domain, sample_genes, turn_cosines
 from fdsjax._path_cost import PathWeights, path_fitness, path_report, range_cost
 from fdsjax._spline import bspline_matrix
@@ -87,6 +88,7 @@ THREATS = Threats.create(radars=[((70.0, 50.0, 3.0), 12.0, 12.0)], nofly=[((40.0
 
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), dy=st.floats(15.0, 30.0), dz=st.floats(1.0, 6.0))
+@example(seed=6678, dy=21.0, dz=1.0)  # no candidate of the last key point meets the turn limit
 def test_feasible_domain_samples_satisfy_their_constraints(seed, dy, dz):
     dom = _dom(pa=(8.0, dy, dz))
     g = np.asarray(_sample(jr.key(seed), dom))
@@ -102,12 +104,40 @@ def test_feasible_domain_samples_satisfy_their_constraints(seed, dy, dz):
     for p in pts:
         assert np.linalg.norm(p - np.array([70.0, 50.0, 3.0])) >= 12.0
         assert np.linalg.norm(p[:2] - np.array([40.0, 35.0])) >= 5.0 or p[2] > 30.0
-    # turn limit: 120° <= alpha <= 180° along U, A, k1..kK
+    # turn limit: 120° <= alpha <= 180° along U, A, k1..kK, wherever one of the key point's
+    # candidates meets it; where none does, Alg. 3 keeps the least violating (its docstring):
+    # checked against the candidates themselves, scored here in float64.
     poly = np.concatenate([[np.asarray(dom.start), np.asarray(dom.aux)], pts])
-    a = poly[:-2] - poly[1:-1]
-    b = poly[2:] - poly[1:-1]
-    cos = np.sum(a * b, 1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
-    assert np.all(cos <= -0.5 + 1e-4)
+    cos = _cos3(poly[:-2], poly[1:-1], poly[2:])
+    cands = None
+    for i in np.nonzero(cos > -0.5 + 1e-4)[0]:
+        if cands is None:
+            cands = np.asarray(_candidates(jr.key(seed), dom), np.float64)  # [K, 64, 3]
+        assert np.min(np.linalg.norm(cands[i] - pts[i], axis=1)) < 1e-4  # it is one of them
+        c = _cos3(poly[i], poly[i + 1], cands[i])
+        inside = (np.linalg.norm(cands[i] - [70.0, 50.0, 3.0], axis=1) < 12.0) | (
+            (np.linalg.norm(cands[i][:, :2] - [40.0, 35.0], axis=1) < 5.0) & (cands[i][:, 2] <= 30.0))
+        score = inside + np.maximum(c + 0.5, 0.0)
+        assert np.all(score > 1e-4), (i, score.min())  # no candidate passed
+        assert score.min() >= np.maximum(cos[i] + 0.5, 0.0) - 1e-4  # the least violating kept
+
+
+def _cos3(a, b, c):
+    u, v = np.asarray(a, np.float64) - b, np.asarray(c, np.float64) - b
+    return np.sum(u * v, -1) / np.linalg.norm(u, axis=-1) / np.linalg.norm(v, axis=-1)
+
+
+@jax.jit
+def _candidates(key, dom):
+    # Alg. 3's candidates of every key point, placed in its box as sample_genes places them.
+    k = dom.centers.shape[0]
+    g = words_to_uniform(random_words(key, (k, 64, 3)), dom.start.dtype)
+
+    def place(center, gi):
+        one = eqx.tree_at(lambda d: d.centers, dom, center[None, :])
+        return jax.vmap(lambda q: _place(one, q[None, :], TERRAIN)[0])(gi)
+
+    return jax.vmap(place)(dom.centers, g)
 
 
 _sample = jax.jit(lambda k, d: sample_genes(k, d, TERRAIN, THREATS, n_candidates=64, max_turn_deg=60.0))
