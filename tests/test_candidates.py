@@ -4,7 +4,6 @@ all-pairs search bit for bit, and the setting's errors."""
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import json
 import os
@@ -19,13 +18,20 @@ import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 import pytest
+from scipy.optimize import linear_sum_assignment
 from test_cli import TINY
 
 from fdsjax import PairsProblem, Scenario, ScenarioError, plan, plan_document, solve_pairs
-from fdsjax._plan import plan_violations
-from fdsjax._candidates import AUTO_ALL_UP_TO, AUTO_K, candidate_pairs, candidates_per_uav
+from fdsjax._candidates import (
+    AUTO_ALL_UP_TO,
+    AUTO_K,
+    COLUMN_UAVS,
+    candidate_pairs,
+    candidates_per_uav,
+)
 from fdsjax._contract import check_plan_document
 from fdsjax._pairs import check_pairs
+from fdsjax._plan import plan_violations
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -59,13 +65,57 @@ def _reference(u, t, k):
 def test_candidates_are_the_k_nearest_and_the_distance_optimal_matching(n, m, k, seed):
     rng = np.random.default_rng(seed)
     u, t = rng.uniform(0, 10, (n, 3)), rng.uniform(0, 10, (m, 3))
-    got = candidate_pairs(u, t, k)
+    got = candidate_pairs(u, t, k, column_uavs=0)
     want, match = _reference(u, t, k)
     assert got.dtype == np.int32 and got.shape == (n, k)
     np.testing.assert_array_equal(got, want)
     assert all(len(set(r)) == k for r in got.tolist())
     # A complete matching among the candidates (every UAV, or every mission point when N > M).
     assert all(j in got[i] for i, j in match) and len(match) == min(n, m)
+
+
+@pytest.mark.parametrize("n, m, k, seed", [(5, 7, 2, 0), (6, 6, 1, 1), (4, 8, 3, 2), (7, 4, 2, 3),
+                                           (12, 20, 4, 5), (20, 30, 5, 6), (9, 9, 3, 7)])
+def test_every_mission_point_is_searched_by_its_column_uavs_where_slots_allow(n, m, k, seed):
+    # UAVs in a cloud, mission points spread wide: several are among nobody's K nearest.
+    rng = np.random.default_rng(seed)
+    u = np.c_[rng.normal(20, 2, (n, 2)), rng.uniform(0, 1, n)]
+    t = np.c_[rng.uniform(0, 100, (m, 2)), rng.uniform(0, 1, m)]
+    got = candidate_pairs(u, t, k)
+    # The rule without columns (checked against the brute-force reference above) and scipy's
+    # matching (the brute force is too slow at these sizes).
+    old = candidate_pairs(u, t, k, column_uavs=0)
+    d = np.linalg.norm(u[:, None] - t[None], axis=-1)
+    match = list(zip(*(x.tolist() for x in linear_sum_assignment(d))))
+    assert got.dtype == np.int32 and got.shape == (n, k)
+    assert all(len(set(r)) == k for r in got.tolist())
+    assert all(j in got[i] for i, j in match)  # the complete matching is kept
+    c = min(COLUMN_UAVS, n)
+    cover = np.bincount(got.ravel(), minlength=m)
+    mine = dict(match)
+    for j in np.nonzero(cover < c)[0]:
+        # Short of c only where no UAV outside could give up a slot: each of its candidates
+        # is its matching's pair or searched by at most c UAVs.
+        for i in range(n):
+            if j not in got[i]:
+                assert all(q == mine.get(i) or cover[q] <= c for q in got[i]), (j, i)
+    old_cover = np.bincount(old.ravel(), minlength=m)
+    if old_cover.min() >= c:
+        np.testing.assert_array_equal(got, old)  # nothing to cover: the K nearest as before
+    assert cover.min() >= min(c, old_cover.min())  # never worse for any mission point
+
+
+def test_an_outlying_mission_point_is_searched_by_its_nearest_uavs():
+    # Six UAVs on a line, five mission points near them and one far past the last UAV: the
+    # far one is among nobody's 4 nearest; the matching gives it to one UAV, and the next
+    # nearest two take it too (each gives up its farthest candidate that others search).
+    u = np.c_[np.arange(6.0) * 2, np.zeros(6), np.zeros(6)]
+    t = np.array([[1.0, 3, 0], [3, 3, 0], [5, 3, 0], [7, 3, 0], [9, 3, 0], [100, 0, 0]])
+    before = candidate_pairs(u, t, 4, column_uavs=0)
+    after = candidate_pairs(u, t, 4)
+    assert int(np.sum(before == 5)) == 1
+    assert sorted(np.nonzero((after == 5).any(axis=1))[0].tolist()) == [3, 4, 5]  # the nearest 3
+    assert np.bincount(after.ravel(), minlength=6).min() >= 3
 
 
 def test_candidate_ties_go_to_the_lower_index():
