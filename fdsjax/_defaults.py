@@ -19,6 +19,8 @@ import math
 
 import numpy as np
 
+from ._terrain import EARTH_RADIUS_M, _unit_m
+
 __all__ = ["DERIVABLE", "derive_planner", "derived_defaults", "domain_warnings"]
 
 DERIVABLE = ("pa", "aux_offset", "ceiling", "samples")
@@ -134,7 +136,6 @@ def derive_planner(s):
 
 
 _SCALE_TOL = 0.02  # the local frame may be this far off true scale before a warning
-_EARTH_R_M = 6371008.8  # the mean radius the terrain's equirectangular map uses too
 
 
 def _scale_warning(s) -> list[str]:
@@ -156,9 +157,8 @@ def _scale_warning(s) -> list[str]:
     lon, lat = ll[:, 0], ll[:, 1]
     h = (np.sin((lat[1:] - lat[0]) / 2) ** 2
          + np.cos(lat[0]) * np.cos(lat[1:]) * np.sin((lon[1:] - lon[0]) / 2) ** 2)
-    ground = 2 * _EARTH_R_M * np.arcsin(np.sqrt(h))          # metres, east and north
-    metre = 1000.0 if s.unit == "km" else 1.0
-    scale = ground / (step * metre)                          # ground length of one local unit
+    ground = 2 * EARTH_RADIUS_M * np.arcsin(np.sqrt(h))      # metres, east and north
+    scale = ground / (step * _unit_m(s.unit))                # ground length of one local unit
     if not np.all(np.isfinite(scale)) or np.all(np.abs(scale - 1) <= _SCALE_TOL):
         return []
     from rasterio.crs import CRS
