@@ -67,7 +67,7 @@ def _parser() -> argparse.ArgumentParser:
         "no split; no effect when XLA_FLAGS sets --xla_force_host_platform_device_count). "
         "The split is bit-identical to one device and about 1.4x faster on an idle machine, "
         "but XLA's CPU collectives can deadlock and abort the process when the machine is "
-        "busy (2 of ~10 split runs on a loaded 2-core machine), so it is opt-in",
+        "busy (3 of 11 split runs on a loaded 2-core machine), so it is opt-in",
     )
     rn.add_argument(
         "--no-cache",
@@ -190,7 +190,7 @@ def _cpu_devices(requested: int | None) -> int | None:
     all-reduces and all-gathers (the growth loop's condition and its selection of the pairs to
     re-search) run as XLA CPU collectives. On a busy machine XLA aborted the process after its
     40 s rendezvous timeout, with two different all-reduces each waiting for the other device
-    (2 of ~10 two-device runs on a 2-core machine at load ~7, round 9). The log points to a
+    (3 of 11 two-device runs on a 2-core machine at load 5-7, round 9). The log points to a
     deadlock on XLA's CPU thread pool rather than a slow device, so a longer timeout would
     likely turn the abort into a hang."""
     import os
