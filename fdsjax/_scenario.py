@@ -954,7 +954,7 @@ def _lonlat_hint(terrain, x: float, y: float) -> str:
 
 
 def _geometry_problems(s: Scenario) -> list[str]:
-    """Points under the terrain, outside it, inside no-fly zones, above a ceiling or the AGL band.
+    """Points under the terrain, outside it, inside no-fly zones or radars, above a ceiling or the AGL band.
 
     The endpoints are exempt from ``airspace.min_clearance`` (a take-off from the ground is
     fine); above ``max_agl`` no route could start or end there, so that is refused.
@@ -996,5 +996,15 @@ def _geometry_problems(s: Scenario) -> list[str]:
                 out.append(
                     f"{field}: inside nofly[{k}] (horizontal distance {d:.4g} < radius "
                     f"{_fmt(zone.radius)}, z {_fmt(z)} <= height {_fmt(zone.height)})"
+                )
+        for k, radar in enumerate(s.radars):
+            # The plan contract's radar limit is the 3-D distance to the centre (every route
+            # check, Eq. 8's dome): a route cannot start or end inside it and be feasible.
+            d = math.dist((x, y, z), radar.center)
+            if d < radar.radius * (1.0 - 1e-6):
+                out.append(
+                    f"{field}: inside radar[{k}] (distance {d:.4g} to its centre < radius "
+                    f"{_fmt(radar.radius)}): every route from or to it violates the radar "
+                    "limit; move the point out or make the radar smaller"
                 )
     return out

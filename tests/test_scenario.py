@@ -125,6 +125,8 @@ BAD = [
     # geometry, checked against the loaded terrain
     ("uav.0.start", [10, 10, -1], "uav[0].start: z = -1 is under the terrain"),
     ("target.1.position", [30, 70, 5], "target[1].position: inside nofly[0]"),
+    ("target.1.position", [52, 50, 3], "target[1].position: inside radar[0] (distance 3.606"),
+    ("uav.0.start", [50, 59.9, 0], "uav[0].start: inside radar[0] (distance 9.9 "),
     ("target.1.position", [300, 70, 5], "target[1].position: (300, 70) is outside the terrain"),
     ("planner.ceiling", 4, "uav[0].start: z = 5 is above planner.ceiling = 4"),
     ("airspace.ceiling", 4, "uav[0].start: z = 5 is above airspace.ceiling = 4"),
@@ -152,6 +154,13 @@ def test_bad_scenarios_name_the_field(path, value, message):
         Scenario.from_dict(d, base_dir=ROOT)
     assert any(p.startswith(message) for p in e.value.problems), e.value.problems
     assert message in str(e.value)
+
+
+def test_point_on_a_radar_edge_is_valid():
+    d = _base()
+    d["target"][1]["position"] = [60, 50, 0]  # exactly on the dome (3-D distance = radius)
+    d["uav"][0]["start"] = [50, 50, 10.001]
+    Scenario.from_dict(d)
 
 
 def test_radar_k_limit_is_the_threat_model_s():
