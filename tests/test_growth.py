@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import fdsjax
-from fdsjax import Scenario
+from fdsjax import Scenario, ScenarioError
 from fdsjax._de import ADEA
 from fdsjax._de.base import AbstractSolver, Info
 from fdsjax._pairs import GROWTH_LADDER, PairsProblem, check_pairs, solve_pairs
@@ -54,21 +54,32 @@ def _random_scenario(rng, terrain: dict, box, z_lo, z_hi, scale):
     def above():  # a point 2-10 % of the scene's size above the ground
         return {"xy": xy(), "agl": float(rng.uniform(0.002, 0.01) * scale)}
 
-    radars = [{"center": xy() + [float(rng.uniform(z_lo, z_hi))],
-               "radius": float(rng.uniform(0.05, 0.12) * scale)} for _ in range(2)]
-    return Scenario.from_dict({
-        "name": "random", "unit": "km",
-        "terrain": terrain,
-        "uav": [{**above(), "max_range": 1e4, "speed": [50, 100], "max_time": 1e3, "payload": 1}
-                for _ in range(2)],
-        "target": [above() for _ in range(2)],
-        "radar": radars,
-        "nofly": [{"center": xy(), "radius": float(0.06 * scale), "height": z_hi}],
-        "airspace": {"min_clearance": 0.002 * scale},
-        "planner": {"population": 10, "generations": 15, "key_points": 3, "groups": 5, "samples": 24,
-                    "pa": [0.1 * scale, 0.2 * scale, 0.5 * (z_hi - z_lo) + 0.01 * scale],
-                    "aux_offset": [0.02 * scale, 0, 0.005 * scale], "ceiling": z_hi + 0.05 * scale},
-    })
+    def draw():
+        radars = [{"center": xy() + [float(rng.uniform(z_lo, z_hi))],
+                   "radius": float(rng.uniform(0.05, 0.12) * scale)} for _ in range(2)]
+        return Scenario.from_dict({
+            "name": "random", "unit": "km",
+            "terrain": terrain,
+            "uav": [{**above(), "max_range": 1e4, "speed": [50, 100], "max_time": 1e3,
+                     "payload": 1} for _ in range(2)],
+            "target": [above() for _ in range(2)],
+            "radar": radars,
+            "nofly": [{"center": xy(), "radius": float(0.06 * scale), "height": z_hi}],
+            "airspace": {"min_clearance": 0.002 * scale},
+            "planner": {"population": 10, "generations": 15, "key_points": 3, "groups": 5,
+                        "samples": 24,
+                        "pa": [0.1 * scale, 0.2 * scale, 0.5 * (z_hi - z_lo) + 0.01 * scale],
+                        "aux_offset": [0.02 * scale, 0, 0.005 * scale],
+                        "ceiling": z_hi + 0.05 * scale},
+        })
+
+    # A draw with an endpoint inside a threat is refused by validation: draw again.
+    for _ in range(100):
+        try:
+            return draw()
+        except ScenarioError:
+            pass
+    raise AssertionError("no valid random scenario in 100 draws")
 
 
 def _independent_verdict(s, sol, i, j):
