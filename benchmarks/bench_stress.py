@@ -243,16 +243,28 @@ def gen_swarm(n: int, seed: int, *, quick=False, tiny=False) -> Case:
     targets = ras.pick(rng, n, (0.03, 0.45), (0.03, 0.97), by="slope", spacing_km=0.8)
     n_r, n_z = (1, 1) if tiny else (3, 2)
     threats = ras.pick(rng, n_r + n_z, (0.5, 0.72), (0.1, 0.9), by="slope", spacing_km=4.0)
+    radii = [float(rng.uniform(1.5, 2.5)) for _ in threats[:n_r]]
+    radii += [float(rng.uniform(1.0, 1.8)) for _ in threats[n_r:]]
+    # A mission point inside a threat is refused by validation (no route could be feasible):
+    # such a point is drawn again (its own stream, so the other cases and points stay put).
+    inside = lambda cell: any(np.linalg.norm(ras.km_xy(*cell) - ras.km_xy(*t)) < r + 0.1
+                              for t, r in zip(threats, radii))
+    redraw = np.random.default_rng([seed, n, 1])
+    for k, cell in enumerate(targets):
+        while inside(cell):
+            cell = ras.pick(redraw, 1, (0.03, 0.45), (0.03, 0.97), by="slope", spacing_km=0.8,
+                            avoid=tuple(targets[:k] + targets[k + 1:]))[0]
+        targets[k] = cell
     scen = {
         "name": f"swarm{n}", "unit": "km", "min_separation": 0.2,
         "terrain": {"source": "builtin"},
         "airspace": {"min_clearance": 0.1, "max_agl": 1.5},
         "uav": [_uav({"lonlat": ras.lonlat(*c), "agl": 0.15}) for c in starts],
         "target": [{"lonlat": ras.lonlat(*c), "agl": 0.3} for c in targets],
-        "radar": [{"lonlat": ras.lonlat(*c), "agl": 0.0, "radius": float(rng.uniform(1.5, 2.5))}
-                  for c in threats[:n_r]],
-        "nofly": [{"lonlat": ras.lonlat(*c), "radius": float(rng.uniform(1.0, 1.8)),
-                   "height": float(ras.z[c] / 1000 + 2.0)} for c in threats[n_r:]],
+        "radar": [{"lonlat": ras.lonlat(*c), "agl": 0.0, "radius": r}
+                  for c, r in zip(threats[:n_r], radii[:n_r])],
+        "nofly": [{"lonlat": ras.lonlat(*c), "radius": r, "height": float(ras.z[c] / 1000 + 2.0)}
+                  for c, r in zip(threats[n_r:], radii[n_r:])],
     }
     if (p := _planner(quick, tiny)):
         scen["planner"] = p
