@@ -49,7 +49,7 @@ from ._spline import bspline_matrix
 from ._xla import SEARCH_OPTIONS, filter_jit
 
 __all__ = ["PairsProblem", "PairsSolution", "solve_pairs", "pair_domains", "check_pairs",
-           "GROWTH_LADDER"]
+           "merge_pairs", "GROWTH_LADDER"]
 
 #: Domain growth: each row multiplies Pa = [along, across, up] for one wider rung.
 GROWTH_LADDER = ((1.0, 1.5, 2.0), (1.0, 2.5, 3.0), (1.0, 4.0, 4.0))
@@ -604,3 +604,69 @@ def check_pairs(scenario, pairs: PairsSolution) -> PairsSolution:
     if pairs.searched is not None:
         ok &= np.asarray(pairs.searched)
     return eqx.tree_at(lambda s: s.feasible, pairs, jnp.asarray(ok))
+
+
+def merge_pairs(a: PairsSolution, b: PairsSolution) -> PairsSolution:
+    """Two searches of the same [N, M] pairs as one: pair (i, j) from ``b`` where ``b``
+    searched it and ``a`` did not, or ``b``'s path is feasible and ``a``'s is not or is longer
+    (Eq. 11 charges a pair its length); else from ``a``. ``searched``: either's. Both must
+    carry the exact verdict (`check_pairs`) for the choice to be the plan's."""
+    sa = jnp.ones(a.length.shape, bool) if a.searched is None else a.searched
+    sb = jnp.ones(b.length.shape, bool) if b.searched is None else b.searched
+    take = sb & (~sa | (b.feasible & (~a.feasible | (b.length < a.length))))
+    pick = lambda x, y: jnp.where(take.reshape(take.shape + (1,) * (x.ndim - 2)), y, x)
+    out = jax.tree_util.tree_map(pick, eqx.filter(a, eqx.is_array), eqx.filter(b, eqx.is_array))
+    out = eqx.combine(out, eqx.filter(a, eqx.is_array, inverse=True))
+    return eqx.tree_at(lambda s: s.searched, out, sa | sb, is_leaf=lambda x: x is None)
+
+
+def repair_pairs(scenario, problem: PairsProblem, pairs: PairsSolution, search, key, *,
+                 rounds: int | None = None, progress=None) -> tuple[PairsSolution, list[dict]]:
+    """Candidate repair (``planner.pair_candidates`` not every pair): while the feasible pairs
+    (``pairs``, with `check_pairs`' verdict) admit no complete assignment, search N·K more.
+
+    Candidates are the nearest pairs (`fdsjax._candidates`), chosen before any path is known;
+    a mission point reachable from few directions (behind threats) can leave a cluster of
+    outlying mission points with fewer feasible UAVs than members, and the plan infeasible
+    while feasible pairs exist (the stress harness's swarm64: 10 mission points, 9 UAVs). Each
+    round finds such a set (`fdsjax._candidates.deficient`), gives every UAV its nearest pairs
+    of it not yet searched (`repair_candidates`), searches them with ``search(problem, key)``
+    (the first search's compiled program: the same shapes) under ``fold_in(key, round + 1)``,
+    judges them by `check_pairs` and merges them (`merge_pairs`). At most ``rounds``
+    (`REPAIR_ROUNDS`) rounds; none when the first search's pairs already allow an assignment.
+    The repaired pairs keep their DE paths (no gradient polish). Returns (pairs, one dict per
+    round: side, size of the set, pairs feasible after, seconds).
+    """
+    import time
+
+    from ._candidates import REPAIR_ROUNDS, deficient, repair_candidates
+
+    rounds = REPAIR_ROUNDS if rounds is None else rounds
+    if problem.candidates is None:
+        return pairs, []
+    k = int(problem.candidates.shape[1])
+    log = []
+    for r in range(rounds):
+        gap = deficient(np.asarray(pairs.feasible))
+        if gap is None:
+            break
+        t0 = time.perf_counter()
+        side, x = gap
+        cand = repair_candidates(scenario.starts(), scenario.target_positions(),
+                                 np.asarray(pairs.searched), side, x, k)
+        more = search(eqx.tree_at(lambda q: q.candidates, problem, jnp.asarray(cand)),
+                      jr.fold_in(key, r + 1))
+        more = check_pairs(scenario, more)
+        pairs = merge_pairs(pairs, more)
+        jax.block_until_ready(pairs.length)
+        log.append({"side": side, "members": [int(v) for v in x],
+                    "feasible": int(np.asarray(pairs.feasible).sum()),
+                    "searched": int(np.asarray(pairs.searched).sum()),
+                    "s": time.perf_counter() - t0})
+        if progress is not None:
+            who = "UAVs" if side == "uav" else "mission points"
+            progress(f"      candidate repair {r + 1}: {x.size} {who} ({', '.join(map(str, x))}) "
+                     f"had fewer feasible partners than members; {problem.n_uavs * k} more pairs "
+                     f"searched, {log[-1]['feasible']} of {log[-1]['searched']} searched feasible "
+                     f"({log[-1]['s']:.1f} s)")
+    return pairs, log

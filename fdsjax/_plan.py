@@ -50,7 +50,7 @@ from ._assign import (
 from ._contract import SCHEMA, length_slack
 from ._de import ADEA
 from ._de.select import solver_from_planner
-from ._pairs import PairsProblem, PairsSolution, check_pairs, solve_pairs
+from ._pairs import PairsProblem, PairsSolution, check_pairs, repair_pairs, solve_pairs
 from ._shard import pair_mesh, shard_pairs_problem
 from ._polish import PolishInfo
 from ._polish import polish as polish_pairs
@@ -462,6 +462,18 @@ def plan(
                     f"      {nfeas} of the {n * kc} pairs searched feasible (the other "
                     f"{n * (m - kc)} of {n * m}, not candidates, never are)")
                    + f" (final route checks, {t_check:.2f} s)")
+    if kc is not None:  # candidates leaving no feasible assignment: search more pairs
+
+        def search_more(q, k):
+            q = q if mesh is None else shard_pairs_problem(q, mesh)
+            out = compiled(q, solver, key=k, generations=gens)
+            return out if mesh is None else jax.device_put(out, mesh.devices.reshape(-1)[0])
+
+        t0 = time.perf_counter()
+        pairs, rounds = repair_pairs(scenario, problem, pairs, search_more, k_pairs,
+                                     progress=progress)
+        if rounds:
+            took("pairs_repair", 0.0, time.perf_counter() - t0)
 
     t0 = time.perf_counter()
     aprob = assign_problem(scenario, pairs)
