@@ -5,6 +5,7 @@ more pairs are searched. Each against a brute-force reference (itertools, sorted
 from __future__ import annotations
 
 import itertools
+import json
 import tomllib
 
 import equinox as eqx
@@ -15,7 +16,7 @@ import pytest
 from test_cli import TINY
 
 import fdsjax._pairs as pairs_mod
-from fdsjax import PairsProblem, Scenario, solve_pairs
+from fdsjax import PairsProblem, Scenario, plan, plan_document, solve_pairs
 from fdsjax._candidates import deficient, repair_candidates
 from fdsjax._pairs import merge_pairs, repair_pairs
 
@@ -160,3 +161,28 @@ def test_merge_pairs_prefers_feasible_then_shorter():
         np.testing.assert_array_equal(o[want_b], y[want_b], err_msg=f)
         np.testing.assert_array_equal(o[~want_b], x[~want_b], err_msg=f)
     assert np.asarray(out.searched).all()
+
+
+def test_plan_repairs_candidates_that_leave_no_feasible_assignment():
+    """One candidate per UAV (the matching: 0->0, 1->1), and a tall no-fly zone wider than
+    UAV 0's domain on its straight line to mission point 0 (no growth): pair (0, 0) cannot be
+    feasible, while 0->1 and 1->0 pass beside it. Without the repair the plan flew (0, 0)
+    infeasible; with it, one round searches both other pairs and plans 0->1, 1->0."""
+    from test_growth import _BestOfSample
+
+    from fdsjax._contract import check_plan_document
+
+    data = tomllib.loads(TINY.format(range0=500))
+    data["planner"].update(pair_candidates=1, gradient_polish=False, domain_growth=False)
+    data["nofly"] = [{"center": [15, 50], "radius": 12, "height": 1000}]
+    s = Scenario.from_dict(data)
+    said, timing = [], {}
+    r = plan(s, solver=_BestOfSample(), generations=1, progress=said.append, timing=timing)
+    assert any("candidate repair 1: 1 UAVs (0)" in m for m in said)
+    assert "pairs_repair" in timing["stages"]
+    assert np.asarray(r.pairs.searched).all()
+    assert not bool(r.pairs.feasible[0, 0])  # through the no-fly zone: never feasible
+    d = json.loads(json.dumps(plan_document(r, s, timing=timing)))
+    assert check_plan_document(d) == []
+    assert d["feasible"] and d["assignment"] == [1, 0]
+    assert d["pairs"]["n_searched"] == 4
