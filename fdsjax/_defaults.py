@@ -174,10 +174,75 @@ def _scale_warning(s) -> list[str]:
              "in.tif out.tif)")]
 
 
+_BAND_SAMPLES = 256  # ground samples along each straight line the band warning scores
+
+
+def _ground_heights(terrain, xy: np.ndarray) -> np.ndarray:
+    """The bilinear terrain height at points ``xy`` [n, 2] (float64, host; clamped at the
+    edges as `Terrain.height` is)."""
+    from ._routecheck import _grid, _point_clearances
+
+    p = np.concatenate([xy, np.zeros((len(xy), 1))], axis=1)
+    return -_point_clearances(p, _grid(terrain))
+
+
+def _band_warning(s) -> list[str]:
+    """A warning when a smooth route cannot stay in the ``[airspace]`` height-above-ground
+    band along the straight lines of the distance-only assignment.
+
+    For each such line the best the route's curve (a clamped cubic B-spline of the most
+    control points the planner flies: ``refine_factor * key_points + 3``) could do is the
+    Chebyshev fit of the ground profile (an LP): where even that leaves the ground varying
+    by more than the band around the curve, no curve of that many control points follows
+    that line inside the band.
+    """
+    from scipy.optimize import linear_sum_assignment, linprog
+
+    from ._spline import bspline_matrix
+
+    air = s.airspace
+    band = air.max_agl - air.min_clearance
+    if not math.isfinite(band) or s.n_uavs == 0:
+        return []
+    p = s.planner
+    n_ctrl = getattr(p, "refine_factor", 1) * p.key_points + 3
+    U, T = s.starts(), s.target_positions()
+    cost = np.hypot(U[:, None, 0] - T[None, :, 0], U[:, None, 1] - T[None, :, 1])
+    rows, cols = linear_sum_assignment(cost)
+    u = np.linspace(0.0, 1.0, _BAND_SAMPLES)
+    B = bspline_matrix(n_ctrl, _BAND_SAMPLES)
+    # min e s.t. |g - B c| <= e/2 (variables c [n_ctrl], e): e is the ground's spread around
+    # the best-fitting curve, which must fit in the band.
+    n = n_ctrl + 1
+    obj = np.zeros(n)
+    obj[-1] = 1.0
+    half = np.full((_BAND_SAMPLES, 1), -0.5)
+    A = np.block([[-B, half], [B, half]])
+    worst = None
+    for i, j in zip(rows, cols):
+        xy = U[i, :2] + u[:, None] * (T[j, :2] - U[i, :2])
+        g = _ground_heights(s.terrain, xy)
+        res = linprog(obj, A_ub=A, b_ub=np.concatenate([-g, g]),
+                      bounds=[(None, None)] * n_ctrl + [(0, None)], method="highs")
+        if res.status == 0 and res.x[-1] > band and (worst is None or res.x[-1] > worst[2]):
+            worst = (int(i), int(j), float(res.x[-1]))
+    if worst is None:
+        return []
+    i, j, spread = worst
+    unit = s.unit
+    return [(f"airspace: the band from min_clearance {air.min_clearance:g} to max_agl "
+            f"{air.max_agl:g} {unit} above the ground is {band:.4g} {unit} wide, but along the "
+            f"straight line from uav {i} to mission point {j} the ground varies by {spread:.4g} "
+            f"{unit} around the best smooth curve of {n_ctrl} control points (the most a route "
+            "flies): a route there cannot follow the terrain inside the band and will likely be "
+            "reported INFEASIBLE (terrain_clearance, max_agl) unless it finds smoother ground; "
+            "widen the band or plan over smoother terrain")]
+
+
 def domain_warnings(s) -> list[str]:
     """What is valid but will not plan well; each line names the setting to change."""
     p = s.planner
-    out = _scale_warning(s)
+    out = _scale_warning(s) + _band_warning(s)
     unit = s.unit
     for r, radar in enumerate(s.radars):
         if radar.k < _WEAK_RADAR_K * radar.radius:

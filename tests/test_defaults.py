@@ -95,3 +95,46 @@ def test_a_weak_radar_warns():
     d["radar"][0]["k"] = 0.5
     (w,) = Scenario.from_dict(d).warnings
     assert w.startswith("radar[0].k = 0.5 is 0.05 x its radius 10")
+
+
+def _ridged_tif(path, amplitude_m: float, wavelength_m: float):
+    """A GeoTIFF (metres, no CRS) of ridges z = 500 + A sin(2 pi x / wavelength) across x."""
+    import rasterio
+    from rasterio.transform import Affine
+
+    n, cell = 240, 50.0  # 12 km square
+    x = (np.arange(n) + 0.5) * cell
+    z = 500.0 + amplitude_m * np.sin(2 * np.pi * x / wavelength_m)
+    grid = np.repeat(z[None, :], n, axis=0).astype(np.float32)
+    with rasterio.open(path, "w", driver="GTiff", width=n, height=n, count=1, dtype="float32",
+                       transform=Affine(cell, 0.0, 0.0, 0.0, -cell, n * cell)) as f:
+        f.write(grid, 1)
+    return path
+
+
+@pytest.mark.parametrize("band_km,warns", [(0.1, True), (0.25, False)])
+def test_a_band_narrower_than_the_ground_s_ripples_warns(tmp_path, band_km, warns):
+    """Ridges of amplitude A = 0.06 km every 0.5 km, far shorter than the spacing of a route's
+    8 control points (10 km / 5): no such curve follows them, and the flat curve at mid-height
+    leaves the ground within +-A of it, so the spread the warning reports lies in (1.5 A, 2 A]
+    (2 A: the flat curve; a curve that cannot resolve the ripples does little better)."""
+    tif = _ridged_tif(tmp_path / "ridges.tif", 60.0, 500.0)
+    d = {
+        "unit": "km",
+        "terrain": {"source": str(tif)},
+        "airspace": {"min_clearance": 0.02, "max_agl": 0.02 + band_km},
+        "uav": [{"xy": [1, 6], "agl": 0.1, "max_range": 100, "speed": [20, 40], "max_time": 5,
+                 "payload": 1}],
+        "target": [{"xy": [11, 6], "agl": 0.1}],
+        "planner": {"key_points": 5},
+    }
+    from fdsjax import PlannerSettings
+
+    if "refine_factor" in getattr(PlannerSettings, "__dataclass_fields__", {}):
+        d["planner"]["refine_factor"] = 1  # the route's 8 control points only
+    s = Scenario.from_dict(d)
+    msgs = [w for w in s.warnings if w.startswith("airspace: the band")]
+    assert bool(msgs) == warns, s.warnings
+    if warns:
+        spread = float(msgs[0].split("the ground varies by ")[1].split(" ")[0])
+        assert 1.5 * 0.06 < spread <= 2 * 0.06 + 1e-3, msgs[0]
