@@ -49,7 +49,8 @@ CASES = {
     "target straight above the start": ({"target.0.position": [5, 5, 4]}, {0, 3}),
     "both UAVs at one point": ({"uav.1.start": [5, 5, 1]}, {0, 3}),
     "zero Pa": ({"planner.pa": [0, 0, 0], "planner.aux_offset": [0, 0, 0]}, {0, 3}),
-    "radar covering every mission point": ({"radar.0": {"center": [25, 25, 0], "radius": 80}}, {3}),
+    # every start and mission point inside the dome: refused (no route could be feasible)
+    "radar covering every mission point": ({"radar.0": {"center": [25, 25, 0], "radius": 80}}, {2}),
     "radar far stronger than its radius": ({"radar.0.k": 1000}, {0, 3}),
     "radar k beyond 1000 R": ({"radar.0.k": 1001}, {2}),
     "weak radar (k << R)": ({"radar.0": {"center": [25, 25, 0], "radius": 10, "k": 0.01}}, {0, 3}),
