@@ -312,7 +312,8 @@ def check_plan_document(doc: dict) -> list[str]:
     Every required key, its type and range, and the shapes that must agree: N UAVs and M
     mission points (from ``scenario``) give ``assignment[N]``, one route per UAV, ``pairs.*``
     N x M; a route's ``trajectory`` S x 3 with ``len(time_h) == S`` (non-decreasing) and
-    ``control_points`` (K+3) x 3 (K = ``planner.key_points`` when given, else K >= 1);
+    ``control_points`` (K+3) x 3 (K = ``planner.key_points`` when given, else K >= 1), or
+    (factor·K + 3) x 3 with a ``refinement`` table (``refinement.factor``, `fdsjax._refine`);
     ``route.target == assignment[route.uav]``; violation names from `PLAN_CONSTRAINTS`;
     ``feasible`` is true exactly when ``violations`` is empty. ``pairs.length``, ``time_h``
     and ``fitness`` may hold null where a pair has no finite value. The optional
@@ -400,8 +401,15 @@ def _check_top(c: _Check, d: dict) -> None:
                     c.num(o[k], f"objective.{k}")
             if "exact_optimum" in o:
                 c.num(o["exact_optimum"], "objective.exact_optimum", null=True)
+    refine = None
+    ref = d.get("refinement")
+    if ref is not None:
+        if not isinstance(ref, dict) or "factor" not in ref:
+            c.add("refinement", f"expected null or a table with a factor, got {_kind(ref)}")
+        else:
+            refine = c.integer(ref["factor"], "refinement.factor", 1)
     if "routes" in d:
-        _check_routes(c, d["routes"], n, m, key_points, assignment)
+        _check_routes(c, d["routes"], n, m, key_points, assignment, refine)
     if "pairs" in d:
         p = c.table(d["pairs"], "pairs", ("length", "time_h", "fitness", "feasible"))
         if p is not None:
@@ -590,7 +598,7 @@ def _check_violations(c: _Check, v, n, m) -> list | None:
     return v
 
 
-def _check_routes(c: _Check, routes, n, m, key_points, assignment) -> None:
+def _check_routes(c: _Check, routes, n, m, key_points, assignment, refine=None) -> None:
     if not isinstance(routes, list):
         c.add("routes", f"expected a list, got {_kind(routes)}")
         return
@@ -626,8 +634,11 @@ def _check_routes(c: _Check, routes, n, m, key_points, assignment) -> None:
             if j is not None and assignment is not None and assignment[i] != j:
                 c.add(f"{w}.target", f"{j}, but assignment[{i}] = {assignment[i]}")
         if "control_points" in r:
-            rows = None if key_points is None else key_points + 3
-            c.matrix(r["control_points"], rows, 3, f"{w}.control_points", min_rows=4)
+            cp = c.matrix(r["control_points"], None, 3, f"{w}.control_points", min_rows=4)
+            # K + 3 rows, or factor * K + 3 where the routes were refined (fdsjax._refine).
+            rows = None if key_points is None else key_points * (refine or 1) + 3
+            if cp is not None and rows is not None and len(cp) != rows:
+                c.add(f"{w}.control_points", f"expected {rows} rows, got {len(cp)}")
         traj = (
             c.matrix(r["trajectory"], None, 3, f"{w}.trajectory", min_rows=2)
             if "trajectory" in r

@@ -8,7 +8,10 @@
    constraints of Eq. (12)–(24) and separation; the timing rule decides speeds and waits.
 3. For N ≤ 8, `exact_assignment` enumerates every permutation under the same objective,
    so the DE's gap to the optimum is known.
-4. The chosen assignment is re-scored with a 2048-instant time grid (separation), and
+4. With the gradient polish, the N assigned routes are refined on ``planner.refine_factor``
+   times the key points (`fdsjax._refine`; kept only where every route check holds and
+   shorter, and dropped where the re-scored assignment has more violations).
+5. The chosen assignment is re-scored with a 2048-instant time grid (separation), and
    each assigned route is re-checked exactly as flown (straight segments between its
    reported samples) for terrain clearance, radar and no-fly intrusion and turns; the
    plan's violations list names each one with its value and limit.
@@ -53,6 +56,7 @@ from ._de.select import solver_from_planner
 from ._pairs import PairsProblem, PairsSolution, check_pairs, repair_pairs, solve_pairs
 from ._shard import pair_mesh, shard_pairs_problem
 from ._polish import PolishInfo
+from ._refine import refine_assigned
 from ._polish import polish as polish_pairs
 from ._routecheck import (
     plan_scale,
@@ -84,7 +88,9 @@ class Plan(eqx.Module):
     ([0] when the DE did not run: the exact enumeration alone, see `plan`); pairs_history: [G]
     the sum over pairs of the best path cost per generation; trajectory: [N, S, 3] each
     UAV's flown route; time_h: [N, S] the clock at each sample (wait + arc length / speed);
-    control_points: [N, K+3, 3]; length: [N]; min_clearance: [N] the smallest height
+    control_points: [N, K+3, 3], or [N, factor·K+3, 3] when refined (``refine``: None, or
+    ``factor``, ``accepted`` [N] and ``length_before`` [N] of `fdsjax._refine`; ``pairs``
+    then holds the refined trajectory, length and time of each assigned pair); length: [N]; min_clearance: [N] the smallest height
     above the terrain along the route's straight segments (exact, `route_clearance`);
     max_turn_deg: [N] largest heading change of the control polygon (`route_turn_deg`); radar_distance:
     [N, R] closest approach to each radar centre; nofly_distance: [N, Z] closest
@@ -110,6 +116,25 @@ class Plan(eqx.Module):
     max_z: Float[Array, " N"]
     perm: Int[Array, " N"]
     polish: PolishInfo | None = None
+    refine: dict | None = None
+
+
+def _with_routes(pairs: PairsSolution, perm, refined: dict, scenario) -> PairsSolution:
+    """The pairs with each UAV's assigned pair flying its refined route (`fdsjax._refine`):
+    trajectory, length and time (length / V_max) replaced, feasible where refined (it passed
+    every route check); the control points stay the pair's own (the refined ones have
+    another count: `Plan.control_points`)."""
+    n = len(np.asarray(perm))
+    i, j = np.arange(n), np.asarray(perm)
+    traj, length, time_h, ok = (np.array(x) for x in (pairs.trajectory, pairs.length,
+                                                        pairs.time_h, pairs.feasible))
+    traj[i, j] = refined["trajectory"]
+    length[i, j] = refined["length"]
+    vmax = np.array([u.speed[1] for u in scenario.uavs], length.dtype)
+    time_h[i, j] = (refined["length"] / vmax).astype(time_h.dtype)
+    ok[i, j] |= refined["accepted"]  # a refined route passed every route check
+    return eqx.tree_at(lambda s: (s.trajectory, s.length, s.time_h, s.feasible), pairs,
+                       tuple(jax.device_put(x) for x in (traj, length, time_h, ok)))
 
 
 def _arclen(traj):
@@ -526,16 +551,55 @@ def plan(
         "distance_lower_bound": seeded["distance_lower_bound"],
     }
 
+    refined = None
+    factor = int(getattr(p, "refine_factor", 1))
+    if do_polish and factor > 1:
+        refined, c_s, r_s = refine_assigned(scenario, problem, pairs, perm, factor=factor,
+                                            compile_stage=compile_stage)
+        took("refine", c_s, r_s)
+        if refined is None:
+            _say(progress, f"      route refinement ({factor}x key points): no route kept; "
+                           f"compiled in {c_s:.1f} s, ran in {r_s:.2f} s")
+        else:
+            acc = refined["accepted"]
+            _say(progress, f"      route refinement ({factor}x key points, "
+                           f"{refined['control_points'].shape[1]} control points): "
+                           f"{int(acc.sum())} of {n} routes shorter, flown length "
+                           f"{float(refined['length_before'].sum()):.6g} -> "
+                           f"{float(refined['length'].sum()):.6g}; compiled in {c_s:.1f} s, "
+                           f"ran in {r_s:.2f} s")
+
     _say(progress, "[3/3] route checks")
     threats = scenario.threats()
     # The search scored separation on a coarse grid; the plan reports the fine one.
     t0 = time.perf_counter()
-    check_problem = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
+    flown = pairs if refined is None else _with_routes(pairs, perm, refined, scenario)
+    check_problem = assign_problem(scenario, flown, n_time=_CHECK_TIMES)
     t_host = time.perf_counter() - t0
     t0 = time.perf_counter()
-    check = compile_stage(_check, check_problem, pairs, perm, threats)
+    check = compile_stage(_check, check_problem, flown, perm, threats)
     t1 = time.perf_counter()
-    result, traj, t, ctrl, length, rd, nd, zmax = check(check_problem, pairs, perm, threats)
+    out = check(check_problem, flown, perm, threats)
+    if refined is not None and int(out[0].n_violations) > 0:
+        # Separation or timing may break on the refined routes: keep them only where the
+        # unrefined ones have no fewer violations (and no lower total at as many).
+        check_problem0 = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
+        out0 = check(check_problem0, pairs, perm, threats)
+        key = lambda r: (int(r.n_violations), float(r.total))
+        if key(out0[0]) < key(out[0]):
+            _say(progress, "      the refined routes break separation or timing: the "
+                           "unrefined routes stand")
+            refined, flown, check_problem, out = None, pairs, check_problem0, out0
+    result, traj, t, ctrl, length, rd, nd, zmax = out
+    if refined is not None:
+        ctrl = jnp.asarray(refined["control_points"], ctrl.dtype)
+        # Lower bounds of the pair matrices that hold the refined routes (each bound
+        # holds for every assignment of them, the chosen one included).
+        seeded = assignment_seed(assign_problem(scenario, flown))
+        assignment_info["lower_bound"] = seeded["lower_bound"]
+        assignment_info["distance_lower_bound"] = seeded["distance_lower_bound"]
+        if best is not None and np.array_equal(np.asarray(best.perm), np.asarray(result.perm)):
+            best = result  # refining the optimum's own routes keeps it the optimum
     clear = jnp.asarray(route_clearances(np.asarray(traj), scenario.terrain))
     turn = jnp.asarray(route_turns_deg(np.asarray(ctrl)))
     t2 = time.perf_counter()
@@ -548,7 +612,7 @@ def plan(
         timing["run_s"] = sum(st["run_s"] for st in stages.values())
         timing["stages"] = stages
     return Plan(
-        pairs=pairs,
+        pairs=flown,
         problem=check_problem,
         assignment=result,
         exact=best,
@@ -566,6 +630,9 @@ def plan(
         max_z=zmax,
         perm=result.perm,
         polish=polish_info,
+        refine=None if refined is None else {
+            "factor": factor, "accepted": jnp.asarray(refined["accepted"]),
+            "length_before": jnp.asarray(refined["length_before"])},
     )
 
 
@@ -754,6 +821,15 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
             "pairs_replaced": int(np.asarray(plan.polish.accepted).sum()),
             "pair_length_before": _lst(plan.polish.length_before),
             "pair_length_after": _lst(pairs.length),
+        },
+        # fdsjax._refine: the assigned routes re-fitted on factor x the key points; every
+        # route's control_points then has factor * key_points + 3 rows.
+        "refinement": None if plan.refine is None else {
+            "factor": int(plan.refine["factor"]),
+            "control_points": int(ctrls.shape[1]),
+            "routes_refined": np.asarray(plan.refine["accepted"], bool).tolist(),
+            "length_before": _lst(plan.refine["length_before"]),
+            "length_after": _lst(lengths),
         },
         "timing": dict(timing or {"compile_s": 0.0, "run_s": 0.0}),
         "versions": {"fdsjax": __version__, "jax": jax.__version__},

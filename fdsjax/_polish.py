@@ -204,13 +204,16 @@ def _c_req(kp0, dom, basis, terrain, threats):
 
 
 def _polish_one(kp0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0, mu1, lr0, lr1,
-                margin, method, stages, c_req):
+                margin, method, stages, c_req, extra=None):
+    """One descent of key points kp0 (module docstring). ``extra(kp, mu)``: an optional cost
+    term (length units) added to `_objective` (`fdsjax._refine`'s windowed turn penalty)."""
     D = jnp.linalg.norm(dom.target - dom.start) + 1e-6
     x0 = (kp0 - dom.start) / D
 
     def objective(x, mu):
         kp = dom.start + x * D
-        return _objective(kp, dom, basis, terrain, threats, c_req, cos_lim, max_agl, margin, mu) / D
+        f = _objective(kp, dom, basis, terrain, threats, c_req, cos_lim, max_agl, margin, mu)
+        return (f if extra is None else f + extra(kp, mu)) / D
 
     if method == "adam":
         import optax  # only for the optax methods: the default BFGS does without its import

@@ -174,6 +174,7 @@ class PlannerSettings:
     polish: int = 8
     gradient_polish: bool = True
     polish_steps: int = 90
+    refine_factor: int = 8
     F: float = 0.4
     CR: float = 0.5
     seed: int = 0
@@ -823,6 +824,7 @@ def _planner(pt, err: _Errors) -> PlannerSettings:
     kw["seed"] = _integer(f["seed"], "planner.seed", err, minimum=0)
     kw["polish"] = _integer(f["polish"], "planner.polish", err, minimum=0)
     kw["polish_steps"] = _integer(f["polish_steps"], "planner.polish_steps", err, minimum=1)
+    kw["refine_factor"] = _integer(f["refine_factor"], "planner.refine_factor", err, minimum=1)
     kw["gradient_polish"] = f["gradient_polish"]
     if not isinstance(kw["gradient_polish"], bool):
         err.add("planner.gradient_polish",

@@ -78,6 +78,8 @@ def test_plan_timing_splits_the_stages(scenario):
     plan(scenario, timing=timing)
     st = timing["stages"]
     polish = {"polish"} if scenario.planner.gradient_polish else set()
+    if polish and scenario.planner.refine_factor > 1:
+        polish.add("refine")  # fdsjax._refine, after the assignment
     assert set(st) == {"pairs", "check_pairs", "assignment_host", "assignment", "checks"} | polish
     for v in st.values():
         assert v["compile_s"] >= 0 and v["run_s"] >= 0
