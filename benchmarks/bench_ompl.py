@@ -1,17 +1,19 @@
 """fdsjax (DE + gradient polish) against OMPL on single-UAV routes between cylinders.
 
     pip install -e .[bench]        # the ompl wheel
-    python benchmarks/bench_ompl.py [--seeds 5] [--time 1.0] [--key-points 10] [--json out.json]
+    python benchmarks/bench_ompl.py [--seeds 5] [--time 1.0] [--key-points 5] [--refine 8] [--json out.json]
 
 Scenarios: one UAV over flat ground, start (5, 30) to goal (95, 30) km at 1 km height, tall
 no-fly cylinders (above the ceiling, so the height band never binds and every route's length
 is at least the 2D shortest path around the discs: the floor, `tests/oracle.py`). fdsjax:
-`solve_pairs` (ADEA, population 30, 100 generations, `--key-points` key points, default 10:
-configs/README.md, reading 26) then `polish` with the settings ``POLISH`` (the DE's start and
-the 2**3 left/right starts around the three obstacles nearest the line, 90 BFGS steps in 3
-penalty stages on 40 of the 200 report samples, then 20 steps on all 200 for the best
-start). Search time = warm wall time of both in one jitted call; its compile (first call)
-is reported apart. OMPL 2.0.1, in the same process: Informed RRT* in the plane, the same
+`solve_pairs` (ADEA, population 30, 100 generations, `--key-points` key points, default 5,
+the planner's: configs/README.md, reading 26) then `polish` with the settings ``POLISH`` (the
+DE's start and the 2**3 left/right starts around the three obstacles nearest the line, 90
+BFGS steps in 3 penalty stages on 40 of the 200 report samples, then 20 steps on all 200 for
+the best start), then `plan()`'s post-assignment refinement of the route on `--refine` times
+the key points (`fdsjax._refine.refine_assigned`, default 8 as ``planner.refine_factor``; 1:
+none), its float64 checks included. Search time = warm wall time of all three (the DE and
+the polish one jitted call); the compile (first call) is reported apart. OMPL 2.0.1, in the same process: Informed RRT* in the plane, the same
 discs as invalid states (a state is valid when it lies outside every disc), motion checks
 every 0.05 % of the space extent, `--time` seconds of planning, then the path simplifier;
 its time is the wall time of both. Lengths of both are checked against the floor; medians
@@ -37,6 +39,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from oracle import shortest_path_around_discs  # noqa: E402
 
 from fdsjax import ADEA, PairsProblem, Scenario, polish, solve_pairs  # noqa: E402
+from fdsjax._refine import refine_assigned  # noqa: E402
 
 LAYOUTS = {
     "one": [(50, 30.5, 10)],
@@ -54,7 +57,7 @@ POLISH = dict(steps=90, stages=3, starts=1, sides=3, coarse=40, refine=20, keep=
 DE = dict(population=30, generations=100)
 
 
-def scenario(discs, key_points: int = 10) -> Scenario:
+def scenario(discs, key_points: int = 5, refine: int = 8) -> Scenario:
     return Scenario.from_dict({
         "name": "cylinders", "unit": "km",
         "terrain": {"source": "flat", "height": 0.0, "fit_box": list(BOX)},
@@ -63,26 +66,36 @@ def scenario(discs, key_points: int = 10) -> Scenario:
         "target": [{"position": [*GOAL, 1]}],
         "nofly": [{"center": [x, y], "radius": r, "height": 100} for x, y, r in discs],
         "planner": {"population": DE["population"], "generations": DE["generations"],
-                    "key_points": key_points, "groups": 5,
+                    "key_points": key_points, "groups": 5, "refine_factor": refine,
                     "pa": [10, 15, 2], "aux_offset": [1, 0, 0], "ceiling": 50},
     })
 
 
-def fdsjax_runs(discs, seeds, key_points=10):
+def fdsjax_runs(discs, seeds, key_points=5, refine=8):
     """[(length, warm search s)] per seed, and the compile (first call) time in s."""
-    s = scenario(discs, key_points)
+    s = scenario(discs, key_points, refine)
     prob = PairsProblem.from_scenario(s)
     solver = ADEA(population=DE["population"], groups=5)
-    run = jax.jit(lambda k: polish(prob, solve_pairs(prob, solver, key=k,
-                                                     generations=DE["generations"]),
-                                   **POLISH)[0].length)
+    search = jax.jit(lambda k: polish(prob, solve_pairs(prob, solver, key=k,
+                                                        generations=DE["generations"]),
+                                      **POLISH)[0])
+    perm = np.zeros(1, np.int32)
+
+    def run(k):
+        pairs = jax.block_until_ready(search(k))
+        if refine > 1:
+            out, _, _ = refine_assigned(s, prob, pairs, perm, factor=refine)
+            if out is not None:
+                return float(out["length"][0])
+        return float(pairs.length[0, 0])
+
     t0 = time.perf_counter()
-    jax.block_until_ready(run(jr.key(10_000)))  # compile (a key no seed uses)
+    run(jr.key(10_000))  # compile (a key no seed uses)
     compile_s = time.perf_counter() - t0
     out = []
     for seed in seeds:
         t0 = time.perf_counter()
-        L = float(jax.block_until_ready(run(jr.key(seed)))[0, 0])
+        L = run(jr.key(seed))
         out.append((L, time.perf_counter() - t0))
     return out, compile_s
 
@@ -132,24 +145,27 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--time", type=float, default=1.0)
     ap.add_argument("--no-ompl", action="store_true")
-    ap.add_argument("--key-points", type=int, default=10)
+    ap.add_argument("--key-points", type=int, default=5)
+    ap.add_argument("--refine", type=int, default=8)
     ap.add_argument("--layouts", nargs="+", default=list(LAYOUTS))
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     seeds = list(range(args.seeds))
     rows = []
-    print(f"fdsjax: DE {DE}, then polish {POLISH}, {args.key_points} key points; "
+    print(f"fdsjax: DE {DE}, then polish {POLISH}, {args.key_points} key points, refined "
+          f"x{args.refine}; "
           f"OMPL: Informed RRT* {args.time} s + simplify; {len(seeds)} seeds")
     print("layout  floor_km  fdsjax_median_km (gap %, worst gap %, median search s, compile s)  "
           "ompl_median_km (gap %, median s)  | fdsjax gap % per seed")
     for name in args.layouts:
         discs = LAYOUTS[name]
         floor = shortest_path_around_discs(START, GOAL, discs)
-        f, compile_s = fdsjax_runs(discs, seeds, args.key_points)
+        f, compile_s = fdsjax_runs(discs, seeds, args.key_points, args.refine)
         o = [] if args.no_ompl else ompl_runs(discs, seeds, args.time)
         fl = [x for x, _ in f]
         gap = lambda x, f0=floor: 100 * (x / f0 - 1)
-        row = {"layout": name, "key_points": args.key_points, "de": DE, "polish": POLISH,
+        row = {"layout": name, "key_points": args.key_points, "refine": args.refine,
+               "de": DE, "polish": POLISH,
                "floor": floor, "fdsjax_lengths": fl, "fdsjax_times": [t for _, t in f],
                "fdsjax_gaps_pct": [gap(x) for x in fl],
                "fdsjax_median": statistics.median(fl),
