@@ -657,7 +657,11 @@ def _bench_small(x, which):
 # held to the 5-D Rosenbrock (its narrow valley stops it at f ~ 0.2..2.8, a known weakness of
 # Gaussian-mutation GAs), only to the 2-D one (measured 3e-4..1.2e-2).
 PEER_CASES = {
-    "MSFDE": (MSFDE(population=30), (1e-6, 1e-4, 1e-3, 1e-4)),
+    # 5-D Rosenbrock: 1e-3. Its narrow valley leaves 300 generations of NP = 30 at f ~ 1e-7 to
+    # 5e-4 by seed, and which seeds pass 1e-4 moves with XLA's float rounding (the CPU's vector
+    # width, the compile options): 3 of 5 on an AVX-512 machine (round 10: 2.0e-4, 5.5e-4,
+    # 9.5e-7, 1.4e-7, 9.4e-5), 4 of 5 elsewhere. A broken DE stays at f ~ 1-10 there.
+    "MSFDE": (MSFDE(population=30), (1e-6, 1e-3, 1e-3, 1e-4)),
     "MOGA": (MOGA(population=30), (1e-3, np.inf, 0.1, 2e-2)),
 }
 
