@@ -21,7 +21,7 @@ Cases:
   default, `fdsjax._pairs._chunks`) against one chunk of all the pairs
   (``growth_chunks = 1``), alternated in one process, and whether the results are bit-identical;
 - ``pairs_chunks_row32`` (not in the default set): the same comparison on row32's pair stage
-  (12 candidate pairs per UAV, 384 searched in 3 chunks of 128, no pair grown): what the
+  (12 candidate pairs per UAV, 384 searched in 6 chunks of 64, no pair grown): what the
   chunks cost where nothing grows;
 - ``plan_exp2``: ``plan()`` on Experiment 2 (pairs, assignment, checks);
 - ``plan_rowN``: N UAVs in a row flying to N mission points in a row across the built-in DEM
@@ -607,7 +607,7 @@ def case_pairs_growth(args, ceil) -> dict:
 
 def case_pairs_chunks_row32(args, ceil) -> dict:
     """row32's pair stage (its 12 candidate pairs per UAV, 384 searched, no pair grown) in
-    its automatic chunks (3 of 128) against one chunk of 384: what the chunking costs where
+    its automatic chunks (6 of 64) against one chunk of 384: what the chunking costs where
     nothing grows."""
     return _chunks_case(row_scenario(32, quick=args.quick), args)
 

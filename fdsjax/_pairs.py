@@ -306,10 +306,16 @@ def _take(tree, idx):
 #: Stage 0 runs in chunks of at least this many DE problems (slots), when the pairs split so:
 #: a chunk is the slots of a growth iteration too, so a few grown pairs cost a chunk, not a
 #: second search of every pair. (row16, 256 pairs, population 30, no pair grown, old and new
-#: code alternated: 2 chunks of 128 cost the same CPU time as one batch, 4 of 64 about 5 %.)
-CHUNK_MIN = 128
+#: code alternated: 2 chunks of 128 cost the same CPU time as one batch, 4 of 64 about 5 %.
+#: Round 10, the stress harness's swarms, every default, growth chunks set by hand in one
+#: process, alternated, CPU-s: swarm16 (256 pairs, 1 grown) 16.6 / 12.4 in chunks of 128 /
+#: 64, swarm32 (384, 1 grown) 20.1 / 16.7 / 15.3 in 128 / 64 / 32, swarm64 (768, 15 grown)
+#: 40.0 / 35.3 in 128 / 64, all bit-identical; row32 (nothing grows) 2.1 / 2.2 in 128 / 32.
+#: Where a pair grows, its growth iteration costs a chunk: 64 halves that for +~4 % where
+#: nothing does.)
+CHUNK_MIN = 64
 #: At most this many stage-0 chunks (each iteration also merges its results into every pair's).
-CHUNK_MAX = 8
+CHUNK_MAX = 16
 
 
 def _per_uav(problem: PairsProblem) -> int:

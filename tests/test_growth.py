@@ -317,12 +317,12 @@ def test_auto_chunks_divide_the_pairs_per_uav():
          "target": [{"position": [10 + j, 80, 6]} for j in range(16)],
          "planner": {"population": 10, "generations": 6, "key_points": 3, "groups": 5}}
     prob = PairsProblem.from_scenario(Scenario.from_dict(d))
-    assert _chunks(prob) == (2, 128) and CHUNK_MIN == 128 and CHUNK_MAX == 8
+    assert _chunks(prob) == (4, 64) and CHUNK_MIN == 64 and CHUNK_MAX == 16
     few = eqx.tree_at(lambda p: p.starts, prob, prob.starts[:3])
     few = dataclasses.replace(few, vmax=prob.vmax[:3])
     assert _chunks(few) == (1, 48)  # 48 pairs: one chunk
-    # 24 x 24 pairs: 4 chunks of 144 (8 and 6 would be chunks below 128 pairs).
+    # 24 x 24 pairs: 8 chunks of 72 (12 would be chunks below 64 pairs).
     wide = eqx.tree_at(lambda p: (p.starts, p.vmax, p.targets), prob,
                        (jnp.tile(prob.starts, (2, 1))[:24], jnp.tile(prob.vmax, 2)[:24],
                         jnp.tile(prob.targets, (2, 1))[:24]))
-    assert _chunks(wide) == (4, 144)
+    assert _chunks(wide) == (8, 72)
