@@ -15,7 +15,8 @@ takes the N flown routes only (N lanes, not N·M) and
    turn limit at every vertex of the finer polygon and, in addition, over every window of
    ``factor`` consecutive vertices (the span of one coarse leg: the heading may change by
    at most ``max_turn_deg`` there, so the finer polygon turns no sharper than K key points
-   could);
+   could), and the terrain clearance also at 4 points inside every straight segment
+   between samples (with a margin: the exact clearance between samples is the plan's gate);
 3. keeps a refined route only where its JAX checks hold (`fdsjax._polish._checks`, the
    contract's tolerances) and it is shorter than the route it refines.
 
@@ -61,6 +62,10 @@ __all__ = ["Refined", "fine_count", "insertion_matrix", "refine_assigned", "refi
 
 #: Descent steps of the refinement (``stages`` penalty levels of ``steps // stages``).
 STEPS, STAGES = 200, 4
+#: Where inside each straight segment between samples the descent also keeps the clearance.
+_BETWEEN = (0.2, 0.4, 0.6, 0.8)
+#: Their margin, in units of D: the exact clearance between these points may dip lower.
+_LIFT = 2e-4
 
 
 def fine_count(n_control: int, factor: int) -> int:
@@ -182,17 +187,27 @@ def refine_routes(
         c_req = jnp.minimum(dom.min_clearance, clear0)
         D = jnp.linalg.norm(dom.target - dom.start) + 1e-6
 
-        def windows(kp, mu):
-            ws = _window_sums(_turn_angles(control_points(dom, kp)), factor)
-            v = jnp.maximum(ws - lim + margin, 0.0)
-            return D * mu * jnp.sum(v * v)
+        c_seg = jnp.minimum(c_req[:-1], c_req[1:])
+        between = jnp.asarray(_BETWEEN, dtype)
+
+        def extra(kp, mu):
+            ctrl = control_points(dom, kp)
+            ws = _window_sums(_turn_angles(ctrl), factor)
+            v_turn = jnp.maximum(ws - lim + margin, 0.0)
+            # The clearance between samples too (the route flies straight segments between
+            # them; `_measures` sees the samples only): points inside every segment.
+            tr = basis.astype(ctrl.dtype) @ ctrl
+            pts = tr[:-1, None, :] + between[None, :, None] * (tr[1:] - tr[:-1])[:, None, :]
+            ground = terrain.height(pts[..., :2].reshape(-1, 2)).reshape(pts.shape[:2])
+            v_low = jnp.maximum(c_seg[:, None] + _LIFT * D - (pts[..., 2] - ground), 0.0) / D
+            return D * mu * (jnp.sum(v_turn * v_turn) + jnp.sum(v_low * v_low))
 
         kp = _polish_one(fine[2:-1], dom, basis, terrain, threats, cos_lim, max_agl, steps,
-                         mu0, mu1, 0.0, 0.0, margin, "bfgs", stages, c_req, extra=windows)
+                         mu0, mu1, 0.0, 0.0, margin, "bfgs", stages, c_req, extra=extra)
         ok, length, ctrl_r, traj_r, _ = _checks(kp, dom, basis, terrain, threats, c_req,
                                                 w.max_turn_deg, max_agl)
-        _, length0, *_ = _checks(fine[2:-1], dom, basis, terrain, threats, c_req,
-                                 w.max_turn_deg, max_agl)
+        seg = traj[1:] - traj[:-1]  # the route's own length, measured as `_checks` does
+        length0 = jnp.sum(jnp.sqrt(jnp.sum(seg * seg, axis=-1) + 1e-20))
         ok = ok & (length < length0) & jnp.all(jnp.isfinite(ctrl_r))
         return fine, ctrl_r, traj_r, length, ok
 
