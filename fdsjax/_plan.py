@@ -330,38 +330,169 @@ def _polish_kwargs(scenario, steps):
             "ceiling": jnp.float32(getattr(airspace, "ceiling", math.inf))}
 
 
-def _polish_stage(scenario, problem, pairs, steps):
-    """Gradient polish of every pair, then the exact float64 clearance as the last gate.
+#: The polish runs on every pair searched while there are at most this many (the demo,
+#: Experiment 2: one call, as before round 10); above, on the pairs `_polish_rounds` picks.
+POLISH_ALL_MAX = 64
+#: Above `POLISH_ALL_MAX`: at most this many pairs per UAV are polished (rounds of
+#: ``ceil(N / 2)`` pairs, one compiled program), and `fdsjax.polish` runs them this many at
+#: a time (its ``chunk``).
+POLISH_PER_UAV = 4
+POLISH_CHUNK = 8
 
-    A polished route the JAX checks accepted still goes back to the DE's where its exact
-    lowest clearance between samples (`route_clearances`) is below
-    ``min(min_clearance, the DE route's exact clearance)`` (never worse) by more than the
-    contract's slack.
-    Returns (pairs, PolishInfo with ``accepted`` final, compile_s, run_s).
+
+def _lsa_pairs(length, ok, searched) -> np.ndarray:
+    """The flat pair ids ``i * M + j`` of the assignment minimising the summed length, a
+    pair that fails its checks costing more than any that passes, one not searched more
+    still (scipy's LSA; one pair per UAV where N <= M)."""
+    from scipy.optimize import linear_sum_assignment
+
+    d = np.where(searched, np.asarray(length, np.float64), 0.0)
+    d = np.where(np.isfinite(d), d, 0.0)
+    big = float(np.abs(d).sum()) + 1.0
+    cost = d + big * ~np.asarray(ok, bool) + big * ~searched
+    rows, cols = linear_sum_assignment(cost)
+    ids = rows * length.shape[1] + cols
+    return ids[searched.reshape(-1)[ids]]
+
+
+def _round_size(n: int) -> int:
+    """Pairs per call of `_polish_rounds`: ``ceil(N / 2)``."""
+    return max(-(-n // 2), 1)
+
+
+def _polish_rounds(run, pairs, searched):
+    """The polish on the pairs an assignment may fly, in rounds (above `POLISH_ALL_MAX`).
+
+    First the pairs of the assignment minimising the summed DE length (`_lsa_pairs`); then,
+    while the budget lasts (`POLISH_PER_UAV` pairs per UAV), the pairs of that assignment on
+    the lengths known so far, every pair not yet polished counted at its DE length times
+    the lowest ratio polished / DE seen (the most any polish has shortened a route): the
+    pairs that could still enter the assignment if they shortened as much. Stops when that
+    assignment flies only polished pairs. Each call polishes ``B = ceil(N / 2)`` pairs (one
+    program for every call): a round's new pairs, then, to fill the call, the pairs not yet
+    polished whose estimate is closest above their UAV's in the assignment.
+
+    ``run(pairs, ids)`` is the compiled polish (``ids`` [B] int32). Returns (pairs with the accepted
+    routes, `PolishInfo` over every pair, number of calls).
     """
-    kw = _polish_kwargs(scenario, steps)
-    t0 = time.perf_counter()
-    run = compile_stage(polish_pairs, problem, pairs, **kw)
-    t1 = time.perf_counter()
-    new, info = run(problem, pairs, **kw)
-    acc = np.asarray(info.accepted)
+    n, m = searched.shape
+    L0 = np.asarray(pairs.length, np.float64)
+    ok0 = np.asarray(pairs.feasible, bool)
+    B = _round_size(n)
+    budget = min(POLISH_PER_UAV * n, int(searched.sum()))
+    done = np.zeros(n * m, bool)
+    acc = np.zeros(n * m, bool)
+    L1, ok1 = L0.reshape(-1).copy(), ok0.reshape(-1).copy()
+    after = L0.reshape(-1).copy()
+    checks = np.zeros(n * m, bool)
+    worst = np.zeros(n * m)
+    queue = list(_lsa_pairs(L0, ok0, searched))
+    cur, calls, rho = pairs, 0, 1.0
+    flat_s = searched.reshape(-1)
+    while int(done.sum()) < budget:
+        # Not yet polished: the DE's length shortened by the best ratio seen, its DE verdict.
+        est = np.where(done, L1, rho * L0.reshape(-1)).reshape(n, m)
+        oks = np.where(done, ok1, ok0.reshape(-1)).reshape(n, m)
+        chosen = _lsa_pairs(est, oks, searched)
+        if not queue:
+            queue = [int(i) for i in chosen if not done[i]]
+            if not queue:
+                break
+        take = [i for i in dict.fromkeys(queue) if not done[i]][:B]
+        queue = [i for i in queue if i not in take]
+        if len(take) < B:  # fill: the closest above their UAV's pair in the assignment
+            cols = {int(i) // m: est.reshape(-1)[i] for i in chosen}
+            base = np.array([cols.get(i, np.inf) for i in range(n)])
+            regret = est - base[:, None]
+            free = flat_s & ~done
+            free[take] = False
+            regret = np.where(free.reshape(n, m), regret, np.inf).reshape(-1)
+            extra = [int(i) for i in np.argsort(regret, kind="stable")[: B - len(take)]
+                     if np.isfinite(regret[i])]
+            take += extra
+        if not take:
+            break
+        ids = np.asarray(take + take[-1:] * (B - len(take)), np.int32)
+        cur, info = run(cur, jnp.asarray(ids))
+        calls += 1
+        got = np.asarray(info.accepted).reshape(-1)[ids]
+        new_len = np.asarray(info.length_after, np.float64).reshape(-1)[ids]
+        acc[ids] |= got
+        L1[ids] = np.where(got, new_len, L0.reshape(-1)[ids])
+        ok1[ids] = np.where(got, True, ok0.reshape(-1)[ids])
+        after[ids] = new_len
+        checks[ids] = np.asarray(info.checks_ok).reshape(-1)[ids]
+        worst[ids] = np.asarray(info.violation).reshape(-1)[ids]
+        done[ids] = True
+        shrink = L1[done & acc] / L0.reshape(-1)[done & acc]
+        rho = min(float(shrink.min()), 1.0) if shrink.size else 1.0
+    dt = np.asarray(pairs.length).dtype
+    un = lambda x, t: jnp.asarray(x.reshape(n, m).astype(t))
+    info = PolishInfo(accepted=un(acc, bool), length_before=jnp.asarray(pairs.length),
+                      length_after=un(after, dt), checks_ok=un(checks, bool),
+                      violation=un(worst, dt), polished=un(done, bool))
+    return cur, info, calls
+
+
+def _polish_gate(scenario, problem, new, pairs, acc) -> np.ndarray:
+    """Which accepted polished routes (``acc`` [N, M]) `plan` keeps: those whose exact lowest
+    clearance between samples (`route_clearances`) is not below ``min(min_clearance, the DE
+    route's)`` by more than the contract's slack, and that pass the plan's final route checks
+    (`check_pairs`: the AGL band's top between samples, say) where the DE's route passes them.
+    Never a pair not searched (its placeholder)."""
+    acc = np.asarray(acc, bool)
+    keep = acc.copy()
     if acc.any():
         terrain = scenario.terrain
-        c_new = route_clearances(np.asarray(new.trajectory), terrain)
-        c_old = route_clearances(np.asarray(pairs.trajectory), terrain)
+        c_new = route_clearances(np.asarray(new.trajectory)[acc], terrain)
+        c_old = route_clearances(np.asarray(pairs.trajectory)[acc], terrain)
         need = np.minimum(float(problem.min_clearance), c_old)
         scale = plan_scale(terrain, np.asarray(new.trajectory), np.asarray(new.control_points))
         slack = np.vectorize(lambda lim: length_slack(lim, scale))(need)
-        keep = acc & (c_new >= need - slack)
-    else:
-        keep = acc
+        keep[acc] = c_new >= need - slack
+    if keep.any():  # the final route checks: never a pair that passed them lost
+        f_new = np.asarray(check_pairs(scenario, _keep_where(keep, new, pairs)).feasible)
+        f_old = np.asarray(check_pairs(scenario, pairs).feasible)
+        keep &= f_new | ~f_old
     if pairs.searched is not None:  # a pair not searched keeps its placeholder (never feasible)
-        keep = keep & np.asarray(pairs.searched)
+        keep &= np.asarray(pairs.searched, bool)
+    return keep
+
+
+def _polish_stage(scenario, problem, pairs, steps):
+    """Gradient polish of the pairs, then the final route checks as the last gate.
+
+    Every pair searched while there are at most `POLISH_ALL_MAX`; else the pairs
+    `_polish_rounds` picks. A polished route the JAX checks accepted still goes back to
+    the DE's where its exact lowest clearance between samples (`route_clearances`) is below
+    ``min(min_clearance, the DE route's exact clearance)`` (never worse) by more than the
+    contract's slack, or where it fails the plan's final route checks (`check_pairs`: the
+    AGL band's top between samples, say) and the DE's route passes them.
+    Returns (pairs, PolishInfo with ``accepted`` final, compile_s, run_s, calls).
+    """
+    kw = _polish_kwargs(scenario, steps)
+    n, m = pairs.length.shape
+    searched = (np.ones((n, m), bool) if pairs.searched is None
+                else np.asarray(pairs.searched, bool))
+    t0 = time.perf_counter()
+    if int(searched.sum()) <= POLISH_ALL_MAX:
+        run = compile_stage(polish_pairs, problem, pairs, **kw)
+        t1 = time.perf_counter()
+        new, info = run(problem, pairs, **kw)
+        calls = 1
+    else:
+        kw["chunk"] = POLISH_CHUNK
+        ids0 = jnp.zeros(_round_size(n), jnp.int32)
+        run = compile_stage(polish_pairs, problem, pairs, ids=ids0, **kw)
+        t1 = time.perf_counter()
+        new, info, calls = _polish_rounds(lambda pa, ids: run(problem, pa, ids=ids, **kw),
+                                          pairs, searched)
+    keep = _polish_gate(scenario, problem, new, pairs, np.asarray(info.accepted))
     keep_j = jnp.asarray(keep)
     merged = _keep_where(keep_j, new, pairs)
     jax.block_until_ready(merged.length)
     t2 = time.perf_counter()
-    return merged, eqx.tree_at(lambda i: i.accepted, info, keep_j), t1 - t0, t2 - t1
+    return merged, eqx.tree_at(lambda i: i.accepted, info, keep_j), t1 - t0, t2 - t1, calls
 
 
 def _say(progress, msg):
@@ -402,10 +533,11 @@ def plan(
             ``stages``: each stage's ``{"compile_s", "run_s"}`` (``pairs``, ``polish`` when
             it runs, ``check_pairs``, ``assignment`` (the compiled stage), ``assignment_host``
             (building the assignment problem and its seed), ``checks``).
-        polish: run the gradient polish on every pair after the DE (`fdsjax.polish`; a
-            polished route replaces the DE's only where it passes the checks, the exact
-            float64 terrain clearance included, and is shorter). Default
-            ``planner.gradient_polish``.
+        polish: run the gradient polish after the DE (`fdsjax.polish`), on every pair
+            searched up to `POLISH_ALL_MAX`, else on the pairs an assignment may fly
+            (`_polish_rounds`); a polished route replaces the DE's only where it passes the
+            checks, the exact float64 terrain clearance and the final route checks included,
+            and is shorter. Default ``planner.gradient_polish``.
         devices: the devices the pair search is split over (its UAV axis, `jax.sharding`;
             bit-identical to one device): default every local device of the default backend,
             as many of them as divide the UAV count (`fdsjax.pair_mesh`). Everything after the
@@ -462,7 +594,8 @@ def plan(
                    + (f"; {grown} pair paths from a grown domain" if grown else ""))
     polish_info = None
     if do_polish:
-        pairs, polish_info, c_s, r_s = _polish_stage(scenario, problem, pairs, p.polish_steps)
+        pairs, polish_info, c_s, r_s, calls = _polish_stage(scenario, problem, pairs,
+                                                            p.polish_steps)
         took("polish", c_s, r_s)
         info = polish_info
         acc = np.asarray(info.accepted)
@@ -470,8 +603,11 @@ def plan(
         before = float(np.asarray(info.length_before)[sel].sum())
         after = float(np.asarray(pairs.length)[sel].sum())
         of = acc.size if kc is None else f"{n * kc} searched"
-        _say(progress, f"      gradient polish ({p.polish_steps} steps): {int(acc.sum())} of "
-                       f"{of} pair routes replaced "
+        n_pol = int(np.asarray(info.polished).sum())
+        which = ("" if calls == 1 else f"{n_pol} pairs an assignment may fly polished in "
+                 f"{calls} rounds, ")
+        _say(progress, f"      gradient polish ({p.polish_steps} steps): {which}"
+                       f"{int(acc.sum())} of {of} pair routes replaced "
                        f"(shorter, or feasible where the DE's "
                        f"was not), total pair length {before:.6g} -> "
                        f"{after:.6g}; compiled in {c_s:.1f} s, "

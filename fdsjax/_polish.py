@@ -2,8 +2,9 @@
 
 The DE (Section 4) searches key points in their feasible boxes on the paper's path cost.
 It ends near a good route, not at the shortest flyable one. `polish` takes each pair's best
-key points and descends, jitted, over all N·M pairs in one call (and several starts per
-pair), on a smooth penalty version
+key points and descends, jitted, over all N·M pairs in one call (or the pairs ``ids`` names;
+`plan` polishes only those an assignment may fly above 64 pairs, `fdsjax._plan`), and
+several starts per pair, on a smooth penalty version
 of the question a plan must answer: *how short can the flown route be while it keeps every
 route constraint?*
 
@@ -78,7 +79,9 @@ class PolishInfo(eqx.Module):
     accepted: the polished route replaced the DE's; length_before / length_after: flown
     length of the DE's route and of the candidate (accepted or not); checks_ok: the
     candidate passed the checks (module docstring); violation: its largest remaining
-    penalty violation (dimensionless, /D).
+    penalty violation (dimensionless, /D); polished: the polish ran on the pair (``ids``,
+    the pairs searched, or all; elsewhere the other fields are the input route's, not
+    accepted).
     """
 
     accepted: Bool[Array, "N M"]
@@ -86,6 +89,7 @@ class PolishInfo(eqx.Module):
     length_after: Float[Array, "N M"]
     checks_ok: Bool[Array, "N M"]
     violation: Float[Array, "N M"]
+    polished: Bool[Array, "N M"]
 
 
 def _seg_point_dist(c, a, d):
@@ -352,6 +356,8 @@ def polish(
     coarse: int = 0,
     refine: int = 30,
     keep: int = 2,
+    ids=None,
+    chunk: int = 0,
 ) -> tuple[PairsSolution, PolishInfo]:
     """Polish every pair's best route (module docstring); pure JAX, jitted, vmapped over pairs.
 
@@ -386,6 +392,15 @@ def polish(
             report's own samples, and only those are checked (module docstring).
         refine: steps of the final descent on the report's samples (static; with `coarse`).
         keep: starts carried from the coarse descent to the refine (static; with `coarse`).
+        ids: the pairs to polish, ``[P]`` flat indices ``i * M + j`` (an array: its length is
+            static, its values are not; repeats allowed); the others keep their route and
+            are not accepted. Default: every pair searched (``problem.candidates``), or all.
+        chunk: polish the pairs `chunk` at a time (``lax.map`` over vmapped chunks; static,
+            0: all in one vmap). Measured 1.6-1.7x fewer CPU seconds with 8 than with one
+            vmap of 256-384 pairs (the working set of a chunk stays in cache). Not bit for bit
+            the routes of one vmap: XLA fuses the chunks differently, and a descent the
+            rounding sends elsewhere can end on another route (seen on swarm32's 384 pairs:
+            up to 0.41 km on one pair; summed over 128 pairs, 2782.539 against 2782.535 km).
 
     Returns:
         (the pairs with each accepted route replaced, `PolishInfo`). A replaced pair gets
@@ -411,6 +426,17 @@ def polish(
     # CPU), so starts and pairs run one after the other (lax.map); Adam is vmapped.
     def over(f, xs):
         return jax.lax.map(f, xs) if method == "lbfgs" else jax.vmap(f)(xs)
+
+    def over_pairs(f, xs):
+        lanes = jax.tree_util.tree_leaves(xs)[0].shape[0]
+        if method != "lbfgs" and chunk and lanes > chunk:
+            return jax.lax.map(f, xs, batch_size=chunk)
+        return over(f, xs)
+
+    unique = ids is None
+    if ids is None and problem.candidates is not None:
+        ids = (jnp.arange(n, dtype=problem.candidates.dtype)[:, None] * m
+               + problem.candidates).reshape(-1)
 
     def one(k0, dom):
         # Starts: the DE's key points, then straight lines A -> T shifted across the track
@@ -449,17 +475,18 @@ def polish(
         accept = ok & ((length < length0) | ~ok0)
         return kp, ctrl, traj, length, length0, ok, accept, worst
 
-    if problem.candidates is None:
-        kp, ctrl, traj, length, length0, ok, accept, worst = over(lambda a: one(*a), (kp0, fdoms))
-    else:  # only the pairs searched (planner.pair_candidates); the others keep their placeholder
-        ids = (jnp.arange(n, dtype=problem.candidates.dtype)[:, None] * m
-               + problem.candidates).reshape(-1)
-        got = over(lambda a: one(*a), (kp0[ids], jax.tree_util.tree_map(lambda x: x[ids], fdoms)))
+    if ids is None:
+        kp, ctrl, traj, length, length0, ok, accept, worst = over_pairs(lambda a: one(*a), (kp0, fdoms))
+    else:  # only the pairs searched (planner.pair_candidates) or asked for (ids); the others
+        # keep their route (a placeholder where not searched)
+        ids = jnp.asarray(ids).reshape(-1)
+        got = over_pairs(lambda a: one(*a),
+                         (kp0[ids], jax.tree_util.tree_map(lambda x: x[ids], fdoms)))
         keep = (kp0, flat(pairs.control_points), flat(pairs.trajectory), flat(pairs.length),
                 flat(pairs.length))
         base = keep + tuple(jnp.zeros((n * m,) + x.shape[1:], x.dtype) for x in got[len(keep):])
         kp, ctrl, traj, length, length0, ok, accept, worst = (
-            b.at[ids].set(x.astype(b.dtype), unique_indices=True) for b, x in zip(base, got))
+            b.at[ids].set(x.astype(b.dtype), unique_indices=unique) for b, x in zip(base, got))
     un = lambda x: x.reshape((n, m) + x.shape[1:])
     kp, ctrl, traj, length, length0, ok, accept, worst = jax.tree_util.tree_map(
         un, (kp, ctrl, traj, length, length0, ok, accept, worst)
@@ -514,8 +541,12 @@ def polish(
             rep,
         ),
     )
+    if ids is None:
+        polished = jnp.ones((n, m), bool)
+    else:
+        polished = jnp.zeros(n * m, bool).at[ids].set(True).reshape(n, m)
     info = PolishInfo(accepted=accept, length_before=length0, length_after=length,
-                      checks_ok=ok, violation=worst)
+                      checks_ok=ok, violation=worst, polished=polished)
     return new, info
 
 
