@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from ._terrain import EARTH_RADIUS_M, _unit_m
+from ._terrain import _unit_m, ground_scale
 
 __all__ = ["DERIVABLE", "derive_planner", "derived_defaults", "domain_warnings"]
 
@@ -139,39 +139,45 @@ _SCALE_TOL = 0.02  # the local frame may be this far off true scale before a war
 
 
 def _scale_warning(s) -> list[str]:
-    """A geo-referenced terrain whose local frame is not true to scale at its centre (e.g. a
-    Web Mercator raster, whose metres are 1/cos(lat) ground metres): every distance, range,
-    speed, radius and separation is then planned in the CRS's units, not on the ground.
-    Measured by great-circle distances between local points 1 % of the extent apart; skipped
-    under ``terrain.fit_box`` (nominal units on purpose)."""
+    """A geo-referenced terrain whose local frame is not true to scale, at its centre or at a
+    corner: every distance, range, speed, radius and separation there is planned in the
+    frame's units, not on the ground. A projected raster's frame is scaled to ground units at
+    its centre (`fdsjax._terrain.TRUE_SCALE_TOL`: Web Mercator), and a geographic one's is
+    true at its centre latitude, so what is left is the scale's change across a large raster
+    (Web Mercator's 1/cos(lat) over a few degrees of latitude). Measured by great-circle
+    distances over 1 % of the extent (`ground_scale`); skipped under ``terrain.fit_box``
+    (nominal units on purpose)."""
     geo = getattr(s.terrain, "georef", None)
     if geo is None or not geo.crs_wkt or s.terrain_spec.fit_box is not None:
         return []
     xmin, xmax, ymin, ymax = s.terrain.extent
-    c = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2])
     step = 0.01 * max(xmax - xmin, ymax - ymin)
-    try:
-        ll = np.radians(geo.local_to_lonlat(np.array([c, c + [step, 0.0], c + [0.0, step]])))
-    except Exception:  # noqa: BLE001  (PROJ refusing: nothing to say about the scale)
+    where = {"centre": ((xmin + xmax) / 2, (ymin + ymax) / 2), "south-west corner": (xmin, ymin),
+             "south-east corner": (xmax, ymin), "north-west corner": (xmin, ymax),
+             "north-east corner": (xmax, ymax)}
+    unit_m = _unit_m(s.unit)
+    scales = {k: ground_scale(geo.local_to_lonlat, c, step, unit_m) for k, c in where.items()}
+    scales = {k: v for k, v in scales.items() if v is not None}
+    if not scales:
         return []
-    lon, lat = ll[:, 0], ll[:, 1]
-    h = (np.sin((lat[1:] - lat[0]) / 2) ** 2
-         + np.cos(lat[0]) * np.cos(lat[1:]) * np.sin((lon[1:] - lon[0]) / 2) ** 2)
-    ground = 2 * EARTH_RADIUS_M * np.arcsin(np.sqrt(h))      # metres, east and north
-    scale = ground / (step * _unit_m(s.unit))                # ground length of one local unit
-    if not np.all(np.isfinite(scale)) or np.all(np.abs(scale - 1) <= _SCALE_TOL):
+    worst = max(scales, key=lambda k: float(np.max(np.abs(scales[k] - 1))))
+    sc = scales[worst]
+    if np.all(np.abs(sc - 1) <= _SCALE_TOL):
         return []
     from rasterio.crs import CRS
 
     crs = CRS.from_wkt(geo.crs_wkt)
     name = crs.to_string() if crs.to_epsg() is None else f"EPSG:{crs.to_epsg()}"
+    lat = float(geo.local_to_lonlat(np.asarray(where[worst]))[1])
     return [(f"terrain: the raster's CRS ({name}) is not true to scale here: 1 {s.unit} of the "
-             f"local frame is {scale[0]:.3g} {s.unit} on the ground east-west and "
-             f"{scale[1]:.3g} {s.unit} north-south at the terrain's centre "
-             f"(lat {np.degrees(lat[0]):.4g}), so distances, ranges, speeds, radii and "
-             "separations are planned in the CRS's units, not on the ground; reproject the "
-             "raster to a local metric CRS (e.g. its UTM zone: gdalwarp -t_srs EPSG:326NN "
-             "in.tif out.tif)")]
+             f"local frame is {sc[0]:.3g} {s.unit} on the ground east-west and "
+             f"{sc[1]:.3g} {s.unit} north-south at the terrain's {worst} "
+             f"(lat {lat:.4g}), so distances, ranges, speeds, radii and "
+             "separations there are planned in the frame's units, not on the ground"
+             + ("" if worst == "centre" else " (the frame is scaled to ground units at the "
+                "terrain's centre; the scale changes across it)")
+             + "; reproject the raster to a local metric CRS (e.g. its UTM zone: "
+             "gdalwarp -t_srs EPSG:326NN in.tif out.tif) or plan a smaller area")]
 
 
 _BAND_SAMPLES = 256  # ground samples along each straight line the band warning scores

@@ -13,10 +13,14 @@ Conventions (every reader of a ``Terrain`` relies on them):
 * **Grid nodes are pixel centres** (pixel-is-area): node ``(i, j)`` is the centre of a raster
   pixel. ``z[i, j]`` is the height at ``x = x0 + j*dx``, ``y = y0 + i*dy``; row ``i`` grows
   **south to north** (the raster's north-up rows are flipped), column ``j`` west to east.
-* **Local frame.** A raster in a projected CRS maps to ``x = (X - X_min)*k/unit_m``,
-  ``y = (Y - Y_min)*k/unit_m``, where ``X_min, Y_min`` is the south-west pixel centre and
-  ``k`` is the CRS's linear unit in metres (1 for metres, 0.3048 for feet); so
-  ``x0 = y0 = 0``. A geographic raster (degrees) maps by the equirectangular projection about
+* **Local frame.** A raster in a projected CRS maps to ``x = (X - X_min)*k*s_x/unit_m``,
+  ``y = (Y - Y_min)*k*s_y/unit_m``, where ``X_min, Y_min`` is the south-west pixel centre,
+  ``k`` is the CRS's linear unit in metres (1 for metres, 0.3048 for feet) and ``s_x, s_y``
+  the CRS's point scale at the raster's centre along X and Y (ground metres per CRS metre,
+  by great-circle distances on the sphere of radius ``R`` below, `ground_scale`) when either
+  is more than `TRUE_SCALE_TOL` off 1, else 1: so a Web Mercator (EPSG:3857) raster, whose
+  metres are ``1/cos(lat)`` ground metres, is planned in ground units at its centre, while
+  UTM and other true-scale CRSs keep their own metres; ``x0 = y0 = 0``. A geographic raster (degrees) maps by the equirectangular projection about
   its centre latitude ``lat0`` (mean of the southernmost and northernmost pixel-centre
   latitudes): ``x = (lon - lon_min)*cos(lat0)*R*pi/180/unit_m``,
   ``y = (lat - lat_min)*R*pi/180/unit_m`` with ``R = 6371008.8`` m (the IUGG mean radius).
@@ -41,10 +45,16 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-__all__ = ["EARTH_RADIUS_M", "GeoRef", "Terrain", "TerrainError", "normalise_lon"]
+__all__ = ["EARTH_RADIUS_M", "TRUE_SCALE_TOL", "GeoRef", "Terrain", "TerrainError",
+           "ground_scale", "normalise_lon"]
 
 #: Mean Earth radius (IUGG), metres; the sphere of the equirectangular local frame.
 EARTH_RADIUS_M = 6371008.8
+
+#: A projected CRS whose point scale at the raster's centre is off 1 by more than this (on
+#: the sphere) has its local frame scaled to ground units (module docstring). UTM is within
+#: 0.1 % of 1 (0.6 % on the sphere at the equator); Web Mercator is 1/cos(lat) off.
+TRUE_SCALE_TOL = 0.01
 
 _UNIT_M = {"m": 1.0, "km": 1000.0}
 
@@ -117,6 +127,42 @@ def _interval(value: Any, name: str, n: int) -> tuple[float, ...]:
 
 
 # ----------------------------------------------------------------------------- GeoRef
+
+
+def ground_scale(to_lonlat, centre, step: float, unit_m: float) -> np.ndarray | None:
+    """Ground length (great circle on the sphere of radius `EARTH_RADIUS_M`) of one unit of a
+    plane frame along its x and y axes at `centre`, by centred differences ``centre ± step/2``.
+
+    Args:
+        to_lonlat: maps frame points ``[n, 2]`` to ``(lon, lat)`` degrees ``[n, 2]``.
+        centre: ``(x, y)`` in the frame; step: the difference's length in frame units;
+        unit_m: metres per frame unit.
+
+    Returns:
+        ``[s_x, s_y]`` (1 where the frame is true to scale), or None where the frame cannot
+        be mapped to finite lon/lat there.
+    """
+    c = np.asarray(centre, np.float64)
+    h = 0.5 * step
+    pts = np.array([c - [h, 0.0], c + [h, 0.0], c - [0.0, h], c + [0.0, h]])
+    try:
+        ll = np.radians(np.asarray(to_lonlat(pts), np.float64))
+    except Exception:  # noqa: BLE001  (PROJ refusing a point: no scale to measure)
+        return None
+    lon, lat = ll[:, 0], ll[:, 1]
+    a = (np.sin((lat[1::2] - lat[::2]) / 2) ** 2
+         + np.cos(lat[::2]) * np.cos(lat[1::2]) * np.sin((lon[1::2] - lon[::2]) / 2) ** 2)
+    scale = 2 * EARTH_RADIUS_M * np.arcsin(np.sqrt(np.clip(a, 0.0, 1.0))) / (step * unit_m)
+    return scale if np.all(np.isfinite(scale)) and np.all(scale > 0) else None
+
+
+def _crs_to_lonlat(crs):
+    def f(XY):
+        from rasterio.warp import transform
+
+        lon, lat = transform(crs, "EPSG:4326", XY[:, 0], XY[:, 1])
+        return np.stack([np.asarray(lon), np.asarray(lat)], axis=-1)
+    return f
 
 
 def normalise_lon(lon: ArrayLike) -> np.ndarray:
@@ -654,6 +700,12 @@ def _local_grid(raw: dict[str, Any], band: np.ndarray, unit: str | None, path) -
     elif crs.is_projected:
         _, factor = crs.linear_units_factor
         kx = ky = factor / unit_m
+        # Ground units where the CRS is off true scale at the centre (Web Mercator).
+        span_x, span_y = (W - 1) * d_x, (H - 1) * d_y
+        scale = ground_scale(_crs_to_lonlat(crs), (x_min + 0.5 * span_x, y_min + 0.5 * span_y),
+                             0.01 * max(span_x, span_y), factor)
+        if scale is not None and np.any(np.abs(scale - 1.0) > TRUE_SCALE_TOL):
+            kx, ky = kx * float(scale[0]), ky * float(scale[1])
         wkt, geographic = crs.to_wkt(), False
     else:
         raise TerrainError(

@@ -158,36 +158,43 @@ def _raster(path, crs, lon, lat, px, n=60):
 
 
 def test_a_raster_off_true_scale_earns_a_warning(tmp_path):
-    """Web Mercator metres are 1/cos(lat) ground metres: at 60 N the local frame's 1 km is
-    0.5 km on the ground (checked against the spherical great-circle distance of two lon/lat
-    points), so the scenario warns; UTM (true to 0.04 % on the sphere's 0.3 %) and a fit_box
-    scenario (nominal units on purpose) do not."""
+    """Web Mercator metres are 1/cos(lat) ground metres. The local frame is scaled to ground
+    units at the raster's centre (tests/test_true_scale.py), so a 12 km raster at 60 N is
+    true to scale throughout and earns no warning; a 300 km one (60 x 5 km pixels) is off by
+    ~4 % at its corners (the scale changes as 1/cos(lat); checked against the spherical
+    great-circle distance of two lon/lat points near the corner), and warns. UTM and a
+    fit_box scenario (nominal units on purpose) do not."""
     import math
+    import re
 
     import fdsjax
 
-    def scen(src, extra=None):
+    def scen(src, extra=None, at=(1.0, 1.0)):
         return fdsjax.Scenario.from_dict({
             "name": "scale", "unit": "km", "terrain": {"source": str(src), **(extra or {})},
-            "uav": [{"xy": [1.0, 1.0], "agl": 0.1, "max_range": 100, "speed": [50, 100],
-                     "max_time": 2, "payload": 1}],
-            "target": [{"xy": [5.0, 5.0], "agl": 0.1}]})
+            "uav": [{"xy": list(at), "agl": 0.1, "max_range": 1000, "speed": [50, 100],
+                     "max_time": 20, "payload": 1}],
+            "target": [{"xy": [at[0] + 4.0, at[1] + 4.0], "agl": 0.1}]})
 
     _raster(tmp_path / "merc.tif", "EPSG:3857", 10.0, 60.2, 200.0)
-    s = scen(tmp_path / "merc.tif")
+    assert not [w for w in scen(tmp_path / "merc.tif").warnings if w.startswith("terrain:")]
+    _raster(tmp_path / "big.tif", "EPSG:3857", 10.0, 61.5, 5000.0)
+    s = scen(tmp_path / "big.tif", at=(10.0, 10.0))
     (w,) = [w for w in s.warnings if w.startswith("terrain:")]
     geo = s.terrain.georef
-    (lo0, la0), (lo1, _) = geo.local_to_lonlat(np.array([[1.0, 1.0], [5.0, 1.0]]))
+    xmin, xmax, ymin, ymax = s.terrain.extent
+    corner = re.search(r"at the terrain's (\S+)-(\S+) corner", w)
+    y = {"south": ymin, "north": ymax}[corner.group(1)]
+    x = {"west": xmin + 3.0, "east": xmax}[corner.group(2)]
+    (lo0, la0), (lo1, _) = geo.local_to_lonlat(np.array([[x - 3.0, y], [x, y]]))
     ground = 2 * 6371.0088 * math.asin(math.sqrt(
         math.cos(math.radians(la0)) ** 2 * math.sin(math.radians(lo1 - lo0) / 2) ** 2))
-    assert ground / 4.0 == pytest.approx(math.cos(math.radians(60.0)), abs=0.01)
-    import re
-
     said = float(re.search(r"1 km of the local frame is ([0-9.]+) km on the ground", w).group(1))
-    assert "EPSG:3857" in w and said == pytest.approx(ground / 4.0, abs=0.01)
+    assert "EPSG:3857" in w and said == pytest.approx(ground / 3.0, abs=0.005)
+    assert abs(said - 1) > 0.02  # off by more than the tolerance at that corner
     _raster(tmp_path / "utm.tif", "EPSG:32632", 9.0, 60.2, 100.0)
     assert not [w for w in scen(tmp_path / "utm.tif").warnings if w.startswith("terrain:")]
-    boxed = scen(tmp_path / "merc.tif", {"fit_box": [0, 12, 0, 12]})
+    boxed = scen(tmp_path / "big.tif", {"fit_box": [0, 12, 0, 12]})
     assert not [w for w in boxed.warnings if w.startswith("terrain:")]
 
 
