@@ -27,6 +27,15 @@ The auxiliary point (Alg. 3, line 1, printed garbled as
 a_cross·e_cross + a_up·e_up`` with ``aux_offset = [a_along, a_cross, a_up]``
 (default [10, 0, 5]): a departure point ahead of the UAV and above it.
 
+**Approach point** (not in the paper; with ``threats``): a mission point just outside a
+threat (within `APPROACH_NEAR` of its radius, at the mission point's altitude), whose
+straight approach from the last key point's box centre crosses that threat, cannot be
+reached from the start's side: the boxes advance along U→T, and the route must come round.
+Its last key point's box is centred on the threat-free side instead (`_approach_center`):
+``T + l·(cos θ·t + sin θ·n)``, n the outward normal of the threat's edge at T, t the tangent
+pointing back toward U, θ = `APPROACH_TILT_DEG`, l the threat's radius (at most the key-point
+spacing). Every other pair's domain is Alg. 3's.
+
 `sample_genes` is Algorithm 3's rejection sampler in fixed shape: for each key point in
 turn it draws a fixed number of candidates, keeps the first that lies outside every
 threat and makes an angle of 120°–180° with the two points before it, or else the least
@@ -38,12 +47,23 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from ._de.base import random_words, words_to_uniform
 
 __all__ = ["PairDomain", "make_domain", "genes_to_key_points", "control_points", "sample_genes",
            "turn_cosines"]
+
+
+#: A mission point closer than this (relative to the radius) outside a threat's edge, whose
+#: straight approach crosses the threat, gets an approach point (module docstring).
+APPROACH_NEAR = 0.25
+#: Tilt of the approach point off the threat's tangent at the mission point, outward.
+APPROACH_TILT_DEG = 15.0
+#: Distance of the approach point from the mission point, in radii of the threat (at most
+#: the key-point spacing).
+APPROACH_LENGTH = 1.0
 
 
 class PairDomain(eqx.Module):
@@ -82,6 +102,38 @@ def _section_frame(start, target):
     return e_along, e_cross, e_up
 
 
+def _approach_center(start, target, center, threats, spacing):
+    """The last key point's box centre: `center`, or the approach point on the threat-free
+    side of the threat nearest outside T whose edge T is within `APPROACH_NEAR` of and which
+    the straight approach ``center → T`` crosses (module docstring). Horizontal discs at T's
+    altitude: a radar ball's section there, a no-fly zone's disc while T is below its top."""
+    cs = jnp.concatenate([threats.radar_center[:, :2], threats.nofly_center], axis=0)
+    if cs.shape[0] == 0:
+        return center
+    dt = start.dtype
+    dz = target[2] - threats.radar_center[:, 2]
+    r_radar = jnp.sqrt(jnp.maximum(threats.radar_radius ** 2 - dz * dz, 0.0))
+    r_nofly = jnp.where(target[2] <= threats.nofly_height, threats.nofly_radius, 0.0)
+    rs = jnp.concatenate([r_radar, r_nofly]).astype(dt)
+    rel = target[:2] - cs
+    dist = jnp.sqrt(jnp.sum(rel * rel, axis=1))
+    gap = dist - rs
+    near = (rs > 0) & (gap >= 0) & (gap <= APPROACH_NEAR * rs)
+    a, d = center[:2], target[:2] - center[:2]
+    u = jnp.clip(jnp.sum((cs - a) * d, axis=1) / jnp.maximum(jnp.sum(d * d), 1e-30), 0.0, 1.0)
+    q = a + u[:, None] * d - cs
+    crosses = jnp.sum(q * q, axis=1) < rs * rs
+    score = jnp.where(near & crosses, gap / jnp.where(rs > 0, rs, 1.0), jnp.inf)
+    k = jnp.argmin(score)
+    n = rel[k] / jnp.maximum(dist[k], 1e-30)
+    perp = jnp.stack([-n[1], n[0]])
+    t = jnp.where(jnp.sum(perp * (start[:2] - target[:2])) >= 0, perp, -perp)
+    th = np.deg2rad(APPROACH_TILT_DEG)
+    v = np.cos(th) * t + np.sin(th) * n
+    p = target[:2] + jnp.minimum(APPROACH_LENGTH * rs[k], spacing) * v
+    return jnp.where(jnp.isfinite(score[k]), center.at[:2].set(p.astype(dt)), center)
+
+
 def make_domain(
     start: Float[Array, "3"],
     target: Float[Array, "3"],
@@ -93,6 +145,7 @@ def make_domain(
     n_key: int,
     full_box: Float[Array, "2 3"] | None = None,
     max_agl=jnp.inf,
+    threats=None,
 ) -> PairDomain:
     """Build the feasible domain of one pair (Alg. 3).
 
@@ -106,6 +159,9 @@ def make_domain(
         n_key: K, the number of key points (static).
         full_box: when given ([[xmin, ymin, zmin], [xmax, ymax, zmax]]), full-space mode:
             every key point ranges over this whole box (FS-ADEA).
+        threats: when given (a `Threats`), a mission point just behind a threat gets its
+            last key point's box on the threat-free side (the approach point, module
+            docstring); None: Alg. 3's boxes.
     """
     start = jnp.asarray(start)
     target = jnp.asarray(target, dtype=start.dtype)
@@ -116,6 +172,10 @@ def make_domain(
     frac = jnp.arange(1, n_key + 1, dtype=start.dtype) / (n_key + 1)
     if full_box is None:
         centers = start[None, :] + frac[:, None] * (target - start)[None, :]
+        if threats is not None:
+            spacing = jnp.sqrt(jnp.sum((target - start)[:2] ** 2)) / (n_key + 1)
+            centers = centers.at[-1].set(
+                _approach_center(start, target, centers[-1], threats, spacing))
         frame = jnp.stack([e_along, e_cross, e_up], axis=1)
         half = jnp.asarray(pa, dtype=start.dtype)
     else:

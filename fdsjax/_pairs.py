@@ -244,6 +244,7 @@ def _domain(problem: PairsProblem, u, t, pa):
         max_agl=problem.max_agl,
         n_key=problem.n_key,
         full_box=problem.full_box if problem.full_space else None,
+        threats=problem.threats,
     )
 
 

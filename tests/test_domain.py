@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
+import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
@@ -211,3 +212,69 @@ def test_path_cost_gradient_matches_finite_differences_float64():
             # The threat cost jumps at each radius; a sample crossing it inside the ±1e-6
             # stencil would break the comparison (not seen with these seeds).
             np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-4)
+
+
+def _seg_dist2d(c, a, b):
+    # float64: distance from c to the segment a-b (textbook projection, written here)
+    d = b - a
+    t = np.clip(np.dot(c - a, d) / np.dot(d, d), 0.0, 1.0)
+    return float(np.linalg.norm(a + t * d - c))
+
+
+def test_approach_point_of_a_mission_point_just_behind_a_threat():
+    """A mission point 2 % outside a tall no-fly zone (or a radar ball at its altitude), the
+    zone between it and the start: the last key point's box moves to the threat-free side,
+    ``min(r, spacing)`` from T, on the start's side of the tangent, and its straight approach
+    to T clears the zone (float64). A mission point farther out, beside the line, or above
+    the zone's top keeps Alg. 3's boxes (the centres on the line U -> T)."""
+    k = 5
+    u = np.array([0.0, 0.0, 1.0])
+    kw = dict(pa=jnp.asarray([1.0, 1.5, 0.5]), aux_offset=jnp.asarray([1.0, 0.0, 0.5]), ceiling=5.0,
+              min_clearance=0.0, n_key=k)
+
+    def centres(target, thr):
+        dom = jax.jit(lambda s, t: make_domain(s, t, threats=thr, **kw))(
+            jnp.asarray(u, jnp.float32), jnp.asarray(target, jnp.float32))
+        return np.asarray(dom.centers, np.float64)
+
+    line = lambda t: u + np.arange(1, k + 1)[:, None] / (k + 1) * (np.asarray(t) - u)
+    rng = np.random.default_rng(3)
+    for case in range(6):
+        ang = rng.uniform(0, 2 * np.pi)
+        r = rng.uniform(0.8, 2.0)
+        cz = 20.0 * np.array([np.cos(ang), np.sin(ang)])          # the zone's axis
+        away = cz / np.linalg.norm(cz)
+        off = rng.uniform(-0.6, 0.6)                              # T off the line's far point
+        rot = np.array([[np.cos(off), -np.sin(off)], [np.sin(off), np.cos(off)]])
+        t2 = cz + 1.02 * r * (rot @ away)
+        target = np.array([*t2, 1.2])
+        if case % 2:
+            thr = Threats.create(radars=[((*cz, 1.0), r / 0.95, r / 0.95)], nofly=[])
+            r_at = np.sqrt((r / 0.95) ** 2 - 0.2 ** 2)            # the ball's section at T's z
+            t2 = cz + 1.02 * r_at * (rot @ away)
+            target = np.array([*t2, 1.2])
+            r = r_at
+        else:
+            thr = Threats.create(radars=[], nofly=[(tuple(cz), r, 4.0)])
+        c = centres(target, thr)
+        ref = line(target)
+        if _seg_dist2d(cz, ref[-1, :2], t2) >= r:  # the straight approach misses: no change
+            np.testing.assert_allclose(c, ref, atol=1e-4)
+            continue
+        np.testing.assert_allclose(c[:-1], ref[:-1], atol=1e-4)
+        p = c[-1, :2]
+        spacing = np.linalg.norm(t2 - u[:2]) / (k + 1)
+        assert np.linalg.norm(p - t2) == pytest.approx(min(r, spacing), rel=1e-4)
+        assert _seg_dist2d(cz, p, t2) >= np.linalg.norm(t2 - cz) - 1e-4  # T is the closest point
+        n = (t2 - cz) / np.linalg.norm(t2 - cz)
+        tang = p - t2 - np.dot(p - t2, n) * n
+        assert np.dot(tang, u[:2] - t2) > 0 and np.dot(p - t2, n) > 0  # start's side, outward
+        assert c[-1, 2] == pytest.approx(ref[-1, 2], abs=1e-5)
+    # Farther out (30 % of r), above a no-fly zone's top, or no threats: Alg. 3's boxes.
+    cz = np.array([15.0, 0.0])
+    for thr, target in ((Threats.create(radars=[], nofly=[(tuple(cz), 1.0, 4.0)]), [16.3, 0.0, 1.2]),
+                        (Threats.create(radars=[], nofly=[(tuple(cz), 1.0, 1.0)]), [16.02, 0.0, 1.2]),
+                        (Threats.create(radars=[], nofly=[]), [16.02, 0.0, 1.2])):
+        np.testing.assert_allclose(centres(target, thr), line(target), atol=1e-4)
+    moved = centres([16.02, 0.0, 1.2], Threats.create(radars=[], nofly=[(tuple(cz), 1.0, 4.0)]))
+    assert abs(moved[-1, 1]) > 0.9  # the control: the same point below the top does move
