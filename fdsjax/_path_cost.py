@@ -87,8 +87,13 @@ def range_cost(start, aux, key_points, target) -> Float[Array, ""]:
     return 0.15 * dist1 + 0.15 * dist2 + 0.2 * dist3 + 0.5 * dist4
 
 
-#: Segments at each end of a trajectory judged at their samples, not by the terrain bound.
+#: Segments at each end of a trajectory (climb-out, approach) held to the endpoint's
+#: requirement ``min(min_clearance, endpoint clearance)`` instead of ``min_clearance``.
 _END_SEGMENTS = 2
+#: Sub-chords of the segment touching U or T, each bounded by the terrain's max over its own
+#: box (near a low endpoint a climbing segment's whole box is far below its true clearance);
+#: the one at the endpoint itself is judged at the samples only.
+_END_PIECES = 4
 
 
 class SearchGeometry(eqx.Module):
@@ -140,11 +145,15 @@ def segment_terms(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, t
     ``agl`` (above ``max_agl`` over the terrain's min; only when `band`, static),
     ``intrusion`` (inside a radar ball or
     a no-fly cylinder, by segment-to-centre distance). The `_END_SEGMENTS` segments at each
-    end (climb-out from U, approach to T) are exempt from the clearance bound: an endpoint
-    on the ground must not make ``min_clearance`` impossible, and near the ground the box
-    bound of a climbing segment is far below its true clearance (Experiment 1's take-off:
-    bound −1.5, exact +0.4); their interior samples must keep
-    ``min(min_clearance, endpoint clearance)``, and the exact route check judges them.
+    end (climb-out from U, approach to T) are held to ``min(min_clearance, endpoint
+    clearance)`` (an endpoint on the ground must not make ``min_clearance`` impossible), at
+    their interior samples and by their boxes; the segment touching U or T by the boxes of
+    its `_END_PIECES` sub-chords but the one at the endpoint (near the ground the box bound
+    of a climbing segment is far below its true clearance: Experiment 1's take-off, bound
+    −1.5, exact +0.4). Where the endpoint is at least ``min_clearance`` up, that is what the
+    exact route check asks of every segment but the endpoint's first report segment; the
+    search judged the end segments at their samples alone before, and a mission point on a
+    slope was approached below ``min_clearance`` between them (geo-metres, 79.6 m of 80).
 
     Segment distances: the closest point of chord ``a + t·d`` to a centre ``c`` is at
     ``t = clip((c − a)·d / |d|², 0, 1)``, with ``1/|d|²`` computed once per segment and
@@ -182,13 +191,33 @@ def _segment_parts(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, 
     xlo, xhi = jnp.minimum(xa, xb) - ex, jnp.maximum(xa, xb) + ex
     ylo, yhi = jnp.minimum(ya, yb) - ey, jnp.maximum(ya, yb) + ey
     zlo, zhi = jnp.minimum(za, zb) - ez, jnp.maximum(za, zb) + ez
-    if band:
-        hmax, hmin = bound.max_min_over(xlo, xhi, ylo, yhi)
-    else:
-        hmax = bound.max_over(xlo, xhi, ylo, yhi)
-    clear_lb = zlo - hmax
     n = x.shape[0] - 1
     e = min(_END_SEGMENTS, n // 2)
+    # The sub-chords of the segments touching U and T (`_END_PIECES` each, but the one at the
+    # endpoint), bounded in the same lookup as the segments.
+    m = _END_PIECES - 1 if e else 0
+    if m:
+        f = np.arange(_END_PIECES + 1, dtype=np.float64) / _END_PIECES
+        f0 = jnp.asarray(np.concatenate([f[1:-1], f[:-2]]), x.dtype)
+        f1 = jnp.asarray(np.concatenate([f[2:], f[1:-1]]), x.dtype)
+
+        def piece(v, lo):
+            a = jnp.concatenate([jnp.broadcast_to(v[0], (m,)), jnp.broadcast_to(v[n - 1], (m,))])
+            b = jnp.concatenate([jnp.broadcast_to(v[1], (m,)), jnp.broadcast_to(v[n], (m,))])
+            p, q = a + f0 * (b - a), a + f1 * (b - a)
+            return jnp.minimum(p, q) if lo else jnp.maximum(p, q)
+
+        xlo = jnp.concatenate([xlo, piece(x, True) - ex])
+        xhi = jnp.concatenate([xhi, piece(x, False) + ex])
+        ylo = jnp.concatenate([ylo, piece(y, True) - ey])
+        yhi = jnp.concatenate([yhi, piece(y, False) + ey])
+    if band:
+        hmax, hmin = bound.max_min_over(xlo, xhi, ylo, yhi)
+        hmin = hmin[:n]
+    else:
+        hmax = bound.max_over(xlo, xhi, ylo, yhi)
+    hmax, hmax_p = hmax[:n], hmax[n:]
+    clear_lb = zlo - hmax
     ends = (jnp.arange(n) < e) | (jnp.arange(n) >= n - e)
     # Climb-out and approach: the clearance of the interior samples 1..e and S-1-e..S-2
     # (static slices: one height lookup per sample).
@@ -204,7 +233,23 @@ def _segment_parts(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, 
     req_t = jnp.minimum(dom.min_clearance, c_t)
     box = jnp.maximum(dom.min_clearance - clear_lb, 0.0)
     box = jnp.where(ends, 0.0, box)
+    # The end segments' own bound, against the end's requirement: the segment touching U or
+    # T by the mean deficit of its sub-chords (the one at the endpoint left to the samples:
+    # a ground take-off's first piece cannot be bounded above the ground), the others by
+    # their whole box. So the search sees the approach to a mission point on a slope between
+    # its samples, as the exact check does (geo-metres: report segments 196-197 of 199 at
+    # 77-79 m against 80 m).
     end_def = (jnp.maximum(req_u - c_in[:e], 0.0), jnp.maximum(req_t - c_in[e:], 0.0))
+    if m:
+        zp = piece(z, True) - ez
+        dp = jnp.maximum(jnp.concatenate([jnp.broadcast_to(req_u, (m,)),
+                                          jnp.broadcast_to(req_t, (m,))]) - (zp - hmax_p), 0.0)
+        first = jnp.sum(dp[:m], keepdims=True) / _END_PIECES
+        last = jnp.sum(dp[m:], keepdims=True) / _END_PIECES
+        whole_u = jnp.maximum(req_u - clear_lb[1:e], 0.0)
+        whole_t = jnp.maximum(req_t - clear_lb[n - e:n - 1], 0.0)
+        end_def = (end_def[0] + jnp.concatenate([first, whole_u]),
+                   end_def[1] + jnp.concatenate([whole_t, last]))
     over = jnp.maximum(zhi - dom.ceiling, 0.0)
     if band:
         agl = jnp.maximum(zhi - hmin - dom.max_agl, 0.0)

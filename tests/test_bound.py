@@ -123,11 +123,12 @@ def test_segment_bounds_cover_the_whole_curve_not_only_the_samples():
         out = segment_terms(x, y, z, err, dom, t, geom.bound, thr, False)
         return out, z - t.height(jnp.stack([x, y], -1))
 
+    end_missed = 0
     for seed in range(60):
         ctrl = _curve_case(seed, t, s)
         (deficit, over, _, radar, nofly, clear_lb), samp = terms(ctrl)
         curve = dense @ np.asarray(ctrl, np.float64)
-        # the part of the curve the bound covers: between samples 2 and S-3 (end segments exempt)
+        # the part of the curve the whole-segment bound covers: between samples 2 and S-3
         mid = curve[int(4000 * 2 / (s - 1)) + 1: int(4000 * (s - 3) / (s - 1))]
         ref = route_clearances(mid[None], t)[0]
         assert float(clear_lb) <= ref + 1e-4, (seed, float(clear_lb), ref)
@@ -137,6 +138,18 @@ def test_segment_bounds_cover_the_whole_curve_not_only_the_samples():
         # sampled clearance alone would have passed some of these curves that the bound fails
         samp = np.asarray(samp)
         missed += bool(samp[2:-2].min() >= 0.05 and ref < 0.05)
+        # The end segments (2 at each end), but for the quarter segment at U and at T: covered
+        # by their (sub-chords') boxes against min(min_clearance, the endpoint's clearance).
+        q = int(4000 / (4 * (s - 1))) + 1
+        for part, c_end, d_end, smp in (
+                (curve[q: int(4000 * 2 / (s - 1))], samp[0], np.asarray(deficit)[:2], samp[1:3]),
+                (curve[int(4000 * (s - 3) / (s - 1)) + 1: 4000 - q], samp[-1],
+                 np.asarray(deficit)[-2:], samp[-3:-1])):
+            req = min(0.05, float(c_end))
+            ref_end = route_clearances(part[None], t)[0]
+            if np.all(d_end <= 0):
+                assert ref_end >= req - 1e-4, (seed, ref_end, req)
+            end_missed += bool(smp.min() >= req and ref_end < req - 1e-3)
         if not np.any(np.asarray(over) > 0):
             assert curve[:, 2].max() <= 1.6 + 1e-4
         if not np.any(np.asarray(radar) > 0):
@@ -146,6 +159,7 @@ def test_segment_bounds_cover_the_whole_curve_not_only_the_samples():
             d = np.linalg.norm(curve[below, :2] - [14.0, 20.0], axis=1)
             assert d.size == 0 or d.min() >= 1.5 - 1e-4
     assert missed > 0, "the rough DEM must hide terrain between samples (else the test proves nothing)"
+    assert end_missed > 0, "no end segment whose samples pass and whose curve does not"
 
 
 def _seg_dist_np(a, d, c):
@@ -202,12 +216,28 @@ def test_segment_threat_and_end_terms_against_float64_reference():
                 dist = _seg_dist_np(sub_a, (hi - lo) * d[k:k + 1, :2], np.array([cx, cy]))[0]
                 want_n[k] += max(r - (dist - e2), 0.0)
         np.testing.assert_allclose(nofly, want_n, atol=2e-5)
-        # End segments: the interior samples' clearance against min(min_clearance, endpoint's).
+        # End segments: the interior samples' clearance against min(min_clearance, endpoint's),
+        # plus the deficit of the segment's box (grown by err), for the segment touching U / T
+        # the mean over its 4 sub-chords' boxes but the one at the endpoint: at least that
+        # from the float64 bilinear max over the box (dense brute force), at most that from
+        # the grid's max.
         g = _grid(t)
         clr = q[:, 2] - g.height(q[:, 0], q[:, 1])
         req_u, req_t = min(0.3, clr[0]), min(0.3, clr[-1])
-        np.testing.assert_allclose(deficit[:2], np.maximum(req_u - clr[1:3], 0.0), atol=2e-5)
-        np.testing.assert_allclose(deficit[-2:], np.maximum(req_t - clr[-3:-1], 0.0), atol=2e-5)
+        zmax = float(np.asarray(t.z).max())
+        for k, req, parts, skip in ((0, req_u, 4, 0), (1, req_u, 1, None),
+                                    (s - 3, req_t, 1, None), (s - 2, req_t, 4, 3)):
+            lo_def, hi_def = 0.0, 0.0
+            for i in range(parts):
+                if i == skip:
+                    continue
+                pa, pb = q[k] + i / parts * d[k], q[k] + (i + 1) / parts * d[k]
+                blo, bhi = np.minimum(pa, pb) - err, np.maximum(pa, pb) + err
+                _, hmax = _brute_box(g, blo[0], bhi[0], blo[1], bhi[1], n=25)
+                lo_def += max(req - (blo[2] - hmax), 0.0) / parts
+                hi_def += max(req - (blo[2] - zmax), 0.0) / parts
+            got = deficit[k] - max(req - clr[k + 1 if k < 2 else k], 0.0)
+            assert lo_def - 2e-5 <= got <= hi_def + 2e-5, (case, k, lo_def, got, hi_def)
         np.testing.assert_allclose(over, np.maximum(np.maximum(q[:-1, 2], q[1:, 2]) + err[2] - 5.0, 0),
                                    atol=2e-5)
 
@@ -263,6 +293,8 @@ def test_path_fitness_is_the_sum_of_segment_terms_with_ground_level_endpoints():
         want = (float(terms["range_cost"]) + 0.7 * np.sum(thr_s * ds) + 30.0 * np.sum(v * seg)
                 + 5.0 * float(np.sum(np.asarray(terms["turn_excess"], np.float64))))
         np.testing.assert_allclose(float(f), want, rtol=2e-5, atol=1e-4)
-        np.testing.assert_array_equal(np.asarray(terms["deficit"]), np.asarray(deficit))
+        # (the same sums; XLA may fuse the two programs' end terms apart: an ulp or two)
+        np.testing.assert_allclose(np.asarray(terms["deficit"]), np.asarray(deficit), rtol=1e-6,
+                                   atol=1e-7)
         end_cases += bool(np.asarray(deficit)[[0, 1, -2, -1]].max() > 0)
     assert end_cases > 0, "no end deficit: the test would not see the end segments' sum"
