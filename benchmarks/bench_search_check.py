@@ -11,7 +11,7 @@ search-side option gives a verdict "clearance >= required" that is compared with
 * ``samples S``: the bilinear clearance at the S search samples (the old search);
 * ``bound S``: the conservative per-segment bound the search now penalises
   (`fdsjax._path_cost.segment_terms`: terrain max over each segment's box, grown by the
-  curve-to-chord margin; end segments at their samples).
+  curve-to-chord margin; the segments touching U and T on sub-chord boxes).
 
 Reported per option: false accepts (says clear, the exact check rejects: the search would
 not see the violation), false rejects (says violated, exact accepts: the search is pushed
