@@ -55,7 +55,7 @@ from ._de import ADEA
 from ._de.select import solver_from_planner
 from ._pairs import PairsProblem, PairsSolution, check_pairs, repair_pairs, solve_pairs
 from ._shard import pair_mesh, shard_pairs_problem
-from ._polish import PolishInfo
+from ._polish import PolishInfo, airspace_limits
 from ._refine import refine_assigned
 from ._polish import polish as polish_pairs
 from ._routecheck import (
@@ -325,9 +325,7 @@ def _keep_where(keep, new, old):
 
 
 def _polish_kwargs(scenario, steps):
-    airspace = getattr(scenario, "airspace", None)
-    return {"steps": steps, "max_agl": jnp.float32(getattr(airspace, "max_agl", math.inf)),
-            "ceiling": jnp.float32(getattr(airspace, "ceiling", math.inf))}
+    return {"steps": steps, **airspace_limits(scenario)}
 
 
 #: The polish runs on every pair searched while there are at most this many (the demo,

@@ -58,6 +58,8 @@ the descent is (the accept test is a ``where``).
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -205,6 +207,14 @@ def _c_req(kp0, dom, basis, terrain, threats):
     """Required clearance at each sample: min_clearance, or the DE route's own where lower."""
     _, _, _, clear0, _ = _measures(kp0, dom, basis, terrain, threats, 0.0, jnp.inf, 0.0)
     return jnp.minimum(dom.min_clearance, clear0)
+
+
+def airspace_limits(scenario) -> dict:
+    """``max_agl`` and ``ceiling`` of the scenario's ``[airspace]`` (inf where unset), as the
+    float32 keyword arguments `polish` and `fdsjax._refine.refine_routes` take."""
+    airspace = getattr(scenario, "airspace", None)
+    return {"max_agl": jnp.float32(getattr(airspace, "max_agl", math.inf)),
+            "ceiling": jnp.float32(getattr(airspace, "ceiling", math.inf))}
 
 
 def _polish_one(kp0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0, mu1, lr0, lr1,

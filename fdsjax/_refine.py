@@ -32,7 +32,6 @@ has ``C_f`` control points.
 from __future__ import annotations
 
 import functools
-import math
 import time
 
 import equinox as eqx
@@ -44,7 +43,7 @@ from jaxtyping import Array, Bool, Float
 from ._contract import ANGLE_TOL_DEG, length_slack
 from ._domain import control_points
 from ._pairs import PairsProblem, PairsSolution, pair_domains
-from ._polish import _checks, _polish_one
+from ._polish import _checks, _polish_one, airspace_limits
 from ._routecheck import (
     plan_scale,
     route_bands,
@@ -218,11 +217,8 @@ def refine_routes(
                    length_before=pairs.length[ii, perm], ok=ok, radar=rd, nofly=nd, zmax=zmax)
 
 
-def _refine_kwargs(scenario, factor, steps, window=True):
-    air = scenario.airspace
-    return {"factor": factor, "steps": steps,
-            "max_agl": jnp.float32(getattr(air, "max_agl", math.inf)),
-            "ceiling": jnp.float32(getattr(air, "ceiling", math.inf))}
+def _refine_kwargs(scenario, factor, steps):
+    return {"factor": factor, "steps": steps, **airspace_limits(scenario)}
 
 
 def refine_assigned(scenario, problem, pairs, perm, *, factor: int, steps: int = STEPS,
