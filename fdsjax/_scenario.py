@@ -102,7 +102,8 @@ class TerrainSpec:
     paths are resolved against the scenario file's folder). fit_box: optional
     (xmin, xmax, ymin, ymax) the raster is stretched onto; height_range: optional (lo, hi)
     the heights are rescaled to; height: the flat terrain's height; nodata: ``"fill"``
-    or ``"error"``.
+    or ``"error"``; height_unit: the raster's height unit (``None``: the band's declared
+    unit, else metres).
     """
 
     source: str = "builtin"
@@ -110,6 +111,7 @@ class TerrainSpec:
     height_range: tuple[float, float] | None = None
     height: float = 0.0
     nodata: str = "fill"
+    height_unit: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -586,7 +588,8 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
         tt = {}
     f = _take(
         tt,
-        {"source": "builtin", "fit_box": None, "height_range": None, "height": 0.0, "nodata": "fill"},
+        {"source": "builtin", "fit_box": None, "height_range": None, "height": 0.0, "nodata": "fill",
+         "height_unit": None},
         "terrain.",
         err,
     )
@@ -602,6 +605,13 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
         hr = _range(f["height_range"], "terrain.height_range", err, nonneg=False)
     th = _number(f["height"], "terrain.height", err)
     nodata = _string(f["nodata"], "terrain.nodata", err, choices=("fill", "error"))
+    from ._terrain import HEIGHT_UNITS
+
+    h_unit = None if f["height_unit"] is None else _string(
+        f["height_unit"], "terrain.height_unit", err, choices=HEIGHT_UNITS)
+    if h_unit is not None and tsrc in ("builtin", "flat"):
+        err.add("terrain.height_unit", f"only for a raster file (source = {tsrc!r} has heights "
+                "in metres, or the scenario's unit for 'flat')")
     if tsrc is not None and tsrc not in ("builtin", "flat"):
         p = Path(tsrc)
         if not p.is_absolute() and base_dir is not None:
@@ -609,7 +619,8 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
         if not p.exists():
             err.add("terrain.source", f"raster file not found: {p}")
         tsrc = str(p)
-    tspec = TerrainSpec(tsrc or "builtin", fit_box, hr, th if th is not None else 0.0, nodata or "fill")
+    tspec = TerrainSpec(tsrc or "builtin", fit_box, hr, th if th is not None else 0.0,
+                        nodata or "fill", h_unit)
 
     # -- airspace and planner
     airspace = _airspace(top["airspace"], err)
@@ -622,12 +633,23 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
     if err.items:
         raise ScenarioError(err.items, source=source)
 
-    terrain = None
+    terrain, terrain_notes = None, []
     if load_terrain:
+        import warnings
+
+        from ._terrain import TerrainWarning
+
         try:
-            terrain = make_terrain(tspec, unit)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", TerrainWarning)
+                terrain = make_terrain(tspec, unit)
         except ValueError as e:
             raise ScenarioError([f"terrain.source: {e}"], source=source) from None
+        for w in caught:  # the terrain's guesses become the scenario's warnings
+            if issubclass(w.category, TerrainWarning):
+                terrain_notes.append(f"terrain: {w.message}")
+            else:
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     # Points given in lon/lat, raster CRS or above ground become local [x, y, z] here.
     uavs = [dataclasses.replace(u, start=_place(u.start, f"uav[{i}].", terrain, err))
             for i, u in enumerate(uavs)]
@@ -662,7 +684,8 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
         geo = _geometry_problems(scen)
         if geo:
             raise ScenarioError(geo, source=source)
-        scen = dataclasses.replace(scen, warnings=tuple(domain_warnings(scen)))
+        scen = dataclasses.replace(
+            scen, warnings=tuple(terrain_notes + _height_warnings(scen) + domain_warnings(scen)))
     return scen
 
 
@@ -926,7 +949,7 @@ def make_terrain(spec: TerrainSpec, unit: str):
         return Terrain.builtin(unit=unit, fit_box=spec.fit_box, height_range=spec.height_range)
     return Terrain.from_raster(
         spec.source, unit=unit, fit_box=spec.fit_box, height_range=spec.height_range,
-        nodata=spec.nodata,
+        nodata=spec.nodata, height_unit=spec.height_unit,
     )
 
 
@@ -953,6 +976,27 @@ def _lonlat_hint(terrain, x: float, y: float) -> str:
         return hint
     except Exception:  # PROJ refusing a far point: the local coordinates still say it
         return ""
+
+
+def _height_warnings(s: Scenario) -> list[str]:
+    """Points higher above the ground than the terrain is wide: most likely a height written
+    in metres in a km scenario (z = 600 for 600 m plans 600 km up), so they are named."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    xmin, xmax, ymin, ymax = s.terrain.extent
+    wide = max(xmax - xmin, ymax - ymin)
+    pts = [(f"uav[{i}].start", u.start) for i, u in enumerate(s.uavs)]
+    pts += [(f"target[{j}].position", t.position) for j, t in enumerate(s.targets)]
+    xy = jnp.asarray(np.array([p[:2] for _, p in pts], dtype=np.float32))
+    ground = np.asarray(eqx.filter_jit(type(s.terrain).height)(s.terrain, xy), dtype=np.float64)
+    high = [(f, p[2] - g) for (f, p), g in zip(pts, ground) if p[2] - g > wide]
+    if not high:
+        return []
+    names = ", ".join(f"{f} {h:.4g}" for f, h in high[:4]) + (" ..." if len(high) > 4 else "")
+    return [f"{len(high)} point(s) higher above the ground than the terrain is wide "
+            f"({_fmt(wide)} {s.unit}): {names} {s.unit} up; heights (z, agl) are in the "
+            f"scenario's unit ({s.unit}): metres written in a km scenario?"]
 
 
 def _geometry_problems(s: Scenario) -> list[str]:

@@ -45,8 +45,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-__all__ = ["EARTH_RADIUS_M", "TRUE_SCALE_TOL", "GeoRef", "Terrain", "TerrainError",
-           "ground_scale", "normalise_lon"]
+__all__ = ["EARTH_RADIUS_M", "HEIGHT_UNITS", "MAX_ABS_HEIGHT_M", "NODATA_SENTINELS", "TRUE_SCALE_TOL", "GeoRef",
+           "Terrain", "TerrainError", "TerrainWarning", "ground_scale", "normalise_lon"]
 
 #: Mean Earth radius (IUGG), metres; the sphere of the equirectangular local frame.
 EARTH_RADIUS_M = 6371008.8
@@ -61,7 +61,7 @@ _UNIT_M = {"m": 1.0, "km": 1000.0}
 # Band unit strings GDAL drivers report for heights; anything unlisted is taken as metres.
 _FOOT = 0.3048
 _US_FOOT = 1200.0 / 3937.0
-_HEIGHT_UNIT_M = {
+_HEIGHT_UNIT_M: dict[str, float] = {
     "": 1.0,
     "m": 1.0,
     "metre": 1.0,
@@ -80,6 +80,8 @@ _HEIGHT_UNIT_M = {
     "us survey foot": _US_FOOT,
     "foot_us": _US_FOOT,
 }
+#: ``height_unit`` choices of `Terrain.from_raster` (and ``terrain.height_unit``), short names.
+HEIGHT_UNITS = ("m", "km", "ft", "us-ft")
 
 # Tags that mark a file written by Terrain.to_geotiff (its transform is in local units).
 _TAG_FORMAT = "FDSJAX_TERRAIN"
@@ -93,6 +95,24 @@ _BUILTIN_NAME = "jacksboro_fault_dem.tif"
 
 class TerrainError(ValueError):
     """Bad terrain input: an unreadable raster, nodata, a rotated grid, a bad argument."""
+
+
+class TerrainWarning(UserWarning):
+    """A raster read with a guess the user should know of (`Terrain.from_raster` warns with
+    it; a scenario lists it among its warnings)."""
+
+
+#: Values DEM tools write for "no data" (GDAL/ArcGIS -9999, SRTM's int16 -32768, -32767,
+#: float32's lowest): in a raster that declares no nodata value (no mask either), cells
+#: holding exactly one of them, or beyond +-1e30, are nodata too (a TerrainWarning says so).
+#: Read as heights they are pits 10 to 3e35 km deep: no route can follow them.
+NODATA_SENTINELS = (-9999.0, -99999.0, -999999.0, -32767.0, -32768.0,
+                    float(np.finfo(np.float32).min))
+_SENTINEL_ABS = 1e30
+
+#: Heights beyond this many metres from sea level (after the band's unit) are refused: no
+#: terrain has them (Earth's span is -11 to 9 km), and float32 geometry breaks on them.
+MAX_ABS_HEIGHT_M = 1e6
 
 
 def _unit_m(unit: str, name: str = "unit") -> float:
@@ -483,6 +503,7 @@ class Terrain(eqx.Module):
         fit_box: tuple[float, float, float, float] | None = None,
         height_range: tuple[float, float] | None = None,
         nodata: str = "fill",
+        height_unit: str | None = None,
     ) -> Terrain:
         """Read band 1 of any raster rasterio reads (GeoTIFF, USGS ASCII DEM, ...) on the host.
 
@@ -503,7 +524,13 @@ class Terrain(eqx.Module):
             height_range: ``(lo, hi)``: rescale heights linearly so min -> lo, max -> hi.
             nodata: ``"fill"`` replaces nodata / NaN cells by the nearest valid cell's value
                 (Euclidean distance in map units); ``"error"`` raises. An all-nodata raster
-                always raises.
+                always raises. A raster that declares no nodata value has its cells of a
+                usual nodata value (`NODATA_SENTINELS`) taken as nodata, with a
+                `TerrainWarning`.
+            height_unit: the unit of the raster's heights, one of `HEIGHT_UNITS` (``"m"``,
+                ``"ft"``, ``"us-ft"``, ...); ``None`` (default) takes the band's declared unit,
+                else metres (with a `TerrainWarning` where the CRS is in feet: such DEMs
+                often have heights in feet too).
 
         Raises:
             TerrainError: unreadable or missing file (with rasterio's message), nodata under
@@ -514,11 +541,41 @@ class Terrain(eqx.Module):
             _unit_m(unit)
         if nodata not in ("fill", "error"):
             raise TerrainError(f"nodata must be 'fill' or 'error', got {nodata!r}")
+        if height_unit is not None and height_unit not in _HEIGHT_UNIT_M:
+            raise TerrainError(f"height_unit must be one of {', '.join(map(repr, HEIGHT_UNITS))}, "
+                               f"got {height_unit!r}")
         box = None if fit_box is None else _interval(fit_box, "fit_box", 4)
         hrange = None if height_range is None else _interval(height_range, "height_range", 2)
 
         raw = _read_band(path)
+        if height_unit is not None:
+            raw["height_unit"] = height_unit
+        elif raw["height_unit"] not in _HEIGHT_UNIT_M:
+            warnings.warn(TerrainWarning(
+                f"terrain raster {os.fspath(path)!r}: height unit {raw['height_unit']!r} is not "
+                f"known, heights read as metres; set terrain.height_unit (one of "
+                f"{', '.join(HEIGHT_UNITS)}) to say otherwise"), stacklevel=2)
+        elif (not raw["height_unit"] and raw["crs"] is not None and raw["crs"].is_projected
+              and not raw["tags"].get(_TAG_FORMAT)
+              and any(w in (raw["crs"].linear_units or "").lower() for w in ("foot", "feet", "ft"))):
+            warnings.warn(TerrainWarning(
+                f"terrain raster {os.fspath(path)!r}: its CRS is in {raw['crs'].linear_units} and "
+                "its band declares no height unit, so heights are read as metres; if they are "
+                "feet, set terrain.height_unit = 'ft' (or 'us-ft')"), stacklevel=2)
+        if raw["sentinels"]:
+            found = ", ".join(f"{v:.8g} in {c} cell(s)" for v, c in raw["sentinels"].items())
+            warnings.warn(TerrainWarning(
+                f"terrain raster {os.fspath(path)!r} declares no nodata value but holds {found}: "
+                f"taken as nodata ({'filled from the nearest valid cell' if nodata == 'fill' else 'refused'}); "
+                "declare the nodata value in the file (gdal_edit.py -a_nodata) to say so"),
+                stacklevel=2)
         band = _handle_nodata(raw["band"], raw["invalid"], raw["res"], path, nodata)
+        h_m = float(np.max(np.abs(band))) * _HEIGHT_UNIT_M.get(raw["height_unit"], 1.0)
+        if h_m > MAX_ABS_HEIGHT_M:
+            raise TerrainError(
+                f"terrain raster {os.fspath(path)!r} has heights up to {h_m:.4g} m from sea "
+                f"level (more than {MAX_ABS_HEIGHT_M:g} m): not a terrain's; an undeclared "
+                "nodata value (declare it: gdal_edit.py -a_nodata) or a wrong height unit?")
         grid = _local_grid(raw, band, unit, path)
 
         z, x0, y0, dx, dy, georef = (grid[k] for k in ("z", "x0", "y0", "dx", "dy", "georef"))
@@ -612,6 +669,8 @@ def _read_band(path: str | os.PathLike) -> dict[str, Any]:
                     raise TerrainError(f"terrain raster {name!r} has no bands")
                 band = src.read(1).astype(np.float64)
                 valid = src.read_masks(1) != 0
+                declared = src.nodata is not None or any(
+                    f.name != "all_valid" for f in src.mask_flag_enums[0])
                 scale, offset = src.scales[0], src.offsets[0]
                 out = {
                     "transform": src.transform,
@@ -623,6 +682,14 @@ def _read_band(path: str | os.PathLike) -> dict[str, Any]:
         raise
     except (RasterioError, OSError) as err:
         raise TerrainError(f"cannot read terrain raster {name!r}: {err}") from err
+    out["sentinels"] = {}
+    if not declared:
+        with np.errstate(invalid="ignore"):
+            hit = np.isin(band, NODATA_SENTINELS) | (np.abs(band) > _SENTINEL_ABS)
+        if hit.any():
+            vals, counts = np.unique(band[hit], return_counts=True)
+            out["sentinels"] = {float(v): int(c) for v, c in zip(vals, counts)}
+            valid = valid & ~hit
     if scale is not None and offset is not None and (scale != 1.0 or offset != 0.0):
         band = band * scale + offset
     t = out["transform"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import re
 import sys
 
 import numpy as np
@@ -204,3 +205,61 @@ def test_a_timeout_is_a_row_not_a_crash():
 
     rc, out, err, _ = bench.cli_subprocess(["--version"], dict(os.environ), 0.001)
     assert rc is None and isinstance(out, str) and "timed out after 0.001 s" in err
+
+
+def test_heights_in_the_wrong_unit_and_terrain_guesses_are_warned(tmp_path):
+    """Round 11's users' variations: a km scenario with its altitudes written in metres
+    (z = 600 plans 600 km up) is valid but warned, naming each point and its height above
+    the ground (600 - the DEM's height there, bilinear by hand from the raster's four
+    nodes); the terrain's guesses (an undeclared -9999 nodata value, heights read as metres
+    under a feet CRS) are the scenario's warnings; terrain.height_unit is checked."""
+    import rasterio
+    from rasterio.transform import Affine
+
+    import fdsjax
+
+    d = copy.deepcopy(bench.gen_tight("corridor", 0, tiny=True).scenario)
+    del d["airspace"]  # a max_agl band refuses such a point outright (a clear error)
+    assert not [w for w in fdsjax.Scenario.from_dict(d).warnings if "wide" in w]
+    d["uav"][0] = {**d["uav"][0], "z": 600.0}
+    del d["uav"][0]["agl"]
+    (w,) = [w for w in fdsjax.Scenario.from_dict(d).warnings if "higher above the ground" in w]
+    x, y = d["uav"][0]["xy"]
+    with rasterio.open(bench.DEM) as ds:  # the DEM's own bilinear height, local km frame
+        z = ds.read(1).astype(float)[::-1] / 1000
+        s = fdsjax.Scenario.from_dict(d)
+        dx, dy = float(s.terrain.dx), float(s.terrain.dy)
+    j, i = x / dx, y / dy
+    j0, i0 = int(j), int(i)
+    fj, fi = j - j0, i - i0
+    g = ((1 - fi) * ((1 - fj) * z[i0, j0] + fj * z[i0, j0 + 1])
+         + fi * ((1 - fj) * z[i0 + 1, j0] + fj * z[i0 + 1, j0 + 1]))
+    said = float(re.search(r"uav\[0\]\.start ([0-9.]+)", w).group(1))
+    assert said == pytest.approx(600.0 - g, abs=0.05) and "metres written in a km scenario" in w
+    assert "target[" not in w
+
+    # A State Plane raster in US feet (EPSG:2264, North Carolina) holding -9999 for no data, declaring neither.
+    n = 40
+    zf = np.full((n, n), 1000.0, np.float32)
+    zf[5:9, 5:9] = -9999.0
+    with rasterio.open(tmp_path / "ft.tif", "w", driver="GTiff", width=n, height=n, count=1,
+                       dtype="float32", crs="EPSG:2264",
+                       transform=Affine(500.0, 0, 2_000_000.0, 0, -500.0, 700_000.0)) as ds:
+        ds.write(zf, 1)
+    km = n * 500 * 0.3048006 / 1000
+    scen = {"name": "ft", "unit": "km", "terrain": {"source": str(tmp_path / "ft.tif")},
+            "uav": [{"xy": [1.0, 1.0], "agl": 0.1, "max_range": 100, "speed": [50, 100],
+                     "max_time": 2, "payload": 1}],
+            "target": [{"xy": [km - 1, km - 1], "agl": 0.1}]}
+    s = fdsjax.Scenario.from_dict(scen)
+    notes = [w for w in s.warnings if w.startswith("terrain: ")]
+    assert any("holds -9999 in 16 cell(s): taken as nodata" in w for w in notes)
+    assert any("US survey foot" in w and "height_unit = 'ft'" in w for w in notes)
+    assert float(s.terrain.z.min()) == pytest.approx(1.0)  # filled: 1000 "m", no -9.999 km pit
+    s = fdsjax.Scenario.from_dict({**scen, "terrain": {**scen["terrain"], "height_unit": "us-ft"}})
+    assert float(s.terrain.z.min()) == pytest.approx(1000 * 1200 / 3937 / 1000, rel=1e-6)
+    assert not [w for w in s.warnings if "height unit" in w]
+    for bad, msg in (({"height_unit": "feet!"}, "terrain.height_unit: must be one of 'm', "),
+                     ({"source": "builtin", "height_unit": "ft"}, "terrain.height_unit: only for")):
+        with pytest.raises(fdsjax.ScenarioError, match=msg):
+            fdsjax.Scenario.from_dict({**scen, "terrain": {**scen["terrain"], **bad}})

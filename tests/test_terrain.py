@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +23,7 @@ from scipy.integrate import quad
 from scipy.interpolate import RegularGridInterpolator
 from scipy.optimize import brentq
 
-from fdsjax._terrain import GeoRef, Terrain, TerrainError
+from fdsjax._terrain import GeoRef, Terrain, TerrainError, TerrainWarning
 
 R_KM = 6371.0088  # the sphere the local frame promises (IUGG mean radius)
 
@@ -129,9 +130,16 @@ def test_feet_crs_uses_linear_unit(tmp_path):
     path = _write(
         tmp_path / "ft.tif", z, from_origin(2_000_000.0, 300_000.0, 100.0, 100.0), "EPSG:2272"
     )
-    t = Terrain.from_raster(path, unit="m")
+    with pytest.warns(TerrainWarning, match="US survey foot.*no height unit.*height_unit = 'ft'"):
+        t = Terrain.from_raster(path, unit="m")
     np.testing.assert_allclose(float(t.dx), 100 * 1200 / 3937, rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(t.z), 250.0)  # heights are metres regardless
+    np.testing.assert_allclose(np.asarray(t.z), 250.0)  # heights are metres unless told
+    # Told: feet (international) and US survey feet, against the unit's definition.
+    for unit, metres in (("ft", 0.3048), ("us-ft", 1200 / 3937)):
+        t = Terrain.from_raster(path, unit="m", height_unit=unit)
+        np.testing.assert_allclose(np.asarray(t.z), 250.0 * metres, rtol=1e-6)
+    with pytest.raises(TerrainError, match="height_unit must be one of"):
+        Terrain.from_raster(path, height_unit="furlong")
     np.testing.assert_allclose(
         t.georef.local_to_crs_xy([[100 * 1200 / 3937, 0.0]]),
         [[2_000_000.0 + 150.0, 300_000.0 - 250.0]],
@@ -351,6 +359,40 @@ def test_nodata_error_and_all_nodata(tmp_path):
     for mode in ("fill", "error"):
         with pytest.raises(TerrainError, match="all nodata"):
             Terrain.from_raster(empty, nodata=mode)
+
+
+@pytest.mark.parametrize("sentinel", [-9999.0, -32768.0, float(np.finfo(np.float32).min)])
+def test_undeclared_nodata_values_are_nodata(tmp_path, sentinel):
+    """A raster that declares no nodata value but holds a usual one (GDAL's -9999, SRTM's
+    -32768, float32's lowest): those cells are nodata, filled like declared ones (the same
+    grid as the declared file's), with a warning naming the value and the count. Read as
+    heights they were pits up to 3e35 km deep (the plan crashed on a non-finite length)."""
+    path, z, bad = _nodata_raster(tmp_path, nodata_value=sentinel)
+    declared = np.asarray(Terrain.from_raster(path, unit="m").z)
+    with rasterio.open(path) as src:
+        raw = src.read(1)
+    plain = _write(tmp_path / "plain.tif", raw, from_origin(X_EDGE, Y_EDGE_TOP, 10.0, 30.0), UTM)
+    with pytest.warns(TerrainWarning, match=r"declares no nodata value but holds "
+                      + re.escape(f"{sentinel:.8g} in {int(bad.sum()) - 1} cell(s)")):
+        got = Terrain.from_raster(plain, unit="m")
+    np.testing.assert_array_equal(np.asarray(got.z), declared)
+    g = np.asarray(got.z)[::-1]
+    np.testing.assert_allclose(g[~bad], z[~bad], rtol=1e-6)
+    assert g.min() >= z[~bad].min() - 1e-3  # every filled cell took a valid cell's height
+    with pytest.warns(TerrainWarning), pytest.raises(TerrainError, match="nodata"):
+        Terrain.from_raster(plain, nodata="error")
+
+
+def test_heights_no_terrain_has_are_refused(tmp_path):
+    """Heights beyond 1000 km (an undeclared nodata value not in the list, or a wrong unit)
+    are refused with the largest one named; 9 km (Everest) is fine."""
+    z = np.full((4, 4), 8848.0)
+    ok = _write(tmp_path / "ok.tif", z, from_origin(0.0, 40.0, 10.0, 10.0), UTM)
+    assert float(Terrain.from_raster(ok, unit="m").z.max()) == pytest.approx(8848.0)
+    z[1, 2] = -5e7
+    bad = _write(tmp_path / "bad.tif", z, from_origin(0.0, 40.0, 10.0, 10.0), UTM)
+    with pytest.raises(TerrainError, match=r"bad\.tif.*heights up to 5e\+07 m"):
+        Terrain.from_raster(bad)
 
 
 # -------------------------------------------------------------- jit / vmap / grad
