@@ -661,6 +661,13 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
              for k, z in enumerate(nofly)]
     if err.items:
         raise ScenarioError(err.items, source=source)
+    if terrain is not None:
+        uavs = [dataclasses.replace(u, start=_onto_grid(u.start, f"uav[{i}].start", terrain, tspec,
+                                                        terrain_notes))
+                for i, u in enumerate(uavs)]
+        targets = [dataclasses.replace(g, position=_onto_grid(
+            g.position, f"target[{j}].position", terrain, tspec, terrain_notes))
+            for j, g in enumerate(targets)]
 
     scen = Scenario(
         name=name,
@@ -798,6 +805,32 @@ def _place(pt, w: str, terrain, err: _Errors):
 
     ground = float(terrain.height(jnp.asarray([x, y], dtype=jnp.float32)))
     return (x, y, ground + vv)
+
+
+def _onto_grid(p, field: str, terrain, spec, notes: list[str]):
+    """A start or mission point on the raster but outside its pixel centres (the grid's
+    extent) by at most half a pixel, in the raster's outer half pixels (an edge pixel's centre
+    given in lon/lat rounds to either side), moved onto the extent's edge, with a note when it
+    moved by more than 1e-6 of the grid's size; anything farther out is left for
+    `_geometry_problems` to refuse. The terrain there is the edge's (heights are clamped), so
+    an ``agl`` height holds. A ``"flat"`` terrain has no pixels: only the 1e-6 applies."""
+    xmin, xmax, ymin, ymax = terrain.extent
+    tiny = 1e-6 * max(xmax - xmin, ymax - ymin)
+    hx, hy = (tiny, tiny) if spec.source == "flat" else (
+        0.5 * float(terrain.dx) + tiny, 0.5 * float(terrain.dy) + tiny)
+    x, y = p[0], p[1]
+    if not (xmin - hx <= x <= xmax + hx and ymin - hy <= y <= ymax + hy):
+        return p
+    cx, cy = min(max(x, xmin), xmax), min(max(y, ymin), ymax)
+    moved = math.hypot(cx - x, cy - y)
+    if moved == 0.0:
+        return p
+    if moved > tiny:
+        notes.append(f"{field}: ({_fmt(x)}, {_fmt(y)}) is {moved:.3g} outside the terrain's "
+                     f"pixel centres x [{_fmt(xmin)}, {_fmt(xmax)}], y [{_fmt(ymin)}, "
+                     f"{_fmt(ymax)}], inside its edge pixel: moved onto the edge "
+                     f"({_fmt(cx)}, {_fmt(cy)})")
+    return (cx, cy, *p[2:])
 
 
 def _has_cycle(order, m) -> bool:

@@ -263,3 +263,43 @@ def test_heights_in_the_wrong_unit_and_terrain_guesses_are_warned(tmp_path):
                      ({"source": "builtin", "height_unit": "ft"}, "terrain.height_unit: only for")):
         with pytest.raises(fdsjax.ScenarioError, match=msg):
             fdsjax.Scenario.from_dict({**scen, "terrain": {**scen["terrain"], **bad}})
+
+
+def test_a_point_in_the_rasters_edge_pixel_is_on_the_terrain(tmp_path):
+    """The grid's extent is its pixel centres; the raster covers half a pixel more. A mission
+    point at the north edge pixel's centre given in lon/lat (7 decimals, as the harness and
+    most tools write) used to land ~1e-8 km north of the extent and be refused as outside
+    the terrain; one in the outer half pixel is moved onto the edge (warned), one beyond it
+    is still refused. The UTM northings come from the raster's transform (rasterio)."""
+    import rasterio
+    from rasterio.warp import transform as warp
+
+    import fdsjax
+
+    case = bench.gen_geo("utm", 2, tiny=True)
+    case.files["terrain.tif"](tmp_path / "terrain.tif")
+    with rasterio.open(tmp_path / "terrain.tif") as ds:
+        tf, crs, (rows, cols) = ds.transform, ds.crs, ds.shape
+    north = tf.f + 0.5 * tf.e            # the north pixel centres' northing
+    south = tf.f + (rows - 0.5) * tf.e   # the local frame's y = 0
+    east = tf.c + (cols / 2) * tf.a
+    d = copy.deepcopy(case.scenario)
+    d["terrain"]["source"] = str(tmp_path / "terrain.tif")
+
+    def at(northing):
+        lon, lat = warp(crs, "EPSG:4326", [east], [northing])
+        return [round(float(lon[0]), 7), round(float(lat[0]), 7)]
+
+    ymax = (north - south) / 1000
+    for off_px, moved in ((0.0, False), (0.4, True)):
+        d["target"][0]["lonlat"] = at(north + off_px * abs(tf.e))
+        s = fdsjax.Scenario.from_dict(d)
+        assert s.targets[0].position[1] == pytest.approx(ymax, abs=1e-6)  # float32 dy
+        notes = [w for w in s.warnings if w.startswith("target[0].position:")]
+        assert len(notes) == int(moved)
+        if moved:
+            said = float(re.search(r"is ([0-9.e-]+) outside", notes[0]).group(1))
+            assert said == pytest.approx(0.4 * abs(tf.e) / 1000, rel=0.01)
+    d["target"][0]["lonlat"] = at(north + 0.6 * abs(tf.e))
+    with pytest.raises(fdsjax.ScenarioError, match=r"target\[0\]\.position: .* is outside the terrain"):
+        fdsjax.Scenario.from_dict(d)
