@@ -1,6 +1,7 @@
 """Stress harness: seeded users' scenarios of four classes, each planned by the real CLI.
 
     python benchmarks/bench_stress.py [--quick] [--seed 0] [--out out/stress] [--cases NAME ...]
+                                      [--variants]
 
 The classes (each case a TOML file written under ``--out``, then ``fdsjax run`` and
 ``fdsjax verify`` in a fresh process each, sharing one compilation cache in ``--out``):
@@ -17,6 +18,13 @@ The classes (each case a TOML file written under ``--out``, then ``fdsjax run`` 
 - ``single``: 1 UAV, 1 mission point among tall no-fly cylinders over flat ground; the flown
   length beside the 2-D floor (`tests/oracle.py`) and OMPL's best of RRT*, Informed RRT* and
   BIT* (`benchmarks/bench_ompl.py`'s setup, ``--ompl-time`` s each).
+- ``variant`` (opt-in, ``--variants``; `VARIANTS`): gen_geo's recipe on the same synthetic
+  heights in the forms users bring: EPSG:4326 at 47 N and 68.5 N, Web Mercator at 60 N, a
+  south-up int16 raster at 45 S with undeclared -32768 voids, 0..360 longitudes, points as
+  ``crs_xy`` or absolute ``z``, nodata holes (declared, undeclared -9999 or float32's
+  lowest), heights in feet, a US-feet State Plane CRS, a radar on a mission point's
+  approach, very different speeds and ranges, a UAV that can just reach its nearest
+  mission point, a mission point on the raster's edge pixel.
 
 Planner settings are left to the scenario's defaults (what a user gets), except ``--quick``,
 which plans a handful of small cases with population 20 for 50 generations.
@@ -363,7 +371,150 @@ def gen_single(seed: int, *, quick=False, tiny=False) -> Case:
                 single={"start": start, "goal": goal, "discs": discs, "box": _SINGLE_BOX})
 
 
-def cases(seed: int, quick: bool) -> list[Case]:
+#: The ``variant`` class (``--variants``): what users bring that the other classes lack, each
+#: gen_geo's recipe (3 UAVs from valleys, 3 mission points on slopes, 2 radars, 2 no-fly
+#: zones, lon/lat with agl) on the UTM DEM, or on the same heights in another form.
+VARIANTS = ("4326", "4326-68n", "merc60", "south-int16", "lon360", "crsxy", "absz", "nodata",
+            "nodata-unflagged", "nodata-f32min", "feet", "stateplane-ft", "radar-approach",
+            "speeds", "range", "edgepoint")
+
+
+def _write_dem(path: Path, z: np.ndarray, crs: str, tf, *, nodata=None, units=None,
+               dtype="float32") -> None:
+    import rasterio
+
+    kw = {} if nodata is None else {"nodata": nodata}
+    with rasterio.open(path, "w", driver="GTiff", width=z.shape[1], height=z.shape[0], count=1,
+                       dtype=dtype, crs=crs, transform=tf, **kw) as ds:
+        ds.write(z.astype(dtype), 1)
+        if units:
+            ds.units = (units,)
+
+
+def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
+    """One of `VARIANTS`: the synthetic DEM of `write_synthetic_geotiff` (same heights, 60 m
+    pixels) in EPSG:4326 at 47 N or 68.5 N, Web Mercator at 60 N, a south-up int16 raster at
+    45 S with SRTM's -32768 voids undeclared, a 0..360-longitude raster; points as crs_xy or
+    absolute z; nodata holes (declared, undeclared -9999, undeclared float32 lowest); heights
+    in feet (declared) or a US-feet State Plane CRS; a radar on a mission point's approach;
+    very different speeds and ranges; a UAV that can just reach its nearest mission point; a
+    mission point at the raster's north edge pixel."""
+    import rasterio  # noqa: F401  (rasterio is needed; fail here, not in a writer)
+    from rasterio.transform import Affine
+    from rasterio.warp import transform as warp
+
+    if variant not in VARIANTS:
+        raise ValueError(variant)
+    probe = Path(f"/tmp/fdsjax-stress-{os.getpid()}-{seed}-v.tif")
+    write_synthetic_geotiff(probe, seed)
+    with __import__("rasterio").open(probe) as ds:
+        z = ds.read(1).astype(np.float64)
+    probe.unlink()
+    utm = ("EPSG:32633", Affine(60.0, 0, 480_000.0, 0, -60.0, 5_230_000.0))
+
+    def geographic(lat0, lon0=14.5, south_up=False):
+        dlat = 60 / 110574.0
+        dlon = 60 / (111320 * math.cos(math.radians(lat0)))
+        return ("EPSG:4326", Affine(dlon, 0, lon0, 0, dlat, lat0) if south_up
+                else Affine(dlon, 0, lon0, 0, -dlat, lat0))
+
+    zf, crs, tf, kw = z, *utm, {}
+    if variant in ("4326", "4326-68n", "lon360"):
+        crs, tf = geographic({"4326": 47.3, "4326-68n": 68.5, "lon360": 21.0}[variant],
+                             200.0 if variant == "lon360" else 14.5)
+    elif variant == "merc60":
+        X, Y = warp("EPSG:4326", "EPSG:3857", [10.0], [60.2])
+        crs, tf = "EPSG:3857", Affine(120.0, 0, X[0], 0, -120.0, Y[0])
+    elif variant == "south-int16":
+        crs, tf = geographic(-45.3, 170.0, south_up=True)
+        zf, kw = np.round(z[::-1]), {"dtype": "int16"}
+    elif variant == "stateplane-ft":
+        X, Y = warp("EPSG:4326", "EPSG:2264", [-80.0], [35.8])
+        px = 60 / 0.3048006
+        crs, tf = "EPSG:2264", Affine(px, 0, X[0], 0, -px, Y[0])
+        zf, kw = z / 0.3048, {"units": "US survey foot"}
+    elif variant == "feet":
+        zf, kw = z / 0.3048, {"units": "ft"}
+    probe = Path(f"/tmp/fdsjax-stress-{os.getpid()}-{seed}-v.tif")
+    _write_dem(probe, zf, crs, tf, **kw)
+    ras = Raster(probe)
+    probe.unlink()
+    rng = np.random.default_rng(seed)
+    starts = ras.pick(rng, 3, (0.75, 0.95), (0.1, 0.9), by="valley", spacing_km=1.0)
+    targets = ras.pick(rng, 3, (0.08, 0.35), (0.1, 0.9), by="slope", spacing_km=1.0)
+    threats = ras.pick(rng, 4, (0.4, 0.65), (0.15, 0.85), by="slope", spacing_km=3.0)
+    top = float(ras.z.max()) * (0.3048 if kw.get("units") else 1.0) / 1000  # km
+    radii = [float(rng.uniform(1.5, 3.0)) for _ in range(2)] + [float(rng.uniform(0.9, 2.1))
+                                                               for _ in range(2)]
+    pts = [ras.km_xy(*c) for c in starts + targets]
+    clear = [all(np.linalg.norm(ras.km_xy(*c) - q) > r + 0.3 for q in pts)
+             for c, r in zip(threats, radii)]  # no point inside a threat (refused, not planned)
+    scen = {
+        "name": f"var-{variant}", "unit": "km", "min_separation": 0.3,
+        "terrain": {"source": "terrain.tif"},
+        "airspace": {"min_clearance": 0.08, "max_agl": 1.2},
+        "uav": [_uav({"lonlat": ras.lonlat(*c), "agl": 0.12}, rng_range=120.0, speed=(80, 150),
+                     max_time=1.5) for c in starts],
+        "target": [{"lonlat": ras.lonlat(*c), "agl": 0.25} for c in targets],
+        "radar": [{"lonlat": ras.lonlat(*c), "agl": 0.0, "radius": r}
+                  for c, r, ok in zip(threats[:2], radii[:2], clear[:2]) if ok],
+        "nofly": [{"lonlat": ras.lonlat(*c), "radius": r, "height": top + 0.5}
+                  for c, r, ok in zip(threats[2:], radii[2:], clear[2:]) if ok],
+    }
+    if variant == "south-int16":
+        zf = zf.copy()
+        zf[100:104, 50:60] = -32768  # SRTM's voids, undeclared
+    elif variant in ("nodata", "nodata-unflagged", "nodata-f32min"):
+        zf = z.copy()
+        hole = np.random.default_rng([seed, 100])
+        for _ in range(30):
+            r, c = hole.integers(0, 300, 2)
+            zf[max(r - 4, 0):r + 4, max(c - 4, 0):c + 4] = np.nan
+        r, c = targets[0]
+        zf[r - 3:r + 3, c - 3:c + 3] = np.nan  # a hole under mission point 0
+        fill = {"nodata": -9999.0, "nodata-unflagged": -9999.0,
+                "nodata-f32min": float(np.finfo(np.float32).min)}[variant]
+        zf = np.where(np.isnan(zf), fill, zf)
+        kw = {"nodata": -9999.0} if variant == "nodata" else {}
+    elif variant == "crsxy":
+        for tbl in ("uav", "target", "radar", "nofly"):
+            for d in scen[tbl]:
+                X, Y = warp("EPSG:4326", crs, *([v] for v in d.pop("lonlat")))
+                d["crs_xy"] = [float(X[0]), float(Y[0])]
+    elif variant == "absz":
+        for tbl, cells, h in (("uav", starts, 0.12), ("target", targets, 0.25)):
+            for d, c in zip(scen[tbl], cells):
+                d.pop("agl")
+                d["z"] = float(ras.z[c] / 1000 + h)
+    elif variant == "radar-approach":
+        # A radar at the mission point's flight level on its approach from the starts, 0.4 km
+        # outside its radius of 1.5 km.
+        cell_xy = lambda c: np.array(tf @ (c[1] + 0.5, c[0] + 0.5))  # UTM metres
+        T = cell_xy(targets[0])
+        S = np.mean([cell_xy(c) for c in starts], axis=0)
+        X, Y = T + (S - T) / np.linalg.norm(S - T) * 1900.0
+        lon, lat = warp(crs, "EPSG:4326", [float(X)], [float(Y)])
+        scen["radar"] = [{"lonlat": [float(lon[0]), float(lat[0])], "agl": 0.25, "radius": 1.5},
+                         *scen["radar"][1:]]
+    elif variant == "speeds":
+        scen["uav"][0].update(speed=[20.0, 40.0], max_range=60.0, max_time=3.0)
+        scen["uav"][1].update(speed=[200.0, 400.0], max_range=300.0, max_time=0.5)
+        scen["uav"][2].update(speed=[60.0, 90.0], max_range=40.0, max_time=1.0)
+    elif variant == "range":
+        P = np.array([ras.km_xy(*c) for c in targets])
+        near = float(np.min(np.linalg.norm(P - ras.km_xy(*starts[0]), axis=1)))
+        scen["uav"][0].update(max_range=1.08 * near)
+    elif variant == "edgepoint":
+        scen["target"][0]["lonlat"] = ras.lonlat(0, targets[0][1])
+    if (p := _planner(quick, tiny)):
+        scen["planner"] = p
+    write = lambda path, zf=zf, crs=crs, tf=tf, kw=kw: _write_dem(path, zf, crs, tf, **kw)
+    return Case(f"var-{variant}", "variant", scen, {"terrain.tif": write})
+
+
+def cases(seed: int, quick: bool, variants: bool = False) -> list[Case]:
+    if variants:
+        return [gen_variant(v, seed, quick=quick) for v in VARIANTS]
     if quick:
         return [gen_geo("builtin", seed, quick=True), gen_swarm(16, seed, quick=True),
                 gen_tight("corridor", seed, quick=True), gen_single(seed, quick=True)]
@@ -579,6 +730,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="out/stress", help="work folder (scenarios, plans, cache)")
     ap.add_argument("--cases", nargs="+", default=None, help="only these case names")
+    ap.add_argument("--variants", action="store_true",
+                    help="the variant class instead (var-NAME: other CRSs, nodata, feet, crs_xy, "
+                    "absolute z, speeds, ranges, an edge point; see VARIANTS)")
     ap.add_argument("--ompl-time", type=float, default=None,
                     help="OMPL planning budget per planner, s (default 1.0; --quick 0.5; 0: no OMPL)")
     ap.add_argument("--timeout", type=float, default=1800, help="per CLI call, s")
@@ -591,7 +745,8 @@ def main(argv=None) -> int:
     ompl_time = args.ompl_time if args.ompl_time is not None else (0.5 if args.quick else 1.0)
     env = {**os.environ, "FDSJAX_CACHE_DIR": str(out / "cache"),
            "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
-    todo = [c for c in cases(args.seed, args.quick) if not args.cases or c.name in args.cases]
+    todo = [c for c in cases(args.seed, args.quick, args.variants)
+            if not args.cases or c.name in args.cases]
     rows = []
     t_all = time.perf_counter()
     stem = Path(args.results) if args.results else (

@@ -303,3 +303,25 @@ def test_a_point_in_the_rasters_edge_pixel_is_on_the_terrain(tmp_path):
     d["target"][0]["lonlat"] = at(north + 0.6 * abs(tf.e))
     with pytest.raises(fdsjax.ScenarioError, match=r"target\[0\]\.position: .* is outside the terrain"):
         fdsjax.Scenario.from_dict(d)
+
+
+def test_every_variant_is_a_valid_scenario(tmp_path):
+    """The variant class (`--variants`): each generates a scenario that validates, with its
+    3 UAVs, and the guesses it is there to provoke named among its warnings."""
+    import fdsjax
+
+    warned = {"var-south-int16": "holds -32768 in 40 cell(s)",
+              "var-nodata-unflagged": "holds -9999 in", "var-nodata-f32min": "holds -3.4028235e+38"}
+    for case in bench.cases(1, False, variants=True):
+        d = tmp_path / case.name
+        d.mkdir()
+        for fname, writer in case.files.items():
+            writer(d / fname)
+        (d / "scenario.toml").write_text(bench.toml_text(case.scenario))
+        s = fdsjax.load_scenario(d / "scenario.toml")
+        assert s.n_uavs == 3, case.name
+        notes = [w for w in s.warnings if w.startswith("terrain: ")]
+        if case.name in warned:
+            assert len(notes) == 1 and warned[case.name] in notes[0], (case.name, notes)
+        else:
+            assert not notes, (case.name, notes)
