@@ -61,6 +61,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -1806,6 +1807,44 @@ def _pair_penalty_counts(problem: AssignProblem) -> np.ndarray:
     return c
 
 
+@functools.cache
+def linear_sum_assignment():
+    """scipy's ``linear_sum_assignment`` (the function itself, the same results), without
+    importing ``scipy.optimize``.
+
+    That package's import pulls in scipy.linalg, scipy.sparse and scipy.fft: 0.5-1 s of CPU
+    on every ``fdsjax run`` (most of a second run's scenario load), where the solver itself
+    is one compiled module, ``scipy/optimize/_lsap`` (numpy only), which ``scipy.optimize``
+    re-exports. That module is loaded alone from scipy's folder; where it is not found or
+    does not load, the public import is used.
+    """
+    import importlib.machinery
+    import importlib.util
+    import sys
+
+    mod = sys.modules.get("scipy.optimize._lsap")
+    if mod is None:
+        try:
+            spec = importlib.util.find_spec("scipy")  # locates scipy, imports nothing
+            for folder in spec.submodule_search_locations or ():
+                for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+                    path = Path(folder) / "optimize" / f"_lsap{suffix}"
+                    if path.is_file():
+                        lsap = importlib.util.spec_from_file_location(
+                            "scipy.optimize._lsap", path)
+                        mod = importlib.util.module_from_spec(lsap)
+                        lsap.loader.exec_module(mod)
+                        break
+                if mod is not None:
+                    break
+        except Exception:  # noqa: BLE001 (another scipy layout: the public import below)
+            mod = None
+    fn = getattr(mod, "linear_sum_assignment", None)
+    if fn is None:
+        from scipy.optimize import linear_sum_assignment as fn
+    return fn
+
+
 def assignment_seed(problem: AssignProblem) -> dict:
     """The optimal assignment of the pair-separable part of Eq. (11), and lower bounds.
 
@@ -1821,17 +1860,16 @@ def assignment_seed(problem: AssignProblem) -> dict:
         dict with ``perm`` (``[N]`` int numpy array, the seed), ``lower_bound``,
         ``distance_lower_bound``.
     """
-    from scipy.optimize import linear_sum_assignment
-
+    lsa = linear_sum_assignment()
     p = problem
     d = np.asarray(p.length, np.float64)
     mu, lam = float(p.mu), float(p.lam)
     pen = float(p.tau) * float(p.violation) * _pair_penalty_counts(p)
-    rows, perm = linear_sum_assignment(mu * d + pen)
+    rows, perm = lsa(mu * d + pen)
     sep_part = float(np.sum((mu * d + pen)[rows, perm]))
     t_min = d / np.asarray(p.vmax, np.float64)[:, None]
     time_lb = max(float(np.max(np.min(t_min, axis=1))), 0.0)
-    r2, c2 = linear_sum_assignment(d)
+    r2, c2 = lsa(d)
     return {
         "perm": perm.astype(np.int32),
         "lower_bound": sep_part + lam * time_lb,

@@ -202,19 +202,20 @@ def _band_warning(s) -> list[str]:
     by more than the band around the curve, no curve of that many control points follows
     that line inside the band.
     """
-    from scipy.optimize import linear_sum_assignment, linprog
-
-    from ._spline import bspline_matrix
-
     air = s.airspace
     band = air.max_agl - air.min_clearance
     if not math.isfinite(band) or s.n_uavs == 0:
         return []
+    from scipy.optimize import linprog  # only here: scipy.optimize's import costs 0.5-1 s
+
+    from ._assign import linear_sum_assignment
+    from ._spline import bspline_matrix
+
     p = s.planner
     n_ctrl = getattr(p, "refine_factor", 1) * p.key_points + 3
     U, T = s.starts(), s.target_positions()
     cost = np.hypot(U[:, None, 0] - T[None, :, 0], U[:, None, 1] - T[None, :, 1])
-    rows, cols = linear_sum_assignment(cost)
+    rows, cols = linear_sum_assignment()(cost)
     u = np.linspace(0.0, 1.0, _BAND_SAMPLES)
     B = bspline_matrix(n_ctrl, _BAND_SAMPLES)
     # min e s.t. |g - B c| <= e/2 (variables c [n_ctrl], e): e is the ground's spread around

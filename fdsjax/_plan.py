@@ -342,13 +342,13 @@ def _lsa_pairs(length, ok, searched) -> np.ndarray:
     """The flat pair ids ``i * M + j`` of the assignment minimising the summed length, a
     pair that fails its checks costing more than any that passes, one not searched more
     still (scipy's LSA; one pair per UAV where N <= M)."""
-    from scipy.optimize import linear_sum_assignment
+    from ._assign import linear_sum_assignment
 
     d = np.where(searched, np.asarray(length, np.float64), 0.0)
     d = np.where(np.isfinite(d), d, 0.0)
     big = float(np.abs(d).sum()) + 1.0
     cost = d + big * ~np.asarray(ok, bool) + big * ~searched
-    rows, cols = linear_sum_assignment(cost)
+    rows, cols = linear_sum_assignment()(cost)
     ids = rows * length.shape[1] + cols
     return ids[searched.reshape(-1)[ids]]
 

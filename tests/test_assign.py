@@ -854,6 +854,41 @@ def test_seed_is_optimal_without_team_constraints():
     assert info["lower_bound"] == pytest.approx(float(best.total), rel=1e-5)
 
 
+def test_linear_sum_assignment_is_scipys_without_scipy_optimize():
+    """The LSA `assignment_seed` uses (loaded without importing scipy.optimize) gives
+    scipy.optimize's results: square, wide and tall costs, ties, inf entries, an infeasible
+    cost matrix raising as scipy's does; and loading it imports no scipy.optimize (checked in
+    a fresh interpreter: ~2 CPU-s, most of it importing jax)."""
+    import subprocess
+    import sys
+
+    from fdsjax._assign import linear_sum_assignment as lsa
+
+    rng = np.random.default_rng(11)
+    for shape in [(1, 1), (5, 5), (4, 7), (7, 4), (16, 16), (9, 30)]:
+        for ties in (False, True):
+            c = rng.uniform(0, 10, shape)
+            if ties:
+                c = np.round(c)
+            c[rng.uniform(size=shape) < 0.1] = np.inf
+            try:
+                want = linear_sum_assignment(c)
+            except ValueError:
+                with pytest.raises(ValueError):
+                    lsa()(c)
+                continue
+            got = lsa()(c)
+            for w, g in zip(want, got):
+                np.testing.assert_array_equal(w, g)
+    code = ("import sys; from fdsjax._assign import linear_sum_assignment as f; "
+            "print(f()([[1.0, 0.0], [0.0, 1.0]])[1].tolist()); "
+            "print(sorted(m for m in sys.modules if m.startswith('scipy.optimize')"
+            " and m != 'scipy.optimize._lsap'))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split("\n")
+    assert out[0] == "[1, 0]" and out[1] == "[]", out
+
+
 # --------------------------------------------------------------------------- input checks
 
 
