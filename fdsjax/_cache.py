@@ -135,6 +135,10 @@ def _stage_key(fn, args, kwargs):
 #: Stage entries read in this process (path -> (exported, skeleton)), so a stage compiled
 #: again in the same process (a second `plan()`) reads its file once.
 _READ: dict = {}
+#: Stages compiled in this process ((path, XLA options) -> the callable `compile_stage`
+#: returned): a later `plan()` of the same shapes neither lowers the exported program again
+#: nor reads XLA's cache (~1 s of every warm `plan()` of Experiment 2 with the cache on).
+_COMPILED: dict = {}
 
 
 def _load(path):
@@ -176,6 +180,11 @@ def compile_stage(fn, *args, **kwargs):
     if got is None:  # an object without a stable repr (a function): no stable key
         return fn.lower(*args, **kwargs).compile()
     path, in_tree, static, keys, impls, flat_in = got
+    # The stage's own XLA options (fdsjax._xla.filter_jit), which an export does not carry.
+    options = getattr(fn, "xla_options", None) or None
+    memo = (path, None if options is None else tuple(sorted(options.items())))
+    if memo in _COMPILED:  # compiled before in this process (a later `plan()`)
+        return _COMPILED[memo]
 
     def unflat(xs):
         xs = [jr.wrap_key_data(x, impl=i) if k else x for x, k, i in zip(xs, keys, impls)]
@@ -211,9 +220,7 @@ def compile_stage(fn, *args, **kwargs):
             tmp.replace(path)
         except OSError:
             pass
-    # The stage's own XLA options (fdsjax._xla.filter_jit), which an export does not carry.
-    compiled = jax.jit(exported.call).lower(*flat_in).compile(
-        getattr(fn, "xla_options", None) or None)
+    compiled = jax.jit(exported.call).lower(*flat_in).compile(options)
 
     def run(*a, **kw):
         d, _ = eqx.partition((a, kw), eqx.is_array)
@@ -223,4 +230,5 @@ def compile_stage(fn, *args, **kwargs):
         return jax.tree_util.tree_map(lambda s: out[s.i] if isinstance(s, _Slot) else s,
                                       skeleton, is_leaf=lambda x: isinstance(x, _Slot))
 
+    _COMPILED[memo] = run
     return run
