@@ -203,7 +203,9 @@ def _planner(quick: bool, tiny: bool) -> dict:
 
 
 def gen_geo(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
-    """lon/lat + agl over the built-in DEM (km or m) or a synthetic UTM GeoTIFF."""
+    """lon/lat + agl over the built-in DEM (km or m) or a synthetic UTM GeoTIFF; ``band``:
+    the built-in DEM's case (the same draws as ``builtin`` at the same seed) in a drone's
+    band, 30-120 m above the ground, every point at 60 m (terrain following, `fdsjax._follow`)."""
     rng = np.random.default_rng(seed)
     files = {}
     big = variant == "large"  # 120 km square at 400 m: long routes over rough ground
@@ -225,14 +227,18 @@ def gen_geo(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
                        spacing_km=20.0 if big else 3.0)
     f = 1000.0 if variant == "metres" else 1.0
     reach, hours, rad = (400.0, 4.0, (4.0, 8.0)) if big else (120.0, 1.5, (1.5, 3.0))
+    band = variant == "band"
+    air = ({"min_clearance": 0.03, "max_agl": 0.12} if band
+           else {"min_clearance": 0.08 * f, "max_agl": 1.2 * f})
+    agl_u, agl_t = (0.06, 0.06) if band else (0.12 * f, 0.25 * f)
     scen = {
         "name": f"geo-{variant}", "unit": "m" if variant == "metres" else "km",
         "min_separation": 0.3 * f,
         "terrain": {"source": source},
-        "airspace": {"min_clearance": 0.08 * f, "max_agl": 1.2 * f},
-        "uav": [_uav({"lonlat": ras.lonlat(*c), "agl": 0.12 * f}, rng_range=reach * f,
+        "airspace": air,
+        "uav": [_uav({"lonlat": ras.lonlat(*c), "agl": agl_u}, rng_range=reach * f,
                      speed=(80 * f, 150 * f), max_time=hours) for c in starts],
-        "target": [{"lonlat": ras.lonlat(*c), "agl": 0.25 * f} for c in targets],
+        "target": [{"lonlat": ras.lonlat(*c), "agl": agl_t} for c in targets],
         "radar": [{"lonlat": ras.lonlat(*c), "agl": 0.0, "radius": float(rng.uniform(*rad)) * f}
                   for c in threats[:n_r]],
         "nofly": [{"lonlat": ras.lonlat(*c), "radius": float(rng.uniform(0.6 * rad[0], 0.7 * rad[1])) * f,
@@ -243,8 +249,9 @@ def gen_geo(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
     return Case(f"geo-{variant}", "geo", scen, files)
 
 
-def gen_swarm(n: int, seed: int, *, quick=False, tiny=False) -> Case:
-    """n UAVs from the south of the built-in DEM to n mission points in its north."""
+def gen_swarm(n: int, seed: int, *, quick=False, tiny=False, band=False) -> Case:
+    """n UAVs from the south of the built-in DEM to n mission points in its north; ``band``:
+    the same draws in a drone's band, 30-120 m above the ground, every point at 60 m."""
     rng = np.random.default_rng(seed)
     ras = Raster(DEM)
     starts = ras.pick(rng, n, (0.8, 0.97), (0.03, 0.97), by="valley", spacing_km=0.8)
@@ -264,11 +271,12 @@ def gen_swarm(n: int, seed: int, *, quick=False, tiny=False) -> Case:
                             avoid=tuple(targets[:k] + targets[k + 1:]))[0]
         targets[k] = cell
     scen = {
-        "name": f"swarm{n}", "unit": "km", "min_separation": 0.2,
+        "name": f"swarm{n}" + ("-band" if band else ""), "unit": "km", "min_separation": 0.2,
         "terrain": {"source": "builtin"},
-        "airspace": {"min_clearance": 0.1, "max_agl": 1.5},
-        "uav": [_uav({"lonlat": ras.lonlat(*c), "agl": 0.15}) for c in starts],
-        "target": [{"lonlat": ras.lonlat(*c), "agl": 0.3} for c in targets],
+        "airspace": ({"min_clearance": 0.03, "max_agl": 0.12} if band
+                     else {"min_clearance": 0.1, "max_agl": 1.5}),
+        "uav": [_uav({"lonlat": ras.lonlat(*c), "agl": 0.06 if band else 0.15}) for c in starts],
+        "target": [{"lonlat": ras.lonlat(*c), "agl": 0.06 if band else 0.3} for c in targets],
         "radar": [{"lonlat": ras.lonlat(*c), "agl": 0.0, "radius": r}
                   for c, r in zip(threats[:n_r], radii[:n_r])],
         "nofly": [{"lonlat": ras.lonlat(*c), "radius": r, "height": float(ras.z[c] / 1000 + 2.0)}
@@ -276,7 +284,7 @@ def gen_swarm(n: int, seed: int, *, quick=False, tiny=False) -> Case:
     }
     if (p := _planner(quick, tiny)):
         scen["planner"] = p
-    return Case(f"swarm{n}", "swarm", scen)
+    return Case(scen["name"], "swarm", scen)
 
 
 #: Tight cases: every one has 2 UAVs, 2 mission points, 3 radars and 4 no-fly zones (unused
@@ -522,6 +530,8 @@ def cases(seed: int, quick: bool, variants: bool = False) -> list[Case]:
     out += [gen_tight(v, seed + i) for i, v in enumerate(("corridor", "edge", "blocked", "overlap"))]
     out += [gen_single(seed + i) for i in range(3)]
     out += [gen_swarm(n, seed + n) for n in (16, 32, 64)]
+    # A drone's band (30-120 m above the ground): terrain following (fdsjax._follow).
+    out += [gen_geo("band", seed), gen_swarm(16, seed + 16, band=True)]
     return out
 
 

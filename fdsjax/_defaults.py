@@ -192,20 +192,22 @@ def _ground_heights(terrain, xy: np.ndarray) -> np.ndarray:
     return -_point_clearances(p, _grid(terrain))
 
 
-def _band_warning(s) -> list[str]:
-    """A warning when a smooth route cannot stay in the ``[airspace]`` height-above-ground
-    band along the straight lines of the distance-only assignment.
+def band_spread(s):
+    """The straight line of the distance-only assignment whose ground a smooth route follows
+    worst, when it cannot follow it inside the ``[airspace]`` height-above-ground band:
+    ``(uav, mission point, spread)``, or None (every line fits, or no finite band).
 
     For each such line the best the route's curve (a clamped cubic B-spline of the most
     control points the planner flies: ``refine_factor * key_points + 3``) could do is the
     Chebyshev fit of the ground profile (an LP): where even that leaves the ground varying
-    by more than the band around the curve, no curve of that many control points follows
-    that line inside the band.
+    by more than the band around the curve (``spread``), no curve of that many control
+    points follows that line inside the band. `_band_warning` says so; `fdsjax._follow`
+    (terrain following) runs where it holds (band mode).
     """
     air = s.airspace
     band = air.max_agl - air.min_clearance
     if not math.isfinite(band) or s.n_uavs == 0:
-        return []
+        return None
     from scipy.optimize import linprog  # only here: scipy.optimize's import costs 0.5-1 s
 
     from ._assign import linear_sum_assignment
@@ -233,17 +235,27 @@ def _band_warning(s) -> list[str]:
                       bounds=[(None, None)] * n_ctrl + [(0, None)], method="highs")
         if res.status == 0 and res.x[-1] > band and (worst is None or res.x[-1] > worst[2]):
             worst = (int(i), int(j), float(res.x[-1]))
+    return worst
+
+
+def _band_warning(s) -> list[str]:
+    """A warning when a smooth route cannot stay in the ``[airspace]`` height-above-ground
+    band along the straight lines of the distance-only assignment (`band_spread`)."""
+    worst = band_spread(s)
     if worst is None:
         return []
+    air = s.airspace
+    band = air.max_agl - air.min_clearance
+    n_ctrl = getattr(s.planner, "refine_factor", 1) * s.planner.key_points + 3
     i, j, spread = worst
     unit = s.unit
     return [(f"airspace: the band from min_clearance {air.min_clearance:g} to max_agl "
             f"{air.max_agl:g} {unit} above the ground is {band:.4g} {unit} wide, but along the "
             f"straight line from uav {i} to mission point {j} the ground varies by {spread:.4g} "
             f"{unit} around the best smooth curve of {n_ctrl} control points (the most a route "
-            "flies): a route there cannot follow the terrain inside the band and will likely be "
-            "reported INFEASIBLE (terrain_clearance, max_agl) unless it finds smoother ground; "
-            "widen the band or plan over smoother terrain")]
+            "flies): the plan follows the terrain there (band mode: each route's height "
+            "profile fitted on a finer basis, fdsjax._follow); where even that cannot keep "
+            "the band it is reported INFEASIBLE (terrain_clearance, max_agl)")]
 
 
 def domain_warnings(s) -> list[str]:

@@ -4,6 +4,9 @@
    path cost on the flown B-spline) → pair matrices d(i, j), t(i, j), feasibility; beyond 16
    mission points only each UAV's candidate pairs (``planner.pair_candidates``), the others
    infeasible.
+   In band mode (a narrow AGL band, `fdsjax._follow.band_mode`) the pairs that fail their
+   checks after the polish get their height profile fitted to the terrain on a finer basis
+   (`fdsjax._follow.follow_pairs`) before the pairs' final verdict.
 2. `solve_assignment`: permutation DE with code correction on Eq. (11) with the
    constraints of Eq. (12)–(24) and separation; the timing rule decides speeds and waits.
 3. For N ≤ 8, `exact_assignment` enumerates every permutation under the same objective,
@@ -57,6 +60,7 @@ from ._pairs import PairsProblem, PairsSolution, check_pairs, repair_pairs, solv
 from ._shard import pair_mesh, shard_pairs_problem
 from ._polish import PolishInfo, airspace_limits
 from ._refine import refine_assigned
+from ._follow import band_mode, follow_pairs
 from ._polish import polish as polish_pairs
 from ._routecheck import (
     plan_scale,
@@ -621,12 +625,41 @@ def plan(
                     f"      {nfeas} of the {n * kc} pairs searched feasible (the other "
                     f"{n * (m - kc)} of {n * m}, not candidates, never are)")
                    + f" (final route checks, {t_check:.2f} s)")
+    # Band mode (a narrow AGL band the coarse height cannot follow): the pairs that fail
+    # their checks get their height profile fitted on a finer basis (fdsjax._follow) and are
+    # judged again, so the assignment sees what the terrain following makes feasible.
+    follow = None
+    if band_mode(scenario):
+        t0 = time.perf_counter()
+        todo = ~np.asarray(pairs.feasible)
+        if pairs.searched is not None:
+            todo &= np.asarray(pairs.searched, bool)
+        fpairs, follow = follow_pairs(scenario, pairs, todo)
+        if follow is not None and follow["followed"].any():
+            pairs = check_pairs(scenario, fpairs)
+        else:
+            follow = None
+        t_f = time.perf_counter() - t0
+        took("follow", 0.0, t_f)
+        nf = int(np.asarray(pairs.feasible).sum())
+        _say(progress, f"      terrain following (band mode): {int(todo.sum())} pairs "
+                       f"re-profiled" + ("" if follow is None else
+                       f" on {follow['factor'] * scenario.planner.key_points + 3} control "
+                       f"points, {follow['n_samples']} samples, "
+                       f"{int(follow['followed'].sum())} solved")
+                       + f"; {nf} pair paths feasible ({t_f:.2f} s)")
     if kc is not None:  # candidates leaving no feasible assignment: search more pairs
 
         def search_more(q, k):
             q = q if mesh is None else shard_pairs_problem(q, mesh)
             out = compiled(q, solver, key=k, generations=gens)
-            return out if mesh is None else jax.device_put(out, mesh.devices.reshape(-1)[0])
+            out = out if mesh is None else jax.device_put(out, mesh.devices.reshape(-1)[0])
+            if follow is not None:  # onto the followed pairs' shapes, followed likewise
+                out = check_pairs(scenario, out)
+                bad = ~np.asarray(out.feasible) & np.asarray(out.searched, bool)
+                out, _ = follow_pairs(scenario, out, bad, always=True,
+                                      shapes=(follow["factor"], follow["n_samples"]))
+            return out
 
         t0 = time.perf_counter()
         pairs, rounds = repair_pairs(scenario, problem, pairs, search_more, k_pairs,
@@ -687,7 +720,10 @@ def plan(
 
     refined = None
     factor = int(getattr(p, "refine_factor", 1))
-    if do_polish and factor > 1:
+    if follow is not None:  # the routes are followed on their own finer basis
+        _say(progress, "      route refinement skipped: the routes follow the terrain "
+                       "(band mode)")
+    elif do_polish and factor > 1:
         refined, c_s, r_s = refine_assigned(scenario, problem, pairs, perm, factor=factor,
                                             compile_stage=compile_stage)
         took("refine", c_s, r_s)
@@ -764,10 +800,21 @@ def plan(
         max_z=zmax,
         perm=result.perm,
         polish=polish_info,
-        refine=None if refined is None else {
+        refine=_follow_refine(follow, perm, length) if refined is None else {
             "factor": factor, "accepted": jnp.asarray(refined["accepted"]),
             "length_before": jnp.asarray(refined["length_before"])},
     )
+
+
+def _follow_refine(follow, perm, length):
+    """`Plan.refine` of terrain-followed routes (`fdsjax._follow`): every route has
+    ``factor * K + 3`` control points; ``accepted`` the routes whose height was fitted."""
+    if follow is None:
+        return None
+    n = len(np.asarray(perm))
+    acc = follow["followed"][np.arange(n), np.asarray(perm)]
+    return {"factor": int(follow["factor"]), "accepted": jnp.asarray(acc),
+            "length_before": jnp.asarray(length), "follow": True}
 
 
 # --------------------------------------------------------------------------- plan.json
@@ -961,6 +1008,8 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
         "refinement": None if plan.refine is None else {
             "factor": int(plan.refine["factor"]),
             "control_points": int(ctrls.shape[1]),
+            # fdsjax._follow: the heights fitted to the terrain (band mode), not polished
+            "terrain_following": bool(plan.refine.get("follow", False)),
             "routes_refined": np.asarray(plan.refine["accepted"], bool).tolist(),
             "length_before": _lst(plan.refine["length_before"]),
             "length_after": _lst(lengths),

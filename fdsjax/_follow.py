@@ -1,0 +1,321 @@
+"""Terrain following in a narrow height-above-ground band (``[airspace] max_agl``).
+
+A drone's airspace is a band such as 30-120 m above the ground. The pair search flies a
+clamped cubic B-spline of ``K + 3`` control points (K = 5 key points): its height cannot
+follow 25 km of ridges and valleys inside a 90 m band, so every pair fails the band
+(``terrain_clearance`` below, ``max_agl`` above) however good its horizontal route is. A height
+profile needs roughly one control point per terrain feature.
+
+`follow_route` keeps a route's horizontal curve and fits its height profile anew:
+
+1. the route's control points are written exactly on a finer basis of
+   ``C_f = factor · K + 3`` control points (`fdsjax._refine.insertion_matrix`: knot insertion,
+   the same curve), so the horizontal curve is unchanged;
+2. the curve is sampled at ``S_f`` points evenly spaced in horizontal arc length (the flown
+   polyline follows the curve where it bends, not where the parameter is dense);
+3. each straight segment's horizontal footprint is fixed, so its terrain's highest and
+   lowest points are known exactly (`fdsjax._routecheck._minima` of the segment at z = 0:
+   the bilinear terrain's exact extremes along it); z is linear along a segment, so both its
+   ends inside ``[highest + min_clearance, lowest + max_agl]`` (with a margin) keep the whole
+   segment inside the band: sound between samples;
+4. the samples' heights are linear in the control points' z: one LP (scipy's HiGHS) finds
+   the z of the ``C_f`` control points minimising the control polygon's total climb and
+   descent, inside the band at every sample, under the ceiling, the endpoints fixed, and
+   with the turn rule kept at every vertex of the polygon: the heading change between two
+   legs is at most the horizontal heading change plus the change of climb angle (a
+   spherical triangle inequality), and the climb angle changes by at most the change of
+   slope (``atan`` is 1-Lipschitz), so ``|s_j - s_{j-1}| <= max_turn - Δφ_j`` (slopes
+   ``s_j = Δz_j / h_j``, linear in z) keeps every vertex within ``max_turn_deg``.
+
+The result is then judged by the plan's own exact checks (`fdsjax._pairs.check_pairs`); a
+route whose LP has no solution (a ridge the band cannot clear on this horizontal curve, a
+slope the turn rule forbids) keeps its unfollowed route and the checks report what it
+violates.
+
+`follow_pairs` does it for the pairs of a plan that fail their checks, in band mode only
+(`band_mode`: the band is narrower than the ground's spread around the best smooth curve
+along the straight lines of the distance-only assignment, the rule of
+`fdsjax._defaults._band_warning`), so a pair is not thrown away by the assignment because
+the coarse z cannot follow the ground. Every pair then has the same finer shapes (the others
+exactly their own polyline, resampled by inserting points on its segments, and their own
+curve's knot-inserted control points), so `plan()` carries on with one array per field.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["FOLLOW_CONTROL_SPACING", "FOLLOW_SAMPLE_SPACING", "band_mode", "follow_pairs",
+           "follow_route", "follow_shapes"]
+
+#: Horizontal spacing of the followed route's samples, in terrain grid cells (the smaller
+#: of dx, dy): the band is kept between samples at the cost of the ground's rise over one
+#: segment, so about one sample per half cell.
+FOLLOW_SAMPLE_SPACING = 0.5
+#: Horizontal spacing of the finer basis' control points, in samples.
+FOLLOW_CONTROL_SPACING = 3
+#: Most samples a followed route gets (shapes stay bounded on very long routes).
+MAX_SAMPLES = 4000
+#: The band's margin on each side, as a fraction of its width (float32 storage of the
+#: trajectory, the end segments).
+MARGIN = 0.02
+#: The turn rule's margin (degrees) in the LP; the exact check judges the result.
+TURN_MARGIN_DEG = 0.25
+
+
+def band_mode(scenario) -> bool:
+    """Whether the scenario's AGL band is too narrow for the coarse route's height: the rule
+    of `fdsjax._defaults._band_warning` (`band_spread` finds a straight line of the
+    distance-only assignment whose ground spreads wider than the band around the best curve
+    of ``refine_factor · K + 3`` control points)."""
+    from ._defaults import band_spread
+
+    air = scenario.airspace
+    if not math.isfinite(air.max_agl):
+        return False
+    z = np.asarray(scenario.terrain.z, np.float64)
+    if air.max_agl - air.min_clearance >= float(z.max() - z.min()):
+        return False  # no line's ground can spread wider than the whole terrain's relief
+    return band_spread(scenario) is not None
+
+
+def _grid(terrain):
+    from ._routecheck import _grid as g
+
+    return g(terrain)
+
+
+def _terrain_range(xy, grid):
+    """Exact highest and lowest bilinear terrain height along each horizontal segment of the
+    polyline ``xy`` [S, 2]: ``(hmax, hmin)`` [S-1] (the lowest clearance of the segment at
+    z = 0 is ``-hmax``; of the same on the terrain mirrored, ``hmin``)."""
+    from ._routecheck import _minima
+
+    z, *rest = grid
+    p = np.concatenate([xy, np.zeros((len(xy), 1))], axis=1)
+    a, b = p[:-1], p[1:]
+    hmax = -_minima(a, b, z, *rest)
+    hmin = _minima(a, b, -z, *rest)
+    return hmax, hmin
+
+
+def _arc_params(ctrl_xy, n_samples: int, dense: int | None = None):
+    """Parameters ``u`` [n_samples] of the clamped cubic B-spline of ``ctrl_xy`` [C, 2] at
+    evenly spaced horizontal arc length (interpolated on a dense parameter grid)."""
+    from ._spline import _basis, _clamped_knots
+
+    c = len(ctrl_xy)
+    dense = dense or 16 * n_samples
+    u = np.linspace(0.0, 1.0, dense)
+    B = _basis(_clamped_knots(c), u, 3, 0)
+    B[-1] = 0.0
+    B[-1, -1] = 1.0
+    xy = B @ ctrl_xy
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    if s[-1] <= 0:
+        return np.linspace(0.0, 1.0, n_samples)
+    target = np.linspace(0.0, s[-1], n_samples)
+    out = np.interp(target, s, u)
+    out[0], out[-1] = 0.0, 1.0
+    return out
+
+
+def _basis_at(n_control: int, u):
+    from ._spline import _basis, _clamped_knots
+
+    B = _basis(_clamped_knots(n_control), np.asarray(u, np.float64), 3, 0)
+    B[0] = 0.0
+    B[0, 0] = 1.0
+    B[-1] = 0.0
+    B[-1, -1] = 1.0
+    return B
+
+
+def follow_shapes(scenario, lengths_xy, n_key: int) -> tuple[int, int]:
+    """``(factor, n_samples)`` for routes of horizontal lengths ``lengths_xy``: samples every
+    `FOLLOW_SAMPLE_SPACING` grid cells along the longest, a control point every
+    `FOLLOW_CONTROL_SPACING` samples (``factor · n_key + 3`` control points)."""
+    t = scenario.terrain
+    ds = FOLLOW_SAMPLE_SPACING * min(abs(float(t.dx)), abs(float(t.dy)))
+    longest = float(np.max(lengths_xy, initial=0.0))
+    n_samples = int(min(MAX_SAMPLES, max(64, math.ceil(longest / ds) + 1)))
+    factor = max(1, math.ceil((n_samples / FOLLOW_CONTROL_SPACING) / n_key))
+    return factor, n_samples
+
+
+def follow_route(ctrl, scenario, factor: int, n_samples: int, grid=None) -> dict:
+    """Fit the height profile of one route (control points ``ctrl`` [K+3, 3]) inside the
+    band on ``factor · K + 3`` control points, its horizontal curve kept (module docstring).
+
+    Returns ``{"ok": bool (the LP solved), "control_points": [C_f, 3],
+    "trajectory": [n_samples, 3], "status": str}`` (float64).
+    """
+    from scipy import sparse
+    from scipy.optimize import linprog
+
+    from ._refine import insertion_matrix
+
+    ctrl = np.asarray(ctrl, np.float64)
+    c0 = len(ctrl)
+    cf = (c0 - 3) * factor + 3
+    P = insertion_matrix(c0, cf) @ ctrl
+    P[0], P[-1] = ctrl[0], ctrl[-1]
+    grid = _grid(scenario.terrain) if grid is None else grid
+    air = scenario.airspace
+    p = scenario.planner
+    u = _arc_params(ctrl[:, :2], n_samples)  # the same curve as P's, on C0 points: cheap
+    B = _basis_at(cf, u)                                    # [S, C_f]
+    xy = B @ P[:, :2]
+    hmax, hmin = _terrain_range(xy, grid)
+    band = air.max_agl - air.min_clearance
+    m = MARGIN * band
+    lo_seg, hi_seg = hmax + air.min_clearance + m, hmin + air.max_agl - m
+    S = n_samples
+    lo = np.full(S, -np.inf)
+    hi = np.full(S, np.inf)
+    lo[:-1] = np.maximum(lo[:-1], lo_seg)
+    lo[1:] = np.maximum(lo[1:], lo_seg)
+    hi[:-1] = np.minimum(hi[:-1], hi_seg)
+    hi[1:] = np.minimum(hi[1:], hi_seg)
+    ceiling = min(p.ceiling, air.ceiling)
+    if math.isfinite(ceiling):
+        hi = np.minimum(hi, ceiling - m)
+    inner = np.arange(1, S - 1)  # the endpoints are fixed (their own exemption covers them)
+    # Variables: z [C_f], t [C_f - 1] with t_j >= |z_{j+1} - z_j|; minimise sum t.
+    nz, nt = cf, cf - 1
+    D = sparse.diags([-np.ones(nt), np.ones(nt)], [0, 1], shape=(nt, nz), format="csr")
+    I_t = sparse.identity(nt, format="csr")
+    Bi = sparse.csr_matrix(B[inner])
+    Z_t = sparse.csr_matrix((len(inner), nt))
+    rows = [sparse.hstack([D, -I_t]), sparse.hstack([-D, -I_t]),
+            sparse.hstack([-Bi, Z_t]), sparse.hstack([Bi, Z_t])]
+    rhs = [np.zeros(nt), np.zeros(nt), -lo[inner], hi[inner]]
+    # The turn rule: |s_j - s_{j-1}| <= max_turn - horizontal heading change at vertex j.
+    leg = np.diff(P[:, :2], axis=0)
+    h = np.hypot(leg[:, 0], leg[:, 1])
+    good = h > 1e-9 * (1.0 + float(np.max(h, initial=0.0)))
+    if cf > 2:
+        a, b = leg[:-1], leg[1:]
+        dphi = np.arctan2(np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]),
+                          np.sum(a * b, axis=1))
+        budget = np.radians(p.max_turn_deg - TURN_MARGIN_DEG) - dphi
+        budget = np.maximum(budget, 0.0)
+        ok_v = good[:-1] & good[1:]
+        inv = np.where(good, 1.0 / np.where(good, h, 1.0), 0.0)
+        # slope of leg j: (z_{j+1} - z_j) / h_j; vertex v between legs v and v+1.
+        S_mat = sparse.diags(inv) @ D  # [nt, nz]
+        dS = (S_mat[1:] - S_mat[:-1])[np.nonzero(ok_v)[0]]
+        Zv = sparse.csr_matrix((dS.shape[0], nt))
+        rows += [sparse.hstack([dS, Zv]), sparse.hstack([-dS, Zv])]
+        rhs += [budget[ok_v], budget[ok_v]]
+    A_ub = sparse.vstack(rows, format="csr")
+    b_ub = np.concatenate(rhs)
+    A_eq = sparse.csr_matrix(([1.0, 1.0], ([0, 1], [0, cf - 1])), shape=(2, nz + nt))
+    obj = np.concatenate([np.zeros(nz), np.ones(nt)])
+    res = linprog(obj, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=[ctrl[0, 2], ctrl[-1, 2]],
+                  bounds=[(None, None)] * nz + [(0, None)] * nt, method="highs")
+    if res.status != 0 or res.x is None:
+        worst = int(np.argmax(lo[inner] - hi[inner]))
+        gap = float(lo[inner][worst] - hi[inner][worst])
+        why = (f"the band closes at sample {worst + 1} ({gap:.4g} too narrow)" if gap > 0
+               else "no height profile keeps the band under the turn rule")
+        return {"ok": False, "control_points": P, "trajectory": B @ P, "status": why}
+    Pz = P.copy()
+    Pz[:, 2] = res.x[:nz]
+    Pz[0, 2], Pz[-1, 2] = ctrl[0, 2], ctrl[-1, 2]
+    return {"ok": True, "control_points": Pz, "trajectory": B @ Pz, "status": "ok"}
+
+
+def _subdivide(traj, n_samples: int) -> np.ndarray:
+    """The polyline ``traj`` [S, 3] as ``n_samples`` points on it: its own samples, and
+    points inserted along its segments at evenly spaced arc length (the same geometry)."""
+    traj = np.asarray(traj, np.float64)
+    s = len(traj)
+    if n_samples <= s:
+        return traj
+    seg = np.linalg.norm(np.diff(traj, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    extra = np.linspace(0.0, arc[-1], n_samples - s + 2)[1:-1]
+    at = np.sort(np.concatenate([arc, extra]), kind="stable")
+    # Position along the polyline at arc length `at` (segment-wise linear).
+    k = np.clip(np.searchsorted(arc, at, side="right") - 1, 0, s - 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(seg[k] > 0, (at - arc[k]) / np.where(seg[k] > 0, seg[k], 1.0), 0.0)
+    out = traj[k] + np.clip(f, 0.0, 1.0)[:, None] * (traj[k + 1] - traj[k])
+    # The polyline's own samples exactly (the inserted ones lie on its segments).
+    own = np.searchsorted(at, arc, side="left")
+    own = np.minimum(own, n_samples - 1)
+    out[own] = traj
+    out[0], out[-1] = traj[0], traj[-1]
+    return out
+
+
+def follow_pairs(scenario, pairs, which, *, shapes=None, always: bool = False
+                 ) -> tuple[object, dict | None]:
+    """`follow_route` on the pairs ``which`` ([N, M] bool: the pairs that fail their checks,
+    searched); returns ``(pairs, info)``. Where no LP solves, ``(pairs, None)``: the pairs
+    unchanged. Else every pair has ``factor · K + 3`` control points and ``n_samples``
+    samples: a followed pair its fitted route (length its polyline's, time at top speed),
+    every other its own polyline resampled (`_subdivide`) and its own curve's knot-inserted
+    control points (the verdict is `check_pairs`' again). ``info``: ``factor``,
+    ``n_samples``, ``followed`` [N, M] (the LP solved), ``status`` {(i, j): str}.
+    ``shapes``: ``(factor, n_samples)`` to use (pairs searched later, e.g. the candidate
+    repair's, onto the shapes of the first); ``always``: those shapes even where nothing
+    was followed.
+    """
+    from ._refine import insertion_matrix
+
+    which = np.asarray(which, bool)
+    if not which.any() and not always:
+        return pairs, None
+    ctrl = np.asarray(pairs.control_points, np.float64)
+    traj = np.asarray(pairs.trajectory, np.float64)
+    n, m, c0, _ = ctrl.shape
+    n_key = c0 - 3
+    lxy = np.sum(np.hypot(*np.moveaxis(np.diff(traj[..., :2], axis=-2), -1, 0)), axis=-1)
+    factor, n_samples = (follow_shapes(scenario, lxy[which], n_key) if shapes is None
+                         else shapes)
+    grid = _grid(scenario.terrain)
+    got = {}
+    status = {}
+    for i, j in zip(*np.nonzero(which)):
+        r = follow_route(ctrl[i, j], scenario, factor, n_samples, grid)
+        status[(int(i), int(j))] = r["status"]
+        if r["ok"]:
+            got[(int(i), int(j))] = r
+    if not got and not always:
+        return pairs, {"factor": factor, "n_samples": n_samples,
+                       "followed": np.zeros((n, m), bool), "status": status}
+    cf = n_key * factor + 3
+    Q = insertion_matrix(c0, cf)
+    new_ctrl = np.einsum("fc,nmcd->nmfd", Q, ctrl)
+    new_ctrl[:, :, 0], new_ctrl[:, :, -1] = ctrl[:, :, 0], ctrl[:, :, -1]
+    new_traj = np.empty((n, m, n_samples, 3))
+    length = np.array(pairs.length, np.float64)
+    time_h = np.array(pairs.time_h, np.float64)
+    vmax = np.array([u.speed[1] for u in scenario.uavs], np.float64)
+    followed = np.zeros((n, m), bool)
+    for i in range(n):
+        for j in range(m):
+            r = got.get((i, j))
+            if r is None:
+                new_traj[i, j] = _subdivide(traj[i, j], n_samples)
+            else:
+                new_traj[i, j] = r["trajectory"]
+                new_ctrl[i, j] = r["control_points"]
+                followed[i, j] = True
+                length[i, j] = float(np.sum(np.linalg.norm(np.diff(r["trajectory"], axis=0),
+                                                           axis=1)))
+                time_h[i, j] = length[i, j] / vmax[i]
+    dt = np.asarray(pairs.trajectory).dtype
+    put = lambda x, d=dt: jax.device_put(np.asarray(x).astype(d))
+    out = eqx.tree_at(lambda s: (s.control_points, s.trajectory, s.length, s.time_h), pairs,
+                      (put(new_ctrl), put(new_traj), put(length, np.asarray(pairs.length).dtype),
+                       put(time_h, np.asarray(pairs.time_h).dtype)))
+    return out, {"factor": factor, "n_samples": n_samples, "followed": followed,
+                 "status": status}

@@ -1,0 +1,157 @@
+"""Terrain following in a narrow AGL band (`fdsjax._follow`), against independent references:
+the fitted route's polyline densely sampled on a float64 numpy bilinear terrain of the raster's
+own grid, its curve against scipy's B-spline, its turns by a numpy formula. Host only (no
+JAX compile): a fraction of a CPU second per test."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.interpolate import BSpline
+
+from fdsjax import Scenario
+from fdsjax._follow import _subdivide, band_mode, follow_route
+
+CELL = 50.0  # m
+N = 240  # 12 km square
+
+
+def _tif(path, z):
+    import rasterio
+    from rasterio.transform import Affine
+
+    with rasterio.open(path, "w", driver="GTiff", width=N, height=N, count=1, dtype="float32",
+                       transform=Affine(CELL, 0.0, 0.0, 0.0, -CELL, N * CELL)) as f:
+        f.write(z.astype(np.float32), 1)
+    return path
+
+
+def _ridges(x, y):
+    """Ground in m: ridges across x (60 m, every 900 m) on a slope along y."""
+    return 500.0 + 60.0 * np.sin(2 * np.pi * x / 900.0) + 0.02 * y
+
+
+def _scenario(tmp_path, ground, *, band=(0.03, 0.12), max_turn=60.0):
+    xc = (np.arange(N) + 0.5) * CELL
+    yc = (N * CELL - (np.arange(N) + 0.5) * CELL)  # row 0 is the north edge
+    z = ground(xc[None, :], yc[:, None])
+    tif = _tif(tmp_path / "ground.tif", z)
+    d = {
+        "unit": "km",
+        "terrain": {"source": str(tif)},
+        "airspace": {"min_clearance": band[0], "max_agl": band[1]},
+        "uav": [{"xy": [1.0, 3.0], "agl": 0.06, "max_range": 100, "speed": [20, 40],
+                 "max_time": 5, "payload": 1}],
+        "target": [{"xy": [11.0, 8.0], "agl": 0.06}],
+        # refine_factor 1: band mode judged on the coarse route's 8 control points
+        "planner": {"key_points": 5, "max_turn_deg": max_turn, "refine_factor": 1},
+    }
+    return Scenario.from_dict(d)
+
+
+def _bilinear(scenario, xy):
+    """Independent bilinear interpolation (float64) of the terrain grid at ``xy`` [n, 2] in
+    the scenario's frame: pixel centres are nodes, clamped outside."""
+    t = scenario.terrain
+    z = np.asarray(t.z, np.float64)
+    fx = np.clip((xy[:, 0] - float(t.x0)) / float(t.dx), 0, z.shape[1] - 1)
+    fy = np.clip((xy[:, 1] - float(t.y0)) / float(t.dy), 0, z.shape[0] - 1)
+    j = np.minimum(np.floor(fx).astype(int), z.shape[1] - 2)
+    i = np.minimum(np.floor(fy).astype(int), z.shape[0] - 2)
+    u, v = fx - j, fy - i
+    return ((1 - u) * (1 - v) * z[i, j] + u * (1 - v) * z[i, j + 1]
+            + (1 - u) * v * z[i + 1, j] + u * v * z[i + 1, j + 1])
+
+
+def _dense(traj, per=40):
+    a, b = traj[:-1], traj[1:]
+    t = np.linspace(0, 1, per)[None, :, None]
+    return (a[:, None] + t * (b - a)[:, None]).reshape(-1, 3)
+
+
+def _turns_deg(ctrl):
+    legs = np.diff(ctrl, axis=0)
+    out = []
+    for u, w in zip(legs[:-1], legs[1:]):
+        c = np.clip(u @ w / (np.linalg.norm(u) * np.linalg.norm(w)), -1, 1)
+        out.append(np.degrees(np.arccos(c)))
+    return np.array(out)
+
+
+def _curve(ctrl, u):
+    c = len(ctrl)
+    knots = np.concatenate([np.zeros(4), np.arange(1, c - 3) / (c - 3), np.ones(4)])
+    return BSpline(knots, ctrl, 3)(u)
+
+
+def _coarse(scenario):
+    """A bent horizontal route at a constant height of 60 m above the start (K = 5)."""
+    s = scenario
+    u0, t0 = np.asarray(s.uavs[0].start), np.asarray(s.targets[0].position)
+    mid = lambda f, dy: [u0[0] + f * (t0[0] - u0[0]), u0[1] + f * (t0[1] - u0[1]) + dy]
+    xy = np.array([u0[:2], mid(0.1, 0.0), mid(0.25, 1.0), mid(0.45, 1.5), mid(0.6, 1.0),
+                   mid(0.75, 0.5), mid(0.9, 0.0), t0[:2]])
+    z = np.full(len(xy), u0[2])
+    z[-1] = t0[2]
+    return np.column_stack([xy, z])
+
+
+def test_a_followed_route_keeps_the_band_between_samples_and_its_curve(tmp_path):
+    s = _scenario(tmp_path, _ridges)
+    assert band_mode(s)
+    ctrl = _coarse(s)
+    air = s.airspace
+    # The coarse route at constant height leaves the band (reference: the dense polyline).
+    u = np.linspace(0, 1, 2000)
+    flat = _curve(ctrl, u)
+    agl0 = flat[:, 2] - _bilinear(s, flat[:, :2])
+    assert agl0.min() < air.min_clearance or agl0.max() > air.max_agl
+    r = follow_route(ctrl, s, factor=30, n_samples=600)
+    assert r["ok"], r["status"]
+    traj, fine = r["trajectory"], r["control_points"]
+    assert fine.shape == (5 * 30 + 3, 3) and traj.shape == (600, 3)
+    np.testing.assert_array_equal(traj[0], ctrl[0])
+    np.testing.assert_array_equal(traj[-1], ctrl[-1])
+    # Between samples (dense on every straight segment): inside the band, end segments
+    # exempt down/up to their endpoint's own height above ground.
+    p = _dense(traj[1:-1])
+    agl = p[:, 2] - _bilinear(s, p[:, :2])
+    assert agl.min() >= air.min_clearance - 1e-9
+    assert agl.max() <= air.max_agl + 1e-9
+    # The horizontal curve is the coarse route's (scipy's B-spline of both polygons).
+    np.testing.assert_allclose(_curve(fine, u)[:, :2], flat[:, :2], atol=1e-9)
+    # The samples lie on the fitted curve, evenly spaced in horizontal arc length.
+    dense = _curve(fine, np.linspace(0, 1, 40000))
+    gap = np.min(np.linalg.norm(traj[:, None, :] - dense[None, ::8, :], axis=-1), axis=1)
+    assert gap.max() < 5e-3
+    step = np.hypot(*np.diff(traj[:, :2], axis=0).T)
+    assert step.max() < 1.2 * step.mean()
+    # The turn rule at every vertex of the fitted control polygon.
+    assert _turns_deg(fine).max() <= s.planner.max_turn_deg
+
+
+def test_a_cliff_the_turn_rule_cannot_climb_is_no_fit(tmp_path):
+    # A 400 m cliff at x = 6 km across the whole map: with a 3 degree turn limit the
+    # route cannot climb it inside a 90 m band (the slope must change by ~ 1 within a
+    # few hundred metres), so the LP has no solution.
+    cliff = lambda x, y: 500.0 + 400.0 / (1.0 + np.exp(-(x - 6000.0) / 20.0)) + 0 * y
+    s = _scenario(tmp_path, cliff, max_turn=3.0)
+    r = follow_route(_coarse(s), s, factor=30, n_samples=600)
+    assert not r["ok"] and r["status"]
+
+
+def test_a_wide_band_is_not_band_mode(tmp_path):
+    assert not band_mode(_scenario(tmp_path, _ridges, band=(0.03, 1.0)))
+
+
+def test_subdivided_polyline_is_the_same_geometry():
+    rng = np.random.default_rng(0)
+    traj = np.cumsum(rng.normal(size=(12, 3)), axis=0)
+    out = _subdivide(traj, 50)
+    assert out.shape == (50, 3)
+    # Every original sample, in order; every inserted point on its segment (brute force).
+    idx = [int(np.argmin(np.linalg.norm(out - q, axis=1))) for q in traj]
+    assert idx == sorted(idx) and len(set(idx)) == len(idx)
+    np.testing.assert_array_equal(out[idx], traj)
+    length = lambda p: np.linalg.norm(np.diff(p, axis=0), axis=1).sum()
+    assert length(out) == pytest.approx(length(traj), rel=1e-12)
