@@ -104,18 +104,36 @@ def _terrain_range(xy, grid):
     return hmax, hmin
 
 
+def _design(n_control: int, u):
+    """Sparse ``[len(u), n_control]`` clamped cubic B-spline basis at parameters ``u`` (the
+    knots of `fdsjax._spline.bspline_matrix`; scipy's design matrix), a row at ``u = 0``
+    or ``1`` exactly the end control point."""
+    from scipy import sparse
+    from scipy.interpolate import BSpline
+
+    from ._spline import _clamped_knots
+
+    u = np.clip(np.asarray(u, np.float64), 0.0, 1.0)
+    B = sparse.csr_matrix(BSpline.design_matrix(u, _clamped_knots(n_control), 3))
+    ends = np.nonzero((u == 0.0) | (u == 1.0))[0]
+    want = np.where(u[ends] == 0.0, 0, n_control - 1)
+    exact = lambda r, w: np.array_equal(B[[r]].toarray()[0], np.eye(n_control)[w])
+    if not all(exact(r, w) for r, w in zip(ends, want)):
+        B = B.tolil()  # (scipy's rows there are already exact: kept as a guarantee)
+        for r, w in zip(ends, want):
+            B[r, :] = 0.0
+            B[r, w] = 1.0
+        B = sparse.csr_matrix(B)
+    return B
+
+
 def _arc_params(ctrl_xy, n_samples: int, dense: int | None = None):
     """Parameters ``u`` [n_samples] of the clamped cubic B-spline of ``ctrl_xy`` [C, 2] at
     evenly spaced horizontal arc length (interpolated on a dense parameter grid)."""
-    from ._spline import _basis, _clamped_knots
-
     c = len(ctrl_xy)
     dense = dense or 16 * n_samples
     u = np.linspace(0.0, 1.0, dense)
-    B = _basis(_clamped_knots(c), u, 3, 0)
-    B[-1] = 0.0
-    B[-1, -1] = 1.0
-    xy = B @ ctrl_xy
+    xy = _design(c, u) @ ctrl_xy
     s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
     if s[-1] <= 0:
         return np.linspace(0.0, 1.0, n_samples)
@@ -123,17 +141,6 @@ def _arc_params(ctrl_xy, n_samples: int, dense: int | None = None):
     out = np.interp(target, s, u)
     out[0], out[-1] = 0.0, 1.0
     return out
-
-
-def _basis_at(n_control: int, u):
-    from ._spline import _basis, _clamped_knots
-
-    B = _basis(_clamped_knots(n_control), np.asarray(u, np.float64), 3, 0)
-    B[0] = 0.0
-    B[0, 0] = 1.0
-    B[-1] = 0.0
-    B[-1, -1] = 1.0
-    return B
 
 
 def follow_shapes(scenario, lengths_xy, n_key: int) -> tuple[int, int]:
@@ -156,7 +163,7 @@ def follow_route(ctrl, scenario, factor: int, n_samples: int, grid=None) -> dict
     "trajectory": [n_samples, 3], "status": str}`` (float64).
     """
     from scipy import sparse
-    from scipy.optimize import linprog
+    from scipy.optimize import Bounds, LinearConstraint, milp
 
     from ._refine import insertion_matrix
 
@@ -169,7 +176,7 @@ def follow_route(ctrl, scenario, factor: int, n_samples: int, grid=None) -> dict
     air = scenario.airspace
     p = scenario.planner
     u = _arc_params(ctrl[:, :2], n_samples)  # the same curve as P's, on C0 points: cheap
-    B = _basis_at(cf, u)                                    # [S, C_f]
+    B = _design(cf, u)                                      # [S, C_f], sparse
     xy = B @ P[:, :2]
     hmax, hmin = _terrain_range(xy, grid)
     band = air.max_agl - air.min_clearance
@@ -186,15 +193,16 @@ def follow_route(ctrl, scenario, factor: int, n_samples: int, grid=None) -> dict
     if math.isfinite(ceiling):
         hi = np.minimum(hi, ceiling - m)
     inner = np.arange(1, S - 1)  # the endpoints are fixed (their own exemption covers them)
-    # Variables: z [C_f], t [C_f - 1] with t_j >= |z_{j+1} - z_j|; minimise sum t.
+    # Variables: z [C_f], t [C_f - 1] with t_j >= |z_{j+1} - z_j|; minimise sum t. Rows are
+    # two-sided (scipy's milp with no integer variable: HiGHS' LP).
     nz, nt = cf, cf - 1
     D = sparse.diags([-np.ones(nt), np.ones(nt)], [0, 1], shape=(nt, nz), format="csr")
     I_t = sparse.identity(nt, format="csr")
-    Bi = sparse.csr_matrix(B[inner])
-    Z_t = sparse.csr_matrix((len(inner), nt))
-    rows = [sparse.hstack([D, -I_t]), sparse.hstack([-D, -I_t]),
-            sparse.hstack([-Bi, Z_t]), sparse.hstack([Bi, Z_t])]
-    rhs = [np.zeros(nt), np.zeros(nt), -lo[inner], hi[inner]]
+    Bi = B[inner]
+    rows = [sparse.hstack([D, -I_t]), sparse.hstack([D, I_t]),
+            sparse.hstack([Bi, sparse.csr_matrix((len(inner), nt))])]
+    lbs = [np.full(nt, -np.inf), np.zeros(nt), lo[inner]]
+    ubs = [np.zeros(nt), np.full(nt, np.inf), hi[inner]]
     # The turn rule: |s_j - s_{j-1}| <= max_turn - horizontal heading change at vertex j.
     leg = np.diff(P[:, :2], axis=0)
     h = np.hypot(leg[:, 0], leg[:, 1])
@@ -203,22 +211,24 @@ def follow_route(ctrl, scenario, factor: int, n_samples: int, grid=None) -> dict
         a, b = leg[:-1], leg[1:]
         dphi = np.arctan2(np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]),
                           np.sum(a * b, axis=1))
-        budget = np.radians(p.max_turn_deg - TURN_MARGIN_DEG) - dphi
-        budget = np.maximum(budget, 0.0)
+        budget = np.maximum(np.radians(p.max_turn_deg - TURN_MARGIN_DEG) - dphi, 0.0)
         ok_v = good[:-1] & good[1:]
         inv = np.where(good, 1.0 / np.where(good, h, 1.0), 0.0)
         # slope of leg j: (z_{j+1} - z_j) / h_j; vertex v between legs v and v+1.
         S_mat = sparse.diags(inv) @ D  # [nt, nz]
         dS = (S_mat[1:] - S_mat[:-1])[np.nonzero(ok_v)[0]]
-        Zv = sparse.csr_matrix((dS.shape[0], nt))
-        rows += [sparse.hstack([dS, Zv]), sparse.hstack([-dS, Zv])]
-        rhs += [budget[ok_v], budget[ok_v]]
-    A_ub = sparse.vstack(rows, format="csr")
-    b_ub = np.concatenate(rhs)
-    A_eq = sparse.csr_matrix(([1.0, 1.0], ([0, 1], [0, cf - 1])), shape=(2, nz + nt))
+        rows.append(sparse.hstack([dS, sparse.csr_matrix((dS.shape[0], nt))]))
+        lbs.append(-budget[ok_v])
+        ubs.append(budget[ok_v])
+    # The endpoints fixed.
+    rows.append(sparse.csr_matrix(([1.0, 1.0], ([0, 1], [0, cf - 1])), shape=(2, nz + nt)))
+    ends = np.array([ctrl[0, 2], ctrl[-1, 2]])
+    lbs.append(ends)
+    ubs.append(ends)
+    A = sparse.vstack(rows, format="csr")
     obj = np.concatenate([np.zeros(nz), np.ones(nt)])
-    res = linprog(obj, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=[ctrl[0, 2], ctrl[-1, 2]],
-                  bounds=[(None, None)] * nz + [(0, None)] * nt, method="highs")
+    res = milp(obj, constraints=LinearConstraint(A, np.concatenate(lbs), np.concatenate(ubs)),
+               bounds=Bounds(np.concatenate([np.full(nz, -np.inf), np.zeros(nt)]), np.inf))
     if res.status != 0 or res.x is None:
         worst = int(np.argmax(lo[inner] - hi[inner]))
         gap = float(lo[inner][worst] - hi[inner][worst])
