@@ -1008,11 +1008,11 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
         "refinement": None if plan.refine is None else {
             "factor": int(plan.refine["factor"]),
             "control_points": int(ctrls.shape[1]),
-            # fdsjax._follow: the heights fitted to the terrain (band mode), not polished
-            "terrain_following": bool(plan.refine.get("follow", False)),
             "routes_refined": np.asarray(plan.refine["accepted"], bool).tolist(),
             "length_before": _lst(plan.refine["length_before"]),
             "length_after": _lst(lengths),
+            # fdsjax._follow (band mode): the routes' heights fitted to the terrain
+            **({"terrain_following": True} if plan.refine.get("follow") else {}),
         },
         "timing": dict(timing or {"compile_s": 0.0, "run_s": 0.0}),
         "versions": {"fdsjax": __version__, "jax": jax.__version__},

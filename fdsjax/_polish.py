@@ -19,7 +19,9 @@ route constraint?*
   segment may pass beside or above); terrain ``(c_req + mD − clearance)₊`` at each sample,
   ``c_req = min(min_clearance, the DE route's own clearance there)`` so that a ground
   take-off is not penalised; the AGL band's top ``(clearance − max_agl + mD)₊`` when the
-  scenario has one; the ceiling ``(z − ceiling + mD)₊``; the turn limit on the control
+  scenario has one, at each sample and (``agl_bound``, `plan`'s setting then) on every
+  straight segment but the end ones by a sound bound from the terrain's range tables
+  (`_agl_segments`: the gate judges the band between samples exactly); the ceiling ``(z − ceiling + mD)₊``; the turn limit on the control
   polygon ``(cos α − cos α_lim + m)₊`` (the soft turn limit);
 * continuation: ``mu`` grows geometrically from ``mu0`` to ``mu1`` over `stages` restarts,
   so the penalties tighten toward the exact constraints and the route settles within the
@@ -144,12 +146,34 @@ _H0 = 1e-2
 _OFFSETS = (0.0, 0.25, -0.25, 0.5, -0.5, 0.1, -0.1)
 
 
-def _objective(kp, dom, basis, terrain, threats, c_req, cos_lim, max_agl, margin, mu):
-    """The polish's smooth cost of key points kp, in length units: D · J (module docstring)."""
-    ctrl, _, length, _, vs = _measures(kp, dom, basis, terrain, threats, c_req, max_agl, margin)
+def _agl_segments(traj, bound, max_agl, margin, D):
+    """The AGL band's top between samples: for each straight segment of ``traj`` but the
+    first and the last (their top is the endpoint's own height where that is higher), the
+    violation ``(max(z_a, z_b) − min ground over the segment's box − max_agl + m·D)₊ / D``:
+    a sound bound of its highest height above ground (z is linear along the segment; the
+    ground's minimum over its horizontal box from `fdsjax._bound.TerrainBound`'s range
+    tables, one lookup), as the search bounds the clearance (`fdsjax._path_cost`)."""
+    a, b = traj[1:-2], traj[2:-1]
+    lo = bound.min_over(jnp.minimum(a[:, 0], b[:, 0]), jnp.maximum(a[:, 0], b[:, 0]),
+                        jnp.minimum(a[:, 1], b[:, 1]), jnp.maximum(a[:, 1], b[:, 1]))
+    high = jnp.maximum(a[:, 2], b[:, 2]) - lo
+    return jnp.maximum(high - max_agl + margin * D, 0.0) / D
+
+
+def _objective(kp, dom, basis, terrain, threats, c_req, cos_lim, max_agl, margin, mu,
+               bound=None):
+    """The polish's smooth cost of key points kp, in length units: D · J (module docstring).
+    ``bound`` (a `TerrainBound`, or None): the AGL band's top also between samples
+    (`_agl_segments`)."""
+    ctrl, traj, length, _, vs = _measures(kp, dom, basis, terrain, threats, c_req, max_agl,
+                                          margin)
     turn = jnp.maximum(turn_cosines(ctrl) - cos_lim + margin, 0.0)
     D = jnp.linalg.norm(dom.target - dom.start) + 1e-6
-    return length + D * mu * (_penalty(vs) + jnp.sum(turn * turn))
+    pen = _penalty(vs) + jnp.sum(turn * turn)
+    if bound is not None:
+        v = _agl_segments(traj, bound, max_agl, margin, D)
+        pen = pen + jnp.sum(v * v)
+    return length + D * mu * pen
 
 
 def _side_starts(k0, dom, threats, sides: int):
@@ -211,22 +235,27 @@ def _c_req(kp0, dom, basis, terrain, threats):
 
 def airspace_limits(scenario) -> dict:
     """``max_agl`` and ``ceiling`` of the scenario's ``[airspace]`` (inf where unset), as the
-    float32 keyword arguments `polish` and `fdsjax._refine.refine_routes` take."""
+    float32 keyword arguments `polish` and `fdsjax._refine.refine_routes` take, and
+    ``agl_bound`` (static): whether there is a band's top to bound between samples."""
     airspace = getattr(scenario, "airspace", None)
-    return {"max_agl": jnp.float32(getattr(airspace, "max_agl", math.inf)),
-            "ceiling": jnp.float32(getattr(airspace, "ceiling", math.inf))}
+    max_agl = getattr(airspace, "max_agl", math.inf)
+    return {"max_agl": jnp.float32(max_agl),
+            "ceiling": jnp.float32(getattr(airspace, "ceiling", math.inf)),
+            "agl_bound": bool(math.isfinite(max_agl))}
 
 
 def _polish_one(kp0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0, mu1, lr0, lr1,
-                margin, method, stages, c_req, extra=None):
+                margin, method, stages, c_req, extra=None, bound=None):
     """One descent of key points kp0 (module docstring). ``extra(kp, mu)``: an optional cost
-    term (length units) added to `_objective` (`fdsjax._refine`'s windowed turn penalty)."""
+    term (length units) added to `_objective` (`fdsjax._refine`'s windowed turn penalty);
+    ``bound``: `_objective`'s (the AGL top between samples)."""
     D = jnp.linalg.norm(dom.target - dom.start) + 1e-6
     x0 = (kp0 - dom.start) / D
 
     def objective(x, mu):
         kp = dom.start + x * D
-        f = _objective(kp, dom, basis, terrain, threats, c_req, cos_lim, max_agl, margin, mu)
+        f = _objective(kp, dom, basis, terrain, threats, c_req, cos_lim, max_agl, margin, mu,
+                       bound)
         return (f if extra is None else f + extra(kp, mu)) / D
 
     if method == "adam":
@@ -368,6 +397,7 @@ def polish(
     keep: int = 2,
     ids=None,
     chunk: int = 0,
+    agl_bound: bool = False,
 ) -> tuple[PairsSolution, PolishInfo]:
     """Polish every pair's best route (module docstring); pure JAX, jitted, vmapped over pairs.
 
@@ -405,6 +435,10 @@ def polish(
         ids: the pairs to polish, ``[P]`` flat indices ``i * M + j`` (an array: its length is
             static, its values are not; repeats allowed); the others keep their route and
             are not accepted. Default: every pair searched (``problem.candidates``), or all.
+        agl_bound: also penalise the AGL band's top between samples (static; a sound bound
+            per segment from the terrain's range tables, `_agl_segments`; `plan` sets it where
+            the scenario has a ``max_agl``): the route the gate judges exactly between samples
+            (`fdsjax._plan._polish_gate`) is then the one the descent kept inside the band.
         chunk: polish the pairs `chunk` at a time (``lax.map`` over vmapped chunks; static,
             0: all in one vmap). Measured 1.6-1.7x fewer CPU seconds with 8 than with one
             vmap of 256-384 pairs (the working set of a chunk stays in cache). Not bit for bit
@@ -430,6 +464,7 @@ def polish(
     max_agl = jnp.asarray(max_agl, kp0.dtype)
     mu0, mu1 = jnp.asarray(mu[0], kp0.dtype), jnp.asarray(mu[1], kp0.dtype)
     lr0, lr1 = lr
+    tb = problem.geom.bound if agl_bound else None
 
     # L-BFGS's zoom line search is a while loop: batched by vmap, every member runs as long
     # as the slowest and both branches of each step are evaluated (measured ~50x slower on
@@ -463,13 +498,14 @@ def polish(
         c_req = _c_req(k0, dom, basis, terrain, threats)
         descend = lambda b, cr, n_steps, m0, n_stages: lambda c: _polish_one(
             c, dom, b, terrain, threats, cos_lim, max_agl, n_steps, m0, mu1, lr0, lr1, margin,
-            method, n_stages, cr)
+            method, n_stages, cr, bound=tb)
         if coarse:
             # Coarse to fine: every start on `coarse` samples, the `keep` lowest refined.
             rows = _coarse_rows(basis.shape[0], coarse)
             kps = over(descend(basis[rows], c_req[rows], steps, mu0, stages), cands)
             cost = jax.vmap(lambda k: _objective(k, dom, basis[rows], terrain, threats,
-                                                 c_req[rows], cos_lim, max_agl, margin, mu1))(kps)
+                                                 c_req[rows], cos_lim, max_agl, margin, mu1,
+                                                 tb))(kps)
             top = jnp.argsort(jnp.where(jnp.isfinite(cost), cost, jnp.inf))[:min(keep, len(cands))]
             kps = over(descend(basis, c_req, refine, mu1, 1), kps[top])
         else:
@@ -568,14 +604,15 @@ def polish_cost(
     margin: float = 2e-5,
     max_agl=jnp.inf,
     ceiling=jnp.inf,
+    agl_bound: bool = False,
 ) -> Float[Array, "N M"]:
     """The smooth cost `polish` descends, of every pair's key points, in length units.
 
     ``D · J = L + D · mu · P`` (module docstring): the flown length plus the penalties at
     weight `mu` (the last weight of `polish`'s continuation by default) with the same margin,
-    the required clearance being ``min_clearance``. Pure and differentiable in every leaf of
-    `problem` (threat positions and radii included) and in `key_points`: at a route `polish`
-    converged on, its gradient in a threat's leaves is the sensitivity of the polished
+    the required clearance being ``min_clearance``; ``agl_bound`` (static) as `polish`'s.
+    Pure and differentiable in every leaf of `problem` (threat positions and radii included)
+    and in `key_points`: at a route `polish` converged on, its gradient in a threat's leaves is the sensitivity of the polished
     length to that threat (envelope theorem; ``experiments/sensitivity.py``).
     """
     doms = pair_domains(problem)
@@ -586,6 +623,7 @@ def polish_cost(
 
     def one(kp, dom):
         return _objective(kp, dom, basis, problem.terrain, problem.threats, dom.min_clearance,
-                          cos_lim, jnp.asarray(max_agl, kp.dtype), margin, mu)
+                          cos_lim, jnp.asarray(max_agl, kp.dtype), margin, mu,
+                          problem.geom.bound if agl_bound else None)
 
     return jax.vmap(jax.vmap(one))(key_points, doms)

@@ -153,11 +153,13 @@ def refine_routes(
     margin: float = 2e-5,
     max_agl=jnp.inf,
     ceiling=jnp.inf,
+    agl_bound: bool = False,
 ) -> Refined:
     """Refine the route of each UAV ``i`` to its mission point ``perm[i]`` (module docstring).
 
     Pure JAX, one vmapped descent over the N routes. ``factor``, ``steps`` and ``stages``
-    are static; ``max_agl`` and ``ceiling`` as in `fdsjax.polish`.
+    are static; ``max_agl``, ``ceiling`` and ``agl_bound`` (the band's top bounded between
+    samples too) as in `fdsjax.polish`.
     """
     n = problem.n_uavs
     ii = jnp.arange(n)
@@ -202,7 +204,8 @@ def refine_routes(
             return D * mu * (jnp.sum(v_turn * v_turn) + jnp.sum(v_low * v_low))
 
         kp = _polish_one(fine[2:-1], dom, basis, terrain, threats, cos_lim, max_agl, steps,
-                         mu0, mu1, 0.0, 0.0, margin, "bfgs", stages, c_req, extra=extra)
+                         mu0, mu1, 0.0, 0.0, margin, "bfgs", stages, c_req, extra=extra,
+                         bound=problem.geom.bound if agl_bound else None)
         ok, length, ctrl_r, traj_r, _ = _checks(kp, dom, basis, terrain, threats, c_req,
                                                 w.max_turn_deg, max_agl)
         seg = traj[1:] - traj[:-1]  # the route's own length, measured as `_checks` does

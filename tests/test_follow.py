@@ -155,3 +155,34 @@ def test_subdivided_polyline_is_the_same_geometry():
     np.testing.assert_array_equal(out[idx], traj)
     length = lambda p: np.linalg.norm(np.diff(p, axis=0), axis=1).sum()
     assert length(out) == pytest.approx(length(traj), rel=1e-12)
+
+
+def test_the_polish_s_agl_bound_between_samples_is_sound():
+    """`_polish._agl_segments` (the polish's AGL top between samples, range tables) is at
+    least the true violation of every interior segment: brute force on a dense float64
+    sampling of each segment over the numpy bilinear terrain."""
+    import jax.numpy as jnp
+
+    from fdsjax._bound import TerrainBound
+    from fdsjax._polish import _agl_segments
+    from fdsjax._terrain import Terrain
+
+    rng = np.random.default_rng(1)
+    z = rng.uniform(0.0, 0.3, (40, 50))
+    t = Terrain.from_array(z, x0=0.0, y0=0.0, dx=0.1, dy=0.1)
+    bound = TerrainBound.from_terrain(t)
+    traj = np.column_stack([np.linspace(0.2, 4.7, 30) + rng.normal(0, 0.05, 30),
+                            2.0 + np.sin(np.linspace(0, 6, 30)) * 1.5,
+                            rng.uniform(0.1, 0.6, 30)])
+    max_agl, D = 0.25, 1.0
+    v = np.asarray(_agl_segments(jnp.asarray(traj, jnp.float32), bound,
+                                 jnp.float32(max_agl), 0.0, D), np.float64)
+
+    class _S:  # the reference interpolation's view of the grid
+        terrain = t
+
+    p = _dense(traj[1:-1], per=400)  # interior segments only, as the bound
+    agl = p[:, 2] - _bilinear(_S, p[:, :2])
+    true = np.maximum(agl.reshape(len(traj) - 3, -1).max(axis=1) - max_agl, 0.0)
+    assert np.all(v >= true - 1e-5), (v - true).min()
+    assert (true > 0).any()  # some segments do break the top: the bound is tested there
