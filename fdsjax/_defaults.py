@@ -192,7 +192,7 @@ def _ground_heights(terrain, xy: np.ndarray) -> np.ndarray:
     return -_point_clearances(p, _grid(terrain))
 
 
-def band_spread(s):
+def band_spread(s, n_ctrl: int | None = None):
     """The straight line of the distance-only assignment whose ground a smooth route follows
     worst, when it cannot follow it inside the ``[airspace]`` height-above-ground band:
     ``(uav, mission point, spread)``, or None (every line fits, or no finite band).
@@ -202,7 +202,8 @@ def band_spread(s):
     Chebyshev fit of the ground profile (an LP): where even that leaves the ground varying
     by more than the band around the curve (``spread``), no curve of that many control
     points follows that line inside the band. `_band_warning` says so; `fdsjax._follow`
-    (terrain following) runs where it holds (band mode).
+    (terrain following) runs where it holds for the pair search's own ``key_points + 3``
+    (``n_ctrl``; band mode).
     """
     air = s.airspace
     band = air.max_agl - air.min_clearance
@@ -214,7 +215,7 @@ def band_spread(s):
     from ._spline import bspline_matrix
 
     p = s.planner
-    n_ctrl = getattr(p, "refine_factor", 1) * p.key_points + 3
+    n_ctrl = n_ctrl or getattr(p, "refine_factor", 1) * p.key_points + 3
     U, T = s.starts(), s.target_positions()
     cost = np.hypot(U[:, None, 0] - T[None, :, 0], U[:, None, 1] - T[None, :, 1])
     rows, cols = linear_sum_assignment()(cost)
@@ -236,6 +237,44 @@ def band_spread(s):
         if res.status == 0 and res.x[-1] > band and (worst is None or res.x[-1] > worst[2]):
             worst = (int(i), int(j), float(res.x[-1]))
     return worst
+
+
+def band_ends_fit(s, n_ctrl: int | None = None):
+    """The first straight line of the distance-only assignment along which no curve of
+    ``refine_factor * key_points + 3`` control points leaving the start's height and reaching
+    the mission point's stays inside the ``[airspace]`` band at every sample between them
+    (an LP feasibility problem): ``(uav, mission point)``, or None (every line fits, or no
+    finite band). `band_spread`'s fit ignores the endpoints' own heights: a band wider than
+    the ground's spread can still be out of the curve's reach from a low start (a 90 m band
+    over 80 m ridges from 60 m above the ground). `fdsjax._follow.band_mode` uses both,
+    with ``n_ctrl`` the pair search's ``key_points + 3``.
+    """
+    air = s.airspace
+    if not math.isfinite(air.max_agl - air.min_clearance) or s.n_uavs == 0:
+        return None
+    from scipy.optimize import linprog  # only here: scipy.optimize's import costs 0.5-1 s
+
+    from ._assign import linear_sum_assignment
+    from ._spline import bspline_matrix
+
+    p = s.planner
+    n_ctrl = n_ctrl or getattr(p, "refine_factor", 1) * p.key_points + 3
+    U, T = s.starts(), s.target_positions()
+    cost = np.hypot(U[:, None, 0] - T[None, :, 0], U[:, None, 1] - T[None, :, 1])
+    rows, cols = linear_sum_assignment()(cost)
+    u = np.linspace(0.0, 1.0, _BAND_SAMPLES)[1:-1]
+    B = bspline_matrix(n_ctrl, _BAND_SAMPLES)[1:-1]
+    A = np.vstack([-B, B])
+    for i, j in zip(rows, cols):
+        xy = U[i, :2] + u[:, None] * (T[j, :2] - U[i, :2])
+        g = _ground_heights(s.terrain, xy)
+        bounds = [(float(U[i, 2]),) * 2] + [(None, None)] * (n_ctrl - 2) + [(float(T[j, 2]),) * 2]
+        res = linprog(np.zeros(n_ctrl), A_ub=A,
+                      b_ub=np.concatenate([-(g + air.min_clearance), g + air.max_agl]),
+                      bounds=bounds, method="highs")
+        if res.status == 2:  # infeasible
+            return int(i), int(j)
+    return None
 
 
 def _band_warning(s) -> list[str]:

@@ -33,9 +33,10 @@ slope the turn rule forbids) keeps its unfollowed route and the checks report wh
 violates.
 
 `follow_pairs` does it for the pairs of a plan that fail their checks, in band mode only
-(`band_mode`: the band is narrower than the ground's spread around the best smooth curve
-along the straight lines of the distance-only assignment, the rule of
-`fdsjax._defaults._band_warning`), so a pair is not thrown away by the assignment because
+(`band_mode`: along some straight line of the distance-only assignment the band is narrower
+than the ground's spread around the best smooth curve, the rule of
+`fdsjax._defaults._band_warning`, or no smooth curve from the start's height to the mission
+point's stays inside it), so a pair is not thrown away by the assignment because
 the coarse z cannot follow the ground. Every pair then has the same finer shapes (the others
 exactly their own polyline, resampled by inserting points on its segments, and their own
 curve's knot-inserted control points), so `plan()` carries on with one array per field.
@@ -69,19 +70,18 @@ TURN_MARGIN_DEG = 0.25
 
 
 def band_mode(scenario) -> bool:
-    """Whether the scenario's AGL band is too narrow for the coarse route's height: the rule
-    of `fdsjax._defaults._band_warning` (`band_spread` finds a straight line of the
-    distance-only assignment whose ground spreads wider than the band around the best curve
-    of ``refine_factor · K + 3`` control points)."""
-    from ._defaults import band_spread
+    """Whether the scenario's AGL band is too narrow for the coarse route's height, along
+    some straight line of the distance-only assignment: the rule of
+    `fdsjax._defaults._band_warning` (`band_spread`: the ground spreads wider than the band
+    around the best curve of the pair search's ``K + 3`` control points), or no such curve
+    from the start's height to the mission point's stays inside the band
+    (`band_ends_fit`). `plan()` asks only where some pair fails its checks."""
+    from ._defaults import band_ends_fit, band_spread
 
-    air = scenario.airspace
-    if not math.isfinite(air.max_agl):
+    if not math.isfinite(scenario.airspace.max_agl):
         return False
-    z = np.asarray(scenario.terrain.z, np.float64)
-    if air.max_agl - air.min_clearance >= float(z.max() - z.min()):
-        return False  # no line's ground can spread wider than the whole terrain's relief
-    return band_spread(scenario) is not None
+    c = scenario.planner.key_points + 3
+    return band_spread(scenario, c) is not None or band_ends_fit(scenario, c) is not None
 
 
 def _grid(terrain):

@@ -629,11 +629,11 @@ def plan(
     # their checks get their height profile fitted on a finer basis (fdsjax._follow) and are
     # judged again, so the assignment sees what the terrain following makes feasible.
     follow = None
-    if band_mode(scenario):
+    todo = ~np.asarray(pairs.feasible)
+    if pairs.searched is not None:
+        todo &= np.asarray(pairs.searched, bool)
+    if todo.any() and band_mode(scenario):  # (asked only where some pair fails)
         t0 = time.perf_counter()
-        todo = ~np.asarray(pairs.feasible)
-        if pairs.searched is not None:
-            todo &= np.asarray(pairs.searched, bool)
         fpairs, follow = follow_pairs(scenario, pairs, todo)
         if follow is not None and follow["followed"].any():
             pairs = check_pairs(scenario, fpairs)

@@ -186,3 +186,44 @@ def test_the_polish_s_agl_bound_between_samples_is_sound():
     true = np.maximum(agl.reshape(len(traj) - 3, -1).max(axis=1) - max_agl, 0.0)
     assert np.all(v >= true - 1e-5), (v - true).min()
     assert (true > 0).any()  # some segments do break the top: the bound is tested there
+
+
+def test_a_band_scenario_plans_feasible_through_the_cli_and_verify_agrees(tmp_path, capsys):
+    """End to end, tiny shapes (2 UAVs, 1 key point, 16 samples, one generation, no polish):
+    over ridges a coarse route cannot follow in a 90 m band, the CLI plans FEASIBLE by terrain
+    following, the document passes the contract and `fdsjax verify` (independent numpy)
+    finds nothing."""
+    import json
+
+    from fdsjax._contract import check_plan_document
+    from fdsjax.cli import main
+
+    n, cell = 60, 100.0  # 6 km square, ridges of 40 m every 600 m across x
+    xc = (np.arange(n) + 0.5) * cell
+    z = np.repeat((400.0 + 40.0 * np.sin(2 * np.pi * xc / 600.0))[None, :], n, axis=0)
+    import rasterio
+    from rasterio.transform import Affine
+
+    tif = tmp_path / "ridges.tif"
+    with rasterio.open(tif, "w", driver="GTiff", width=n, height=n, count=1, dtype="float32",
+                       transform=Affine(cell, 0.0, 0.0, 0.0, -cell, n * cell)) as f:
+        f.write(z.astype(np.float32), 1)
+    uav = lambda xy: (f'[[uav]]\nxy = {xy}\nagl = 0.06\nmax_range = 100\nspeed = [20, 40]\n'
+                      'max_time = 5\npayload = 1\n')
+    cfg = tmp_path / "band.toml"
+    cfg.write_text('name = "band"\nunit = "km"\n[terrain]\nsource = "ridges.tif"\n'
+                   '[airspace]\nmin_clearance = 0.03\nmax_agl = 0.12\n'
+                   '[planner]\npopulation = 10\ngenerations = 1\nkey_points = 1\nsamples = 16\n'
+                   'groups = 5\npolish = 0\ngradient_polish = false\n'
+                   + uav([0.5, 2.0]) + uav([0.5, 4.0])
+                   + '[[target]]\nxy = [5.5, 2.5]\nagl = 0.06\n[[target]]\nxy = [5.5, 4.5]\n'
+                     'agl = 0.06\n')
+    out = tmp_path / "out"
+    rc = main(["run", str(cfg), "--out", str(out), "--no-figures", "--quiet"])
+    cap = capsys.readouterr()
+    assert rc == 0, (cap.out, cap.err)
+    doc = json.loads((out / "plan.json").read_text())
+    assert check_plan_document(doc) == [] and doc["feasible"]
+    assert doc["refinement"]["terrain_following"]
+    assert len(doc["routes"][0]["trajectory"]) > 16
+    assert main(["verify", str(out)]) == 0, capsys.readouterr()
