@@ -16,8 +16,12 @@ So the search bounds the terrain over the whole box a trajectory piece can occup
   first node (the block may overhang the rectangle by up to 2x: still a bound, looser; the
   4-lookup cover of level ``floor(log2 n)`` is tighter but cost the search ~2x more);
 * the table has ``L`` levels, ``2^(L-1)`` at most the grid's larger side and ``L·ny·nx``
-  at most `MAX_TABLE_ELEMENTS`; a rectangle needing a larger block gets the whole grid's
-  extremes (still sound).
+  at most `MAX_TABLE_ELEMENTS`; a grid too large for every level there (a fine DEM: 10 m
+  over 18 km is 1800 x 1800 nodes) has its table over ``p x p`` node blocks (max- and
+  min-pooled, ``p`` the smallest power of 2 with which every level fits): a rectangle reads
+  the block of the pooled cells holding its first and last nodes, a little looser on small
+  boxes, where over the nodes the boxes wider than the top level all got the whole grid's
+  extremes (still sound, but a route anywhere was judged against the highest peak).
 
 Built in numpy from a concrete grid, in JAX from a traced one (so it also works under a
 caller's ``jit``; the same values: min/max are exact); `fdsjax.PairsProblem` builds it
@@ -40,8 +44,17 @@ __all__ = ["MAX_TABLE_ELEMENTS", "TerrainBound", "polyline_clearance"]
 MAX_TABLE_ELEMENTS = 1 << 23
 
 
-def _range_tables(z, levels: int):
-    """(hi, lo, zmax, zmin) of the heights `z` [ny, nx]: `levels` square levels of extremes."""
+def _pooled(z, pool: int, xp, fill, op):
+    """op (max or min) over each ``pool x pool`` block of nodes (clipped at the edge)."""
+    ny, nx = z.shape
+    my, mx = -(-ny // pool), -(-nx // pool)
+    z = xp.pad(z, ((0, my * pool - ny), (0, mx * pool - nx)), constant_values=fill)
+    return op(z.reshape(my, pool, mx, pool), axis=(1, 3))
+
+
+def _range_tables(z, levels: int, pool: int = 1):
+    """(hi, lo, zmax, zmin) of the heights `z` [ny, nx]: `levels` square levels of extremes,
+    over blocks of ``pool x pool`` nodes (1: the nodes themselves)."""
     # A concrete grid (the usual case: a scenario's terrain) in numpy, all at once; op by op
     # in JAX that was ~60 small programs lowered and compiled anew in every process (about
     # 1 s). min/max are exact, so both paths give the same values. A traced grid (the table
@@ -61,7 +74,10 @@ def _range_tables(z, levels: int):
         idx[axis] = slice(s, s + n)
         return op(a, b[tuple(idx)])
 
-    hi, lo = [z], [z]
+    if pool == 1:
+        hi, lo = [z], [z]
+    else:
+        hi, lo = [_pooled(z, pool, xp, -np.inf, xp.max)], [_pooled(z, pool, xp, np.inf, xp.min)]
     for lvl in range(1, levels):
         s = 1 << (lvl - 1)
         h, m = hi[-1], lo[-1]
@@ -77,32 +93,48 @@ def _range_tables(z, levels: int):
 class TerrainBound(eqx.Module):
     """Upper and lower bounds of a `Terrain`'s bilinear height over axis-aligned boxes.
 
-    hi, lo: [L, ny, nx] range tables (``hi[l, i, j]`` = max of the nodes
-    ``[i, i + 2^l) x [j, j + 2^l)``, clipped at the grid's edge; ``lo`` the min);
+    hi, lo: [L, my, mx] range tables (``hi[l, i, j]`` = max of the nodes
+    ``[p·i, p·(i + 2^l)) x [p·j, p·(j + 2^l))``, clipped at the grid's edge, ``p = pool``;
+    ``lo`` the min);
     zmax, zmin: the whole grid's extremes; x0, y0, dx, dy: the grid (as `Terrain`).
     """
 
-    hi: Float[Array, "L ny nx"]
-    lo: Float[Array, "L ny nx"]
+    hi: Float[Array, "L my mx"]
+    lo: Float[Array, "L my mx"]
     zmax: Float[Array, ""]
     zmin: Float[Array, ""]
     x0: Float[Array, ""]
     y0: Float[Array, ""]
     dx: Float[Array, ""]
     dy: Float[Array, ""]
+    #: the tables' cells are blocks of ``pool x pool`` nodes (a power of 2; 1: nodes).
+    pool: int = eqx.field(static=True, default=1)
+    #: the terrain's node counts (ny, nx).
+    nodes: tuple[int, int] = eqx.field(static=True, default=(0, 0))
 
     @classmethod
     def from_terrain(cls, terrain, *, max_elements: int = MAX_TABLE_ELEMENTS) -> TerrainBound:
-        """Build the range tables of a `Terrain` (``L·ny·nx <= max_elements``, at least 1 level)."""
+        """Build the range tables of a `Terrain` (``L·my·mx <= max_elements``, at least 1
+        level): over the nodes with every level where that fits, else over ``pool x pool``
+        node blocks, the smallest power-of-2 pool with which every level fits (a 10 m DEM of
+        1800 x 1800 nodes: pool 2, 10 levels; over the nodes it had 2 levels, and every box
+        wider than 2 nodes read the whole grid's extremes)."""
         z = jnp.asarray(terrain.z)
         ny, nx = z.shape
-        levels = max(1, int(math.floor(math.log2(max(ny, nx)))) + 1)
-        levels = max(1, min(levels, max_elements // (ny * nx)))
-        hi, lo, zmax, zmin = _range_tables(z, levels)
+        pool = 1
+        while True:
+            my, mx = -(-ny // pool), -(-nx // pool)
+            levels = int(math.floor(math.log2(max(my, mx)))) + 1
+            if levels * my * mx <= max_elements or my * mx == 1:
+                break
+            pool *= 2
+        levels = max(1, min(levels, max_elements // (my * mx)))
+        hi, lo, zmax, zmin = _range_tables(z, levels, pool)
         return cls(
             hi=hi, lo=lo, zmax=zmax, zmin=zmin,
             x0=jnp.asarray(terrain.x0), y0=jnp.asarray(terrain.y0),
             dx=jnp.asarray(terrain.dx), dy=jnp.asarray(terrain.dy),
+            pool=pool, nodes=(int(ny), int(nx)),
         )
 
     @property
@@ -117,7 +149,7 @@ class TerrainBound(eqx.Module):
         return jnp.minimum(lvl, self.levels - 1), lvl > self.levels - 1
 
     def _nodes(self, xlo, xhi, ylo, yhi):
-        _, ny, nx = self.hi.shape
+        ny, nx = self.nodes if self.pool > 1 else self.hi.shape[1:]
         # One reciprocal per call (a division per box costs several multiplications on CPU).
         rx, ry = 1.0 / self.dx, 1.0 / self.dy
         fx0 = jnp.clip((xlo - self.x0) * rx, 0.0, nx - 1)
@@ -131,6 +163,9 @@ class TerrainBound(eqx.Module):
         # The flat index of entry [lvl, i0, j0] of the raveled tables (a 1-D gather is
         # several times cheaper on CPU than a 3-D one; the same entry).
         j0, j1, i0, i1 = self._nodes(xlo, xhi, ylo, yhi)
+        if self.pool > 1:  # the pooled cells holding the first and last nodes
+            k = self.pool.bit_length() - 1
+            j0, j1, i0, i1 = (jnp.right_shift(v, k) for v in (j0, j1, i0, i1))
         lvl, big = self._level(j0, j1, i0, i1)
         _, ny, nx = self.hi.shape
         return (lvl * ny + i0) * nx + j0, big

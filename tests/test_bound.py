@@ -40,8 +40,12 @@ def test_range_table_bounds_hold_and_are_tight_on_node_blocks():
     g = _grid(t)
     z = np.asarray(t.z, np.float64)
     rng = np.random.default_rng(1)
-    for max_el in (1 << 23, 2 * z.size, z.size):  # all levels, 2 levels, 1 level (global fallback)
+    # Every level over the nodes; over 2 x 2 and 4 x 4 node blocks (the pooled tables of a
+    # grid too fine for every level; before, 2 levels and 1, and wider boxes read the whole
+    # grid's extremes); 3 levels over 16 x 16 blocks.
+    for max_el, pool in ((1 << 23, 1), (2 * z.size, 2), (z.size, 4), (100, 16)):
         b = TerrainBound.from_terrain(t, max_elements=max_el)
+        assert b.pool == pool
         c = rng.uniform([-3, 0], [22, 33], size=(300, 2))
         w = rng.exponential(1.0, size=(300, 2)) * rng.integers(0, 2, size=(300, 1))
         lo, hi = jax.jit(lambda b, *a: (b.min_over(*a), b.max_over(*a)))(
@@ -50,6 +54,11 @@ def test_range_table_bounds_hold_and_are_tight_on_node_blocks():
         for k in range(len(c)):
             bl, bh = _brute_box(g, c[k, 0] - w[k, 0], c[k, 0] + w[k, 0], c[k, 1] - w[k, 1], c[k, 1] + w[k, 1])
             assert bh <= hi[k] + 1e-5 and bl >= lo[k] - 1e-5, (k, bl, bh, lo[k], hi[k])
+        # Not the grid's extremes: boxes up to 6 x 4 cells (a few dozen nodes) read blocks
+        # of a few pooled cells, below the grid's maximum for most of them.
+        wide = (w > 0).all(axis=1)
+        below = hi[wide] < float(np.asarray(b.zmax)) - 1e-6
+        assert below.mean() > (0.9 if pool <= 4 else 0.3), (pool, below.mean())
     # A box exactly one grid cell wide reads that cell's 4 corners: the bound is attained.
     b = TerrainBound.from_terrain(t)
     x0, y0 = float(t.x0) + 10 * 0.25, float(t.y0) + 20 * 0.35
@@ -62,15 +71,17 @@ def test_range_tables_are_each_block_extreme_and_the_same_built_under_jit():
     # traced build (JAX, under a caller's jit) equals the concrete one (numpy) bit for bit.
     t = rough(4, n=(13, 22))
     z = np.asarray(t.z, np.float64)
-    for max_el in (1 << 23, 3 * z.size):
+    # Where every level does not fit over the nodes (3 x z.size entries: 5 levels of 286
+    # nodes need 1430), the table is over 2 x 2 node blocks (7 x 11 cells, 4 levels).
+    for max_el, pool, levels in ((1 << 23, 1, 5), (3 * z.size, 2, 4)):
         b = TerrainBound.from_terrain(t, max_elements=max_el)
         hi, lo = np.asarray(b.hi), np.asarray(b.lo)
-        assert hi.shape[0] == (5 if max_el > 3 * z.size else 3)
+        assert (b.pool, hi.shape) == (pool, (levels, -(-13 // pool), -(-22 // pool)))
         for lvl in range(hi.shape[0]):
-            n = 1 << lvl
-            for i in range(z.shape[0]):
-                for j in range(z.shape[1]):
-                    blk = z[i:i + n, j:j + n]
+            n = pool << lvl
+            for i in range(hi.shape[1]):
+                for j in range(hi.shape[2]):
+                    blk = z[pool * i:pool * i + n, pool * j:pool * j + n]
                     assert hi[lvl, i, j] == np.float32(blk.max()) and lo[lvl, i, j] == np.float32(blk.min())
         traced = eqx.filter_jit(lambda tt, m=max_el: TerrainBound.from_terrain(tt, max_elements=m))(t)
         for f in ("hi", "lo", "zmax", "zmin"):
