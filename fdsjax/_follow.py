@@ -51,8 +51,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["FOLLOW_CONTROL_SPACING", "FOLLOW_SAMPLE_SPACING", "band_mode", "follow_pairs",
-           "follow_route", "follow_shapes"]
+__all__ = ["FOLLOW_CONTROL_SPACING", "FOLLOW_SAMPLE_SPACING", "band_mode", "flat_problem",
+           "follow_pairs", "follow_route", "follow_shapes"]
 
 #: Horizontal spacing of the followed route's samples, in terrain grid cells (the smaller
 #: of dx, dy): the band is kept between samples at the cost of the ground's rise over one
@@ -82,6 +82,15 @@ def band_mode(scenario) -> bool:
         return False
     c = scenario.planner.key_points + 3
     return band_spread(scenario, c) is not None or band_ends_fit(scenario, c) is not None
+
+
+def flat_problem(problem):
+    """The pair problem with its terrain laid flat far below every route (the horizontal
+    polish of band mode: `fdsjax.polish` on it shortens the horizontal route around the
+    threats, the terrain judging nothing; the heights come from `follow_route` after)."""
+    z = problem.terrain.z
+    low = jnp.min(z) - 100.0 * (1.0 + jnp.max(z) - jnp.min(z))
+    return eqx.tree_at(lambda q: q.terrain.z, problem, jnp.full_like(z, low))
 
 
 def _grid(terrain):

@@ -60,7 +60,7 @@ from ._pairs import PairsProblem, PairsSolution, check_pairs, repair_pairs, solv
 from ._shard import pair_mesh, shard_pairs_problem
 from ._polish import PolishInfo, airspace_limits
 from ._refine import refine_assigned
-from ._follow import band_mode, follow_pairs
+from ._follow import band_mode, flat_problem, follow_pairs
 from ._polish import polish as polish_pairs
 from ._routecheck import (
     plan_scale,
@@ -497,6 +497,33 @@ def _polish_stage(scenario, problem, pairs, steps):
     return merged, eqx.tree_at(lambda i: i.accepted, info, keep_j), t1 - t0, t2 - t1, calls
 
 
+def _horizontal_polish(scenario, problem, pairs, steps):
+    """Band mode: the polish (`_polish_stage`'s program and rounds) on `_follow.flat_problem`
+    (the terrain laid flat far below, no AGL top): each pair's horizontal route shortened
+    around the threats, its heights left to the terrain following. Returns (the polished
+    pairs, accepted [N, M] bool, compile_s, run_s); the caller keeps them where it follows."""
+    flat = flat_problem(problem)
+    kw = {**_polish_kwargs(scenario, steps), "max_agl": jnp.float32(jnp.inf)}
+    n, m = pairs.length.shape
+    searched = (np.ones((n, m), bool) if pairs.searched is None
+                else np.asarray(pairs.searched, bool))
+    t0 = time.perf_counter()
+    if int(searched.sum()) <= POLISH_ALL_MAX:
+        run = compile_stage(polish_pairs, flat, pairs, **kw)
+        t1 = time.perf_counter()
+        new, info = run(flat, pairs, **kw)
+    else:
+        kw["chunk"] = POLISH_CHUNK
+        ids0 = jnp.zeros(_round_size(n), jnp.int32)
+        run = compile_stage(polish_pairs, flat, pairs, ids=ids0, **kw)
+        t1 = time.perf_counter()
+        new, info, _ = _polish_rounds(lambda pa, ids: run(flat, pa, ids=ids, **kw), pairs,
+                                      searched)
+    acc = np.asarray(info.accepted, bool) & searched
+    jax.block_until_ready(new.length)
+    return new, acc, t1 - t0, time.perf_counter() - t1
+
+
 def _say(progress, msg):
     if progress is not None:
         progress(msg)
@@ -633,10 +660,27 @@ def plan(
     if pairs.searched is not None:
         todo &= np.asarray(pairs.searched, bool)
     if todo.any() and band_mode(scenario):  # (asked only where some pair fails)
+        src, hacc = pairs, None
+        if do_polish:  # the horizontal route first: the polish with the terrain laid flat
+            hpol, hacc, c_s, r_s = _horizontal_polish(scenario, problem, pairs, p.polish_steps)
+            hacc &= todo
+            src = _keep_where(hacc, hpol, pairs)
+            took("polish_horizontal", c_s, r_s)
+            _say(progress, f"      horizontal polish (band mode, the terrain laid flat): "
+                           f"{int(hacc.sum())} of {int(todo.sum())} failing pair routes "
+                           f"shortened; compiled in {c_s:.1f} s, ran in {r_s:.2f} s")
         t0 = time.perf_counter()
-        fpairs, follow = follow_pairs(scenario, pairs, todo)
+        fpairs, follow = follow_pairs(scenario, src, todo)
         if follow is not None and follow["followed"].any():
-            pairs = check_pairs(scenario, fpairs)
+            fpairs = check_pairs(scenario, fpairs)
+            redo = (np.zeros_like(todo) if hacc is None
+                    else hacc & ~np.asarray(fpairs.feasible))
+            if redo.any():  # a followed horizontal route that fails: the DE's, followed
+                alt, _ = follow_pairs(scenario, pairs, redo, always=True,
+                                      shapes=(follow["factor"], follow["n_samples"]))
+                alt = check_pairs(scenario, alt)
+                fpairs = _keep_where(redo & np.asarray(alt.feasible), alt, fpairs)
+            pairs = fpairs
         else:
             follow = None
         t_f = time.perf_counter() - t0
