@@ -24,7 +24,7 @@ The classes (each case a TOML file written under ``--out``, then ``fdsjax run`` 
   ``crs_xy`` or absolute ``z``, nodata holes (declared, undeclared -9999 or float32's
   lowest), heights in feet, a US-feet State Plane CRS, a radar on a mission point's
   approach, very different speeds and ranges, a UAV that can just reach its nearest
-  mission point, a mission point on the raster's edge pixel.
+  mission point, a mission point on the raster's edge pixel, a 10 m DEM (1800 x 1800).
 
 Planner settings are left to the scenario's defaults (what a user gets), except ``--quick``,
 which plans a handful of small cases with population 20 for 50 generations.
@@ -384,7 +384,7 @@ def gen_single(seed: int, *, quick=False, tiny=False) -> Case:
 #: zones, lon/lat with agl) on the UTM DEM, or on the same heights in another form.
 VARIANTS = ("4326", "4326-68n", "merc60", "south-int16", "lon360", "crsxy", "absz", "nodata",
             "nodata-unflagged", "nodata-f32min", "feet", "stateplane-ft", "radar-approach",
-            "speeds", "range", "edgepoint")
+            "speeds", "range", "edgepoint", "hires10m")
 
 
 def _write_dem(path: Path, z: np.ndarray, crs: str, tf, *, nodata=None, units=None,
@@ -406,7 +406,7 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
     absolute z; nodata holes (declared, undeclared -9999, undeclared float32 lowest); heights
     in feet (declared) or a US-feet State Plane CRS; a radar on a mission point's approach;
     very different speeds and ranges; a UAV that can just reach its nearest mission point; a
-    mission point at the raster's north edge pixel."""
+    mission point at the raster's north edge pixel; the heights at 10 m (1800 x 1800 nodes)."""
     import rasterio  # noqa: F401  (rasterio is needed; fail here, not in a writer)
     from rasterio.transform import Affine
     from rasterio.warp import transform as warp
@@ -443,6 +443,10 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
         zf, kw = z / 0.3048, {"units": "US survey foot"}
     elif variant == "feet":
         zf, kw = z / 0.3048, {"units": "ft"}
+    elif variant == "hires10m":  # the same heights at 10 m: 1800 x 1800 nodes
+        from scipy.ndimage import zoom
+
+        zf, tf = zoom(z, 6, order=1), Affine(10.0, 0, 480_000.0, 0, -10.0, 5_230_000.0)
     probe = Path(f"/tmp/fdsjax-stress-{os.getpid()}-{seed}-v.tif")
     _write_dem(probe, zf, crs, tf, **kw)
     ras = Raster(probe)

@@ -313,6 +313,8 @@ def test_every_variant_is_a_valid_scenario(tmp_path):
     warned = {"var-south-int16": "holds -32768 in 40 cell(s)",
               "var-nodata-unflagged": "holds -9999 in", "var-nodata-f32min": "holds -3.4028235e+38"}
     for case in bench.cases(1, False, variants=True):
+        if case.name == "var-hires10m":  # the heights of var-crsxy at 10 m: 36x the raster
+            continue
         d = tmp_path / case.name
         d.mkdir()
         for fname, writer in case.files.items():
