@@ -1012,8 +1012,9 @@ def _lonlat_hint(terrain, x: float, y: float) -> str:
 
 
 def _height_warnings(s: Scenario) -> list[str]:
-    """Points higher above the ground than the terrain is wide: most likely a height written
-    in metres in a km scenario (z = 600 for 600 m plans 600 km up), so they are named."""
+    """Heights most likely misread: a no-fly zone whose top is under the ground everywhere
+    under it (its height written above the ground), and points higher above the ground than
+    the terrain is wide (metres in a km scenario: z = 600 for 600 m plans 600 km up)."""
     import equinox as eqx
     import jax.numpy as jnp
 
@@ -1023,13 +1024,31 @@ def _height_warnings(s: Scenario) -> list[str]:
     pts += [(f"target[{j}].position", t.position) for j, t in enumerate(s.targets)]
     xy = jnp.asarray(np.array([p[:2] for _, p in pts], dtype=np.float32))
     ground = np.asarray(eqx.filter_jit(type(s.terrain).height)(s.terrain, xy), dtype=np.float64)
+    out = []
+    # A no-fly zone is z in [0, height]: a height read as above the ground can leave it
+    # under the ground wherever it is, restricting nothing.
+    xs, ys, z = s.terrain.xs(), s.terrain.ys(), np.asarray(s.terrain.z, np.float64)
+    for k, zone in enumerate(s.nofly):
+        cx, cy = zone.center
+        jj = (xs >= cx - zone.radius) & (xs <= cx + zone.radius)
+        ii = (ys >= cy - zone.radius) & (ys <= cy + zone.radius)
+        sub = z[np.ix_(ii, jj)]
+        inside = np.hypot(xs[jj][None, :] - cx, ys[ii][:, None] - cy) <= zone.radius
+        if not inside.any():
+            continue
+        low = float(sub[inside].min())
+        if zone.height < low:
+            out.append(f"nofly[{k}].height = {_fmt(zone.height)} is below the ground "
+                       f"everywhere under it (lowest {low:.4g} {s.unit}): it restricts nothing; "
+                       "height is an absolute altitude (the zone is z from 0 to height), not "
+                       "a height above the ground")
     high = [(f, p[2] - g) for (f, p), g in zip(pts, ground) if p[2] - g > wide]
     if not high:
-        return []
+        return out
     names = ", ".join(f"{f} {h:.4g}" for f, h in high[:4]) + (" ..." if len(high) > 4 else "")
-    return [f"{len(high)} point(s) higher above the ground than the terrain is wide "
-            f"({_fmt(wide)} {s.unit}): {names} {s.unit} up; heights (z, agl) are in the "
-            f"scenario's unit ({s.unit}): metres written in a km scenario?"]
+    return out + [f"{len(high)} point(s) higher above the ground than the terrain is wide "
+                  f"({_fmt(wide)} {s.unit}): {names} {s.unit} up; heights (z, agl) are in the "
+                  f"scenario's unit ({s.unit}): metres written in a km scenario?"]
 
 
 def _geometry_problems(s: Scenario) -> list[str]:

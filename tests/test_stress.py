@@ -327,3 +327,22 @@ def test_every_variant_is_a_valid_scenario(tmp_path):
             assert len(notes) == 1 and warned[case.name] in notes[0], (case.name, notes)
         else:
             assert not notes, (case.name, notes)
+
+
+def test_a_no_fly_zone_under_the_ground_is_warned():
+    """nofly height is an absolute altitude (z from 0 to height): 0.2 km over the built-in
+    DEM (lowest ground 0.236 km, rasterio's read) restricts nothing and is warned, with a
+    lowest ground under it that the raster has; a top above the highest ground is not."""
+    import rasterio
+
+    import fdsjax
+
+    d = copy.deepcopy(bench.gen_geo("builtin", 3, tiny=True).scenario)
+    with rasterio.open(bench.DEM) as ds:
+        zmin, zmax = float(ds.read(1).min()) / 1000, float(ds.read(1).max()) / 1000
+    d["nofly"][0]["height"] = 0.2
+    (w,) = [w for w in fdsjax.Scenario.from_dict(d).warnings if w.startswith("nofly[0].height")]
+    low = float(re.search(r"lowest ([0-9.]+) km", w).group(1))
+    assert zmin - 1e-3 <= low <= zmax and "restricts nothing" in w
+    d["nofly"][0]["height"] = zmax + 0.01
+    assert not [w for w in fdsjax.Scenario.from_dict(d).warnings if w.startswith("nofly[")]
