@@ -671,6 +671,7 @@ def plan(
                            f"shortened; compiled in {c_s:.1f} s, ran in {r_s:.2f} s")
         t0 = time.perf_counter()
         fpairs, follow = follow_pairs(scenario, src, todo)
+        finfo = follow
         if follow is not None and follow["followed"].any():
             fpairs = check_pairs(scenario, fpairs)
             redo = (np.zeros_like(todo) if hacc is None
@@ -686,11 +687,15 @@ def plan(
         t_f = time.perf_counter() - t0
         took("follow", 0.0, t_f)
         nf = int(np.asarray(pairs.feasible).sum())
+        fails = [(k, v) for k, v in ({} if finfo is None else finfo["status"]).items()
+                 if v != "ok"]
         _say(progress, f"      terrain following (band mode): {int(todo.sum())} pairs "
                        f"re-profiled" + ("" if follow is None else
                        f" on {follow['factor'] * scenario.planner.key_points + 3} control "
                        f"points, {follow['n_samples']} samples, "
                        f"{int(follow['followed'].sum())} solved")
+                       + (f" (no height profile for {len(fails)}, e.g. uav {fails[0][0][0]} "
+                          f"to mission point {fails[0][0][1]}: {fails[0][1]})" if fails else "")
                        + f"; {nf} pair paths feasible ({t_f:.2f} s)")
     if kc is not None:  # candidates leaving no feasible assignment: search more pairs
 
