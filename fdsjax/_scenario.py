@@ -997,8 +997,19 @@ def _lonlat_hint(terrain, x: float, y: float) -> str:
         corners = geo.local_to_lonlat(np.array([[xmin, ymin], [xmin, ymax], [xmax, ymin],
                                                 [xmax, ymax]]))
         lon, lat = (float(v) for v in geo.local_to_lonlat(np.array([x, y])))
-        if not (np.all(np.isfinite(corners)) and math.isfinite(lon) and math.isfinite(lat)):
-            return ""
+        if not (np.all(np.isfinite(corners)) and math.isfinite(lon) and -90 <= lat <= 90):
+            # No lon/lat there (a crs_xy point in another CRS's numbers, say metres on a
+            # degrees raster): the raster CRS's own coordinates instead.
+            from rasterio.crs import CRS
+
+            crs = CRS.from_wkt(geo.crs_wkt)
+            X, Y = (float(v) for v in geo.local_to_crs_xy(np.array([x, y])))
+            cx = geo.local_to_crs_xy(np.array([[xmin, ymin], [xmax, ymax]]))
+            name = crs.to_string() if crs.to_epsg() else "the raster's CRS"
+            units = "degrees" if crs.is_geographic else (crs.linear_units or "its unit")
+            return (f"; in {name} ({units}) [{X:.8g}, {Y:.8g}], where the terrain spans "
+                    f"[{cx[:, 0].min():.8g}, {cx[:, 0].max():.8g}] x [{cx[:, 1].min():.8g}, "
+                    f"{cx[:, 1].max():.8g}]")
         hint = (f"; as lon/lat [{lon:.6g}, {lat:.6g}], where the terrain spans lon "
                 f"[{corners[:, 0].min():.6g}, {corners[:, 0].max():.6g}], lat "
                 f"[{corners[:, 1].min():.6g}, {corners[:, 1].max():.6g}]")

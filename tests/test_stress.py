@@ -126,6 +126,14 @@ def test_a_lonlat_point_off_the_terrain_is_named_in_lonlat():
         "lat [36.4467, 36.7325]" in line0
     assert "swapped" not in line0
     assert "as lon/lat [36.6, -84.2]" in line1 and "longitude and latitude swapped?" in line1
+    # crs_xy in UTM metres on the degrees raster: no lon/lat to give (latitude 4e6), so the
+    # raster CRS's numbers, as written, beside its span.
+    d["target"][1] = {"crs_xy": [230000.0, 4050000.0], "agl": 0.25}
+    with pytest.raises(fdsjax.ScenarioError) as e:
+        fdsjax.Scenario.from_dict(d)
+    line1 = next(s for s in str(e.value).splitlines() if "target[1]" in s)
+    assert "in EPSG:4326 (degrees) [230000, 4050000], where the terrain spans " \
+        "[-84.413333, -84.078333] x [36.446667, 36.7325]" in line1 and "lon/lat" not in line1
     # A terrain without a CRS keeps the local message alone.
     flat = copy.deepcopy(bench.gen_single(0, tiny=True).scenario)
     flat["target"][0]["position"] = [150.0, 30.0, 1.0]
