@@ -56,8 +56,10 @@ __all__ = ["FOLLOW_CONTROL_SPACING", "FOLLOW_SAMPLE_SPACING", "band_mode", "flat
 
 #: Horizontal spacing of the followed route's samples, in terrain grid cells (the smaller
 #: of dx, dy): the band is kept between samples at the cost of the ground's rise over one
-#: segment, so about one sample per half cell.
-FOLLOW_SAMPLE_SPACING = 0.5
+#: segment. Measured on swarm16-band's 256 DE pairs: 0.5, 0.75 and 1 cell (a control point
+#: every 3, 3, 2 samples) all made 251 pairs feasible, 12.3, 7.9 and 8.4 CPU-s, summed
+#: length 6467.4, 6458.1 and 6458.7 km (fewer samples: a polyline closer to its chords).
+FOLLOW_SAMPLE_SPACING = 0.75
 #: Horizontal spacing of the finer basis' control points, in samples.
 FOLLOW_CONTROL_SPACING = 3
 #: Most samples a followed route gets (shapes stay bounded on very long routes).
