@@ -291,11 +291,12 @@ def follow_pairs(scenario, pairs, which, *, shapes=None, always: bool = False
     """
     from ._refine import insertion_matrix
 
-    which = np.asarray(which, bool)
-    if not which.any() and not always:
-        return pairs, None
     ctrl = np.asarray(pairs.control_points, np.float64)
     traj = np.asarray(pairs.trajectory, np.float64)
+    # A non-finite route is never followed (it stays infeasible, as `check_pairs` has it).
+    which = np.asarray(which, bool) & np.isfinite(ctrl).all(axis=(-2, -1))
+    if not which.any() and not always:
+        return pairs, None
     n, m, c0, _ = ctrl.shape
     n_key = c0 - 3
     lxy = np.sum(np.hypot(*np.moveaxis(np.diff(traj[..., :2], axis=-2), -1, 0)), axis=-1)
