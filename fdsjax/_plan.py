@@ -672,6 +672,8 @@ def plan(
         t0 = time.perf_counter()
         fpairs, follow = follow_pairs(scenario, src, todo)
         finfo = follow
+        if follow is not None:  # each pair's length before (the search's route)
+            follow["length_before"] = np.asarray(pairs.length)
         if follow is not None and follow["followed"].any():
             fpairs = check_pairs(scenario, fpairs)
             redo = (np.zeros_like(todo) if hacc is None
@@ -857,13 +859,16 @@ def plan(
 
 def _follow_refine(follow, perm, length):
     """`Plan.refine` of terrain-followed routes (`fdsjax._follow`): every route has
-    ``factor * K + 3`` control points; ``accepted`` the routes whose height was fitted."""
+    ``factor * K + 3`` control points; ``accepted`` the routes whose height was fitted,
+    ``length_before`` their search's route's length (the route that failed its checks)."""
     if follow is None:
         return None
     n = len(np.asarray(perm))
-    acc = follow["followed"][np.arange(n), np.asarray(perm)]
+    idx = (np.arange(n), np.asarray(perm))
+    acc = follow["followed"][idx]
+    before = np.where(acc, follow["length_before"][idx], np.asarray(length))
     return {"factor": int(follow["factor"]), "accepted": jnp.asarray(acc),
-            "length_before": jnp.asarray(length), "follow": True}
+            "length_before": jnp.asarray(before, jnp.asarray(length).dtype), "follow": True}
 
 
 # --------------------------------------------------------------------------- plan.json
