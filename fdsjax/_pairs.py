@@ -41,6 +41,7 @@ from ._path_cost import (
     PathWeights,
     SearchGeometry,
     path_fitness,
+    path_fitness_batch,
     path_objectives,
     path_report,
     search_geometry,
@@ -260,6 +261,13 @@ def _fitness(genes, args):
     return path_fitness(genes, dom, basis, terrain, threats, weights, geom)
 
 
+def _fitness_batch(genes, args):
+    # The population's fitness in one pass, population axis last (`path_fitness_batch`).
+    dom, shared = args
+    basis, terrain, threats, weights, geom = shared
+    return path_fitness_batch(genes, dom, basis, terrain, threats, weights, geom)
+
+
 def _objectives(genes, args):
     # For multi-objective solvers (MOGA): fitness and [range cost, penalties] in one pass.
     dom, shared = args
@@ -291,13 +299,18 @@ def _search(problem: PairsProblem, solver, flat: PairDomain, keys, generations: 
 
     def one(dom, k):
         prob = Problem(fn=_fitness, lower=lower, upper=upper, args=(dom, shared), sample=sample,
-                       objectives=_objectives, unit_box=True)
+                       objectives=_objectives, unit_box=True,
+                       batch_fn=_fitness_batch if _BATCH_FITNESS else None)
         sol = solve(solver, prob, key=k, generations=generations)
         rep, kp, traj = path_report(sol.best_x, dom, problem.report_basis, problem.terrain,
                                     problem.threats, problem.weights, report_geom)
         return sol.best_x, sol.history, rep, kp, traj
 
     return jax.vmap(one)(flat, keys)
+
+
+#: Evaluate a population with `path_fitness_batch` (False: a vmap of `path_fitness`).
+_BATCH_FITNESS = True
 
 
 def _take(tree, idx):

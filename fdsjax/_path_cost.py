@@ -21,6 +21,7 @@ so `jax.grad` of `path_fitness` is finite.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
@@ -31,7 +32,8 @@ from ._domain import PairDomain, control_points, genes_to_key_points, turn_cosin
 from ._spline import _basis, _clamped_knots
 
 __all__ = ["PathWeights", "PathReport", "SearchGeometry", "search_geometry", "segment_terms",
-           "range_cost", "path_terms", "path_fitness", "path_objectives", "path_report"]
+           "range_cost", "path_terms", "path_fitness", "path_fitness_batch", "path_objectives",
+           "path_report"]
 
 
 class PathWeights(eqx.Module):
@@ -183,8 +185,17 @@ def _segment_parts(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, 
     every segment). ``end_clearance``: the clearances ``(c_U, c_T)`` at the first and last
     sample when the caller has them (`path_terms`: the pair's own endpoints, the same values,
     computed once per pair instead of once per individual); None computes them here.
+
+    The samples may carry trailing batch axes, ``x, y, z`` [S, *B] and ``err`` 3 arrays [*B]
+    (`path_fitness_batch`: [S, population], the population innermost so every per-segment
+    loop vectorises over it); every value then has the same trailing axes.
     """
     ex, ey, ez = err[0], err[1], err[2]
+    tail = x.shape[1:]
+
+    def col(v):  # a [k] constant against [k, *B] values
+        return jnp.reshape(v, v.shape + (1,) * len(tail))
+
     xa, ya, za = x[:-1], y[:-1], z[:-1]
     xb, yb, zb = x[1:], y[1:], z[1:]
     dx, dy, dz = xb - xa, yb - ya, zb - za
@@ -198,12 +209,14 @@ def _segment_parts(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, 
     m = _END_PIECES - 1 if e else 0
     if m:
         f = np.arange(_END_PIECES + 1, dtype=np.float64) / _END_PIECES
-        f0 = jnp.asarray(np.concatenate([f[1:-1], f[:-2]]), x.dtype)
-        f1 = jnp.asarray(np.concatenate([f[2:], f[1:-1]]), x.dtype)
+        f0 = col(jnp.asarray(np.concatenate([f[1:-1], f[:-2]]), x.dtype))
+        f1 = col(jnp.asarray(np.concatenate([f[2:], f[1:-1]]), x.dtype))
 
         def piece(v, lo):
-            a = jnp.concatenate([jnp.broadcast_to(v[0], (m,)), jnp.broadcast_to(v[n - 1], (m,))])
-            b = jnp.concatenate([jnp.broadcast_to(v[1], (m,)), jnp.broadcast_to(v[n], (m,))])
+            a = jnp.concatenate([jnp.broadcast_to(v[0], (m,) + tail),
+                                 jnp.broadcast_to(v[n - 1], (m,) + tail)])
+            b = jnp.concatenate([jnp.broadcast_to(v[1], (m,) + tail),
+                                 jnp.broadcast_to(v[n], (m,) + tail)])
             p, q = a + f0 * (b - a), a + f1 * (b - a)
             return jnp.minimum(p, q) if lo else jnp.maximum(p, q)
 
@@ -218,15 +231,15 @@ def _segment_parts(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, 
         hmax = bound.max_over(xlo, xhi, ylo, yhi)
     hmax, hmax_p = hmax[:n], hmax[n:]
     clear_lb = zlo - hmax
-    ends = (jnp.arange(n) < e) | (jnp.arange(n) >= n - e)
+    ends = col((jnp.arange(n) < e) | (jnp.arange(n) >= n - e))
     # Climb-out and approach: the clearance of the interior samples 1..e and S-1-e..S-2
     # (static slices: one height lookup per sample).
     ix = jnp.concatenate([x[1:e + 1], x[n - e:n]])
     iy = jnp.concatenate([y[1:e + 1], y[n - e:n]])
     c_in = jnp.concatenate([z[1:e + 1], z[n - e:n]]) - terrain.height(jnp.stack([ix, iy], -1))
     if end_clearance is None:
-        c_u = z[0] - terrain.height(jnp.stack([x[0], y[0]]))
-        c_t = z[n] - terrain.height(jnp.stack([x[n], y[n]]))
+        c_u = z[0] - terrain.height(jnp.stack([x[0], y[0]], -1))
+        c_t = z[n] - terrain.height(jnp.stack([x[n], y[n]], -1))
     else:
         c_u, c_t = end_clearance
     req_u = jnp.minimum(dom.min_clearance, c_u)
@@ -242,10 +255,11 @@ def _segment_parts(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, 
     end_def = (jnp.maximum(req_u - c_in[:e], 0.0), jnp.maximum(req_t - c_in[e:], 0.0))
     if m:
         zp = piece(z, True) - ez
-        dp = jnp.maximum(jnp.concatenate([jnp.broadcast_to(req_u, (m,)),
-                                          jnp.broadcast_to(req_t, (m,))]) - (zp - hmax_p), 0.0)
-        first = jnp.sum(dp[:m], keepdims=True) / _END_PIECES
-        last = jnp.sum(dp[m:], keepdims=True) / _END_PIECES
+        req = jnp.concatenate([jnp.broadcast_to(req_u, (m,) + tail),
+                               jnp.broadcast_to(req_t, (m,) + tail)])
+        dp = jnp.maximum(req - (zp - hmax_p), 0.0)
+        first = jnp.sum(dp[:m], axis=0, keepdims=True) / _END_PIECES
+        last = jnp.sum(dp[m:], axis=0, keepdims=True) / _END_PIECES
         whole_u = jnp.maximum(req_u - clear_lb[1:e], 0.0)
         whole_t = jnp.maximum(req_t - clear_lb[n - e:n - 1], 0.0)
         end_def = (end_def[0] + jnp.concatenate([first, whole_u]),
@@ -288,7 +302,7 @@ def _segment_parts(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, 
         d = jnp.sqrt(qx * qx + qy * qy)
         nofly = nofly + jnp.where(below, jnp.maximum(threats.nofly_radius[k] - (d - e2), 0.0), 0.0)
     clear_lb = jnp.where(ends, jnp.inf, clear_lb)
-    return box, end_def, over, agl, radar, nofly, jnp.min(clear_lb)
+    return box, end_def, over, agl, radar, nofly, jnp.min(clear_lb, axis=0)
 
 
 def path_terms(dom: PairDomain, key_points, basis, terrain, threats, weights: PathWeights,
@@ -360,6 +374,76 @@ def path_fitness(genes, dom: PairDomain, basis, terrain, threats, weights: PathW
     """Fitness of one individual (genes in [0, 1]^{3K}) of one pair; NaN is mapped to +inf."""
     kp = genes_to_key_points(dom, genes, terrain)
     f, _, _ = path_terms(dom, kp, basis, terrain, threats, weights, geom)
+    return jnp.where(jnp.isnan(f), jnp.inf, f)
+
+
+def path_fitness_batch(genes, dom: PairDomain, basis, terrain, threats, weights: PathWeights,
+                       geom: SearchGeometry | None = None):
+    """`path_fitness` of every row of ``genes`` [NP, 3K] (one pair's population): the same
+    terms, computed with the population as the last (contiguous) axis of every intermediate
+    (``[samples, NP]``, ``[segments, NP]``, ``[K, NP]``) instead of a vmap of `path_fitness`,
+    whose ``[NP, samples]`` layout left a scalar remainder on every loop over the 47
+    segments of 48 samples (8-wide vectors) and ran the end pieces, turns and range cost as
+    scalar code. The key points are `genes_to_key_points`' (vmapped, the same values); the
+    rest agrees with `path_fitness` up to float32 rounding (the order of the B-spline
+    product's and the sums' additions; float64: within 1e-14). NaN → +inf. Returns [NP]."""
+    # The key points as `path_fitness` places them (a vmap: [NP, K, 3], the same values),
+    # then one coordinate per array, [K, NP].
+    kp = jax.vmap(genes_to_key_points, in_axes=(None, 0, None))(dom, genes, terrain)
+    kx, ky, kz = kp[:, :, 0].T, kp[:, :, 1].T, kp[:, :, 2].T
+    npop = genes.shape[0]
+    dt = kx.dtype
+
+    def ctrl(i, k):
+        one = lambda v: jnp.broadcast_to(v[i], (1, npop))
+        return jnp.concatenate([one(dom.start), one(dom.aux), k, one(dom.target)])
+
+    cx, cy, cz = ctrl(0, kx), ctrl(1, ky), ctrl(2, kz)  # [C, NP]
+    if geom is None:
+        geom = search_geometry(terrain, cx.shape[0], basis.shape[0], 200)
+    # The samples and the curvature at the knots of all three coordinates from ONE product
+    # [S + nk, C] @ [C, 3·NP]. The matrix is made to carry the caller's batch axes (+ 0 · a
+    # value of the pair): a dot of an unbatched matrix with a vmapped operand puts the
+    # vmapped axis after the rows, and XLA then read every [pairs, S, NP] value through a
+    # transpose.
+    s_n = basis.shape[0]
+    mat = jnp.concatenate([basis.astype(dt), geom.curvature.astype(dt)]) + 0.0 * dom.start[0]
+    out = mat @ jnp.concatenate([cx, cy, cz], axis=1)
+    x, y, z = (out[:s_n, i * npop:(i + 1) * npop] for i in range(3))  # [S, NP]
+    err = tuple(geom.margin * jnp.max(jnp.abs(out[s_n:, i * npop:(i + 1) * npop]), axis=0)
+                for i in range(3))
+    seg = jnp.sqrt((x[1:] - x[:-1]) ** 2 + (y[1:] - y[:-1]) ** 2 + (z[1:] - z[:-1]) ** 2 + 1e-12)
+    ds = jnp.concatenate([seg[:1] * 0.5, 0.5 * (seg[1:] + seg[:-1]), seg[-1:] * 0.5])
+    threat = jnp.sum(threats.costs_xyz(x, y, z) * ds, axis=0)
+    c_end = (dom.start[2] - terrain.height(dom.start), dom.target[2] - terrain.height(dom.target))
+    box, (end_u, end_t), over, agl, radar, nofly, _ = _segment_parts(
+        x, y, z, err, dom, terrain, geom.bound, threats, geom.band, c_end)
+    e, n = end_u.shape[0], box.shape[0]
+    # Turn cosines at the control polygon's interior vertices (`turn_cosines`).
+    ax, ay, az = cx[:-2] - cx[1:-1], cy[:-2] - cy[1:-1], cz[:-2] - cz[1:-1]
+    bx, by, bz = cx[2:] - cx[1:-1], cy[2:] - cy[1:-1], cz[2:] - cz[1:-1]
+    na2 = ax * ax + ay * ay + az * az
+    nb2 = bx * bx + by * by + bz * bz
+    ok = (na2 > 1e-18) & (nb2 > 1e-18)
+    denom = jnp.sqrt(jnp.where(ok, na2 * nb2, 1.0))
+    cosines = jnp.clip(jnp.where(ok, (ax * bx + ay * by + az * bz) / denom, -1.0), -1.0, 1.0)
+    cos_lim = jnp.cos(jnp.pi - jnp.deg2rad(weights.max_turn_deg))
+    turn = jnp.sum(jnp.maximum(cosines - cos_lim, 0.0), axis=0)
+    # Algorithm 1 (`range_cost`) on the key points.
+    def norm(vx, vy, vz):
+        return jnp.sqrt(vx * vx + vy * vy + vz * vz + 1e-12)
+
+    st, tg = dom.start, dom.target
+    rc = (0.15 * _norm(st - dom.aux)
+          + 0.15 * jnp.sum(norm(kx[1:] - kx[:-1], ky[1:] - ky[:-1], kz[1:] - kz[:-1]), axis=0)
+          + 0.2 * _norm(st - tg)
+          + 0.5 * jnp.sum(norm(kx - st[0], ky - st[1], kz - st[2])
+                          + norm(kx - tg[0], ky - tg[1], kz - tg[2]), axis=0))
+    f = (rc + weights.threat * threat
+         + weights.terrain * (jnp.sum((box + over + agl + radar + nofly) * seg, axis=0)
+                              + jnp.sum(end_u * seg[:e], axis=0)
+                              + jnp.sum(end_t * seg[n - e:], axis=0))
+         + weights.turn * turn)
     return jnp.where(jnp.isnan(f), jnp.inf, f)
 
 

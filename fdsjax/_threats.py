@@ -235,9 +235,17 @@ class Threats(eqx.Module):
         """
         points = jnp.asarray(points)
         flat = points.reshape(-1, 3)
-        x, y, z = flat[:, 0], flat[:, 1], flat[:, 2]
         if self.n_radars + self.n_nofly > _UNROLL:
             return jax.vmap(self.cost)(flat).reshape(points.shape[:-1])
+        return self.costs_xyz(flat[:, 0], flat[:, 1], flat[:, 2]).reshape(points.shape[:-1])
+
+    def costs_xyz(self, x: Float[ArrayLike, "*batch"], y: Float[ArrayLike, "*batch"],
+                  z: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch"]:
+        """:meth:`costs` of the points with coordinates ``x, y, z`` (arrays of one shape, any
+        layout: the search passes ``[samples, population]``), the same arithmetic."""
+        x, y, z = jnp.asarray(x), jnp.asarray(y), jnp.asarray(z)
+        if self.n_radars + self.n_nofly > _UNROLL:
+            return self.costs(jnp.stack([x, y, z], axis=-1))
         total = jnp.zeros_like(x)
         for r in range(self.n_radars):
             c = self.radar_center[r]
@@ -253,7 +261,7 @@ class Threats(eqx.Module):
             inside = _in_nofly(q, z, self.nofly_height[k])
             q = jnp.where(inside, q, 0.0)
             total = total + jnp.where(inside, 1.0 / (1.0 + q * q), 0.0)
-        return total.reshape(points.shape[:-1])
+        return total
 
     def inside_any(self, points: Float[ArrayLike, "*batch 3"]) -> tuple[Bool[Array, "*batch"], Bool[Array, "*batch"]]:
         """(inside some radar, inside some no-fly zone) for every point of a batch."""

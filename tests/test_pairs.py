@@ -144,3 +144,51 @@ def test_classic_de_and_full_space_mode_run_through_the_same_entry_point():
     assert np.all(kp >= lo - 1e-4) and np.all(kp <= hi + 1e-4)
     fds_sol = _run(prob, SOLVER, jr.key(0))
     assert not np.allclose(np.asarray(fds_sol.key_points), kp)
+
+
+def _batch_case(band: bool, domain=None):
+    d = {
+        "name": "batch-fitness",
+        "terrain": {"source": "builtin", "fit_box": [0, 100, 0, 100], "height_range": [0, 4]},
+        "uav": [{"start": [10, 10, 6], "max_range": 500, "speed": [20, 30], "max_time": 10, "payload": 1},
+                {"start": [30, 5, 5], "max_range": 500, "speed": [20, 40], "max_time": 10, "payload": 1}],
+        "target": [{"position": [80, 90, 7]}, {"position": [90, 70, 6]}],
+        "radar": [{"center": [50, 50, 3], "radius": 12, "k": 12},
+                  {"center": [75, 62, 4], "radius": 8, "k": 8}],
+        "nofly": [{"center": [70, 40], "radius": 6, "height": 30}],
+        "airspace": {"min_clearance": 2.5} | ({"max_agl": 6.0} if band else {}),
+        "planner": {"population": 10, "generations": 4, "key_points": 4, "groups": 5, "samples": 21,
+                    "ceiling": 8.0},
+    }
+    return PairsProblem.from_scenario(Scenario.from_dict(d), domain=domain)
+
+
+def test_population_fitness_in_one_pass_equals_the_one_individual_fitness_float64():
+    # The search scores a population with `path_fitness_batch` (population axis last); the
+    # reference is `path_fitness` of each individual (tested against numpy elsewhere), both
+    # in float64: the same arithmetic, so they agree to rounding. Terrain, radars, a no-fly
+    # zone, the height band on (FDS boxes) and off (full-space domain); genes on the box's
+    # faces too.
+    from fdsjax import _pairs
+    from fdsjax._path_cost import path_fitness, path_fitness_batch
+
+    rng = np.random.default_rng(0)
+    with jax.enable_x64(True):
+        for band, domain in ((True, None), (False, "full")):
+            prob = _batch_case(band, domain)
+            prob = jax.tree_util.tree_map(
+                lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+                prob)
+            doms = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]),
+                                          _pairs.pair_domains(prob))
+            shared = (prob.basis, prob.terrain, prob.search_threats, prob.weights, prob.geom)
+            g = rng.uniform(0.0, 1.0, (doms.start.shape[0], 12, prob.n_genes))
+            g[:, :3] = np.round(g[:, :3])  # corners of the unit box
+            g = jnp.asarray(g)
+            one = jax.jit(jax.vmap(lambda gg, d: jax.vmap(
+                lambda x: path_fitness(x, d, *shared))(gg)))(g, doms)
+            many = jax.jit(jax.vmap(lambda gg, d: path_fitness_batch(gg, d, *shared)))(g, doms)
+            one, many = np.asarray(one), np.asarray(many)
+            assert np.all(np.isfinite(one)) and one.dtype == np.float64
+            np.testing.assert_allclose(many, one, rtol=1e-10, atol=1e-9)
+            assert band == prob.geom.band

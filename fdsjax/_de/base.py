@@ -274,6 +274,11 @@ class Problem(eqx.Module):
         unit_box: static; ``True`` promises ``lower = 0`` and ``upper = 1`` (checked where they
             are concrete; the pair search's genes): :func:`reflect` then folds genes with a
             floor instead of ``jnp.mod``'s libm ``fmodf``, the same floats (`reflect`).
+        batch_fn: optional, static: ``fn`` of a whole batch at once, ``batch_fn(x: [B, D],
+            args) -> [B]`` (the same values as ``vmap(fn)`` up to float rounding), which
+            :func:`evaluate` then calls instead of the vmap (the pair search's
+            `path_fitness_batch`, whose intermediates keep the batch axis last). ``fn`` stays
+            the one-individual objective (peers, reports, MOGA's objectives).
     """
 
     fn: Callable[[Float[Array, " D"], PyTree], Float[Array, ""]] = eqx.field(static=True)
@@ -287,6 +292,9 @@ class Problem(eqx.Module):
         static=True, default=None
     )
     unit_box: bool = eqx.field(static=True, default=False)
+    batch_fn: Callable[[Float[Array, "B D"], PyTree], Float[Array, " B"]] | None = eqx.field(
+        static=True, default=None
+    )
 
     def __check_init__(self):
         if self.objectives is not None and not callable(self.objectives):
@@ -460,7 +468,10 @@ def evaluate(problem: Problem, population: Float[Array, "NP D"]) -> Float[Array,
     Returns:
         ``[NP]`` fitness values in the population's dtype, never NaN.
     """
-    f = jax.vmap(problem.fn, in_axes=(0, None))(population, problem.args)
+    if problem.batch_fn is not None:
+        f = problem.batch_fn(population, problem.args)
+    else:
+        f = jax.vmap(problem.fn, in_axes=(0, None))(population, problem.args)
     f = jnp.asarray(f)
     if f.shape != population.shape[:1]:
         raise ValueError(f"problem.fn must return a scalar per individual, got shape {f.shape[1:]}")
