@@ -265,12 +265,21 @@ def band_ends_fit(s, n_ctrl: int | None = None):
     u = np.linspace(0.0, 1.0, _BAND_SAMPLES)[1:-1]
     B = bspline_matrix(n_ctrl, _BAND_SAMPLES)[1:-1]
     A = np.vstack([-B, B])
+    # The end segments are exempt down (up) to their endpoint's own height above ground
+    # (configs/README.md, [airspace]): within a search segment of either end, so is the LP.
+    end = 1.0 / max(int(getattr(p, "samples", 2)) - 1, 1)
+    near_u, near_t = u <= end, u >= 1.0 - end
     for i, j in zip(rows, cols):
         xy = U[i, :2] + u[:, None] * (T[j, :2] - U[i, :2])
         g = _ground_heights(s.terrain, xy)
+        ends = _ground_heights(s.terrain, np.stack([U[i, :2], T[j, :2]]))
+        a_u, a_t = float(U[i, 2] - ends[0]), float(T[j, 2] - ends[1])
+        low = np.full(len(u), float(air.min_clearance))
+        top = np.full(len(u), float(air.max_agl))
+        low[near_u], top[near_u] = min(low[0], a_u), max(top[0], a_u)
+        low[near_t], top[near_t] = min(low[-1], a_t), max(top[-1], a_t)
         bounds = [(float(U[i, 2]),) * 2] + [(None, None)] * (n_ctrl - 2) + [(float(T[j, 2]),) * 2]
-        res = linprog(np.zeros(n_ctrl), A_ub=A,
-                      b_ub=np.concatenate([-(g + air.min_clearance), g + air.max_agl]),
+        res = linprog(np.zeros(n_ctrl), A_ub=A, b_ub=np.concatenate([-(g + low), g + top]),
                       bounds=bounds, method="highs")
         if res.status == 2:  # infeasible
             return int(i), int(j)

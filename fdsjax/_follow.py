@@ -300,8 +300,11 @@ def follow_pairs(scenario, pairs, which, *, shapes=None, always: bool = False
     n, m, c0, _ = ctrl.shape
     n_key = c0 - 3
     lxy = np.sum(np.hypot(*np.moveaxis(np.diff(traj[..., :2], axis=-2), -1, 0)), axis=-1)
-    factor, n_samples = (follow_shapes(scenario, lxy[which], n_key) if shapes is None
-                         else shapes)
+    if shapes is None:
+        factor, n_samples = follow_shapes(scenario, lxy[which], n_key)
+        n_samples = max(n_samples, traj.shape[-2])  # never fewer than the pairs' own samples
+    else:
+        factor, n_samples = shapes
     grid = _grid(scenario.terrain)
     got = {}
     status = {}
