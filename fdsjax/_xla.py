@@ -24,7 +24,9 @@ generated loops is a large part of a stage's compile. Measured A/B in one proces
 3 / 2, CPU seconds, medians of 2, the 2-core machine shared, load 6-8): Experiment 2's
 assignment stage compiles in 19.9 / 17.2 s and runs in 3.58 / 3.65 s; the demo's polish
 compiles in 12.7 / 12.1 s and runs in 0.40 / 0.42 s; `solve_pairs` on Experiment 2 would
-compile in 13.1 / 10.8 s but run in 7.15 / 8.15 s (+14 %), so it keeps level 3.
+compile in 13.1 / 10.8 s but run in 7.15 / 8.15 s (+14 %), so it keeps level 3 (round 11,
+with the population-last fitness, 200 generations, medians of 5, load ~9: levels 3 / 2 / 1
+compile in 13.0 / 11.4 / 11.9 CPU-s and run in 0.91 / 1.48 / 1.48).
 
 The check stage (`fdsjax._plan._check`) adds `CHECK_OPTIONS`: ``xla_cpu_use_fusion_emitters
 =False``, XLA's classic CPU emitters instead of its MLIR fusion emitters (about a quarter of a
