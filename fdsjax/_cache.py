@@ -15,9 +15,9 @@ key deserialises the program instead of tracing it; its compilation then hits XL
 Any change of the code or of a static setting gives a new key, so a stale program is never run.
 Beside it the stage's compiled executable is kept (``<key>.<options>.xla``,
 ``jax.experimental.serialize_executable``; keyed also by the stage's XLA options and the
-device's platform version and kind): a later run loads it instead of lowering the exported
-program again and looking it up in XLA's cache (that lowering also sets up JAX's LAPACK
-bindings, an import of scipy.linalg). An executable that does not load is compiled again.
+device's platform version and kind; with one device only): a later run loads it instead of
+lowering the exported program again and looking it up in XLA's cache (that lowering also sets
+up JAX's LAPACK bindings, an import of scipy.linalg). One that does not load is compiled again.
 """
 
 from __future__ import annotations
@@ -170,8 +170,7 @@ def _executable_path(path: Path, options) -> Path:
     import jax
 
     dev = jax.devices()[0]
-    key = repr((path.name, options, dev.client.platform_version, dev.device_kind,
-                jax.device_count()))
+    key = repr((path.name, options, dev.client.platform_version, dev.device_kind))
     return path.with_name(f"{path.stem}.{hashlib.sha256(key.encode()).hexdigest()[:16]}.xla")
 
 
@@ -281,11 +280,14 @@ def compile_stage(fn, *args, **kwargs):
             tmp.replace(path)
         except OSError:
             pass
-    exe = _executable_path(path, memo[1])
-    compiled = _load_executable(exe, flat_in, skeleton)
+    # One device only: an executable loads onto every device, which is wrong for a stage
+    # run on one of several (`fdsjax run --cpu-devices`); those use XLA's cache alone.
+    exe = _executable_path(path, memo[1]) if jax.device_count() == 1 else None
+    compiled = None if exe is None else _load_executable(exe, flat_in, skeleton)
     if compiled is None:
         compiled = jax.jit(exported.call).lower(*flat_in).compile(options)
-        _save_executable(exe, compiled, flat_in, skeleton)
+        if exe is not None:
+            _save_executable(exe, compiled, flat_in, skeleton)
 
     def run(*a, **kw):
         d, _ = eqx.partition((a, kw), eqx.is_array)

@@ -125,3 +125,8 @@ def test_stage_cache_skips_tracing_on_a_second_run(tmp_path):
     assert second["same"] and second["n"] == 5 and second["k"] == 2
     assert second["traced"] == 0  # read from the stage cache: never traced
     assert second["xla"] == 0  # the executable loaded: no lowering, no XLA compile or lookup
+    # Several devices (fdsjax run --cpu-devices): no executable is loaded (it would be loaded
+    # onto every device); the exported program compiles through XLA's cache, the same outputs.
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    third = run()
+    assert third["same"] and third["traced"] == 0 and third["xla"] >= 1
