@@ -13,11 +13,6 @@ the structure, shapes and dtypes of its array arguments, its static (non-array) 
 source of every fdsjax module and the JAX/jaxlib/equinox versions. A later run with the same
 key deserialises the program instead of tracing it; its compilation then hits XLA's cache.
 Any change of the code or of a static setting gives a new key, so a stale program is never run.
-Beside it the stage's compiled executable is kept (``<key>.<options>.xla``,
-``jax.experimental.serialize_executable``; keyed also by the stage's XLA options and the
-device's platform version and kind; with one device only): a later run loads it instead of
-lowering the exported program again and looking it up in XLA's cache (that lowering also sets
-up JAX's LAPACK bindings, an import of scipy.linalg). One that does not load is compiled again.
 """
 
 from __future__ import annotations
@@ -164,70 +159,15 @@ def _load(path):
     return got
 
 
-def _executable_path(path: Path, options) -> Path:
-    """The stage's compiled executable beside its lowered program: keyed also by its XLA
-    options and the device's platform version and kind (an executable is the machine's)."""
-    import jax
-
-    dev = jax.devices()[0]
-    key = repr((path.name, options, dev.client.platform_version, dev.device_kind))
-    return path.with_name(f"{path.stem}.{hashlib.sha256(key.encode()).hexdigest()[:16]}.xla")
-
-
-def _trees(flat_in, skeleton):
-    # The in/out trees of `jax.jit(exported.call)` on the flat inputs: (tuple, {}) and a list.
-    import jax
-
-    slots = [x for x in jax.tree_util.tree_leaves(skeleton, is_leaf=lambda x: isinstance(x, _Slot))
-             if isinstance(x, _Slot)]
-    return (jax.tree_util.tree_structure((tuple(flat_in), {})),
-            jax.tree_util.tree_structure([0] * len(slots)))
-
-
-def _load_executable(file: Path, flat_in, skeleton):
-    """The compiled stage written by :func:`_save_executable`, or None (none, damaged, or not
-    loadable here: then it is compiled from the lowered program, through XLA's cache)."""
-    if not file.exists():
-        return None
-    try:
-        from jax.experimental.serialize_executable import deserialize_and_load
-
-        return deserialize_and_load(file.read_bytes(), *_trees(flat_in, skeleton))
-    except Exception:  # noqa: BLE001
-        return None
-
-
-def _save_executable(file: Path, compiled, flat_in, skeleton) -> None:
-    """Keep ``compiled`` (`jax.experimental.serialize_executable`), so that a later run loads it
-    without lowering the exported program again (which also initialises JAX's LAPACK
-    bindings, i.e. imports scipy.linalg) or fingerprinting it for XLA's cache. Skipped
-    where it cannot be serialised or its trees are not the flat ones."""
-    try:
-        from jax.experimental.serialize_executable import serialize
-
-        blob, in_tree, out_tree = serialize(compiled)
-    except Exception:  # noqa: BLE001 (not serialisable: compiled again next time)
-        return
-    if (in_tree, out_tree) != _trees(flat_in, skeleton):
-        return
-    tmp = file.with_suffix(f".{os.getpid()}.tmp")
-    try:
-        tmp.write_bytes(blob)
-        tmp.replace(file)
-    except OSError:
-        tmp.unlink(missing_ok=True)
-
-
 def compile_stage(fn, *args, **kwargs):
     """``fn.lower(*args, **kwargs).compile()`` for an ``eqx.filter_jit`` function, through the
     stage cache when :func:`enable_compile_cache` turned it on.
 
     Returns a callable taking the same ``(*args, **kwargs)`` (arrays of the same shapes and
     dtypes; the static arguments must be the same as here) and returning ``fn``'s output.
-    With the cache on, the lowered program and its executable are read from (or written to)
-    the stage cache, so a second run with the same key neither traces, lowers nor compiles
-    ``fn``; within a process each key is compiled once. A stage that cannot be exported (or
-    a damaged entry) is compiled as usual.
+    With the cache on, the lowered program is read from (or written to) the stage cache, so a
+    second run with the same key neither traces nor lowers ``fn``. A stage that cannot be
+    exported (or a damaged entry) is compiled as usual.
     """
     if _STAGES is None:
         return fn.lower(*args, **kwargs).compile()
@@ -280,14 +220,7 @@ def compile_stage(fn, *args, **kwargs):
             tmp.replace(path)
         except OSError:
             pass
-    # One device only: an executable loads onto every device, which is wrong for a stage
-    # run on one of several (`fdsjax run --cpu-devices`); those use XLA's cache alone.
-    exe = _executable_path(path, memo[1]) if jax.device_count() == 1 else None
-    compiled = None if exe is None else _load_executable(exe, flat_in, skeleton)
-    if compiled is None:
-        compiled = jax.jit(exported.call).lower(*flat_in).compile(options)
-        if exe is not None:
-            _save_executable(exe, compiled, flat_in, skeleton)
+    compiled = jax.jit(exported.call).lower(*flat_in).compile(options)
 
     def run(*a, **kw):
         d, _ = eqx.partition((a, kw), eqx.is_array)

@@ -82,20 +82,14 @@ def f(m, key, n: int, flag: bool):
     return {"x": x if flag else -x, "n": n, "m": M(x.sum(), m.k)}
 
 args = (M(jnp.arange(3.0), 2), jr.key(0), 5, True)
-from jax._src import compiler  # count XLA compilations and XLA cache reads
-xla = []
-real = compiler.compile_or_get_cached
-compiler.compile_or_get_cached = lambda *a, **k: xla.append(1) or real(*a, **k)
 c = compile_stage(f, *args)
 out = c(*args)
-n_xla = len(xla)
-compiler.compile_or_get_cached = real
 n_traced = len(traced)
 # Compiled once per process: the same shapes and statics give the same compiled stage.
 reused = compile_stage(f, *args) is c and compile_stage(f, args[0], args[1], 6, True) is not c
 ref = f(*args)
 print(json.dumps({"traced": n_traced, "errors": STAGE_ERRORS, "n": out["n"], "k": out["m"].k,
-                  "reused": reused, "xla": n_xla,
+                  "reused": reused,
                   "same": bool((out["x"] == ref["x"]).all() and out["m"].a == ref["m"].a)}))
 """
 
@@ -103,8 +97,7 @@ print(json.dumps({"traced": n_traced, "errors": STAGE_ERRORS, "n": out["n"], "k"
 def test_stage_cache_skips_tracing_on_a_second_run(tmp_path):
     """`compile_stage` exports a stage's lowered program; a second process with the same
     arguments runs it without tracing the function, with the same results (arrays, static
-    outputs, a PRNG key argument) and without compiling it (its executable is kept too); within
-    a process a stage is compiled once."""
+    outputs, a PRNG key argument); within a process a stage is compiled once."""
     env = {k: v for k, v in os.environ.items() if k not in ("FDSJAX_NO_CACHE", "FDSJAX_CACHE_DIR")}
     env.update(XDG_CACHE_HOME=str(tmp_path / "xdg"), PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
 
@@ -118,15 +111,7 @@ def test_stage_cache_skips_tracing_on_a_second_run(tmp_path):
     assert first["traced"] == 1  # traced to export it
     assert first["reused"]  # a second compile_stage in the process: the first's callable
     stages = list((tmp_path / "xdg" / "fdsjax" / "jax" / "stages").iterdir())
-    # n = 5 and the n = 6 variant: each lowered program and its compiled executable
-    assert sorted(p.suffix for p in stages) == [".jaxexport"] * 2 + [".xla"] * 2
-    assert first["xla"] >= 1
+    assert len(stages) == 2  # n = 5 and the n = 6 variant
     second = run()
     assert second["same"] and second["n"] == 5 and second["k"] == 2
     assert second["traced"] == 0  # read from the stage cache: never traced
-    assert second["xla"] == 0  # the executable loaded: no lowering, no XLA compile or lookup
-    # Several devices (fdsjax run --cpu-devices): no executable is loaded (it would be loaded
-    # onto every device); the exported program compiles through XLA's cache, the same outputs.
-    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    third = run()
-    assert third["same"] and third["traced"] == 0 and third["xla"] >= 1
