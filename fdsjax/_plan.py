@@ -56,7 +56,8 @@ from ._assign import (
 from ._contract import SCHEMA, length_slack
 from ._de import ADEA
 from ._de.select import solver_from_planner
-from ._pairs import PairsProblem, PairsSolution, check_pairs, repair_pairs, solve_pairs
+from ._pairs import (PairsProblem, PairsSolution, check_pairs, merge_pairs, repair_pairs,
+                     solve_pairs)
 from ._shard import pair_mesh, shard_pairs_problem
 from ._polish import PolishInfo, airspace_limits
 from ._refine import refine_assigned
@@ -718,56 +719,89 @@ def plan(
         if rounds:
             took("pairs_repair", 0.0, time.perf_counter() - t0)
 
-    t0 = time.perf_counter()
-    aprob = assign_problem(scenario, pairs)
-    seeded = assignment_seed(aprob)
-    took("assignment_host", 0.0, time.perf_counter() - t0)
-    heuristics = not _exact_alone(use_exact, p.polish, all_methods)
-    _say(progress, "[2/3] assignment: " + (
-                   f"optimal pair-cost assignment (scipy LSA) as seed, local search, seeded "
-                   f"permutation DE, {agens} generations, then up to {p.polish} swap/rotation "
-                   f"moves" if p.polish else f"permutation DE, {agens} generations")
-                   + (" + exact enumeration of "
-                   f"{math.factorial(n)} assignments (branch and bound)" if use_exact else "")
-                   if heuristics else
-                   f"exact enumeration of {math.factorial(n)} assignments ("
-                   + ("all scored at once" if math.factorial(n) <= _DIRECT_MAX else
-                      "branch and bound")
-                   + "), beside the optimal pair-cost assignment (scipy LSA)")
-    # Compiled ahead of time, so compilation and run are timed apart.
-    seed = jnp.asarray(seeded["perm"])
-    t0 = time.perf_counter()
-    # First without the table's fallback (a cheaper compile); strictly only if some lookup
-    # missed (the same outputs either way, see `_assign_stage`).
-    args = (aprob, assignment_solver, k_assign, agens, p.polish, seed, use_exact,
-            bool(all_methods))
-    c_s = r_s = 0.0
-    for strict in (True,) if _chained(aprob.order) else (False, True):
-        stage = compile_stage(_assign_stage, *args, strict)
-        t1 = time.perf_counter()
-        perm, best_i, methods, ahist, found = stage(*args, strict)
-        jax.block_until_ready(perm)
-        t2 = time.perf_counter()
-        c_s, r_s = c_s + t1 - t0, r_s + t2 - t1
-        t0 = t2
-        if bool(found):
-            break
-        _say(progress, "      a separation lookup missed: the assignment runs again with the "
-                       "full evaluation as fallback")
-    took("assignment", c_s, r_s)
-    names = [m for m in METHODS if m in methods]
-    chosen = names[int(best_i)]
-    best = methods.get("exact")
-    summary = ", ".join(f"{m} {float(methods[m].total):.6g}" for m in names)
-    lb = seeded["lower_bound"]
-    _say(progress, f"      {summary}; chosen: {chosen}; lower bound {lb:.6g}: "
-                   f"compiled in {c_s:.1f} s, ran in {r_s:.2f} s")
-    assignment_info = {
-        "chosen": chosen,
-        "methods": {m: methods[m] for m in names},
-        "lower_bound": seeded["lower_bound"],
-        "distance_lower_bound": seeded["distance_lower_bound"],
-    }
+    def assign(pairs):
+        t0 = time.perf_counter()
+        aprob = assign_problem(scenario, pairs)
+        seeded = assignment_seed(aprob)
+        took("assignment_host", 0.0, time.perf_counter() - t0)
+        heuristics = not _exact_alone(use_exact, p.polish, all_methods)
+        _say(progress, "[2/3] assignment: " + (
+                       f"optimal pair-cost assignment (scipy LSA) as seed, local search, seeded "
+                       f"permutation DE, {agens} generations, then up to {p.polish} swap/rotation "
+                       f"moves" if p.polish else f"permutation DE, {agens} generations")
+                       + (" + exact enumeration of "
+                       f"{math.factorial(n)} assignments (branch and bound)" if use_exact else "")
+                       if heuristics else
+                       f"exact enumeration of {math.factorial(n)} assignments ("
+                       + ("all scored at once" if math.factorial(n) <= _DIRECT_MAX else
+                          "branch and bound")
+                       + "), beside the optimal pair-cost assignment (scipy LSA)")
+        # Compiled ahead of time, so compilation and run are timed apart.
+        seed = jnp.asarray(seeded["perm"])
+        t0 = time.perf_counter()
+        # First without the table's fallback (a cheaper compile); strictly only if some lookup
+        # missed (the same outputs either way, see `_assign_stage`).
+        args = (aprob, assignment_solver, k_assign, agens, p.polish, seed, use_exact,
+                bool(all_methods))
+        c_s = r_s = 0.0
+        for strict in (True,) if _chained(aprob.order) else (False, True):
+            stage = compile_stage(_assign_stage, *args, strict)
+            t1 = time.perf_counter()
+            perm, best_i, methods, ahist, found = stage(*args, strict)
+            jax.block_until_ready(perm)
+            t2 = time.perf_counter()
+            c_s, r_s = c_s + t1 - t0, r_s + t2 - t1
+            t0 = t2
+            if bool(found):
+                break
+            _say(progress, "      a separation lookup missed: the assignment runs again with the "
+                           "full evaluation as fallback")
+        took("assignment", c_s, r_s)
+        names = [m for m in METHODS if m in methods]
+        chosen = names[int(best_i)]
+        best = methods.get("exact")
+        summary = ", ".join(f"{m} {float(methods[m].total):.6g}" for m in names)
+        lb = seeded["lower_bound"]
+        _say(progress, f"      {summary}; chosen: {chosen}; lower bound {lb:.6g}: "
+                       f"compiled in {c_s:.1f} s, ran in {r_s:.2f} s")
+        assignment_info = {
+            "chosen": chosen,
+            "methods": {m: methods[m] for m in names},
+            "lower_bound": seeded["lower_bound"],
+            "distance_lower_bound": seeded["distance_lower_bound"],
+        }
+        return perm, ahist, best, assignment_info
+
+    perm, ahist, best, assignment_info = assign(pairs)
+    if kc is not None:
+        # Candidates whose pairs are all feasible can still leave the assignment flying
+        # pairs never searched (their routes placeholders) where the searched routes
+        # conflict in separation (the stress harness's swarm64, seed 1: 768 of 768 searched
+        # pairs feasible, 4 UAVs on unsearched pairs). Up to REPAIR_ROUNDS rounds: every
+        # UAV's unsearched pairs of those mission points first (then its nearest others),
+        # searched by the same compiled program, and the assignment again.
+        from ._candidates import REPAIR_ROUNDS, repair_candidates
+
+        for r in range(REPAIR_ROUNDS):
+            fly = np.asarray(perm)
+            lost = ~np.asarray(pairs.searched, bool)[np.arange(n), fly]
+            if not lost.any():
+                break
+            t0 = time.perf_counter()
+            x = np.unique(fly[lost])
+            cand = repair_candidates(scenario.starts(), scenario.target_positions(),
+                                     np.asarray(pairs.searched), "target", x, kc)
+            more = search_more(eqx.tree_at(lambda q: q.candidates, problem, jnp.asarray(cand)),
+                               jr.fold_in(k_pairs, (1 << 16) + r))
+            pairs = merge_pairs(pairs, check_pairs(scenario, more))
+            jax.block_until_ready(pairs.length)
+            took("pairs_repair", 0.0, time.perf_counter() - t0)
+            _say(progress, f"      the assignment flew {x.size} mission point(s) on pairs never "
+                           f"searched ({', '.join(map(str, x))}): {n * kc} more pairs searched, "
+                           f"{int(np.asarray(pairs.feasible).sum())} of "
+                           f"{int(np.asarray(pairs.searched).sum())} searched feasible "
+                           f"({time.perf_counter() - t0:.1f} s); the assignment again")
+            perm, ahist, best, assignment_info = assign(pairs)
 
     refined = None
     factor = int(getattr(p, "refine_factor", 1))

@@ -186,3 +186,42 @@ def test_plan_repairs_candidates_that_leave_no_feasible_assignment():
     assert check_plan_document(d) == []
     assert d["feasible"] and d["assignment"] == [1, 0]
     assert d["pairs"]["n_searched"] == 4
+
+
+def test_plan_searches_the_pairs_an_assignment_flies_unsearched(monkeypatch):
+    """Every candidate pair feasible, yet the assignment flies pairs never searched (on
+    swarm64, seed 1: their placeholders beat separation conflicts of the searched routes).
+    Here the first assignment is forced onto the two unsearched pairs (1 candidate per UAV,
+    the matching 0->0, 1->1): the plan searches every UAV's unsearched pairs of those
+    mission points, assigns again and flies searched routes only."""
+    from test_growth import _BestOfSample
+
+    import fdsjax._plan as plan_mod
+    from fdsjax._contract import check_plan_document
+
+    s = _tiny(pair_candidates=1, gradient_polish=False, domain_growth=False)
+    real = plan_mod.compile_stage
+    forced = []
+
+    def compile_stage(fn, *args, **kw):
+        stage = real(fn, *args, **kw)
+        if fn is not plan_mod._assign_stage:
+            return stage
+
+        def run(*a, **kw):
+            out = stage(*a, **kw)
+            if not forced:  # the first assignment only: both UAVs on unsearched pairs
+                forced.append(True)
+                out = (jnp.asarray([1, 0], out[0].dtype), *out[1:])
+            return out
+        return run
+
+    monkeypatch.setattr(plan_mod, "compile_stage", compile_stage)
+    said, timing = [], {}
+    r = plan(s, solver=_BestOfSample(), generations=1, progress=said.append, timing=timing)
+    assert forced and any("the assignment flew 2 mission point(s) on pairs never searched "
+                          "(0, 1)" in m for m in said)
+    assert "pairs_repair" in timing["stages"] and np.asarray(r.pairs.searched).all()
+    d = json.loads(json.dumps(plan_document(r, s, timing=timing)))
+    assert check_plan_document(d) == [] and d["pairs"]["n_searched"] == 4
+    assert not [v for v in d["violations"] if v["constraint"] == "assignment"]
