@@ -192,6 +192,17 @@ def _ground_heights(terrain, xy: np.ndarray) -> np.ndarray:
     return -_point_clearances(p, _grid(terrain))
 
 
+def _lsa_lines(s):
+    """``(starts, mission points, rows, cols)``: the straight lines of the distance-only
+    (horizontal) optimal assignment, UAV ``rows[k]`` to mission point ``cols[k]``."""
+    from ._assign import linear_sum_assignment
+
+    U, T = s.starts(), s.target_positions()
+    cost = np.hypot(U[:, None, 0] - T[None, :, 0], U[:, None, 1] - T[None, :, 1])
+    rows, cols = linear_sum_assignment()(cost)
+    return U, T, rows, cols
+
+
 def band_spread(s, n_ctrl: int | None = None):
     """The straight line of the distance-only assignment whose ground a smooth route follows
     worst, when it cannot follow it inside the ``[airspace]`` height-above-ground band:
@@ -211,14 +222,11 @@ def band_spread(s, n_ctrl: int | None = None):
         return None
     from scipy.optimize import linprog  # only here: scipy.optimize's import costs 0.5-1 s
 
-    from ._assign import linear_sum_assignment
     from ._spline import bspline_matrix
 
     p = s.planner
     n_ctrl = n_ctrl or getattr(p, "refine_factor", 1) * p.key_points + 3
-    U, T = s.starts(), s.target_positions()
-    cost = np.hypot(U[:, None, 0] - T[None, :, 0], U[:, None, 1] - T[None, :, 1])
-    rows, cols = linear_sum_assignment()(cost)
+    U, T, rows, cols = _lsa_lines(s)
     u = np.linspace(0.0, 1.0, _BAND_SAMPLES)
     B = bspline_matrix(n_ctrl, _BAND_SAMPLES)
     # min e s.t. |g - B c| <= e/2 (variables c [n_ctrl], e): e is the ground's spread around
@@ -254,14 +262,11 @@ def band_ends_fit(s, n_ctrl: int | None = None):
         return None
     from scipy.optimize import linprog  # only here: scipy.optimize's import costs 0.5-1 s
 
-    from ._assign import linear_sum_assignment
     from ._spline import bspline_matrix
 
     p = s.planner
     n_ctrl = n_ctrl or getattr(p, "refine_factor", 1) * p.key_points + 3
-    U, T = s.starts(), s.target_positions()
-    cost = np.hypot(U[:, None, 0] - T[None, :, 0], U[:, None, 1] - T[None, :, 1])
-    rows, cols = linear_sum_assignment()(cost)
+    U, T, rows, cols = _lsa_lines(s)
     u = np.linspace(0.0, 1.0, _BAND_SAMPLES)[1:-1]
     B = bspline_matrix(n_ctrl, _BAND_SAMPLES)[1:-1]
     A = np.vstack([-B, B])
