@@ -283,7 +283,8 @@ def follow_pairs(scenario, pairs, which, *, shapes=None, always: bool = False
     unchanged. Else every pair has ``factor · K + 3`` control points and ``n_samples``
     samples: a followed pair its fitted route (length its polyline's, time at top speed),
     every other its own polyline resampled (`_subdivide`) and its own curve's knot-inserted
-    control points (the verdict is `check_pairs`' again). ``info``: ``factor``,
+    control points (the verdict is `check_pairs`' again); a followed pair's ``fitness`` is
+    +inf (the search scored the route before its heights were fitted). ``info``: ``factor``,
     ``n_samples``, ``followed`` [N, M] (the LP solved), ``status`` {(i, j): str}.
     ``shapes``: ``(factor, n_samples)`` to use (pairs searched later, e.g. the candidate
     repair's, onto the shapes of the first); ``always``: those shapes even where nothing
@@ -337,10 +338,15 @@ def follow_pairs(scenario, pairs, which, *, shapes=None, always: bool = False
                 length[i, j] = float(np.sum(np.linalg.norm(np.diff(r["trajectory"], axis=0),
                                                            axis=1)))
                 time_h[i, j] = length[i, j] / vmax[i]
+    # The search's fitness scored the route before its heights were fitted, not the followed
+    # one: +inf there ("no search value"; plan.json's pairs.fitness writes null).
+    fitness = np.where(followed, np.inf, np.asarray(pairs.fitness))
     dt = np.asarray(pairs.trajectory).dtype
     put = lambda x, d=dt: jax.device_put(np.asarray(x).astype(d))
-    out = eqx.tree_at(lambda s: (s.control_points, s.trajectory, s.length, s.time_h), pairs,
+    out = eqx.tree_at(lambda s: (s.control_points, s.trajectory, s.length, s.time_h, s.fitness),
+                      pairs,
                       (put(new_ctrl), put(new_traj), put(length, np.asarray(pairs.length).dtype),
-                       put(time_h, np.asarray(pairs.time_h).dtype)))
+                       put(time_h, np.asarray(pairs.time_h).dtype),
+                       put(fitness, np.asarray(pairs.fitness).dtype)))
     return out, {"factor": factor, "n_samples": n_samples, "followed": followed,
                  "status": status}

@@ -1071,7 +1071,8 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
         "pairs": {
             "length": _lst(pairs.length),
             "time_h": _lst(pairs.time_h),
-            # null where not finite, or not searched (a placeholder, not a searched value)
+            # null where not finite, or not searched (a placeholder, not a searched value),
+            # or terrain-followed (the search scored the route before its heights were fitted)
             "fitness": [[v if np.isfinite(v) and ok else None for v, ok in zip(row, srow)]
                         for row, srow in zip(fit.tolist(), searched.tolist())],
             "feasible": np.asarray(pairs.feasible).tolist(),

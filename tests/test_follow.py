@@ -226,4 +226,10 @@ def test_a_band_scenario_plans_feasible_through_the_cli_and_verify_agrees(tmp_pa
     assert check_plan_document(doc) == [] and doc["feasible"]
     assert doc["refinement"]["terrain_following"]
     assert len(doc["routes"][0]["trajectory"]) > 16
+    # A followed pair's search fitness scored the route before its heights were fitted: null.
+    followed = doc["refinement"]["routes_refined"]
+    assert any(followed)
+    for r, f in zip(doc["routes"], followed):
+        got = doc["pairs"]["fitness"][r["uav"]][r["target"]]
+        assert (got is None) if f else (got is not None)
     assert main(["verify", str(out)]) == 0, capsys.readouterr()
