@@ -473,29 +473,41 @@ def _polish_stage(scenario, problem, pairs, steps):
     AGL band's top between samples, say) and the DE's route passes them.
     Returns (pairs, PolishInfo with ``accepted`` final, compile_s, run_s, calls).
     """
-    kw = _polish_kwargs(scenario, steps)
-    n, m = pairs.length.shape
-    searched = (np.ones((n, m), bool) if pairs.searched is None
-                else np.asarray(pairs.searched, bool))
     t0 = time.perf_counter()
-    if int(searched.sum()) <= POLISH_ALL_MAX:
-        run = compile_stage(polish_pairs, problem, pairs, **kw)
-        t1 = time.perf_counter()
-        new, info = run(problem, pairs, **kw)
-        calls = 1
-    else:
-        kw["chunk"] = POLISH_CHUNK
-        ids0 = jnp.zeros(_round_size(n), jnp.int32)
-        run = compile_stage(polish_pairs, problem, pairs, ids=ids0, **kw)
-        t1 = time.perf_counter()
-        new, info, calls = _polish_rounds(lambda pa, ids: run(problem, pa, ids=ids, **kw),
-                                          pairs, searched)
+    new, info, calls, c_s = _run_polish(problem, pairs, _polish_kwargs(scenario, steps))
     keep = _polish_gate(scenario, problem, new, pairs, np.asarray(info.accepted))
     keep_j = jnp.asarray(keep)
     merged = _keep_where(keep_j, new, pairs)
     jax.block_until_ready(merged.length)
-    t2 = time.perf_counter()
-    return merged, eqx.tree_at(lambda i: i.accepted, info, keep_j), t1 - t0, t2 - t1, calls
+    r_s = time.perf_counter() - t0 - c_s
+    return merged, eqx.tree_at(lambda i: i.accepted, info, keep_j), c_s, r_s, calls
+
+
+def _run_polish(problem, pairs, kw):
+    """The polish program on ``problem``: every searched pair in one call up to
+    `POLISH_ALL_MAX`, above it in `_polish_rounds`. Returns (polished pairs, PolishInfo,
+    calls, compile_s)."""
+    n = pairs.length.shape[0]
+    searched = _searched(pairs)
+    t0 = time.perf_counter()
+    if int(searched.sum()) <= POLISH_ALL_MAX:
+        run = compile_stage(polish_pairs, problem, pairs, **kw)
+        c_s = time.perf_counter() - t0
+        new, info = run(problem, pairs, **kw)
+        return new, info, 1, c_s
+    kw = {**kw, "chunk": POLISH_CHUNK}
+    ids0 = jnp.zeros(_round_size(n), jnp.int32)
+    run = compile_stage(polish_pairs, problem, pairs, ids=ids0, **kw)
+    c_s = time.perf_counter() - t0
+    new, info, calls = _polish_rounds(lambda pa, ids: run(problem, pa, ids=ids, **kw),
+                                      pairs, searched)
+    return new, info, calls, c_s
+
+
+def _searched(pairs) -> np.ndarray:
+    """[N, M] bool: the pairs searched (all where the search had no candidates)."""
+    return (np.ones(pairs.length.shape, bool) if pairs.searched is None
+            else np.asarray(pairs.searched, bool))
 
 
 def _horizontal_polish(scenario, problem, pairs, steps):
@@ -503,26 +515,12 @@ def _horizontal_polish(scenario, problem, pairs, steps):
     (the terrain laid flat far below, no AGL top): each pair's horizontal route shortened
     around the threats, its heights left to the terrain following. Returns (the polished
     pairs, accepted [N, M] bool, compile_s, run_s); the caller keeps them where it follows."""
-    flat = flat_problem(problem)
     kw = {**_polish_kwargs(scenario, steps), "max_agl": jnp.float32(jnp.inf)}
-    n, m = pairs.length.shape
-    searched = (np.ones((n, m), bool) if pairs.searched is None
-                else np.asarray(pairs.searched, bool))
     t0 = time.perf_counter()
-    if int(searched.sum()) <= POLISH_ALL_MAX:
-        run = compile_stage(polish_pairs, flat, pairs, **kw)
-        t1 = time.perf_counter()
-        new, info = run(flat, pairs, **kw)
-    else:
-        kw["chunk"] = POLISH_CHUNK
-        ids0 = jnp.zeros(_round_size(n), jnp.int32)
-        run = compile_stage(polish_pairs, flat, pairs, ids=ids0, **kw)
-        t1 = time.perf_counter()
-        new, info, _ = _polish_rounds(lambda pa, ids: run(flat, pa, ids=ids, **kw), pairs,
-                                      searched)
-    acc = np.asarray(info.accepted, bool) & searched
+    new, info, _, c_s = _run_polish(flat_problem(problem), pairs, kw)
+    acc = np.asarray(info.accepted, bool) & _searched(pairs)
     jax.block_until_ready(new.length)
-    return new, acc, t1 - t0, time.perf_counter() - t1
+    return new, acc, c_s, time.perf_counter() - t0 - c_s
 
 
 def _say(progress, msg):
@@ -1024,8 +1022,7 @@ def plan_document(plan: Plan, scenario, *, timing: dict | None = None) -> dict:
         )
     pairs = plan.pairs
     fit = np.asarray(pairs.fitness, dtype=np.float64)
-    searched = (np.ones(fit.shape, bool) if pairs.searched is None
-                else np.asarray(pairs.searched, bool))
+    searched = _searched(pairs)
     return {
         "schema": SCHEMA,
         "units": {"length": unit, "time": "h", "speed": f"{unit}/h"},
