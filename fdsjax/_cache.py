@@ -23,7 +23,7 @@ import os
 import pickle
 from pathlib import Path
 
-__all__ = ["cache_dir", "cache_disabled", "compile_stage", "enable_compile_cache"]
+__all__ = ["cache_dir", "cache_disabled", "compile_stage", "enable_compile_cache", "stage_call"]
 
 _FALSE = ("", "0", "false", "no", "off")
 # Where compile_stage keeps lowered programs; None: the cache is off (plain lower + compile).
@@ -232,3 +232,13 @@ def compile_stage(fn, *args, **kwargs):
 
     _COMPILED[memo] = run
     return run
+
+
+def stage_call(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` for an ``eqx.filter_jit`` function called on the host, through
+    the stage cache when it is on (:func:`compile_stage`, compiled once per process and key):
+    a cached run neither traces nor lowers ``fn`` (`fdsjax._pairs.check_pairs`' route checks:
+    ~0.1 CPU-s of every second run). With the cache off, ``fn`` itself (its own jit cache)."""
+    if _STAGES is None:
+        return fn(*args, **kwargs)
+    return compile_stage(fn, *args, **kwargs)(*args, **kwargs)

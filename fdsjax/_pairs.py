@@ -596,7 +596,9 @@ def check_pairs(scenario, pairs: PairsSolution) -> PairsSolution:
     n, m = pairs.length.shape
     traj = np.asarray(pairs.trajectory)
     ctrl = np.asarray(pairs.control_points)
-    rd, nd, zmax = (np.asarray(a) for a in _pair_route_checks(traj, scenario.threats()))
+    from ._cache import stage_call
+
+    rd, nd, zmax = (np.asarray(a) for a in stage_call(_pair_route_checks, traj, scenario.threats()))
     air = scenario.airspace
     # Vectorised over every segment of every pair (the same float64 values as `route_band`
     # of each route alone); with candidates, of the pairs searched only (the others are

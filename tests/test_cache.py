@@ -67,9 +67,15 @@ def test_no_cache_flag_parses():
 STAGE_SNIPPET = """
 import json, sys
 import equinox as eqx, jax, jax.numpy as jnp, jax.random as jr
-from fdsjax._cache import STAGE_ERRORS, compile_stage, enable_compile_cache
+from fdsjax._cache import STAGE_ERRORS, compile_stage, enable_compile_cache, stage_call
 enable_compile_cache()
 traced = []
+traced_g = []
+
+@eqx.filter_jit
+def g(x):
+    traced_g.append(1)
+    return x * 2
 
 class M(eqx.Module):
     a: jax.Array
@@ -88,7 +94,10 @@ n_traced = len(traced)
 # Compiled once per process: the same shapes and statics give the same compiled stage.
 reused = compile_stage(f, *args) is c and compile_stage(f, args[0], args[1], 6, True) is not c
 ref = f(*args)
-print(json.dumps({"traced": n_traced, "errors": STAGE_ERRORS, "n": out["n"], "k": out["m"].k,
+# stage_call: a host call through the stage cache (check_pairs' route checks), memoised.
+ys = [stage_call(g, jnp.arange(3.0)) for _ in range(2)]
+print(json.dumps({"traced": n_traced, "traced_g": len(traced_g),
+                  "g_ok": all(bool((y == 2 * jnp.arange(3.0)).all()) for y in ys), "errors": STAGE_ERRORS, "n": out["n"], "k": out["m"].k,
                   "reused": reused,
                   "same": bool((out["x"] == ref["x"]).all() and out["m"].a == ref["m"].a)}))
 """
@@ -109,9 +118,11 @@ def test_stage_cache_skips_tracing_on_a_second_run(tmp_path):
     first = run()
     assert first["errors"] == {} and first["same"] and first["n"] == 5 and first["k"] == 2
     assert first["traced"] == 1  # traced to export it
+    assert first["traced_g"] == 1 and first["g_ok"]  # stage_call: exported once, then memoised
     assert first["reused"]  # a second compile_stage in the process: the first's callable
     stages = list((tmp_path / "xdg" / "fdsjax" / "jax" / "stages").iterdir())
-    assert len(stages) == 2  # n = 5 and the n = 6 variant
+    assert len(stages) == 3  # n = 5, the n = 6 variant and g
     second = run()
     assert second["same"] and second["n"] == 5 and second["k"] == 2
     assert second["traced"] == 0  # read from the stage cache: never traced
+    assert second["traced_g"] == 0 and second["g_ok"]
