@@ -341,6 +341,15 @@ POLISH_ALL_MAX = 64
 #: a time (its ``chunk``).
 POLISH_PER_UAV = 4
 POLISH_CHUNK = 8
+#: Where at most this many pairs were searched (single routes, two-UAV teams), the polish
+#: also starts from the ``2**POLISH_SIDES`` left/right combinations around the obstacles
+#: nearest each line (`fdsjax.polish`'s ``sides``): the DE may settle on the longer side of
+#: a no-fly disc the line crosses near its centre, and a descent keeps the side it starts
+#: on (single route of bench_stress seed 6, "single8": 94.53 -> 94.07 km, OMPL 94.07). Above
+#: it the extra starts cost more than they gave (the demo, 9 pairs: the same objective,
+#: +25 % polish run).
+POLISH_SIDES_MAX_PAIRS = 4
+POLISH_SIDES = 2
 
 
 def _lsa_pairs(length, ok, searched) -> np.ndarray:
@@ -490,6 +499,8 @@ def _run_polish(problem, pairs, kw):
     n = pairs.length.shape[0]
     searched = _searched(pairs)
     t0 = time.perf_counter()
+    if int(searched.sum()) <= POLISH_SIDES_MAX_PAIRS:
+        kw = {**kw, "sides": POLISH_SIDES}
     if int(searched.sum()) <= POLISH_ALL_MAX:
         run = compile_stage(polish_pairs, problem, pairs, **kw)
         c_s = time.perf_counter() - t0
