@@ -3,7 +3,8 @@
 A flight controller flies straight legs between a mission's waypoints, not the planned
 polyline. `choose_waypoints` picks trajectory samples so that every leg meets every limit
 the route is judged by (terrain clearance and the AGL band with the endpoints exempt,
-radars, no-fly zones, the ceiling), with the plan contract's tolerances: it starts from at
+radars, no-fly zones, the ceiling), within half the plan contract's tolerance (`LEG_TOL`,
+so the verifier's measure agrees whatever the float rounding): it starts from at
 most `MAX_WAYPOINTS` evenly spaced samples and splits any failing leg at its middle sample
 until it passes or is one trajectory segment (then the leg is the trajectory and shares its
 verdict). The first and last legs are always the trajectory's own first and last segments,
@@ -20,13 +21,20 @@ import math
 import jax
 import numpy as np
 
-from ._contract import length_slack
+from ._contract import REL_TOL, length_slack
 from ._routecheck import route_checks, segment_band
 
-__all__ = ["MAX_WAYPOINTS", "choose_waypoints", "leg_report"]
+__all__ = ["LEG_TOL", "MAX_WAYPOINTS", "choose_waypoints", "leg_report"]
 
 #: Evenly spaced waypoints a mission starts from (more are added where a leg needs them).
 MAX_WAYPOINTS = 50
+#: The relative tolerance a chosen leg may use: half the contract's `REL_TOL`. The search
+#: for waypoints stops at the first legs that pass, so a leg that cuts a corner can land
+#: right at the limit, where this float32 measure and the verifier's float64 one may fall
+#: on either side (round 12, the stress harness's var-absz seed 1: a leg 2.0703e-4 km
+#: inside a no-fly zone of radius 1.72664 against a slack of 2.069e-4, passed here and
+#: failed `fdsjax verify`). Half the tolerance leaves the other half between them.
+LEG_TOL = 0.5 * REL_TOL
 
 _legs_checks = jax.jit(jax.vmap(route_checks, in_axes=(0, None)))
 
@@ -44,10 +52,11 @@ def _leg_measures(points, scenario, threats) -> dict:
 
 
 def _legs_ok(m: dict, scenario, scale: float) -> np.ndarray:
-    """Which legs meet every limit (the same tolerances as `route_violations`)."""
+    """Which legs meet every limit within `LEG_TOL` (half the contract's `REL_TOL`; the
+    float32 rounding slack as in `route_violations`)."""
 
     def slack(limit):
-        return length_slack(limit, scale)
+        return length_slack(limit, scale, LEG_TOL)
 
     air = scenario.airspace
     ok = m["low"] >= m["need"] - np.vectorize(slack)(m["need"])

@@ -84,6 +84,33 @@ def test_chosen_waypoints_keep_the_legs_out_of_the_zone(tmp_path, initial):
     assert v["constraint"] == "reported_mission" and v["value"] == pytest.approx(300.0)
 
 
+def test_legs_keep_half_the_tolerance_from_the_verifiers_limit():
+    """Round 12 (var-absz seed 1): a leg the chooser accepted right at the contract's limit
+    in float32 was 2e-8 km past it in the verifier's float64 (a SAFETY row). Round a zone of
+    radius 8, a trajectory on the circle 1e-7 outside it, samples 0.0137 rad apart: a leg of
+    two samples cuts 7.5e-4 in, inside the contract's slack (9.9e-4 at scale 100) but
+    not within half its relative part; the chosen legs (float64 point-to-axis distance by
+    hand) stay at least half the relative tolerance short of the verifier's limit."""
+    from fdsjax._contract import REL_TOL, length_slack
+
+    R, c = 8.0, np.array([50.0, 50.0])
+    scen = _scenario(nofly=[{"center": c.tolist(), "radius": R, "height": 10}],
+                     uav=[{"start": [50.0, 50.0 - R - 1e-6, 2], "max_range": 500,
+                           "speed": [20, 40], "max_time": 20, "payload": 1}],
+                     target=[{"position": [50.0, 50.0 + R + 1e-6, 2]}])
+    dth = np.sqrt(2 * 7.5e-4 / R)  # a two-sample chord's sagitta R (1 - cos dth) = 7.5e-4
+    th = np.linspace(-np.pi / 2, np.pi / 2, int(np.pi / dth) + 1)
+    traj = np.stack([c[0] + (R + 1e-7) * np.cos(th), c[1] + (R + 1e-7) * np.sin(th),
+                     np.full(th.shape, 2.0)], axis=-1)
+    samples = choose_waypoints(traj, scen, scale=100.0)
+    wp = np.concatenate([traj[:1], traj[samples]])[:, :2]
+    a, b = wp[:-1], wp[1:]
+    t = np.clip(np.einsum("ij,ij->i", c - a, b - a) / np.einsum("ij,ij->i", b - a, b - a), 0, 1)
+    depth = R - np.linalg.norm(a + t[:, None] * (b - a) - c, axis=1)
+    assert depth.max() > 1e-4  # the legs do cut in (not every sample is a waypoint)
+    assert depth.max() <= length_slack(R, 100.0) - 0.5 * REL_TOL * R
+
+
 def test_a_corner_cutting_thinning_is_found_by_verify(tmp_path, capsys):
     scen = _scenario()
     traj = np.asarray(_route(scen, 0, 0, CTRL, samples=200)["trajectory"])
