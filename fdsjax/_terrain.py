@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-__all__ = ["EARTH_RADIUS_M", "HEIGHT_UNITS", "MAX_ABS_HEIGHT_M", "NODATA_SENTINELS", "TRUE_SCALE_TOL", "GeoRef",
+__all__ = ["EARTH_RADIUS_M", "FILL_WARN_CELLS", "HEIGHT_UNITS", "MAX_ABS_HEIGHT_M", "NODATA_SENTINELS", "TRUE_SCALE_TOL", "GeoRef",
            "Terrain", "TerrainError", "TerrainWarning", "ground_scale", "normalise_lon"]
 
 #: Mean Earth radius (IUGG), metres; the sphere of the equirectangular local frame.
@@ -109,6 +109,11 @@ class TerrainWarning(UserWarning):
 NODATA_SENTINELS = (-9999.0, -99999.0, -999999.0, -32767.0, -32768.0,
                     float(np.finfo(np.float32).min))
 _SENTINEL_ABS = 1e30
+
+#: A filled nodata hole reaching farther than this many cells from a valid cell earns a
+#: `TerrainWarning` (its heights are copies of the hole's rim, not the ground's): a
+#: void of a few cells (SRTM's) is filled quietly, a region across a route is not.
+FILL_WARN_CELLS = 5.0
 
 #: Heights beyond this many metres from sea level (after the band's unit) are refused: no
 #: terrain has them (Earth's span is -11 to 9 km), and float32 geometry breaks on them.
@@ -723,9 +728,17 @@ def _handle_nodata(band, invalid, res, path, nodata: str) -> np.ndarray:
     from scipy.ndimage import distance_transform_edt
 
     # Indices of the nearest valid (zero in `invalid`) cell, in map distance.
-    rows, cols = distance_transform_edt(
-        invalid, sampling=res, return_distances=False, return_indices=True
+    dist, (rows, cols) = distance_transform_edt(
+        invalid, sampling=res, return_distances=True, return_indices=True
     )
+    far = float(dist.max()) / min(res)  # the farthest filled cell from a valid one, in cells
+    if far > FILL_WARN_CELLS:
+        warnings.warn(TerrainWarning(
+            f"terrain raster {name!r}: {count} nodata cell(s) ({100 * count / band.size:.3g} % "
+            f"of the raster) filled from the nearest valid cell, some {far:.0f} cells from one: "
+            "the heights there are guesses (a route over them keeps its clearance from "
+            "guessed ground); fill the holes from another DEM, or keep the mission off them"),
+            stacklevel=3)
     return band[rows, cols]
 
 

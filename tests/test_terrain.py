@@ -361,6 +361,41 @@ def test_nodata_error_and_all_nodata(tmp_path):
             Terrain.from_raster(empty, nodata=mode)
 
 
+def test_a_large_filled_nodata_region_is_warned(tmp_path):
+    """A declared-nodata region across the raster (a DEM with a void between start and goal)
+    is filled from its rim, silently until round 12: its heights are guesses, so it earns a
+    TerrainWarning giving its cell count, share and the farthest filled cell's distance from
+    a valid one (brute force over every valid cell, in cells of the smaller pixel side); a
+    void of a few cells (SRTM's) is filled quietly."""
+    import warnings
+
+    from fdsjax._terrain import FILL_WARN_CELLS
+
+    z = np.random.default_rng(3).uniform(100.0, 300.0, size=(40, 50))
+    for rows, cols, warned in (((slice(5, 8), slice(5, 8)), None, False),
+                               ((slice(10, 31), slice(4, 44)), None, True)):
+        bad = np.zeros(z.shape, bool)
+        bad[rows] = True
+        path = _write(tmp_path / f"hole{int(warned)}.tif", np.where(bad, -9999.0, z),
+                      from_origin(X_EDGE, Y_EDGE_TOP, 20.0, 10.0), UTM, nodata=-9999.0)
+        vi, vj = np.nonzero(~bad)
+        far = max(np.min(np.hypot((vi - r) * 10.0, (vj - c) * 20.0))
+                  for r, c in zip(*np.nonzero(bad))) / 10.0
+        assert (far > FILL_WARN_CELLS) == warned
+        with warnings.catch_warnings(record=True) as got:
+            warnings.simplefilter("always")
+            t = Terrain.from_raster(path, unit="m")
+        notes = [str(w.message) for w in got if issubclass(w.category, TerrainWarning)]
+        assert np.isfinite(np.asarray(t.z)).all()
+        if not warned:
+            assert not notes, notes
+            continue
+        (note,) = notes
+        n = int(bad.sum())
+        assert (f"{n} nodata cell(s) ({100 * n / bad.size:.3g} % of the raster) filled from "
+                f"the nearest valid cell, some {far:.0f} cells from one") in note, note
+
+
 @pytest.mark.parametrize("sentinel", [-9999.0, -32768.0, float(np.finfo(np.float32).min)])
 def test_undeclared_nodata_values_are_nodata(tmp_path, sentinel):
     """A raster that declares no nodata value but holds a usual one (GDAL's -9999, SRTM's
