@@ -137,11 +137,12 @@ class Raster:
     def pick(self, rng, n, rows: tuple[float, float], cols: tuple[float, float], *, by: str,
              spacing_km: float, avoid=()) -> list[tuple[int, int]]:
         """n cells in the band of rows/cols (fractions, row 0 = north) among the lowest
-        (``by="valley"``) or steepest (``"slope"``) fifth, at least spacing_km apart."""
+        (``by="valley"``), highest (``"ridge"``) or steepest (``"slope"``) fifth, at least
+        spacing_km apart."""
         R, C = self.z.shape
         r0, r1 = int(rows[0] * (R - 1)), int(rows[1] * (R - 1))
         c0, c1 = int(cols[0] * (C - 1)), int(cols[1] * (C - 1))
-        score = (self.z if by == "valley" else -self.slope)[r0:r1, c0:c1]
+        score = {"valley": self.z, "ridge": -self.z, "slope": -self.slope}[by][r0:r1, c0:c1]
         cut = np.quantile(score, 0.2)
         cand = np.argwhere(score <= cut) + [r0, c0]
         rng.shuffle(cand)
@@ -384,7 +385,10 @@ def gen_single(seed: int, *, quick=False, tiny=False) -> Case:
 #: zones, lon/lat with agl) on the UTM DEM, or on the same heights in another form.
 VARIANTS = ("4326", "4326-68n", "merc60", "south-int16", "lon360", "crsxy", "absz", "nodata",
             "nodata-unflagged", "nodata-f32min", "feet", "stateplane-ft", "radar-approach",
-            "speeds", "range", "edgepoint", "hires10m")
+            "speeds", "range", "edgepoint", "hires10m",
+            # round 12: what users bring that these lack
+            "radar-start", "nofly-approach", "ridge-valley", "4326-utmcross", "nodata-region",
+            "band100-steep", "speeds-order")
 
 
 def _write_dem(path: Path, z: np.ndarray, crs: str, tf, *, nodata=None, units=None,
@@ -427,9 +431,10 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
                 else Affine(dlon, 0, lon0, 0, -dlat, lat0))
 
     zf, crs, tf, kw = z, *utm, {}
-    if variant in ("4326", "4326-68n", "lon360"):
-        crs, tf = geographic({"4326": 47.3, "4326-68n": 68.5, "lon360": 21.0}[variant],
-                             200.0 if variant == "lon360" else 14.5)
+    if variant in ("4326", "4326-68n", "lon360", "4326-utmcross"):
+        crs, tf = geographic({"4326": 47.3, "4326-68n": 68.5, "lon360": 21.0,
+                              "4326-utmcross": 47.3}[variant],
+                             {"lon360": 200.0, "4326-utmcross": 17.88}.get(variant, 14.5))
     elif variant == "merc60":
         X, Y = warp("EPSG:4326", "EPSG:3857", [10.0], [60.2])
         crs, tf = "EPSG:3857", Affine(120.0, 0, X[0], 0, -120.0, Y[0])
@@ -454,6 +459,9 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
     rng = np.random.default_rng(seed)
     starts = ras.pick(rng, 3, (0.75, 0.95), (0.1, 0.9), by="valley", spacing_km=1.0)
     targets = ras.pick(rng, 3, (0.08, 0.35), (0.1, 0.9), by="slope", spacing_km=1.0)
+    if variant == "ridge-valley":  # two mission points on ridge tops, one in a valley bottom
+        targets = (ras.pick(rng, 2, (0.08, 0.35), (0.1, 0.9), by="ridge", spacing_km=1.0)
+                   + ras.pick(rng, 1, (0.08, 0.35), (0.1, 0.9), by="valley", spacing_km=1.0))
     threats = ras.pick(rng, 4, (0.4, 0.65), (0.15, 0.85), by="slope", spacing_km=3.0)
     top = float(ras.z.max()) * (0.3048 if kw.get("units") else 1.0) / 1000  # km
     radii = [float(rng.uniform(1.5, 3.0)) for _ in range(2)] + [float(rng.uniform(0.9, 2.1))
@@ -518,6 +526,40 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
         scen["uav"][0].update(max_range=1.08 * near)
     elif variant == "edgepoint":
         scen["target"][0]["lonlat"] = ras.lonlat(0, targets[0][1])
+    elif variant == "radar-start":
+        # A radar dome right over UAV 0's start: its centre 0.9 km above the start, radius
+        # 0.7 (its bottom 0.2 km above the UAV): the climb out must go round it.
+        scen["radar"] = [{"lonlat": ras.lonlat(*starts[0]), "agl": 0.12 + 0.9, "radius": 0.7},
+                         *scen["radar"][1:]]
+    elif variant == "nofly-approach":
+        # A tall no-fly zone over mission point 0's straight approach from every start: its
+        # centre 1.6 km before the point toward the starts' mean, radius 1.3 (0.3 km clear).
+        cell_xy = lambda c: np.array(tf @ (c[1] + 0.5, c[0] + 0.5))  # UTM metres
+        T = cell_xy(targets[0])
+        S = np.mean([cell_xy(c) for c in starts], axis=0)
+        X, Y = T + (S - T) / np.linalg.norm(S - T) * 1600.0
+        lon, lat = warp(crs, "EPSG:4326", [float(X)], [float(Y)])
+        scen["nofly"] = [{"lonlat": [float(lon[0]), float(lat[0])], "radius": 1.3,
+                          "height": top + 0.5}, *scen["nofly"][1:]]
+    elif variant == "ridge-valley":  # a tight band: 50-300 m above the ground
+        scen["airspace"] = {"min_clearance": 0.05, "max_agl": 0.3}
+        for d in scen["uav"] + scen["target"]:
+            d["agl"] = 0.1
+    elif variant == "nodata-region":
+        # A declared-nodata region 5.4 km deep across the middle of the raster, between the
+        # starts (south) and the mission points (north).
+        zf = z.copy()
+        zf[115:205, 30:270] = -9999.0
+        kw = {"nodata": -9999.0}
+    elif variant == "band100-steep":  # a drone's 100 m band over 1.8 km of relief
+        scen["airspace"] = {"min_clearance": 0.03, "max_agl": 0.13}
+        for d in scen["uav"] + scen["target"]:
+            d["agl"] = 0.07
+    elif variant == "speeds-order":  # very slow and fast UAVs, and an order of all points
+        scen["uav"][0].update(speed=[20.0, 40.0], max_range=60.0, max_time=3.0)
+        scen["uav"][1].update(speed=[200.0, 400.0], max_range=300.0, max_time=0.5)
+        scen["uav"][2].update(speed=[60.0, 90.0], max_range=40.0, max_time=1.0)
+        scen["order"] = [[0, 1], [1, 2]]
     if (p := _planner(quick, tiny)):
         scen["planner"] = p
     write = lambda path, zf=zf, crs=crs, tf=tf, kw=kw: _write_dem(path, zf, crs, tf, **kw)

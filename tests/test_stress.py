@@ -319,7 +319,9 @@ def test_every_variant_is_a_valid_scenario(tmp_path):
     import fdsjax
 
     warned = {"var-south-int16": "holds -32768 in 40 cell(s)",
-              "var-nodata-unflagged": "holds -9999 in", "var-nodata-f32min": "holds -3.4028235e+38"}
+              "var-nodata-unflagged": "holds -9999 in", "var-nodata-f32min": "holds -3.4028235e+38",
+              "var-nodata-region": "21600 nodata cell(s) (24 % of the raster) filled from the "
+                                   "nearest valid cell, some 45 cells from one"}
     for case in bench.cases(1, False, variants=True):
         if case.name == "var-hires10m":  # the heights of var-crsxy at 10 m: 36x the raster
             continue
