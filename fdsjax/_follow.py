@@ -36,7 +36,8 @@ violates.
 (`band_mode`: along some straight line of the distance-only assignment the band is narrower
 than the ground's spread around the best smooth curve, the rule of
 `fdsjax._defaults._band_warning`, or no smooth curve from the start's height to the mission
-point's stays inside it), so a pair is not thrown away by the assignment because
+point's stays inside it, or the routes leave the band and the feasible pairs admit no
+complete assignment, `band_blocks`), so a pair is not thrown away by the assignment because
 the coarse z cannot follow the ground. Every pair then has the same finer shapes (the others
 exactly their own polyline, resampled by inserting points on its segments, and their own
 curve's knot-inserted control points), so `plan()` carries on with one array per field.
@@ -51,8 +52,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["FOLLOW_CONTROL_SPACING", "FOLLOW_SAMPLE_SPACING", "band_mode", "flat_problem",
-           "follow_pairs", "follow_route", "follow_shapes"]
+__all__ = ["FOLLOW_CONTROL_SPACING", "FOLLOW_SAMPLE_SPACING", "band_blocks", "band_mode",
+           "flat_problem", "follow_pairs", "follow_route", "follow_shapes"]
 
 #: Horizontal spacing of the followed route's samples, in terrain grid cells (the smaller
 #: of dx, dy): the band is kept between samples at the cost of the ground's rise over one
@@ -71,19 +72,45 @@ MARGIN = 0.02
 TURN_MARGIN_DEG = 0.25
 
 
-def band_mode(scenario) -> bool:
+def band_mode(scenario, pairs=None, todo=None) -> bool:
     """Whether the scenario's AGL band is too narrow for the coarse route's height, along
     some straight line of the distance-only assignment: the rule of
     `fdsjax._defaults._band_warning` (`band_spread`: the ground spreads wider than the band
     around the best curve of the pair search's ``K + 3`` control points), or no such curve
     from the start's height to the mission point's stays inside the band
-    (`band_ends_fit`). `plan()` asks only where some pair fails its checks."""
+    (`band_ends_fit`); or, given the checked ``pairs`` and ``todo`` ([N, M] bool, the
+    searched pairs that fail), where the straight lines fit but the routes do not: the
+    feasible pairs admit no complete assignment and some failing pair's route leaves the
+    band (`band_blocks`). `plan()` asks only where some pair fails its checks."""
     from ._defaults import band_ends_fit, band_spread
 
     if not math.isfinite(scenario.airspace.max_agl):
         return False
     c = scenario.planner.key_points + 3
-    return band_spread(scenario, c) is not None or band_ends_fit(scenario, c) is not None
+    if band_spread(scenario, c) is not None or band_ends_fit(scenario, c) is not None:
+        return True
+    return pairs is not None and band_blocks(scenario, pairs, todo)
+
+
+def band_blocks(scenario, pairs, todo) -> bool:
+    """Whether the band keeps the plan from any feasible assignment: the feasible pairs
+    (`fdsjax._pairs.check_pairs`' verdict) hold no complete matching
+    (`fdsjax._candidates.deficient`) and some pair of ``todo`` ([N, M] bool) is below
+    ``min_clearance`` or above ``max_agl`` somewhere along its route (`route_bands`, the
+    endpoints exempt as in the checks). A route around threats can leave straight lines'
+    ground far behind: round 12's var-ridge-valley (a 50-300 m band, mission points on ridge
+    tops and in a valley bottom of a 1.8 km relief) had every straight line inside the band's
+    reach and 7 of 9 pairs out of the band, no UAV 0 pair feasible."""
+    from ._candidates import deficient
+    from ._routecheck import route_bands
+
+    todo = np.asarray(todo, bool)
+    if not todo.any() or deficient(np.asarray(pairs.feasible, bool)) is None:
+        return False
+    air = scenario.airspace
+    b = route_bands(np.asarray(pairs.trajectory)[todo], scenario.terrain, air.min_clearance,
+                    air.max_agl)
+    return bool(np.any((b["clearance"] < b["clearance_limit"]) | (b["agl"] > b["agl_limit"])))
 
 
 def flat_problem(problem):

@@ -669,7 +669,7 @@ def plan(
     todo = ~np.asarray(pairs.feasible)
     if pairs.searched is not None:
         todo &= np.asarray(pairs.searched, bool)
-    if todo.any() and band_mode(scenario):  # (asked only where some pair fails)
+    if todo.any() and band_mode(scenario, pairs, todo):  # (asked only where some pair fails)
         src, hacc = pairs, None
         if do_polish:  # the horizontal route first: the polish with the terrain laid flat
             hpol, hacc, c_s, r_s = _horizontal_polish(scenario, problem, pairs, p.polish_steps)

@@ -5,6 +5,7 @@ JAX compile): a fraction of a CPU second per test."""
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 import pytest
 from scipy.interpolate import BSpline
@@ -142,6 +143,33 @@ def test_a_cliff_the_turn_rule_cannot_climb_is_no_fit(tmp_path):
 
 def test_a_wide_band_is_not_band_mode(tmp_path):
     assert not band_mode(_scenario(tmp_path, _ridges, band=(0.03, 1.0)))
+
+
+def test_band_mode_where_routes_leave_the_band_and_no_assignment_is_left(tmp_path):
+    """Round 12 (var-ridge-valley): the straight lines fit the band (flat ground here: no
+    spread, both ends inside it), so the scenario alone is not band mode; the checked pairs
+    make it band mode only when the feasible ones admit no complete assignment and a failing
+    route leaves the band (a middle sample 0.45 km above flat ground under a 0.3 km top, or
+    0.02 km above it over a 0.05 km floor; the endpoints' segments are exempt as in the
+    checks). Flat ground: every height above it is z - 0.5 by hand."""
+    from types import SimpleNamespace
+
+    s = _scenario(tmp_path, lambda x, y: 500.0 + 0.0 * x * y, band=(0.05, 0.3))
+    assert not band_mode(s)
+    x = np.linspace(1.0, 11.0, 5)
+    y = np.linspace(3.0, 8.0, 5)
+
+    def pairs(mid_agl, feasible):
+        z = np.full(5, 0.5 + 0.06)
+        z[2] = 0.5 + mid_agl
+        traj = np.stack([x, y, z], axis=-1)[None, None]
+        return SimpleNamespace(trajectory=traj, feasible=np.array([[feasible]]))
+
+    todo = np.array([[True]])
+    for mid, feasible, want in ((0.1, False, False), (0.45, False, True), (0.02, False, True),
+                                (0.45, True, False)):
+        assert band_mode(s, pairs(mid, feasible), todo) is want, (mid, feasible)
+    assert not band_mode(s, pairs(0.45, False), np.array([[False]]))
 
 
 def test_subdivided_polyline_is_the_same_geometry():
