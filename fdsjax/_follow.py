@@ -375,5 +375,53 @@ def follow_pairs(scenario, pairs, which, *, shapes=None, always: bool = False
                       (put(new_ctrl), put(new_traj), put(length, np.asarray(pairs.length).dtype),
                        put(time_h, np.asarray(pairs.time_h).dtype),
                        put(fitness, np.asarray(pairs.fitness).dtype)))
+    if followed.any() and getattr(pairs, "report", None) is not None:
+        out = eqx.tree_at(lambda s: s.report, out,
+                          _followed_report(scenario, pairs.report, followed, new_traj,
+                                           new_ctrl, length, out.trajectory))
     return out, {"factor": factor, "n_samples": n_samples, "followed": followed,
                  "status": status}
+
+
+def _followed_report(scenario, report, followed, traj, ctrl, length, traj32):
+    """`PairsSolution.report` with the followed pairs' values measured on their followed
+    routes (before, they described the search's route, the one that failed its checks):
+    length (the polyline's), min_clearance and clearance_bound (both the exact clearance,
+    `route_clearances`), max_turn_deg (the control polygon's), radar and no-fly intrusion
+    and above_ceiling (`route_checks`' exact distances, without tolerance), above_agl
+    (`route_bands`, the endpoints exempt), feasible (none of these, clearance at least its
+    limit); fitness, range_cost and threat +inf: the search never scored that route
+    (plan.json writes no report; its `pairs.fitness` is null there). ``traj32``: every
+    pair's new trajectory as stored (the threat distances run on it, as `check_pairs`')."""
+    from ._cache import stage_call
+    from ._pairs import _pair_route_checks
+    from ._routecheck import route_bands, route_clearances, route_turns_deg
+
+    air = scenario.airspace
+    f = followed
+    tr, cp = traj[f], ctrl[f]
+    bands = route_bands(tr, scenario.terrain, air.min_clearance, air.max_agl)
+    clear = route_clearances(tr, scenario.terrain)
+    turn = route_turns_deg(cp)
+    # All pairs, as `check_pairs` then calls it on them (the same compiled program).
+    rd, nd, zmax = (np.asarray(a, np.float64)[f] for a in
+                    stage_call(_pair_route_checks, traj32, scenario.threats()))
+    radar = (rd < np.array([r.radius for r in scenario.radars])).any(axis=-1)
+    nofly = (nd < np.array([z.radius for z in scenario.nofly])).any(axis=-1)
+    ceiling = min(scenario.planner.ceiling, air.ceiling)
+    high = zmax > ceiling
+    agl = bands["agl"] > bands["agl_limit"]
+    low = bands["clearance"] < bands["clearance_limit"]
+    ok = ~(radar | nofly | high | agl | low | (turn > scenario.planner.max_turn_deg))
+    vals = {"length": length[f], "fitness": np.inf, "range_cost": np.inf, "threat": np.inf,
+            "min_clearance": clear, "clearance_bound": clear, "max_turn_deg": turn,
+            "radar_intrusion": radar, "nofly_intrusion": nofly, "above_ceiling": high,
+            "above_agl": agl, "feasible": ok}
+    new = {}
+    for name, v in vals.items():
+        a = np.array(getattr(report, name))
+        a[f] = v
+        new[name] = jax.device_put(a)
+    return eqx.tree_at(lambda r: tuple(getattr(r, k) for k in vals), report,
+                       tuple(new[k] for k in vals))
+

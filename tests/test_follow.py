@@ -131,6 +131,53 @@ def test_a_followed_route_keeps_the_band_between_samples_and_its_curve(tmp_path)
     assert _turns_deg(fine).max() <= s.planner.max_turn_deg
 
 
+def test_a_followed_pair_s_report_describes_its_followed_route(tmp_path):
+    """`follow_pairs` replaces a pair's route; its `report` (Plan.pairs.report) described
+    the search's route that failed the band. After following: length, clearance and turn of
+    the followed route (dense float64 numpy sampling of the raster's own grid, scipy-free
+    turns by hand), inside the band, feasible; the search's scores +inf (never scored)."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from fdsjax._follow import follow_pairs
+    from fdsjax._path_cost import PathReport
+
+    class Pairs(eqx.Module):  # the fields follow_pairs reads and writes
+        control_points: object
+        trajectory: object
+        length: object
+        time_h: object
+        fitness: object
+        report: object
+
+    s = _scenario(tmp_path, _ridges)
+    ctrl = _coarse(s)
+    traj = _curve(ctrl, np.linspace(0, 1, 200))
+    one = lambda v, d=jnp.float32: jnp.full((1, 1), v, d)
+    stale = PathReport(length=one(1.0), fitness=one(2.0), range_cost=one(3.0), threat=one(0.0),
+                       min_clearance=one(-0.5), clearance_bound=one(-0.5), radar_intrusion=one(False, bool),
+                       nofly_intrusion=one(False, bool), max_turn_deg=one(99.0),
+                       above_ceiling=one(False, bool), above_agl=one(True, bool),
+                       feasible=one(False, bool))
+    pairs = Pairs(jnp.asarray(ctrl[None, None], jnp.float32), jnp.asarray(traj[None, None], jnp.float32),
+                  one(1.0), one(0.1), one(2.0), stale)
+    out, info = follow_pairs(s, pairs, np.ones((1, 1), bool))
+    assert info["followed"][0, 0]
+    rep = jax.tree_util.tree_map(lambda a: np.asarray(a)[0, 0], out.report)
+    tr = np.asarray(out.trajectory, np.float64)[0, 0]
+    assert float(rep.length) == pytest.approx(np.linalg.norm(np.diff(tr, axis=0), axis=1).sum(), rel=1e-5)
+    dense = _dense(tr, per=60)
+    agl = dense[:, 2] - _bilinear(s, dense[:, :2])
+    assert float(rep.min_clearance) <= agl.min() + 1e-6
+    assert float(rep.min_clearance) >= agl.min() - 1e-3
+    assert float(rep.clearance_bound) == float(rep.min_clearance)
+    assert float(rep.max_turn_deg) == pytest.approx(
+        _turns_deg(np.asarray(out.control_points, np.float64)[0, 0]).max(), abs=1e-3)
+    assert not rep.above_agl and not rep.radar_intrusion and not rep.nofly_intrusion
+    assert bool(rep.feasible)
+    assert np.isinf([rep.fitness, rep.range_cost, rep.threat]).all()
+
+
 def test_a_cliff_the_turn_rule_cannot_climb_is_no_fit(tmp_path):
     # A 400 m cliff at x = 6 km across the whole map: with a 3 degree turn limit the
     # route cannot climb it inside a 90 m band (the slope must change by ~ 1 within a
