@@ -228,6 +228,20 @@ def gen_geo(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
                        spacing_km=20.0 if big else 3.0)
     f = 1000.0 if variant == "metres" else 1.0
     reach, hours, rad = (400.0, 4.0, (4.0, 8.0)) if big else (120.0, 1.5, (1.5, 3.0))
+    # A threat drawn over a start or mission point (validation refuses the scenario: no
+    # route could be feasible) is drawn again from its own stream (seed 7's geo-utm had a
+    # no-fly zone of up to 0.7 x 3 km over a mission point); the other draws stay put.
+    # (The radii are drawn here, in the order the scenario used to draw them.)
+    radii = [float(rng.uniform(*rad)) for _ in range(n_r)]
+    radii += [float(rng.uniform(0.6 * rad[0], 0.7 * rad[1])) for _ in range(n_z)]
+    pts = [ras.km_xy(*c) for c in starts + targets]
+    redraw = np.random.default_rng([seed, 17])
+    for k, cell in enumerate(threats):
+        while any(np.linalg.norm(ras.km_xy(*cell) - q) < radii[k] + 0.1 for q in pts):
+            cell = ras.pick(redraw, 1, (0.4, 0.65), (0.15, 0.85), by="slope",
+                            spacing_km=20.0 if big else 3.0,
+                            avoid=tuple(threats[:k] + threats[k + 1:]))[0]
+        threats[k] = cell
     band = variant == "band"
     air = ({"min_clearance": 0.03, "max_agl": 0.12} if band
            else {"min_clearance": 0.08 * f, "max_agl": 1.2 * f})
@@ -240,10 +254,11 @@ def gen_geo(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
         "uav": [_uav({"lonlat": ras.lonlat(*c), "agl": agl_u}, rng_range=reach * f,
                      speed=(80 * f, 150 * f), max_time=hours) for c in starts],
         "target": [{"lonlat": ras.lonlat(*c), "agl": agl_t} for c in targets],
-        "radar": [{"lonlat": ras.lonlat(*c), "agl": 0.0, "radius": float(rng.uniform(*rad)) * f}
-                  for c in threats[:n_r]],
-        "nofly": [{"lonlat": ras.lonlat(*c), "radius": float(rng.uniform(0.6 * rad[0], 0.7 * rad[1])) * f,
-                   "height": float(ras.z[c] / 1000 + 2.0) * f} for c in threats[n_r:]],
+        "radar": [{"lonlat": ras.lonlat(*c), "agl": 0.0, "radius": r * f}
+                  for c, r in zip(threats[:n_r], radii[:n_r])],
+        "nofly": [{"lonlat": ras.lonlat(*c), "radius": r * f,
+                   "height": float(ras.z[c] / 1000 + 2.0) * f}
+                  for c, r in zip(threats[n_r:], radii[n_r:])],
     }
     if (p := _planner(quick, tiny)):
         scen["planner"] = p
