@@ -79,6 +79,7 @@ __all__ = [
     "UAV_CONSTRAINTS",
     "AssignProblem",
     "AssignResult",
+    "MethodScore",
     "Schedule",
     "Violations",
     "assignment_seed",
@@ -379,6 +380,17 @@ class AssignResult(eqx.Module):
     n_violations: Int[Array, ""]
     violations: Violations
     min_separation: Float[Array, ""]
+
+
+class MethodScore(eqx.Module):
+    """What `fdsjax.plan` keeps of each assignment method's result on the search grid:
+    ``perm`` [N], ``total`` (Eq. 11, `AssignResult.total`'s number) and ``n_violations``
+    (:func:`_method_scores`; the plan's own assignment is the full `AssignResult` on the
+    check grid)."""
+
+    perm: Int[Array, " N"]
+    total: Float[Array, ""]
+    n_violations: Int[Array, ""]
 
 
 # --------------------------------------------------------------------------- timing
@@ -1231,6 +1243,38 @@ def _timed_lookup(problem: AssignProblem, table: _TimedTable, perms):
         return jnp.sum(table.viol[pairs, r[iu], r[ju]], dtype=jnp.int32), ok, s, base
 
     return jax.vmap(one)(perms)
+
+
+def _method_scores(problem: AssignProblem, table, perms, strict: bool = True):
+    """`MethodScore` of the permutations ``perms`` ([B, N], batched) and ``found``: each one's
+    ``_evaluate(problem, perm)`` total and violation count, without its separation distances
+    and times (what `fdsjax._plan._assign_stage` reports of its methods; the plan re-scores
+    its chosen assignment in full). Separation counted as the searches count it: looked up in
+    a :class:`_TimedTable` (:func:`_timed_lookup`; ``strict``: the batch's closest-approach
+    scan where a motion is not listed, else ``found`` says whether all were), otherwise one
+    closest-approach scan for the batch (:func:`_batch_n_sep`). Compiles in a fraction of a
+    batched `_evaluate` (Experiment 2: ~0.4 against ~1.3 CPU-s with its table)."""
+    p = problem
+    found = jnp.array(True)
+    if p.n < 2:
+        res = jax.vmap(lambda q: _evaluate(p, q, with_time=False))(perms)
+        return MethodScore(res.perm, res.total, res.n_violations), found
+    if isinstance(table, _TimedTable):
+        n_sep, ok, sched, base = _timed_lookup(p, table, perms)
+        if strict:
+            n_sep = jax.lax.cond(jnp.all(ok), lambda: n_sep,
+                                 lambda: _batch_n_sep(p, perms, sched))
+        else:
+            found = jnp.all(ok)
+    else:
+        def prep(q):
+            sc = schedule(p, q)
+            return sc, _base(p, q, sc)
+
+        sched, base = jax.vmap(prep)(perms)
+        n_sep = _batch_n_sep(p, perms, sched)
+    total = _batch_total(p, base, sched, n_sep)
+    return MethodScore(jnp.asarray(perms, jnp.int32), total, base.count + n_sep), found
 
 
 # --------------------------------------------------------------------------- DE search

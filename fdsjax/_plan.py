@@ -42,12 +42,13 @@ from ._assign import (
     EXACT_MAX_N,
     AssignProblem,
     AssignResult,
+    MethodScore,
     _de_perm,
-    _evaluate,
     _exact_all,
     _exact_perm,
     _local_search_perm,
     _maybe_table,
+    _method_scores,
     _permutation_table,
     assignment_seed,
     evaluate_assignment,
@@ -86,9 +87,11 @@ class Plan(eqx.Module):
     pairs: every pair's best path (`PairsSolution`, [N, M]); problem: the assignment
     problem built from them, on the fine check grid (`AssignProblem`); assignment: the
     chosen assignment, its timing and its Eq. (11) score re-checked on that grid
-    (`AssignResult`; its separation is the reported one); exact: the enumerated optimum (N ≤ 8) or
-    None; methods: ``chosen`` (the method whose assignment won), ``methods`` (each method's
-    `AssignResult` on the search grid, those that ran: seed, local_search, de, exact), ``lower_bound`` and
+    (`AssignResult`; its separation is the reported one); exact: the enumerated optimum (N ≤ 8;
+    its `MethodScore` on the search grid, or the chosen `AssignResult` where refinement kept
+    its routes) or None; methods: ``chosen`` (the method whose assignment won), ``methods`` (each
+    method's `MethodScore` on the search grid: perm, total, n_violations; those that ran:
+    seed, local_search, de, exact), ``lower_bound`` and
     ``distance_lower_bound`` (floats, `assignment_seed`); assignment_history: [G] the DE's best Eq. (11) total per generation
     ([0] when the DE did not run: the exact enumeration alone, see `plan`); pairs_history: [G]
     the sum over pairs of the best path cost per generation; trajectory: [N, S, 3] each
@@ -106,7 +109,7 @@ class Plan(eqx.Module):
     pairs: PairsSolution
     problem: AssignProblem
     assignment: AssignResult
-    exact: AssignResult | None
+    exact: MethodScore | AssignResult | None
     methods: dict
     assignment_history: Float[Array, " G"]
     pairs_history: Float[Array, " G"]
@@ -232,11 +235,14 @@ def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact
     de unseeded, nothing else. exact: branch-and-bound enumeration (N <= 8), either way. With
     ``exact`` and ``polish > 0`` only exact and seed run unless ``all_methods``: exact is the
     optimum of the same Eq. (11), so the DE and the local search could only tie it (and ties go
-    to exact). The methods return permutations; all are scored in one batched Eq. (11)
-    evaluation (one compiled copy instead of one per method). The history is the DE's, empty
-    when the DE does not run.
+    to exact). The methods return permutations; all are scored in one batch (`MethodScore`:
+    Eq. (11)'s total and violation count, separation looked up in the searches' table where
+    there is one, `_method_scores`; no full `AssignResult`, whose separation distances and
+    times only the chosen assignment needs, re-scored by `_check`). The history is the DE's,
+    empty when the DE does not run.
 
-    Returns ``(perm, index of the chosen method, results, history, found)``. ``strict=False``:
+    Returns ``(perm, index of the chosen method, results (method -> `MethodScore`), history,
+    found)``. ``strict=False``:
     where a separation table is used, its lookups (in the DE, the local search and the branch
     and bound) have no fallback to the full evaluation (a fifth of the stage's compile, and a
     branch that no run of Experiment 2, swarm24 or row64 took); ``found`` says whether every
@@ -254,7 +260,8 @@ def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact
         full = jnp.asarray(_permutation_table(n))
         allres, i_exact = _exact_all(aprob, full)
         i_seed = jnp.argmax(jnp.all(full == seed[None, :], axis=1))
-        batch = jax.tree_util.tree_map(lambda x: x[jnp.stack([i_exact, i_seed])], allres)
+        pick = jnp.stack([i_exact, i_seed])
+        batch = MethodScore(allres.perm[pick], allres.total[pick], allres.n_violations[pick])
         res = {"exact": jax.tree_util.tree_map(lambda x: x[0], batch),
                "seed": jax.tree_util.tree_map(lambda x: x[1], batch)}
         best = jnp.argmin(batch.total)  # exact: the first minimum (the seed can only tie it)
@@ -291,7 +298,10 @@ def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact
             found.append(got)
         perms["exact"] = ex
     names = [m for m in METHODS if m in perms]
-    batch = jax.vmap(lambda q: _evaluate(aprob, q))(jnp.stack([perms[m] for m in names]))
+    # Each method's total and violation count, separation counted as the searches count it
+    # (its table's lookup); the plan re-scores the chosen one in full (`_check`).
+    batch, got = _method_scores(aprob, table, jnp.stack([perms[m] for m in names]), strict)
+    found.append(got)
     res = {m: jax.tree_util.tree_map(lambda x, i=i: x[i], batch) for i, m in enumerate(names)}
     if hist is None:
         hist = (jnp.full(generations, res["de"].total) if "de" in res

@@ -1243,3 +1243,33 @@ def test_order_chains_run_the_strict_assignment_stage_first():
     assert not _chained([[2, 1], [4, 1], [7, 0], [6, 3]])  # Experiment 2's: no chain
     assert _chained([[0, 1], [1, 2]])
     assert _chained([[3, 0], [5, 4], [0, 2]])
+
+
+@pytest.mark.parametrize("seed,n_order", [(4, 3), (1, 0)])
+def test_method_scores_match_the_float64_reference(seed, n_order):
+    """`_method_scores` (what `plan()` reports of each assignment method): the total and the
+    violation count of every permutation in a batch against the float64 reference, with the
+    timed table's lookup (order constraints, Experiment 2's case; strict and not), and with
+    one closest-approach scan for the batch (no order constraints, no table). N = 6, 40
+    permutations, separation conflicts among them."""
+    from fdsjax._assign import _method_scores, _timed_table, _use_timed
+
+    d = random_problem(seed, 6, n_order=n_order, n_time=24)
+    p = problem(d)
+    rng = np.random.default_rng(7 + seed)
+    perms = np.stack([np.arange(6)] + [rng.permutation(6) for _ in range(39)])
+    refs = [ref_evaluate(d, q) for q in perms]
+    want_total = np.array([r["total"] for r in refs])
+    want_count = np.array([r["count"] for r in refs])
+    assert any(r["pairs"] for r in refs)  # separation counts in some
+    tables = [None]
+    if n_order:
+        assert _use_timed(p)
+        tables.append(jax.jit(_timed_table)(p))
+    for table in tables:
+        for strict in (True, False):
+            score, found = jax.jit(_method_scores, static_argnums=3)(p, table, perms, strict)
+            assert bool(found)
+            np.testing.assert_array_equal(np.asarray(score.perm), perms)
+            np.testing.assert_array_equal(np.asarray(score.n_violations), want_count)
+            np.testing.assert_allclose(np.asarray(score.total), want_total, rtol=1e-5)
