@@ -42,6 +42,7 @@ from ._path_cost import (
     SearchGeometry,
     path_fitness,
     path_fitness_batch,
+    path_fitness_lanes,
     path_objectives,
     path_report,
     search_geometry,
@@ -257,21 +258,40 @@ def pair_domains(problem: PairsProblem) -> PairDomain:
 
 def _fitness(genes, args):
     dom, shared = args
-    basis, terrain, threats, weights, geom = shared
+    basis, terrain, threats, weights, geom = shared[:5]
     return path_fitness(genes, dom, basis, terrain, threats, weights, geom)
 
 
+@jax.custom_batching.custom_vmap
 def _fitness_batch(genes, args):
     # The population's fitness in one pass, population axis last (`path_fitness_batch`).
     dom, shared = args
-    basis, terrain, threats, weights, geom = shared
+    basis, terrain, threats, weights, geom = shared[:5]
     return path_fitness_batch(genes, dom, basis, terrain, threats, weights, geom)
+
+
+@_fitness_batch.def_vmap
+def _fitness_batch_vmap(axis_size, in_batched, genes, args):
+    # Under the search's vmap over pairs: every pair's population in one pass, pairs x
+    # population as one last axis (`path_fitness_lanes`), when only the genes and the pairs'
+    # domains carry the pair axis; anything else (a caller's vmap over weights, seeds of
+    # one pair, ...) vmaps `path_fitness_batch`.
+    g_b, (dom_b, shared_b) = in_batched
+    dom, shared = args
+    if _LANES and g_b and len(shared) == 6 and not any(jax.tree_util.tree_leaves(shared_b)):
+        dom = jax.tree_util.tree_map(
+            lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)), dom, dom_b)
+        basis, terrain, threats, weights, geom, limits = shared
+        return path_fitness_lanes(genes, dom, basis, terrain, threats, weights, geom,
+                                  limits=limits), True
+    axes = jax.tree_util.tree_map(lambda b: 0 if b else None, in_batched)
+    return jax.vmap(_fitness_batch.fun, in_axes=axes)(genes, args), True
 
 
 def _objectives(genes, args):
     # For multi-objective solvers (MOGA): fitness and [range cost, penalties] in one pass.
     dom, shared = args
-    basis, terrain, threats, weights, geom = shared
+    basis, terrain, threats, weights, geom = shared[:5]
     return path_objectives(genes, dom, basis, terrain, threats, weights, geom)
 
 
@@ -281,7 +301,7 @@ def _sampler(n_candidates: int):
     # across calls and nothing recompiles.
     def sample(key, args):
         dom, shared = args
-        _, terrain, threats, weights, _ = shared
+        _, terrain, threats, weights = shared[:4]
         return sample_genes(key, dom, terrain, threats, n_candidates=n_candidates,
                             max_turn_deg=weights.max_turn_deg)
 
@@ -290,7 +310,9 @@ def _sampler(n_candidates: int):
 
 def _search(problem: PairsProblem, solver, flat: PairDomain, keys, generations: int):
     """One DE per domain of `flat` (leading axis), then its report on the dense basis."""
-    shared = (problem.basis, problem.terrain, problem.search_threats, problem.weights, problem.geom)
+    # The sixth entry: the height limits every pair shares (`path_fitness_lanes`).
+    shared = (problem.basis, problem.terrain, problem.search_threats, problem.weights, problem.geom,
+              (problem.min_clearance, problem.ceiling, problem.max_agl))
     report_geom = eqx.tree_at(lambda g: g.margin, problem.geom, jnp.zeros_like(problem.geom.margin))
     d = problem.n_genes
     lower = jnp.zeros((d,), problem.starts.dtype)
@@ -311,6 +333,8 @@ def _search(problem: PairsProblem, solver, flat: PairDomain, keys, generations: 
 
 #: Evaluate a population with `path_fitness_batch` (False: a vmap of `path_fitness`).
 _BATCH_FITNESS = True
+#: Under the vmap over pairs, every pair's population in one pass (`path_fitness_lanes`).
+_LANES = True
 
 
 def _take(tree, idx):

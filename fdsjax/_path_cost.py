@@ -20,6 +20,8 @@ so `jax.grad` of `path_fitness` is finite.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -32,8 +34,8 @@ from ._domain import PairDomain, control_points, genes_to_key_points, turn_cosin
 from ._spline import _basis, _clamped_knots
 
 __all__ = ["PathWeights", "PathReport", "SearchGeometry", "search_geometry", "segment_terms",
-           "range_cost", "path_terms", "path_fitness", "path_fitness_batch", "path_objectives",
-           "path_report"]
+           "range_cost", "path_terms", "path_fitness", "path_fitness_batch", "path_fitness_lanes",
+           "path_objectives", "path_report"]
 
 
 class PathWeights(eqx.Module):
@@ -377,47 +379,41 @@ def path_fitness(genes, dom: PairDomain, basis, terrain, threats, weights: PathW
     return jnp.where(jnp.isnan(f), jnp.inf, f)
 
 
-def path_fitness_batch(genes, dom: PairDomain, basis, terrain, threats, weights: PathWeights,
-                       geom: SearchGeometry | None = None):
-    """`path_fitness` of every row of ``genes`` [NP, 3K] (one pair's population): the same
-    terms, computed with the population as the last (contiguous) axis of every intermediate
-    (``[samples, NP]``, ``[segments, NP]``, ``[K, NP]``) instead of a vmap of `path_fitness`,
-    whose ``[NP, samples]`` layout left a scalar remainder on every loop over the 47
-    segments of 48 samples (8-wide vectors) and ran the end pieces, turns and range cost as
-    scalar code. The key points are `genes_to_key_points`' (vmapped, the same values); the
-    rest agrees with `path_fitness` up to float32 rounding (the order of the B-spline
-    product's and the sums' additions; float64: within 1e-14). NaN → +inf. Returns [NP]."""
-    # The key points as `path_fitness` places them (a vmap: [NP, K, 3], the same values),
-    # then one coordinate per array, [K, NP].
-    kp = jax.vmap(genes_to_key_points, in_axes=(None, 0, None))(dom, genes, terrain)
-    kx, ky, kz = kp[:, :, 0].T, kp[:, :, 1].T, kp[:, :, 2].T
-    npop = genes.shape[0]
-    dt = kx.dtype
+class _Limits(NamedTuple):
+    """The height limits `_segment_parts` reads of a `PairDomain` (scalars, or one per lane)."""
 
-    def ctrl(i, k):
-        one = lambda v: jnp.broadcast_to(v[i], (1, npop))
-        return jnp.concatenate([one(dom.start), one(dom.aux), k, one(dom.target)])
+    min_clearance: Array
+    ceiling: Array
+    max_agl: Array
 
-    cx, cy, cz = ctrl(0, kx), ctrl(1, ky), ctrl(2, kz)  # [C, NP]
+
+def _fitness_ctrl(ctrl, c_end, lim, basis, terrain, threats, weights: PathWeights,
+                  geom: SearchGeometry | None, tie=None):
+    """The fitness of control polygons ``ctrl`` [C, 3, B] (rows U, A, k_1..k_K, T; the batch
+    last), every intermediate ``[samples, B]`` / ``[segments, B]`` / ``[C, B]``: the body of
+    `path_fitness_batch` (B = one pair's population) and `path_fitness_lanes` (B = pairs x
+    population). ``c_end``: the endpoints' clearances ``(c_U, c_T)``, scalars or [B]; ``lim``:
+    `_Limits`, scalars or [B]; ``tie``: a value of the pair added as ``0 · tie`` to the basis
+    matrix (see `path_fitness_batch`), or None. NaN → +inf. Returns [B]."""
+    nc, _, nb = ctrl.shape
+    dt = ctrl.dtype
+    cx, cy, cz = ctrl[:, 0], ctrl[:, 1], ctrl[:, 2]  # [C, B]
     if geom is None:
-        geom = search_geometry(terrain, cx.shape[0], basis.shape[0], 200)
+        geom = search_geometry(terrain, nc, basis.shape[0], 200)
     # The samples and the curvature at the knots of all three coordinates from ONE product
-    # [S + nk, C] @ [C, 3·NP]. The matrix is made to carry the caller's batch axes (+ 0 · a
-    # value of the pair): a dot of an unbatched matrix with a vmapped operand puts the
-    # vmapped axis after the rows, and XLA then read every [pairs, S, NP] value through a
-    # transpose.
+    # [S + nk, C] @ [C, 3·B].
     s_n = basis.shape[0]
-    mat = jnp.concatenate([basis.astype(dt), geom.curvature.astype(dt)]) + 0.0 * dom.start[0]
-    out = mat @ jnp.concatenate([cx, cy, cz], axis=1)
-    x, y, z = (out[:s_n, i * npop:(i + 1) * npop] for i in range(3))  # [S, NP]
-    err = tuple(geom.margin * jnp.max(jnp.abs(out[s_n:, i * npop:(i + 1) * npop]), axis=0)
-                for i in range(3))
+    mat = jnp.concatenate([basis.astype(dt), geom.curvature.astype(dt)])
+    if tie is not None:
+        mat = mat + 0.0 * tie
+    out = (mat @ ctrl.reshape(nc, 3 * nb)).reshape(mat.shape[0], 3, nb)
+    x, y, z = out[:s_n, 0], out[:s_n, 1], out[:s_n, 2]  # [S, B]
+    err = tuple(geom.margin * jnp.max(jnp.abs(out[s_n:, i]), axis=0) for i in range(3))
     seg = jnp.sqrt((x[1:] - x[:-1]) ** 2 + (y[1:] - y[:-1]) ** 2 + (z[1:] - z[:-1]) ** 2 + 1e-12)
     ds = jnp.concatenate([seg[:1] * 0.5, 0.5 * (seg[1:] + seg[:-1]), seg[-1:] * 0.5])
-    threat = jnp.sum(threats.costs_xyz(x, y, z) * ds, axis=0)
-    c_end = (dom.start[2] - terrain.height(dom.start), dom.target[2] - terrain.height(dom.target))
+    threat_ds = threats.costs_xyz(x, y, z) * ds
     box, (end_u, end_t), over, agl, radar, nofly, _ = _segment_parts(
-        x, y, z, err, dom, terrain, geom.bound, threats, geom.band, c_end)
+        x, y, z, err, lim, terrain, geom.bound, threats, geom.band, c_end)
     e, n = end_u.shape[0], box.shape[0]
     # Turn cosines at the control polygon's interior vertices (`turn_cosines`).
     ax, ay, az = cx[:-2] - cx[1:-1], cy[:-2] - cy[1:-1], cz[:-2] - cz[1:-1]
@@ -428,23 +424,94 @@ def path_fitness_batch(genes, dom: PairDomain, basis, terrain, threats, weights:
     denom = jnp.sqrt(jnp.where(ok, na2 * nb2, 1.0))
     cosines = jnp.clip(jnp.where(ok, (ax * bx + ay * by + az * bz) / denom, -1.0), -1.0, 1.0)
     cos_lim = jnp.cos(jnp.pi - jnp.deg2rad(weights.max_turn_deg))
-    turn = jnp.sum(jnp.maximum(cosines - cos_lim, 0.0), axis=0)
-    # Algorithm 1 (`range_cost`) on the key points.
+    turn = jnp.maximum(cosines - cos_lim, 0.0)
+
+    # Algorithm 1 (`range_cost`) on the key points (rows 2..C-2; U row 0, A row 1, T row C-1).
     def norm(vx, vy, vz):
         return jnp.sqrt(vx * vx + vy * vy + vz * vz + 1e-12)
 
-    st, tg = dom.start, dom.target
-    rc = (0.15 * _norm(st - dom.aux)
-          + 0.15 * jnp.sum(norm(kx[1:] - kx[:-1], ky[1:] - ky[:-1], kz[1:] - kz[:-1]), axis=0)
-          + 0.2 * _norm(st - tg)
-          + 0.5 * jnp.sum(norm(kx - st[0], ky - st[1], kz - st[2])
-                          + norm(kx - tg[0], ky - tg[1], kz - tg[2]), axis=0))
-    f = (rc + weights.threat * threat
-         + weights.terrain * (jnp.sum((box + over + agl + radar + nofly) * seg, axis=0)
-                              + jnp.sum(end_u * seg[:e], axis=0)
-                              + jnp.sum(end_t * seg[n - e:], axis=0))
-         + weights.turn * turn)
+    kx, ky, kz = cx[2:-1], cy[2:-1], cz[2:-1]
+    sx, sy, sz = cx[:1], cy[:1], cz[:1]
+    tx, ty, tz = cx[-1:], cy[-1:], cz[-1:]
+    # Every term as rows of one [R, B] array and the fitness as ONE product with the rows'
+    # weights: a sum over the leading axis fused into its consumer is a strided scalar loop
+    # per lane on CPU (it recomputed the end pieces and the interior samples' heights, and was
+    # the search's costliest pass), the product reads each row once, vectorised over the lanes.
+    rows = [
+        (0.15, norm(sx - cx[1:2], sy - cy[1:2], sz - cz[1:2])),
+        (0.15, norm(kx[1:] - kx[:-1], ky[1:] - ky[:-1], kz[1:] - kz[:-1])),
+        (0.2, norm(sx - tx, sy - ty, sz - tz)),
+        (0.5, norm(kx - sx, ky - sy, kz - sz)),
+        (0.5, norm(kx - tx, ky - ty, kz - tz)),
+        (weights.threat, threat_ds),
+        (weights.terrain, (box + over + agl + radar + nofly) * seg),
+        (weights.terrain, end_u * seg[:e]),
+        (weights.terrain, end_t * seg[n - e:]),
+        (weights.turn, turn),
+    ]
+    w = jnp.concatenate([jnp.broadcast_to(jnp.asarray(c, dt), (r.shape[0],)) for c, r in rows])
+    f = w @ jnp.concatenate([r for _, r in rows])
     return jnp.where(jnp.isnan(f), jnp.inf, f)
+
+
+def _end_clearance(dom: PairDomain, terrain):
+    return (dom.start[..., 2] - terrain.height(dom.start),
+            dom.target[..., 2] - terrain.height(dom.target))
+
+
+def path_fitness_batch(genes, dom: PairDomain, basis, terrain, threats, weights: PathWeights,
+                       geom: SearchGeometry | None = None):
+    """`path_fitness` of every row of ``genes`` [NP, 3K] (one pair's population): the same
+    terms, computed with the population as the last (contiguous) axis of every intermediate
+    (``[samples, NP]``, ``[segments, NP]``, ``[K, NP]``) instead of a vmap of `path_fitness`,
+    whose ``[NP, samples]`` layout left a scalar remainder on every loop over the 47
+    segments of 48 samples (8-wide vectors) and ran the end pieces, turns and range cost as
+    scalar code. The key points are `genes_to_key_points`' (vmapped, the same values); the
+    rest agrees with `path_fitness` up to float32 rounding (the order of the B-spline
+    product's and the sums' additions; float64: within 1e-14). NaN → +inf. Returns [NP].
+
+    The search vmaps it over pairs through `path_fitness_lanes` (`fdsjax._pairs`), which
+    lays pairs x population on one axis."""
+    # The key points as `path_fitness` places them (a vmap: [NP, K, 3], the same values).
+    kp = jax.vmap(genes_to_key_points, in_axes=(None, 0, None))(dom, genes, terrain)
+    npop = genes.shape[0]
+    one = lambda v: jnp.broadcast_to(v[None, :, None], (1, 3, npop))
+    ctrl = jnp.concatenate([one(dom.start), one(dom.aux), jnp.transpose(kp, (1, 2, 0)),
+                            one(dom.target)])  # [C, 3, NP]
+    # The basis matrix is made to carry the caller's batch axes (+ 0 · a value of the pair):
+    # a dot of an unbatched matrix with a vmapped operand puts the vmapped axis after the
+    # rows, and XLA then read every [pairs, S, NP] value through a transpose.
+    lim = _Limits(dom.min_clearance, dom.ceiling, dom.max_agl)
+    return _fitness_ctrl(ctrl, _end_clearance(dom, terrain), lim, basis, terrain, threats,
+                         weights, geom, tie=dom.start[0])
+
+
+def path_fitness_lanes(genes, dom: PairDomain, basis, terrain, threats, weights: PathWeights,
+                       geom: SearchGeometry | None = None, limits=None):
+    """`path_fitness_batch` of many pairs at once: ``genes`` [P, NP, 3K], ``dom`` with a
+    leading pair axis [P]; returns [P, NP]. Every intermediate has pairs x population as ONE
+    last axis of P·NP lanes (``[samples, P·NP]``), so each elementwise loop runs over
+    P·NP contiguous values instead of NP (Experiment 2: 3200 instead of 50, which left a
+    scalar remainder of every 16- or 8-wide vector loop per pair and row). The per-pair
+    values enter as rows of the control polygon (U, A, T: the product's operand, in memory)
+    and as [P·NP] endpoint clearances; ``limits``: ``(min_clearance, ceiling, max_agl)``
+    scalars shared by every pair (`fdsjax._pairs`: the problem's own), or None to take
+    ``dom``'s per pair. The same values as `path_fitness_batch` of each pair up to float32
+    rounding (the same operations per lane). NaN → +inf."""
+    npair, npop = genes.shape[:2]
+    kp = jax.vmap(jax.vmap(genes_to_key_points, in_axes=(None, 0, None)),
+                  in_axes=(0, 0, None))(dom, genes, terrain)  # [P, NP, K, 3]
+    one = lambda v: jnp.broadcast_to(v[:, None, None, :], (npair, npop, 1, 3))
+    ctrl = jnp.concatenate([one(dom.start), one(dom.aux), kp, one(dom.target)], axis=2)
+    ctrl = jnp.transpose(ctrl, (2, 3, 0, 1)).reshape(ctrl.shape[2], 3, npair * npop)
+    lanes = lambda v: jnp.repeat(v, npop, axis=0, total_repeat_length=npair * npop)
+    c_end = tuple(lanes(c) for c in _end_clearance(dom, terrain))
+    if limits is None:
+        lim = _Limits(*(lanes(v) for v in (dom.min_clearance, dom.ceiling, dom.max_agl)))
+    else:
+        lim = _Limits(*limits)
+    f = _fitness_ctrl(ctrl, c_end, lim, basis, terrain, threats, weights, geom)
+    return f.reshape(npair, npop)
 
 
 def path_objectives(genes, dom: PairDomain, basis, terrain, threats, weights: PathWeights,

@@ -163,14 +163,20 @@ def _batch_case(band: bool, domain=None):
     return PairsProblem.from_scenario(Scenario.from_dict(d), domain=domain)
 
 
-def test_population_fitness_in_one_pass_equals_the_one_individual_fitness_float64():
-    # The search scores a population with `path_fitness_batch` (population axis last); the
-    # reference is `path_fitness` of each individual (tested against numpy elsewhere), both
-    # in float64: the same arithmetic, so they agree to rounding. Terrain, radars, a no-fly
-    # zone, the height band on (FDS boxes) and off (full-space domain); genes on the box's
-    # faces too.
+def test_population_fitness_in_one_pass_equals_the_one_individual_fitness_float64(monkeypatch):
+    # The search scores a population with `path_fitness_batch` (population axis last), and
+    # under its vmap over pairs every pair's population at once (`path_fitness_lanes`, through
+    # `_pairs._fitness_batch`'s vmap rule); the reference is `path_fitness` of each individual
+    # (tested against numpy elsewhere), all in float64: the same arithmetic, so they agree to
+    # rounding. Terrain, radars, a no-fly zone, the height band on (FDS boxes) and off
+    # (full-space domain); genes on the box's faces too.
     from fdsjax import _pairs
     from fdsjax._path_cost import path_fitness, path_fitness_batch
+
+    calls = []
+    lanes_fn = _pairs.path_fitness_lanes
+    monkeypatch.setattr(_pairs, "path_fitness_lanes",
+                        lambda *a, **k: calls.append(1) or lanes_fn(*a, **k))
 
     rng = np.random.default_rng(0)
     with jax.enable_x64(True):
@@ -188,7 +194,13 @@ def test_population_fitness_in_one_pass_equals_the_one_individual_fitness_float6
             one = jax.jit(jax.vmap(lambda gg, d: jax.vmap(
                 lambda x: path_fitness(x, d, *shared))(gg)))(g, doms)
             many = jax.jit(jax.vmap(lambda gg, d: path_fitness_batch(gg, d, *shared)))(g, doms)
-            one, many = np.asarray(one), np.asarray(many)
+            n = len(calls)
+            lim = (prob.min_clearance, prob.ceiling, prob.max_agl)
+            lanes = jax.jit(jax.vmap(lambda gg, d: _pairs._fitness_batch(
+                gg, (d, shared + (lim,)))))(g, doms)
+            assert len(calls) == n + 1  # the search's rule took the lanes path
+            one, many, lanes = np.asarray(one), np.asarray(many), np.asarray(lanes)
             assert np.all(np.isfinite(one)) and one.dtype == np.float64
             np.testing.assert_allclose(many, one, rtol=1e-10, atol=1e-9)
+            np.testing.assert_allclose(lanes, one, rtol=1e-10, atol=1e-9)
             assert band == prob.geom.band
