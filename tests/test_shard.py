@@ -15,6 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 SNIPPET = """
 import dataclasses, json
+import equinox as eqx
 import jax, jax.numpy as jnp, jax.random as jr, numpy as np
 import fdsjax
 from fdsjax import ADEA, PairsProblem, solve_pairs
@@ -37,7 +38,9 @@ out["seed_devices"] = len(many.fitness.sharding.device_set)
 # plan() splits its pair search over every device that divides the UAV count (8 of 8 here):
 # the same plan as on one device: assignment, objective and every pair's genes, fitness and
 # route bit for bit. (The device-side report's float32 clearance may differ by rounding: the
-# split program fuses differently; the plan's own clearances are float64 on the host.)
+# split program fuses differently; the plan's own clearances are float64 on the host. So may
+# the DE's own best fitness per generation, `history`: the search sums its ~100 terms per
+# individual in one float32 product, a few ulps apart between the two programs.)
 from fdsjax._shard import pair_mesh
 out["mesh"] = [pair_mesh(8).devices.size, pair_mesh(12).devices.size, pair_mesh(11)]
 small = s.replace(planner=dataclasses.replace(s.planner, population=10, groups=5, generations=3))
@@ -47,8 +50,10 @@ out["plan_equal"] = bool(
     np.array_equal(a.perm, b.perm) and float(a.assignment.total) == float(b.assignment.total)
     and all(np.array_equal(getattr(a.pairs, f), getattr(b.pairs, f))
             for f in ("genes", "fitness", "feasible", "length", "trajectory"))
+    and np.allclose(a.pairs.history, b.pairs.history, rtol=1e-5, atol=1e-5)
     and all(np.allclose(x, y, rtol=1e-6, atol=1e-5) for x, y in
-            zip(jax.tree_util.tree_leaves(a.pairs), jax.tree_util.tree_leaves(b.pairs))))
+            zip(jax.tree_util.tree_leaves(eqx.tree_at(lambda p: p.history, a.pairs, 0.0)),
+                jax.tree_util.tree_leaves(eqx.tree_at(lambda p: p.history, b.pairs, 0.0)))))
 print(json.dumps(out))
 """
 
