@@ -49,7 +49,10 @@ Readings of the paper fixed here (listed in ``configs/README.md``):
   when both are airborne, ``[max(w_i, w_j), min(arrival_i, arrival_j)]``; between two
   instants the relative motion is taken as linear and its closest point of approach is found
   exactly. This is exact while both fly straight between two instants; it can miss a dip of
-  the distance caused by a turn inside one interval (error ~ turn curvature x step^2). An
+  the distance caused by a turn inside one interval (error ~ turn curvature x step^2). With
+  ``AssignProblem.sep_bound`` (the planner's search) each piece's value is instead a sound
+  lower bound: the chord's closest approach less both UAVs' largest distance from their
+  chords over the interval (:func:`_deviation`), so no dip is missed. An
   overlap of zero duration (one UAV striking at the very instant another departs) counts:
   both are airborne at that instant. One violation per UAV pair. A pair's result depends on
   the two UAVs alone, so a move of two or three UAVs changes only their rows of the
@@ -165,6 +168,12 @@ class AssignProblem(eqx.Module):
             give it ``path_ok`` False): it takes no part in separation (C8), in the search and
             in the checks alike, and only its path violation counts.
         n_time: instants of the separation lattice (static), see :func:`_lattice`.
+        sep_bound: (static) between two instants, a sound lower bound of the closest
+            approach instead of the linear relative motion's: each UAV's largest distance
+            from the chord of its lattice positions over the interval (:func:`_deviation`)
+            taken off the chord's closest approach, so a pair that clears ``min_sep`` by the
+            bound clears it on the flown polylines (what the verifier judges) whatever the
+            instants. The planner's search uses it; its check (2048 instants) does not.
     """
 
     length: Float[Array, "N M"] = eqx.field(converter=_float)
@@ -188,6 +197,7 @@ class AssignProblem(eqx.Module):
     order_margin: Float[Array, ""] = eqx.field(converter=_float, default=1e-3)
     routes: Int[Array, "N K"] | None = eqx.field(converter=_routes, default=None)
     n_time: int = eqx.field(static=True, default=128)
+    sep_bound: bool = eqx.field(static=True, default=False)
 
     @property
     def n(self) -> int:
@@ -549,10 +559,52 @@ def _points_on(arc, pts, wait, flight_time, t):
     return jax.vmap(_route_points)(arc, pts, frac * arc[:, -1:])
 
 
+def _deviation(arc, pts, wait, flight_time, times, lat):
+    """``[k, T]``: how far each of ``k`` UAVs strays from the chord of its lattice positions.
+
+    UAV ``u`` flies the polyline ``pts[u]`` ([S, 3], cumulative arc length ``arc[u]``) at
+    constant speed, leaving at ``wait[u]`` for ``flight_time[u]``; ``lat[u]`` ([T, 3]) is its
+    position at the lattice ``times`` ([T]). Column ``t >= 1``: the largest distance over
+    ``[times[t - 1], times[t]]`` between the UAV and the straight line from ``lat[u, t - 1]``
+    to ``lat[u, t]`` traversed linearly in time; column 0 is 0. Exact: the position is
+    piecewise linear in time with kinks at the samples (and at departure and arrival, samples
+    too), so the difference from the chord is largest at a sample inside the interval.
+    """
+    k, nt = lat.shape[0], times.shape[0]
+    end = arc[:, -1:]
+    ft = flight_time[:, None]
+    tb = wait[:, None] + jnp.where((ft > 0) & (end > 0), arc / jnp.where(end > 0, end, 1) * ft, 0)
+    j = jnp.clip(jnp.searchsorted(times, tb, side="right"), 1, nt - 1)  # [k, S]
+    t0, t1 = times[j - 1], times[j]
+    f = jnp.clip((tb - t0) / jnp.where(t1 > t0, t1 - t0, 1), 0, 1)[..., None]
+    a0 = jnp.take_along_axis(lat, (j - 1)[..., None], axis=1)
+    a1 = jnp.take_along_axis(lat, j[..., None], axis=1)
+    e = jnp.sqrt(jnp.sum((pts - (a0 + f * (a1 - a0))) ** 2, axis=-1))  # [k, S]
+    return jnp.zeros((k, nt), e.dtype).at[jnp.arange(k)[:, None], j].max(e)
+
+
+def _uav_deviation(problem: AssignProblem, perm, sched: Schedule, idx, times, lat):
+    """:func:`_deviation` of UAVs ``idx`` ([k]) flying ``perm`` under ``sched``, ``lat``
+    [k, T, 3] their lattice positions."""
+    j = perm[idx]
+    return _deviation(problem.arclen[idx, j], problem.traj[idx, j], sched.wait[idx],
+                      sched.flight_time[idx], times, lat)
+
+
+def _with_deviation(problem: AssignProblem, lat, dev):
+    """``lat`` [k, T, 3] with :func:`_deviation`'s ``dev`` [k, T] as a 4th channel when the
+    problem bounds separation between instants (``sep_bound``), else ``lat``."""
+    return jnp.concatenate([lat, dev[..., None]], axis=-1) if problem.sep_bound else lat
+
+
 def _positions(problem: AssignProblem, perm, sched: Schedule, times, idx):
-    """``[T, 3, k]`` positions of UAVs ``idx`` ([k]) at the instants ``times`` ([T])."""
+    """``[T, C, k]`` positions of UAVs ``idx`` ([k]) at the lattice instants ``times`` ([T]);
+    ``C = 4`` with ``sep_bound`` (channel 3: :func:`_deviation`), else 3."""
     t = jnp.broadcast_to(times, (idx.shape[0], times.shape[0]))
-    return jnp.transpose(_uav_points(problem, perm, sched, idx, t), (1, 2, 0))
+    lat = _uav_points(problem, perm, sched, idx, t)
+    if problem.sep_bound:
+        lat = _with_deviation(problem, lat, _uav_deviation(problem, perm, sched, idx, times, lat))
+    return jnp.transpose(lat, (1, 2, 0))
 
 
 def _cpa(times, pos, ia, ib, r_lo, r_hi, lo, hi, with_time: bool):
@@ -567,10 +619,19 @@ def _cpa(times, pos, ia, ib, r_lo, r_hi, lo, hi, with_time: bool):
     exactly. One ``lax.scan`` over the instants on ``[P]`` arrays (on CPU several times
     faster than ``[P, T]`` intermediates: a running minimum).
 
+    ``pos`` [T, 4, N] (``sep_bound``): channel 3 is each UAV's :func:`_deviation` over the
+    interval ending at that instant, and a piece's closest approach is the chord's less both
+    UAVs' deviations (twice theirs on a piece cut by ``lo`` or ``hi``: the chord from an
+    interval's end off the lattice strays from the lattice chord by at most the deviation;
+    none on a piece wholly outside ``[lo, hi]``, a point), at least 0: a lower bound of the
+    closest approach of the motions themselves.
+
     Returns ``(squared distance [P], time [P] or None)``; the first minimum wins.
     """
+    bounded = pos.shape[1] == 4
+
     def rel(t, x):
-        r = x[:, ia] - x[:, ib]  # [3, *P]
+        r = x[:3, ia] - x[:3, ib]  # [3, *P]
         return jnp.where(t < lo, r_lo, jnp.where(t > hi, r_hi, r))
 
     def step(carry, x):
@@ -582,6 +643,9 @@ def _cpa(times, pos, ia, ib, r_lo, r_hi, lo, hi, with_time: bool):
         s = jnp.clip(-jnp.sum(r0 * dr, axis=0) / jnp.where(dd > 0, dd, 1), 0, 1)
         gap = r0 + s * dr
         sq = jnp.sum(gap * gap, axis=0)
+        if bounded:
+            cut = jnp.where((t1 <= lo) | (t0 >= hi), 0.0, jnp.where((t0 < lo) | (t1 > hi), 2.0, 1.0))
+            sq = jnp.maximum(jnp.sqrt(sq) - cut * (x1[3, ia] + x1[3, ib]), 0) ** 2
         better = sq < best
         best = jnp.where(better, sq, best)
         if with_time:
@@ -640,7 +704,11 @@ def _cpa_inputs(problem: AssignProblem, perm, sched: Schedule):
     nt = times.shape[0]
     q = jnp.concatenate([jnp.broadcast_to(times, (n, nt)), lo, hi], axis=1)
     pts = _uav_points(problem, perm, sched, jnp.arange(n), q)  # [N, T + 2N, 3]
-    pos = jnp.transpose(pts[:, :nt], (1, 2, 0))  # [T, 3, N]
+    lat = pts[:, :nt]
+    if problem.sep_bound:
+        dev = _uav_deviation(problem, perm, sched, jnp.arange(n), times, lat)
+        lat = _with_deviation(problem, lat, dev)
+    pos = jnp.transpose(lat, (1, 2, 0))  # [T, 3, N] ([T, 4, N] with sep_bound)
     e_lo, e_hi = pts[:, nt:nt + n], pts[:, nt + n:]  # [N, N, 3]: i at lo_ij, hi_ij
     r_lo = jnp.moveaxis(e_lo - jnp.swapaxes(e_lo, 0, 1), -1, 0)
     r_hi = jnp.moveaxis(e_hi - jnp.swapaxes(e_hi, 0, 1), -1, 0)
@@ -985,6 +1053,9 @@ def _motion_table(problem: AssignProblem, route, wait, ft, arr, chunk: int = 409
     times = jnp.linspace(lo0, hi0, nt)
     pos = jax.vmap(lambda i: _points_on(arc[i], traj[i], wait[i], ft[i],
                                         jnp.broadcast_to(times, (k, nt))))(jnp.arange(n))
+    if p.sep_bound:  # [N, R, T, 4]: the deviation from the lattice chords as channel 3
+        pos = _with_deviation(p, pos, jax.vmap(
+            lambda i: _deviation(arc[i], traj[i], wait[i], ft[i], times, pos[i]))(jnp.arange(n)))
     # The bound: windows of consecutive instants [k0, k1] (shared ends). Flying at most
     # `speed` along its route, a UAV is within speed x (t - t_k0) of its position at t_k0 and
     # speed x (t_k1 - t) of that at t_k1, so within speed x (t_k1 - t_k0) / 2 of their midpoint.
@@ -994,7 +1065,9 @@ def _motion_table(problem: AssignProblem, route, wait, ft, arr, chunk: int = 409
     t0, t1 = times[k0], times[k1]
     speed = jnp.where(ft > 0, arc[..., -1] / jnp.where(ft > 0, ft, 1), 0)  # [N, R]
     radius = jnp.swapaxes(speed[..., None] * ((t1 - t0) * 0.5005), 1, 2)  # [N, W, R]
-    centre = jnp.transpose((pos[:, :, k0] + pos[:, :, k1]) * 0.5, (0, 3, 2, 1))  # [N, 3, W, R]
+    if p.sep_bound:  # the bound is at most 4 deviations below the motions' own distance
+        radius = radius + 4.004 * jnp.max(pos[..., 3], axis=-1)[:, None, :]
+    centre = jnp.transpose((pos[:, :, k0, :3] + pos[:, :, k1, :3]) * 0.5, (0, 3, 2, 1))  # [N, 3, W, R]
     scale = jnp.max(jnp.abs(p.traj)) + jnp.max(p.arclen)
     reach = p.min_sep * 1.001 + 1e-5 * scale  # farther than this: no conflict, rounding included
     iu, ju = (jnp.asarray(x) for x in np.triu_indices(n, 1))
@@ -1021,7 +1094,7 @@ def _motion_table(problem: AssignProblem, route, wait, ft, arr, chunk: int = 409
     (ids,) = jnp.nonzero(flat, size=n_chunks * chunk, fill_value=size)
     k2 = k * k
 
-    flat_pos = jnp.transpose(pos.reshape(n * k, nt, 3), (1, 2, 0))  # [T, 3, N R]
+    flat_pos = jnp.transpose(pos.reshape(n * k, nt, pos.shape[-1]), (1, 2, 0))  # [T, C, N R]
 
     def quads(ids):
         valid = ids < size

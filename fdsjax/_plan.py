@@ -76,9 +76,13 @@ from ._waypoints import choose_waypoints, leg_report
 
 __all__ = ["Plan", "plan", "plan_document"]
 
-# The chosen assignment is re-scored on this many instants (the search uses 128); between
-# instants the assignment's separation check is exact for straight relative motion.
+# The chosen assignment is re-scored on this many instants; between instants the
+# assignment's separation check is exact for straight relative motion.
 _CHECK_TIMES = 2048
+# The assignment's search scores separation on this many instants, with a sound bound between
+# them (`AssignProblem.sep_bound`): the linear rule on 128 instants overshot the exact closest
+# approach by up to 13.6 m on swarm64's routes; the bound on 1024 finds the check's conflicts.
+_SEARCH_TIMES = 1024
 
 
 class Plan(eqx.Module):
@@ -175,9 +179,12 @@ def _history_sum(history):
     return jnp.sum(history.reshape(-1, history.shape[-1]), axis=0)
 
 
-def assign_problem(scenario, pairs: PairsSolution, *, n_time: int = 128) -> AssignProblem:
+def assign_problem(scenario, pairs: PairsSolution, *,
+                   n_time: int = _SEARCH_TIMES) -> AssignProblem:
     """The `AssignProblem` of a scenario's pair solutions (with candidate pairs, each UAV's
-    ``routes`` are the pairs it searched: a placeholder takes no part in separation)."""
+    ``routes`` are the pairs it searched: a placeholder takes no part in separation). The
+    search's (fewer instants than the check's) bounds separation soundly between its instants
+    (``sep_bound``): a pair it finds clear is clear on the routes it scored."""
     w = scenario.unit_weights()  # per km, converted to the unit
     order = np.array(scenario.order, dtype=np.int32).reshape(-1, 2)
     return AssignProblem(
@@ -201,6 +208,7 @@ def assign_problem(scenario, pairs: PairsSolution, *, n_time: int = 128) -> Assi
         violation=w.violation,
         routes=_routes(pairs.searched),
         n_time=n_time,
+        sep_bound=n_time < _CHECK_TIMES,
     )
 
 

@@ -351,6 +351,34 @@ def test_separation_bent_paths_close_to_exact():
     assert errs[-1] < 0.05 and errs[-1] <= errs[0]
 
 
+@pytest.mark.parametrize("seed", [7, 3])
+def test_separation_bound_below_exact(seed):
+    """``sep_bound``: on bent paths and a coarse lattice, every pair's distance is at most
+    the exact closest approach (float64, merged sample times) and within the deviations of
+    it, where the linear rule overshoots it (the dip a turn makes inside an interval)."""
+    d = random_problem(seed, 6, bent=True, n_order=2, n_time=10)
+    rng = np.random.default_rng(seed)
+    over, slack = 0.0, []
+    for perm in [rng.permutation(6) for _ in range(4)]:
+        sched = ref_schedule(d, perm)
+        exact = np.array([[exact_separation(d, perm, sched, i, j) if i != j else np.inf
+                           for j in range(6)] for i in range(6)])
+        fin = np.isfinite(exact)
+        lin = np.asarray(evaluate_assignment(problem(d), jnp.asarray(perm))
+                         .violations.pair_distance)
+        got = np.asarray(evaluate_assignment(problem(dict(d, sep_bound=True)), jnp.asarray(perm))
+                         .violations.pair_distance)
+        assert np.array_equal(np.isfinite(got), fin)
+        assert np.all(got[fin] <= exact[fin] + 1e-4 * (1 + exact[fin]))
+        over = max(over, float(np.max(lin[fin] - exact[fin])))
+        fine = np.asarray(evaluate_assignment(problem(dict(d, sep_bound=True, n_time=1000)),
+                                              jnp.asarray(perm)).violations.pair_distance)
+        assert np.all(fine[fin] <= exact[fin] + 1e-4 * (1 + exact[fin]))
+        slack.append(np.max(exact[fin] - fine[fin]))
+    assert over > 0.05  # the linear rule misses a dip: the bound is needed here
+    assert max(slack) < 0.3  # and it closes in on the exact value (paths ~100 long)
+
+
 def test_separation_analytic_crossing():
     """Two UAVs crossing at the same time: distance 0 at the crossing, at t = 50.25 / 50 h."""
     d = polyline_problem(
@@ -1055,8 +1083,9 @@ def test_placeholders_take_no_part_in_separation():
     assert 0 < placeholders < len(perms)
 
 
-@pytest.mark.parametrize("seed,n,n_order,k", [(0, 7, 0, None), (4, 10, 2, None), (4, 10, 2, 4)])
-def test_separation_table_gives_the_full_evaluation_bit_for_bit(seed, n, n_order, k):
+@pytest.mark.parametrize("seed,n,n_order,k,bound", [(0, 7, 0, None, False), (4, 10, 2, None, False),
+                                                   (4, 10, 2, 4, False), (4, 10, 2, 4, True)])
+def test_separation_table_gives_the_full_evaluation_bit_for_bit(seed, n, n_order, k, bound):
     """The DE's Eq. (11) with separation looked up in the precomputed, pruned table (rows of
     the UAVs an order constraint delays recomputed) equals the full evaluation exactly, on
     random permutations; and on a table whose lattice does not match, the batch falls back
@@ -1067,7 +1096,8 @@ def test_separation_table_gives_the_full_evaluation_bit_for_bit(seed, n, n_order
 
     from fdsjax._assign import _batch_totals, _evaluate, _sep_table, _table_totals, _use_table
 
-    d = random_problem(seed, n, n_order=n_order, n_time=24)
+    d = random_problem(seed, n, n_order=n_order, n_time=96 if bound else 24)
+    d["sep_bound"] = bound  # the sound bound between instants: the table's numbers too
     if k is None:
         rng = np.random.default_rng(seed)
         perms = np.stack([rng.permutation(n) for _ in range(300)])
