@@ -433,7 +433,9 @@ def schedule(problem: AssignProblem, perm: Int[Array, " N"]) -> Schedule:
     minimises ``max_i t_i`` (Eq. 11's time term) and also the latest arrival. When some pairs
     cannot all be met, the rule is a greedy heuristic (meet each pair, in topological order,
     if the earlier strikes allow it) and need not minimise the number of violated pairs. The
-    rule ignores separation (C8): only the choice of ``perm`` can avoid a conflict. With a
+    rule ignores separation (C8): only the choice of ``perm`` can avoid a conflict (after
+    the assignment, `fdsjax._deconflict` may re-time UAVs the plan's check finds in
+    conflict, an explicit timing for :func:`evaluate_assignment`). With a
     cycle in ``order`` (no schedule exists) the result is finite but arbitrary.
 
     Args:

@@ -62,6 +62,7 @@ from ._pairs import (PairsProblem, PairsSolution, check_pairs, merge_pairs, repa
 from ._shard import pair_mesh, shard_pairs_problem
 from ._polish import PolishInfo, airspace_limits
 from ._refine import refine_assigned
+from ._deconflict import deconflict_check
 from ._follow import band_mode, flat_problem, follow_pairs
 from ._polish import polish as polish_pairs
 from ._routecheck import (
@@ -319,9 +320,11 @@ def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact
 
 
 @filter_jit(options=CHECK_OPTIONS)  # the classic emitters: the same floats, a cheaper compile
-def _check(check_problem: AssignProblem, pairs: PairsSolution, perm, threats):
-    """Re-score the chosen assignment on the fine grid and gather its routes' checks."""
-    result = evaluate_assignment(check_problem, perm)
+def _check(check_problem: AssignProblem, pairs: PairsSolution, perm, threats, speed=None,
+           wait=None):
+    """Re-score the chosen assignment on the fine grid and gather its routes' checks (under
+    the timing rule, or the timing ``speed``, ``wait`` of `fdsjax._deconflict`)."""
+    result = evaluate_assignment(check_problem, perm, speed=speed, wait=wait)
     n = pairs.length.shape[0]
     idx = jnp.arange(n)
     perm = result.perm
@@ -872,6 +875,12 @@ def plan(
             _say(progress, "      the refined routes break separation or timing: the "
                            "unrefined routes stand")
             refined, flown, check_problem, out = None, pairs, check_problem0, out0
+    # Separation conflicts left: one UAV's speed or wait at a time (`fdsjax._deconflict`).
+    def timed_check(speed, wait):
+        args = (check_problem, flown, perm, threats, speed, wait)
+        return compile_stage(_check, *args)(*args)
+
+    out = deconflict_check(check_problem, out, timed_check, took, progress)
     result, traj, t, ctrl, length, rd, nd, zmax = out
     if refined is not None:
         ctrl = jnp.asarray(refined["control_points"], ctrl.dtype)

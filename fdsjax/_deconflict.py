@@ -1,0 +1,261 @@
+"""De-confliction by timing: speeds and waits chosen so that routes that cross in space pass
+at different times (the plan's separation conflicts the assignment could not remove).
+
+The assignment scores every permutation under the fixed timing rule of
+:func:`fdsjax._assign.schedule` (fly at ``V_max``, leave as early as allowed, delay only for
+the order constraints), so two UAVs whose routes cross at the same instant conflict (C8)
+whatever else the assignment does with them. After the assignment, where the plan's check
+still finds separation conflicts, :func:`deconflict` changes the timing of one UAV at a
+time:
+
+- a slower speed inside ``[vmin, vmax]`` (finer steps near ``vmax``: the smallest slow-down
+  that clears the conflict costs least), or a wait inside ``[wmin, wmax]`` where the
+  scenario's wait window allows one; the route is never changed;
+- each candidate is scored by the plan's check itself (:func:`fdsjax._assign._evaluate` on
+  the check's problem, with the candidate timing): Eq. (11)'s total, so every constraint
+  counts as the check counts it (flight time ``T_time``, order, range, separation with every
+  other UAV) and a slower UAV that becomes the longest flight pays Eq. (11)'s time term;
+- per round, the best single-UAV change over both UAVs of every conflicting pair is kept
+  when it lowers the total; rounds repeat until no conflict is left, no change lowers the
+  total, or :data:`ROUNDS` rounds.
+
+The result is a timing for :func:`fdsjax._assign.evaluate_assignment` (``speed``, ``wait``);
+the check and the verifier judge it as they judge any timing.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._assign import (AssignProblem, AssignResult, _base, _cpa, _given_timing, _lattice_ends,
+                      _on_route, _positions, _separation, _total, _uav_deviation, _uav_points,
+                      _with_deviation)
+
+__all__ = ["ROUNDS", "deconflict", "deconflict_check"]
+
+#: Rounds of single-UAV timing changes (each removes at least one unit of Eq. 11's total).
+ROUNDS = 16
+#: Speeds tried per UAV: ``vmax * (1 - x)``, ``x`` on a quadratic grid up to ``1 - vmin/vmax``.
+N_SPEEDS = 40
+#: Waits tried per UAV (where ``wmax > wmin``): evenly over ``[wmin, wmax]``.
+N_WAITS = 24
+#: Candidate timings scored per compiled call (a fixed shape: one compile).
+CHUNK = 32
+
+
+#: Candidates are scored against ``min_sep * (1 + SEP_MARGIN)``: a timing that clears the
+#: check's instants by a hair could fall short on the verifier's exact closest approach.
+SEP_MARGIN = 0.01
+
+
+def _margin(problem: AssignProblem) -> AssignProblem:
+    return eqx.tree_at(lambda q: q.min_sep, problem, problem.min_sep * (1 + SEP_MARGIN))
+
+
+@eqx.filter_jit
+def _distances(problem: AssignProblem, perm, speed, wait):
+    """``[N, N]`` separation distances under the timing ``speed``, ``wait`` ([N]): the check's
+    own (:func:`fdsjax._assign._separation`, its instants and formulas)."""
+    return _separation(problem, perm, _given_timing(problem, perm, speed, wait), False)[1]
+
+
+@eqx.filter_jit
+def _score(problem: AssignProblem, perm, speed0, wait0, others, speed, wait, k):
+    """Eq. (11) totals ``[B]``, violation counts ``[B]`` and lattice flags ``[B]`` of the
+    timings ``speed``, ``wait`` ([B, N]), candidate ``b`` changing UAV ``k[b]`` only from the
+    current timing ``speed0``, ``wait0`` ([N]).
+
+    UAV ``k[b]``'s separation row is computed with the check's instants and formulas
+    (:func:`fdsjax._assign._cpa` on the lattice, the interval both are airborne, its exact
+    ends), every candidate on the pair axis (``[B, N]`` pairs, one scan); every other UAV
+    pair's conflicts are counted as under the current timing (``others[k]``: the conflicts
+    without UAV ``k``). ``ok``: the candidate keeps the current lattice (else its row is
+    meaningless)."""
+    p = problem
+    n, b = p.n, k.shape[0]
+    sched0 = _given_timing(p, perm, speed0, wait0)
+    lo0, hi0 = _lattice_ends(p, sched0)
+    times = jnp.linspace(lo0, hi0, p.n_time)
+    scheds = jax.vmap(lambda s, w: _given_timing(p, perm, s, w))(speed, wait)
+    bases = jax.vmap(lambda sc: _base(p, perm, sc))(scheds)
+    ends = jax.vmap(lambda sc: jnp.stack(_lattice_ends(p, sc)))(scheds)
+    ok = (ends[:, 0] == lo0) & (ends[:, 1] == hi0)
+    rows = jnp.arange(b)
+    wk, ak = scheds.wait[rows, k], scheds.arrival[rows, k]  # [B]
+    lo = jnp.maximum(wk[:, None], sched0.wait[None, :])  # [B, N]
+    hi = jnp.minimum(ak[:, None], sched0.arrival[None, :])
+    # Candidate b's UAV on the lattice and at its pairs' interval ends; the others there.
+    nt = times.shape[0]
+    q = jnp.concatenate([jnp.broadcast_to(times, (b, nt)), lo, hi], axis=1)
+    mine = jax.vmap(lambda sc, kk, t: _uav_points(p, perm, sc, kk[None], t[None])[0])(
+        scheds, k, q)  # [B, T + 2N, 3]
+    theirs = _uav_points(p, perm, sched0, jnp.arange(n), jnp.concatenate([lo.T, hi.T], axis=1))
+    lat = mine[:, :nt]
+    if p.sep_bound:  # the check's problem has none; as the search's would, all the same
+        lat = _with_deviation(p, lat, jax.vmap(lambda sc, kk, x: _uav_deviation(
+            p, perm, sc, kk[None], times, x[None])[0])(scheds, k, lat))
+    pos = jnp.concatenate([_positions(p, perm, sched0, times, jnp.arange(n)),
+                           jnp.transpose(lat, (1, 2, 0))], axis=2)  # [T, C, N + B]
+    r_lo = jnp.moveaxis(mine[:, nt:nt + n] - jnp.swapaxes(theirs[:, :b], 0, 1), -1, 0)
+    r_hi = jnp.moveaxis(mine[:, nt + n:] - jnp.swapaxes(theirs[:, b:], 0, 1), -1, 0)
+    ia = jnp.broadcast_to((n + rows)[:, None], (b, n))
+    ib = jnp.broadcast_to(jnp.arange(n)[None, :], (b, n))
+    sq, _ = _cpa(times, pos, ia, ib, r_lo, r_hi, lo, hi, False)
+    d = jnp.where((lo > hi) | (ib == k[:, None]), jnp.inf, jnp.sqrt(sq))
+    if p.routes is not None:  # as in the check: a UAV on a placeholder takes no part
+        on = _on_route(p, perm)
+        d = jnp.where(on[k][:, None] & on[None, :], d, jnp.inf)
+    count = bases.count + others[k] + jnp.sum(d < p.min_sep, axis=1, dtype=jnp.int32)
+    total = jax.vmap(lambda bs, sc, c: _total(p, bs, sc, c))(bases, scheds, count)
+    return total, count, ok
+
+
+def _candidates(problem: AssignProblem, k: int, speed, wait):
+    """UAV ``k``'s candidate timings (every other UAV as it is): ``[C, N]`` speeds, waits."""
+    vmin, vmax = float(problem.vmin[k]), float(problem.vmax[k])
+    wmin, wmax = float(problem.wmin[k]), float(problem.wmax[k])
+    x = (1 - vmin / vmax) * np.linspace(0, 1, N_SPEEDS) ** 2
+    speeds = np.unique(np.clip(vmax * (1 - x), vmin, vmax))
+    rows_s = np.repeat(speed[None], speeds.size, 0)
+    rows_s[:, k] = speeds
+    rows_w = np.repeat(wait[None], speeds.size, 0)
+    if wmax > wmin:
+        waits = np.linspace(wmin, wmax, N_WAITS)
+        ws = np.repeat(wait[None], waits.size, 0)
+        ws[:, k] = waits
+        rows_s = np.concatenate([rows_s, np.repeat(speed[None], waits.size, 0)])
+        rows_w = np.concatenate([rows_w, ws])
+    return rows_s, rows_w
+
+
+def _scores(problem: AssignProblem, perm, speed0, wait0, others, speeds, waits, owner):
+    """Totals, counts and lattice flags of ``[C, N]`` timings, :data:`CHUNK` at a time (the
+    last padded)."""
+    c = speeds.shape[0]
+    pad = -c % CHUNK
+    speeds = np.concatenate([speeds, np.repeat(speeds[-1:], pad, 0)])
+    waits = np.concatenate([waits, np.repeat(waits[-1:], pad, 0)])
+    owner = np.concatenate([owner, np.repeat(owner[-1:], pad, 0)])
+    dt = problem.length.dtype
+    out = []
+    for i in range(0, speeds.shape[0], CHUNK):
+        sl = slice(i, i + CHUNK)
+        out.append([np.asarray(x) for x in _score(
+            problem, perm, jnp.asarray(speed0, dt), jnp.asarray(wait0, dt), others,
+            jnp.asarray(speeds[sl], dt), jnp.asarray(waits[sl], dt),
+            jnp.asarray(owner[sl], jnp.int32))])
+    return [np.concatenate(x)[:c] for x in zip(*out)]
+
+
+def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = ROUNDS,
+               progress=None) -> dict | None:
+    """A timing with fewer separation conflicts than ``result``'s, or None.
+
+    Args:
+        problem: the plan's check problem (the instants the check judges separation on).
+        result: the checked assignment (``evaluate_assignment(problem, perm)``).
+        rounds: at most this many single-UAV changes.
+        progress: optional callable taking a progress line.
+
+    Returns:
+        None when ``result`` has no separation conflict or no timing change lowers its Eq. (11)
+        total (separation against ``min_sep * (1 + SEP_MARGIN)``); else ``{"speed", "wait"}``
+        ([N] numpy, float64), ``"changed"`` (the UAVs whose timing changed), ``"total"`` (of
+        the new timing, with that margin), ``"conflicts_before"`` and
+        ``"conflicts_after"`` (UAV pairs closer than ``min_sep`` on the check's instants).
+    """
+    perm = result.perm
+    if not np.asarray(result.violations.pair_violated).any():
+        return None
+    dt = problem.length.dtype
+    pm = _margin(problem)
+    speed = np.asarray(result.speed, np.float64).copy()
+    wait = np.asarray(result.wait, np.float64).copy()
+    sp0, wt0 = speed.copy(), wait.copy()
+    d_len = np.asarray(problem.length, np.float64)[np.arange(problem.n), np.asarray(perm)]
+
+    dist = np.asarray(_distances(pm, perm, jnp.asarray(speed, dt), jnp.asarray(wait, dt)))
+    ms, msm = float(problem.min_sep), float(pm.min_sep)
+    before = int(np.triu(dist < ms, 1).sum())
+    # The current total with the margin: UAV 0's row recomputed, the others counted.
+    conf = np.triu(dist < msm, 1)
+    others0 = int(conf.sum()) - (conf | conf.T).sum(axis=1)
+    tot0 = _scores(pm, perm, speed, wait, jnp.asarray(others0, jnp.int32), speed[None],
+                   wait[None], np.zeros(1, int))
+    total = float(tot0[0][0])
+    changed = set()
+    for _ in range(rounds):
+        conf = np.triu(dist < msm, 1)
+        if not conf.any():
+            break
+        sym = conf | conf.T
+        others = int(conf.sum()) - sym.sum(axis=1)
+        uavs = np.unique(np.nonzero(conf)[0].tolist() + np.nonzero(conf)[1].tolist())
+        cands = [_candidates(problem, int(k), speed, wait) for k in uavs]
+        owner = np.concatenate([np.full(c[0].shape[0], k) for k, c in zip(uavs, cands)])
+        s_all = np.concatenate([c[0] for c in cands])
+        w_all = np.concatenate([c[1] for c in cands])
+        tot, cnt, ok = _scores(pm, perm, speed, wait, jnp.asarray(others, jnp.int32), s_all,
+                               w_all, owner)
+        tot = np.where(ok, tot, np.inf)
+        if not tot.min() < total:
+            break
+        # Of the lowest totals, the smallest shift of the UAV's arrival.
+        shift = np.abs(d_len[owner] / s_all[np.arange(owner.size), owner]
+                       + w_all[np.arange(owner.size), owner]
+                       - d_len[owner] / sp0[owner] - wt0[owner])
+        best = int(np.lexsort((shift, tot))[0])
+        k = int(owner[best])
+        speed, wait = s_all[best].copy(), w_all[best].copy()
+        total = float(tot[best])
+        changed.add(k)
+        dist = np.asarray(_distances(pm, perm, jnp.asarray(speed, dt), jnp.asarray(wait, dt)))
+        if progress is not None:
+            progress(f"      de-confliction: UAV {k} at {speed[k]:.6g} (of "
+                     f"[{float(problem.vmin[k]):.6g}, {float(problem.vmax[k]):.6g}]), wait "
+                     f"{wait[k]:.6g} h: {int(np.triu(dist < ms, 1).sum())} separation "
+                     f"conflict(s) left, total {total:.6g}")
+    if not changed:
+        return None
+    return {"speed": speed, "wait": wait, "changed": sorted(changed), "total": total,
+            "conflicts_before": before, "conflicts_after": int(np.triu(dist < ms, 1).sum())}
+
+
+def deconflict_check(problem: AssignProblem, out, timed_check, took=None, progress=None):
+    """`fdsjax.plan`'s step after the check: ``out`` (the check's outputs, its
+    `AssignResult` first) again under a timing of :func:`deconflict` where that has a lower
+    Eq. (11) total by the check's own rules, else ``out`` as it is.
+
+    ``timed_check(speed, wait)`` runs the plan's check under that timing; ``took(name,
+    compile_s, run_s)`` records the step's time (compiles included in the run)."""
+    import time
+
+    result = out[0]
+    if not bool(np.asarray(result.violations.pair_violated).any()):
+        return out
+    t0 = time.perf_counter()
+    if progress is not None:
+        n = int(np.triu(np.asarray(result.violations.pair_violated), 1).sum())
+        progress(f"      {n} separation conflict(s): de-confliction by speeds and waits, "
+                 f"one UAV at a time, scored by the check")
+    got = deconflict(problem, result, progress=progress)
+    new = None
+    if got is not None:
+        dt = problem.length.dtype
+        new = timed_check(jnp.asarray(got["speed"], dt), jnp.asarray(got["wait"], dt))
+    if took is not None:
+        took("deconflict", 0.0, time.perf_counter() - t0)
+    if new is None or not float(new[0].total) < float(result.total):
+        if progress is not None:
+            progress("      de-confliction: no timing lowers the total; the timing rule's "
+                     "stands")
+        return out
+    if progress is not None:
+        progress(f"      de-confliction: UAVs {', '.join(map(str, got['changed']))} re-timed; "
+                 f"separation conflicts {got['conflicts_before']} -> {got['conflicts_after']},"
+                 f" total {float(result.total):.6g} -> {float(new[0].total):.6g} "
+                 f"({time.perf_counter() - t0:.1f} s)")
+    return new
