@@ -864,23 +864,28 @@ def plan(
     t0 = time.perf_counter()
     check = compile_stage(_check, check_problem, flown, perm, threats)
     t1 = time.perf_counter()
-    out = check(check_problem, flown, perm, threats)
+
+    def checked(problem, routes):
+        """The check; where separation conflicts remain, again after de-confliction by
+        timing (one UAV's speed or wait at a time, `fdsjax._deconflict`)."""
+        def timed(speed, wait):
+            args = (problem, routes, perm, threats, speed, wait)
+            return compile_stage(_check, *args)(*args)
+
+        return deconflict_check(problem, check(problem, routes, perm, threats), timed, took,
+                                progress)
+
+    out = checked(check_problem, flown)
     if refined is not None and int(out[0].n_violations) > 0:
         # Separation or timing may break on the refined routes: keep them only where the
         # unrefined ones have no fewer violations (and no lower total at as many).
         check_problem0 = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
-        out0 = check(check_problem0, pairs, perm, threats)
+        out0 = checked(check_problem0, pairs)
         key = lambda r: (int(r.n_violations), float(r.total))
         if key(out0[0]) < key(out[0]):
             _say(progress, "      the refined routes break separation or timing: the "
                            "unrefined routes stand")
             refined, flown, check_problem, out = None, pairs, check_problem0, out0
-    # Separation conflicts left: one UAV's speed or wait at a time (`fdsjax._deconflict`).
-    def timed_check(speed, wait):
-        args = (check_problem, flown, perm, threats, speed, wait)
-        return compile_stage(_check, *args)(*args)
-
-    out = deconflict_check(check_problem, out, timed_check, took, progress)
     result, traj, t, ctrl, length, rd, nd, zmax = out
     if refined is not None:
         ctrl = jnp.asarray(refined["control_points"], ctrl.dtype)
@@ -894,9 +899,10 @@ def plan(
     clear = jnp.asarray(route_clearances(np.asarray(traj), scenario.terrain))
     turn = jnp.asarray(route_turns_deg(np.asarray(ctrl)))
     t2 = time.perf_counter()
-    took("checks", t1 - t0, t2 - t1 + t_host)
+    t_dc = stages.get("deconflict", {}).get("run_s", 0.0)  # a stage of its own
+    took("checks", t1 - t0, t2 - t1 + t_host - t_dc)
     _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in "
-                   f"{t2 - t1 + t_host:.2f} s")
+                   f"{t2 - t1 + t_host - t_dc:.2f} s")
     hist_pairs = _history_sum(pairs.history)
     if timing is not None:
         timing["compile_s"] = sum(st["compile_s"] for st in stages.values())
