@@ -566,7 +566,7 @@ def _deviation(arc, pts, wait, flight_time, times, lat):
 
     UAV ``u`` flies the polyline ``pts[u]`` ([S, 3], cumulative arc length ``arc[u]``) at
     constant speed, leaving at ``wait[u]`` for ``flight_time[u]``; ``lat[u]`` ([T, 3]) is its
-    position at the lattice ``times`` ([T]). Column ``t >= 1``: the largest distance over
+    position at the lattice ``times`` ([T], evenly spaced). Column ``t >= 1``: the largest distance over
     ``[times[t - 1], times[t]]`` between the UAV and the straight line from ``lat[u, t - 1]``
     to ``lat[u, t]`` traversed linearly in time; column 0 is 0. Exact: the position is
     piecewise linear in time with kinks at the samples (and at departure and arrival, samples
@@ -576,7 +576,11 @@ def _deviation(arc, pts, wait, flight_time, times, lat):
     end = arc[:, -1:]
     ft = flight_time[:, None]
     tb = wait[:, None] + jnp.where((ft > 0) & (end > 0), arc / jnp.where(end > 0, end, 1) * ft, 0)
-    j = jnp.clip(jnp.searchsorted(times, tb, side="right"), 1, nt - 1)  # [k, S]
+    # The interval of each sample, by arithmetic on the evenly spaced lattice (a sample an
+    # ulp off its interval lies at a lattice instant, where the chord meets the route).
+    step = (times[-1] - times[0]) / (nt - 1)
+    at = jnp.floor((tb - times[0]) / jnp.where(step > 0, step, 1)).astype(jnp.int32) + 1
+    j = jnp.clip(at, 1, nt - 1)  # [k, S]
     t0, t1 = times[j - 1], times[j]
     f = jnp.clip((tb - t0) / jnp.where(t1 > t0, t1 - t0, 1), 0, 1)[..., None]
     a0 = jnp.take_along_axis(lat, (j - 1)[..., None], axis=1)
