@@ -95,7 +95,8 @@ def band_mode(scenario, pairs=None, todo=None) -> bool:
 def band_blocks(scenario, pairs, todo) -> bool:
     """Whether the band keeps the plan from any feasible assignment: the feasible pairs
     (`fdsjax._pairs.check_pairs`' verdict) hold no complete matching
-    (`fdsjax._candidates.deficient`) and some pair of ``todo`` ([N, M] bool) is below
+    (`fdsjax._candidates.deficient`; a pair not searched counted as open) and some pair
+    of ``todo`` ([N, M] bool) is below
     ``min_clearance`` or above ``max_agl`` somewhere along its route (`route_bands`, the
     endpoints exempt as in the checks). A route around threats can leave straight lines'
     ground far behind: round 12's var-ridge-valley (a 50-300 m band, mission points on ridge
@@ -105,7 +106,12 @@ def band_blocks(scenario, pairs, todo) -> bool:
     from ._routecheck import route_bands
 
     todo = np.asarray(todo, bool)
-    if not todo.any() or deficient(np.asarray(pairs.feasible, bool)) is None:
+    ok = np.asarray(pairs.feasible, bool)
+    if getattr(pairs, "searched", None) is not None:
+        # Pairs not searched (not candidates) count as open: the candidate repair searches
+        # those where they are missing (a swarm's outlying cluster is no band problem).
+        ok = ok | ~np.asarray(pairs.searched, bool)
+    if not todo.any() or deficient(ok) is None:
         return False
     air = scenario.airspace
     b = route_bands(np.asarray(pairs.trajectory)[todo], scenario.terrain, air.min_clearance,

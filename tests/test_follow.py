@@ -217,6 +217,12 @@ def test_band_mode_where_routes_leave_the_band_and_no_assignment_is_left(tmp_pat
                                 (0.45, True, False)):
         assert band_mode(s, pairs(mid, feasible), todo) is want, (mid, feasible)
     assert not band_mode(s, pairs(0.45, False), np.array([[False]]))
+    # A pair not searched (a candidate search) is open: the candidate repair's, not the band's.
+    p = pairs(0.45, False)
+    assert band_mode(s, SimpleNamespace(**vars(p), searched=np.array([[True]])), todo)
+    two = SimpleNamespace(trajectory=np.concatenate([p.trajectory] * 2, axis=1),
+                          feasible=np.array([[False, False]]), searched=np.array([[True, False]]))
+    assert not band_mode(s, two, np.array([[True, False]]))
 
 
 def test_subdivided_polyline_is_the_same_geometry():
