@@ -161,6 +161,14 @@ class Raster:
             if spacing_km > 1e-3 else chosen
 
 
+def _haversine_km(a, b) -> float:
+    """Great-circle distance (km, mean Earth radius) between two [lon, lat] in degrees."""
+    (lo1, la1), (lo2, la2) = np.radians(a), np.radians(b)
+    h = (np.sin((la2 - la1) / 2) ** 2
+         + np.cos(la1) * np.cos(la2) * np.sin((lo2 - lo1) / 2) ** 2)
+    return float(2 * 6371.0088 * np.arcsin(np.sqrt(h)))
+
+
 def write_synthetic_geotiff(path: Path, seed: int, pixel: float = 60.0) -> None:
     """A 300 x 300 DEM at `pixel` m in UTM 33N (EPSG:32633), ridges and valleys, 300-2100 m."""
     import rasterio
@@ -481,9 +489,12 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
     top = float(ras.z.max()) * (0.3048 if kw.get("units") else 1.0) / 1000  # km
     radii = [float(rng.uniform(1.5, 3.0)) for _ in range(2)] + [float(rng.uniform(0.9, 2.1))
                                                                for _ in range(2)]
-    pts = [ras.km_xy(*c) for c in starts + targets]
-    clear = [all(np.linalg.norm(ras.km_xy(*c) - q) > r + 0.3 for q in pts)
-             for c, r in zip(threats, radii)]  # no point inside a threat (refused, not planned)
+    # No point inside a threat (refused, not planned). km_xy is the CRS's own units / 1000,
+    # twice the ground's in Web Mercator at 60 N (seed 3's merc60 kept a radar over a
+    # start): the ground distance (haversine of the cells' lon/lat) too, the smaller counts.
+    ground = lambda a, b: _haversine_km(ras.lonlat(*a), ras.lonlat(*b))
+    clear = [all(min(np.linalg.norm(ras.km_xy(*c) - ras.km_xy(*q)), ground(c, q)) > r + 0.3
+                 for q in starts + targets) for c, r in zip(threats, radii)]
     scen = {
         "name": f"var-{variant}", "unit": "km", "min_separation": 0.3,
         "terrain": {"source": "terrain.tif"},
