@@ -507,6 +507,22 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
         "nofly": [{"lonlat": ras.lonlat(*c), "radius": r, "height": top + 0.5}
                   for c, r, ok in zip(threats[2:], radii[2:], clear[2:]) if ok],
     }
+    cell_xy = lambda c: np.array(tf @ (c[1] + 0.5, c[0] + 0.5))  # UTM metres
+
+    def approach(dist_m, radius_km):
+        """A threat's centre on a mission point's straight approach from the starts' mean,
+        dist_m before it: the first mission point (0, 1, 2) where no other point is within
+        radius + 0.3 km of it (seed 3's point 2 was inside point 0's approach radar)."""
+        S = np.mean([cell_xy(c) for c in starts], axis=0)
+        for k in range(len(targets)):
+            T = cell_xy(targets[k])
+            c = T + (S - T) / np.linalg.norm(S - T) * dist_m
+            others = [cell_xy(q) for q in starts + targets[:k] + targets[k + 1:]]
+            if all(np.linalg.norm(q - c) > 1000.0 * (radius_km + 0.3) for q in others):
+                return c
+        return (cell_xy(targets[0]) + (S - cell_xy(targets[0]))
+                / np.linalg.norm(S - cell_xy(targets[0])) * dist_m)
+
     if variant == "south-int16":
         zf = zf.copy()
         zf[100:104, 50:60] = -32768  # SRTM's voids, undeclared
@@ -535,10 +551,7 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
     elif variant == "radar-approach":
         # A radar at the mission point's flight level on its approach from the starts, 0.4 km
         # outside its radius of 1.5 km.
-        cell_xy = lambda c: np.array(tf @ (c[1] + 0.5, c[0] + 0.5))  # UTM metres
-        T = cell_xy(targets[0])
-        S = np.mean([cell_xy(c) for c in starts], axis=0)
-        X, Y = T + (S - T) / np.linalg.norm(S - T) * 1900.0
+        X, Y = approach(1900.0, 1.5)
         lon, lat = warp(crs, "EPSG:4326", [float(X)], [float(Y)])
         scen["radar"] = [{"lonlat": [float(lon[0]), float(lat[0])], "agl": 0.25, "radius": 1.5},
                          *scen["radar"][1:]]
@@ -560,10 +573,7 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
     elif variant == "nofly-approach":
         # A tall no-fly zone over mission point 0's straight approach from every start: its
         # centre 1.6 km before the point toward the starts' mean, radius 1.3 (0.3 km clear).
-        cell_xy = lambda c: np.array(tf @ (c[1] + 0.5, c[0] + 0.5))  # UTM metres
-        T = cell_xy(targets[0])
-        S = np.mean([cell_xy(c) for c in starts], axis=0)
-        X, Y = T + (S - T) / np.linalg.norm(S - T) * 1600.0
+        X, Y = approach(1600.0, 1.3)
         lon, lat = warp(crs, "EPSG:4326", [float(X)], [float(Y)])
         scen["nofly"] = [{"lonlat": [float(lon[0]), float(lat[0])], "radius": 1.3,
                           "height": top + 0.5}, *scen["nofly"][1:]]
