@@ -24,7 +24,11 @@ The classes (each case a TOML file written under ``--out``, then ``fdsjax run`` 
   ``crs_xy`` or absolute ``z``, nodata holes (declared, undeclared -9999 or float32's
   lowest), heights in feet, a US-feet State Plane CRS, a radar on a mission point's
   approach, very different speeds and ranges, a UAV that can just reach its nearest
-  mission point, a mission point on the raster's edge pixel, a 10 m DEM (1800 x 1800).
+  mission point, a mission point on the raster's edge pixel, a 10 m DEM (1800 x 1800); since
+  round 12 a radar dome over a start, a no-fly zone over a mission point's approach, mission
+  points on ridges and in a valley in a 50-300 m band, EPSG:4326 across a UTM zone boundary,
+  a nodata region between starts and mission points, a 30-130 m band over steep relief, slow
+  and fast UAVs with an order of all mission points.
 
 Planner settings are left to the scenario's defaults (what a user gets), except ``--quick``,
 which plans a handful of small cases with population 20 for 50 generations.
