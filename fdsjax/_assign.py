@@ -756,17 +756,36 @@ def _batch_totals(problem: AssignProblem, perms) -> Array:
     scan (:func:`_cpa`) for the whole batch, the batch on the arrays' inner axis: a vmapped scan
     keeps its batch outermost, where each step's ``[3, P]`` pieces are too small to vectorise
     well (on CPU this scan runs ~1.4x faster on Experiment 2's batches of 60)."""
+    if problem.n < 2:
+        return jax.vmap(lambda q: _evaluate(problem, q, with_time=False).total)(perms)
+    return _batch_scores(problem, None, perms)[0]
+
+
+def _batch_scores(problem: AssignProblem, table, perms, strict: bool = True):
+    """``(totals [B], violation counts [B], found)`` of the permutations ``perms`` ([B, N],
+    N >= 2): `_evaluate`'s ``total`` and ``n_violations`` of each, separation counted as the
+    searches count it. With a :class:`_TimedTable`, looked up (:func:`_timed_lookup`; where a
+    motion is not listed, ``strict`` computes the batch's separation in full, else ``found``
+    says whether all were); otherwise one closest-approach scan for the batch
+    (:func:`_batch_n_sep`). The one body of :func:`_batch_totals`, :func:`_timed_totals` and
+    :func:`_method_scores`."""
     p = problem
-    n = p.n
-    if n < 2:
-        return jax.vmap(lambda q: _evaluate(p, q, with_time=False).total)(perms)
+    found = jnp.array(True)
+    if isinstance(table, _TimedTable):
+        n_sep, ok, sched, base = _timed_lookup(p, table, perms)
+        if strict:
+            n_sep = jax.lax.cond(jnp.all(ok), lambda: n_sep,
+                                 lambda: _batch_n_sep(p, perms, sched))
+        else:
+            found = jnp.all(ok)
+    else:
+        def prep(q):
+            sc = schedule(p, q)
+            return sc, _base(p, q, sc)
 
-    def prep(q):
-        s = schedule(p, q)
-        return s, _base(p, q, s)
-
-    s, base = jax.vmap(prep)(perms)
-    return _batch_total(p, base, s, _batch_n_sep(p, perms, s))
+        sched, base = jax.vmap(prep)(perms)
+        n_sep = _batch_n_sep(p, perms, sched)
+    return _batch_total(p, base, sched, n_sep), base.count + n_sep, found
 
 
 def _batch_total(p: AssignProblem, base: _Base, sched: Schedule, n_sep) -> Array:
@@ -799,10 +818,19 @@ def _rows(problem: AssignProblem, perm, sched: Schedule, times, pos, idx):
     ia = jnp.broadcast_to(idx[:, None], lo.shape)
     ib = jnp.broadcast_to(jnp.arange(n)[None, :], lo.shape)
     sq, _ = _cpa(times, pos, ia, ib, r_lo, r_hi, lo, hi, False)
-    d = jnp.where((lo > hi) | (ia == ib), jnp.inf, jnp.sqrt(sq))
+    return _row_distances(problem, perm, sq, lo, hi, idx)
+
+
+def _row_distances(problem: AssignProblem, perm, sq, lo, hi, uav):
+    """Separation rows ``[k, N]`` of UAVs ``uav`` ([k]) with every UAV from the closest
+    approaches' squares ``sq`` on the airborne intervals ``[lo, hi]`` ([k, N]): +inf with
+    itself, where the two are never both airborne, and (with ``routes``) where either flies
+    a placeholder, as in :func:`_separation`."""
+    ib = jnp.arange(problem.n)[None, :]
+    d = jnp.where((lo > hi) | (ib == uav[:, None]), jnp.inf, jnp.sqrt(sq))
     if problem.routes is not None:  # as in _separation: placeholders take no part
         on = _on_route(problem, perm)
-        d = jnp.where(on[ia] & on[ib], d, jnp.inf)
+        d = jnp.where(on[uav][:, None] & on[ib], d, jnp.inf)
     return d
 
 
@@ -1294,12 +1322,8 @@ def _timed_totals(problem: AssignProblem, table: _TimedTable, perms, strict: boo
     differs from the table's, the whole batch's separation is computed in full instead
     (:func:`_batch_n_sep`, the DE's evaluation without a table). ``strict=False``:
     ``(totals, found)`` without the fallback, as :func:`_table_totals`."""
-    n_sep, ok, sched, base = _timed_lookup(problem, table, perms)
-    if not strict:
-        return _batch_total(problem, base, sched, n_sep), jnp.all(ok)
-    n_sep = jax.lax.cond(jnp.all(ok), lambda: n_sep,
-                         lambda: _batch_n_sep(problem, perms, sched))
-    return _batch_total(problem, base, sched, n_sep)
+    total, _, found = _batch_scores(problem, table, perms, strict)
+    return total if strict else (total, found)
 
 
 def _timed_lookup(problem: AssignProblem, table: _TimedTable, perms):
@@ -1333,27 +1357,11 @@ def _method_scores(problem: AssignProblem, table, perms, strict: bool = True):
     scan where a motion is not listed, else ``found`` says whether all were), otherwise one
     closest-approach scan for the batch (:func:`_batch_n_sep`). Compiles in a fraction of a
     batched `_evaluate` (Experiment 2: ~0.4 against ~1.3 CPU-s with its table)."""
-    p = problem
-    found = jnp.array(True)
-    if p.n < 2:
-        res = jax.vmap(lambda q: _evaluate(p, q, with_time=False))(perms)
-        return MethodScore(res.perm, res.total, res.n_violations), found
-    if isinstance(table, _TimedTable):
-        n_sep, ok, sched, base = _timed_lookup(p, table, perms)
-        if strict:
-            n_sep = jax.lax.cond(jnp.all(ok), lambda: n_sep,
-                                 lambda: _batch_n_sep(p, perms, sched))
-        else:
-            found = jnp.all(ok)
-    else:
-        def prep(q):
-            sc = schedule(p, q)
-            return sc, _base(p, q, sc)
-
-        sched, base = jax.vmap(prep)(perms)
-        n_sep = _batch_n_sep(p, perms, sched)
-    total = _batch_total(p, base, sched, n_sep)
-    return MethodScore(jnp.asarray(perms, jnp.int32), total, base.count + n_sep), found
+    if problem.n < 2:
+        res = jax.vmap(lambda q: _evaluate(problem, q, with_time=False))(perms)
+        return MethodScore(res.perm, res.total, res.n_violations), jnp.array(True)
+    total, count, found = _batch_scores(problem, table, perms, strict)
+    return MethodScore(jnp.asarray(perms, jnp.int32), total, count), found
 
 
 # --------------------------------------------------------------------------- DE search

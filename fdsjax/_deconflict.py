@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._assign import (AssignProblem, AssignResult, _base, _cpa, _given_timing, _lattice_ends,
-                      _on_route, _positions, _separation, _total, _uav_deviation, _uav_points,
+                      _positions, _row_distances, _separation, _total, _uav_deviation, _uav_points,
                       _with_deviation)
 
 __all__ = ["ROUNDS", "deconflict", "deconflict_check"]
@@ -104,10 +104,7 @@ def _score(problem: AssignProblem, perm, speed0, wait0, others, speed, wait, k):
     ia = jnp.broadcast_to((n + rows)[:, None], (b, n))
     ib = jnp.broadcast_to(jnp.arange(n)[None, :], (b, n))
     sq, _ = _cpa(times, pos, ia, ib, r_lo, r_hi, lo, hi, False)
-    d = jnp.where((lo > hi) | (ib == k[:, None]), jnp.inf, jnp.sqrt(sq))
-    if p.routes is not None:  # as in the check: a UAV on a placeholder takes no part
-        on = _on_route(p, perm)
-        d = jnp.where(on[k][:, None] & on[None, :], d, jnp.inf)
+    d = _row_distances(p, perm, sq, lo, hi, k)  # as the check's rows
     count = bases.count + others[k] + jnp.sum(d < p.min_sep, axis=1, dtype=jnp.int32)
     total = jax.vmap(lambda bs, sc, c: _total(p, bs, sc, c))(bases, scheds, count)
     return total, count, ok
