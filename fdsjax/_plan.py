@@ -65,6 +65,7 @@ from ._refine import refine_assigned
 from ._deconflict import deconflict_check
 from ._follow import band_mode, flat_problem, follow_pairs
 from ._polish import polish as polish_pairs
+from ._tangent import route_starts
 from ._routecheck import (
     plan_scale,
     route_bands,
@@ -371,6 +372,13 @@ POLISH_CHUNK = 8
 #: +25 % polish run).
 POLISH_SIDES_MAX_PAIRS = 4
 POLISH_SIDES = 2
+#: Where at most `POLISH_SIDES_MAX_PAIRS` pairs were searched, the route refinement also
+#: starts from the shortest 2-D routes of this many homotopy classes around the obstacles
+#: at flight height (`_refine_starts`, `fdsjax._tangent`): the polish picks a side at K key
+#: points, where two classes can be within 0.1 % and the wrong one wins (bench_stress
+#: single11: 1.0036 -> 1.0004x the floor, single9 1.0037 -> 1.0018, the rest of single0-11
+#: x planner seeds 0-4 at most 1.0010; +0.25 CPU-s a warm single-route plan).
+REFINE_CLASSES = 2
 
 
 def _lsa_pairs(length, ok, searched) -> np.ndarray:
@@ -534,6 +542,19 @@ def _run_polish(problem, pairs, kw):
     new, info, calls = _polish_rounds(lambda pa, ids: run(problem, pa, ids=ids, **kw),
                                       pairs, searched)
     return new, info, calls, c_s
+
+
+def _refine_starts(problem, pairs, perm, factor):
+    """The route refinement's extra starts (`fdsjax._refine.refine_routes`' ``starts_xy``):
+    for each UAV's assigned pair, the shortest 2-D routes of the `REFINE_CLASSES` best
+    homotopy classes on the finer basis (`fdsjax._tangent.route_starts`), where at most
+    `POLISH_SIDES_MAX_PAIRS` pairs were searched; else None (the demo's 9 pairs: the same
+    objective to 4e-6 for 3x the refinement's run)."""
+    if int(_searched(pairs).sum()) > POLISH_SIDES_MAX_PAIRS or REFINE_CLASSES == 0:
+        return None
+    idx = np.arange(len(perm))
+    ctrl = np.asarray(pairs.control_points)[idx, np.asarray(perm)]
+    return route_starts(problem.threats, ctrl, factor, REFINE_CLASSES)
 
 
 def _searched(pairs) -> np.ndarray:
@@ -840,7 +861,8 @@ def plan(
                        "(band mode)")
     elif do_polish and factor > 1:
         refined, c_s, r_s = refine_assigned(scenario, problem, pairs, perm, factor=factor,
-                                            compile_stage=compile_stage)
+                                            compile_stage=compile_stage,
+                                            starts_xy=_refine_starts(problem, pairs, perm, factor))
         took("refine", c_s, r_s)
         if refined is None:
             _say(progress, f"      route refinement ({factor}x key points): no route kept; "

@@ -20,6 +20,11 @@ takes the N flown routes only (N lanes, not N·M) and
 3. keeps a refined route only where its JAX checks hold (`fdsjax._polish._checks`, the
    contract's tolerances) and it is shorter than the route it refines.
 
+With ``starts_xy`` the descent also runs from other starts on the finer basis (`plan()`
+passes the shortest 2-D routes of the best homotopy classes, `fdsjax._tangent.route_starts`,
+where few pairs were searched: the polish picks its side on K key points, which may be the
+longer one), and the shortest candidate that passes the checks is the route's.
+
 `refine_assigned` (host) then judges the kept routes by the pipeline's own float64 checks
 (`_routecheck.route_violations` on exact terrain clearance, the AGL band, threats, ceiling,
 the turn at every vertex) and the window rule in float64, and gives the plan the refined
@@ -154,12 +159,16 @@ def refine_routes(
     max_agl=jnp.inf,
     ceiling=jnp.inf,
     agl_bound: bool = False,
+    starts_xy=None,
 ) -> Refined:
     """Refine the route of each UAV ``i`` to its mission point ``perm[i]`` (module docstring).
 
     Pure JAX, one vmapped descent over the N routes. ``factor``, ``steps`` and ``stages``
     are static; ``max_agl``, ``ceiling`` and ``agl_bound`` (the band's top bounded between
-    samples too) as in `fdsjax.polish`.
+    samples too) as in `fdsjax.polish`. ``starts_xy``: optional ``[N, S, C_f - 3, 2]``
+    horizontal control points of S more descents per route (at the knot-inserted route's
+    heights; `fdsjax._tangent.route_starts`: the shortest 2-D routes of the best homotopy
+    classes); the shortest candidate that passes the checks is the route's.
     """
     n = problem.n_uavs
     ii = jnp.arange(n)
@@ -180,7 +189,7 @@ def refine_routes(
     max_agl = jnp.asarray(max_agl, dtype)
     mu0, mu1 = jnp.asarray(mu[0], dtype), jnp.asarray(mu[1], dtype)
 
-    def one(dom, ctrl, traj):
+    def one(dom, ctrl, traj, sxy=None):
         fine = jnp.matmul(ins, ctrl, precision=jax.lax.Precision.HIGHEST)
         fine = fine.at[0].set(ctrl[0]).at[-1].set(ctrl[-1])  # the ends exactly
         dom = eqx.tree_at(lambda d: d.aux, dom, fine[1])
@@ -203,17 +212,28 @@ def refine_routes(
             v_low = jnp.maximum(c_seg[:, None] + _LIFT * D - (pts[..., 2] - ground), 0.0) / D
             return D * mu * (jnp.sum(v_turn * v_turn) + jnp.sum(v_low * v_low))
 
-        kp = _polish_one(fine[2:-1], dom, basis, terrain, threats, cos_lim, max_agl, steps,
-                         mu0, mu1, 0.0, 0.0, margin, "bfgs", stages, c_req, extra=extra,
-                         bound=problem.geom.bound if agl_bound else None)
-        ok, length, ctrl_r, traj_r, _ = _checks(kp, dom, basis, terrain, threats, c_req,
-                                                w.max_turn_deg, max_agl)
+        descend = lambda k0: _polish_one(
+            k0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0, mu1, 0.0, 0.0,
+            margin, "bfgs", stages, c_req, extra=extra,
+            bound=problem.geom.bound if agl_bound else None)
+        check = lambda kp: _checks(kp, dom, basis, terrain, threats, c_req, w.max_turn_deg,
+                                   max_agl)
+        if sxy is None:
+            ok, length, ctrl_r, traj_r, _ = check(descend(fine[2:-1]))
+        else:  # more starts: the shortest candidate that passes the checks
+            k0 = fine[2:-1]
+            hz = jnp.broadcast_to(k0[None, :, 2:], sxy.shape[:2] + (1,))
+            cands = jnp.concatenate([k0[None], jnp.concatenate([sxy.astype(dtype), hz], -1)])
+            oks, lengths, ctrls, trajs, _ = jax.vmap(lambda k: check(descend(k)))(cands)
+            b = jnp.argmin(jnp.where(oks, lengths, jnp.inf))
+            ok, length, ctrl_r, traj_r = oks[b], lengths[b], ctrls[b], trajs[b]
         seg = traj[1:] - traj[:-1]  # the route's own length, measured as `_checks` does
         length0 = jnp.sum(jnp.sqrt(jnp.sum(seg * seg, axis=-1) + 1e-20))
         ok = ok & (length < length0) & jnp.all(jnp.isfinite(ctrl_r))
         return fine, ctrl_r, traj_r, length, ok
 
-    fine, ctrl_r, traj_r, length, ok = jax.vmap(one)(doms, ctrl0, traj0)
+    args = (doms, ctrl0, traj0) + (() if starts_xy is None else (jnp.asarray(starts_xy),))
+    fine, ctrl_r, traj_r, length, ok = jax.vmap(one)(*args)
     ok = ok & (length < pairs.length[ii, perm])
     rd, nd, zmax = jax.vmap(lambda t: route_checks(t, threats))(traj_r)
     return Refined(inserted=fine, candidate_ctrl=ctrl_r, candidate=traj_r, length=length,
@@ -225,7 +245,7 @@ def _refine_kwargs(scenario, factor, steps):
 
 
 def refine_assigned(scenario, problem, pairs, perm, *, factor: int, steps: int = STEPS,
-                    compile_stage=None) -> tuple[dict | None, float, float]:
+                    compile_stage=None, starts_xy=None) -> tuple[dict | None, float, float]:
     """Refine the assigned routes and judge them by the pipeline's float64 checks (host).
 
     Returns ``(refined, compile_s, run_s)``; ``refined`` is None where nothing is refined (no
@@ -235,6 +255,8 @@ def refine_assigned(scenario, problem, pairs, perm, *, factor: int, steps: int =
     ``length`` and ``length_before`` [N].
     """
     kw = _refine_kwargs(scenario, factor, steps)
+    if starts_xy is not None:  # refine_routes' starts_xy
+        kw["starts_xy"] = jnp.asarray(starts_xy)
     perm = jnp.asarray(np.asarray(perm), jnp.int32)
     t0 = time.perf_counter()
     run = (compile_stage(refine_routes, problem, pairs, perm, **kw) if compile_stage
