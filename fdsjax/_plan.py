@@ -887,14 +887,17 @@ def plan(
     check = compile_stage(_check, check_problem, flown, perm, threats)
     t1 = time.perf_counter()
 
-    def checked(problem, routes):
-        """The check; where separation conflicts remain, again after de-confliction by
-        timing (one UAV's speed or wait at a time, `fdsjax._deconflict`)."""
+    def checked(problem, routes, q=None):
+        """The check of assignment ``q`` (default the chosen one); where separation
+        conflicts remain, again after de-confliction by timing (one UAV's speed or wait at a
+        time, `fdsjax._deconflict`)."""
+        q = perm if q is None else q
+
         def timed(speed, wait):
-            args = (problem, routes, perm, threats, speed, wait)
+            args = (problem, routes, q, threats, speed, wait)
             return compile_stage(_check, *args)(*args)
 
-        return deconflict_check(problem, check(problem, routes, perm, threats), timed, took,
+        return deconflict_check(problem, check(problem, routes, q, threats), timed, took,
                                 progress)
 
     out = checked(check_problem, flown)
@@ -908,6 +911,18 @@ def plan(
             _say(progress, "      the refined routes break separation or timing: the "
                            "unrefined routes stand")
             refined, flown, check_problem, out = None, pairs, check_problem0, out0
+    if int(out[0].n_violations) > 0:
+        # Eq. (11) counts a separation conflict as any violation, though the de-confliction
+        # may clear it: another method's assignment (the LSA seed, the DE, ...), its conflicts
+        # re-timed on the unrefined routes, may be feasible where the chosen one is not.
+        key = lambda r: (int(r.n_violations), float(r.total))
+        for q in _other_perms(assignment_info, out[0].perm):
+            check_problem0 = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
+            out0 = checked(check_problem0, pairs, jnp.asarray(q, jnp.int32))
+            if key(out0[0]) < key(out[0]):
+                _say(progress, f"      assignment {q.tolist()} (another method's) re-timed "
+                               f"has {int(out0[0].n_violations)} violation(s): it stands")
+                refined, flown, check_problem, out = None, pairs, check_problem0, out0
     result, traj, t, ctrl, length, rd, nd, zmax = out
     if refined is not None:
         ctrl = jnp.asarray(refined["control_points"], ctrl.dtype)
@@ -953,6 +968,18 @@ def plan(
             "factor": factor, "accepted": jnp.asarray(refined["accepted"]),
             "length_before": jnp.asarray(refined["length_before"])},
     )
+
+
+def _other_perms(assignment_info, perm) -> list:
+    """The distinct assignments of the methods `plan()` ran (``assignment_info["methods"]``,
+    `MethodScore` or `AssignResult`), less ``perm``, lowest Eq. (11) total first."""
+    seen, out = {tuple(np.asarray(perm).tolist())}, []
+    for m in sorted(assignment_info.get("methods", {}).values(), key=lambda m: float(m.total)):
+        q = tuple(np.asarray(m.perm).tolist())
+        if q not in seen:
+            seen.add(q)
+            out.append(np.asarray(q))
+    return out
 
 
 def _follow_refine(follow, perm, length):
