@@ -69,7 +69,6 @@ from ._tangent import route_starts
 from ._routecheck import (
     plan_scale,
     route_bands,
-    route_checks,
     route_clearances,
     route_turns_deg,
     route_violations,
@@ -172,6 +171,15 @@ def _routes(searched) -> np.ndarray | None:
     return np.sort(order, axis=1).astype(np.int32)
 
 
+def _put(x, dtype=None):
+    """A host array on the device as ``jnp.asarray(x, dtype)`` makes it (the same dtype and
+    values: numpy's float64 -> float32 rounds to nearest even as XLA's convert does), by
+    ``jax.device_put``: ``jnp.asarray`` of a host array compiles a small program per shape
+    and dtype (``jit(stage)``, ~15-40 ms each on a cold run), a transfer does not."""
+    a = np.asarray(x) if dtype is None else np.asarray(x, dtype)
+    return jax.device_put(a.astype(jax.dtypes.canonicalize_dtype(a.dtype), copy=False))
+
+
 # On the host's arrays: one program each instead of one per operation (the same values).
 _arclen_jit = jax.jit(_arclen)
 
@@ -179,6 +187,39 @@ _arclen_jit = jax.jit(_arclen)
 @jax.jit
 def _history_sum(history):
     return jnp.sum(history.reshape(-1, history.shape[-1]), axis=0)
+
+
+def _threefry2x32(k1: int, k2: int, x1, x2):
+    """Threefry-2x32 (20 rounds, JAX's `threefry_2x32`) of the uint32 words ``x1``, ``x2``
+    under the key ``(k1, k2)``, in numpy: the same words, no program to compile."""
+    x = [np.asarray(x1, np.uint32).copy(), np.asarray(x2, np.uint32).copy()]
+    ks = [np.uint32(k1), np.uint32(k2), np.uint32(k1 ^ k2 ^ 0x1BD11BDA)]
+    rot = ((13, 15, 26, 6), (17, 29, 16, 24))
+    with np.errstate(over="ignore"):
+        x[0] = x[0] + ks[0]
+        x[1] = x[1] + ks[1]
+        for i in range(5):
+            for r in rot[i % 2]:
+                x[0] = x[0] + x[1]
+                x[1] = (x[1] << np.uint32(r)) | (x[1] >> np.uint32(32 - r))
+                x[1] = x[1] ^ x[0]
+            x[0] = x[0] + ks[(i + 1) % 3]
+            x[1] = x[1] + ks[(i + 2) % 3] + np.uint32(i + 1)
+    return x[0], x[1]
+
+
+def _plan_keys(seed: int, key=None):
+    """``jr.split(key)``'s two keys (``key`` default ``jr.key(seed)``). For the default key of
+    a seed in ``[0, 2**31)`` under JAX's default PRNG (threefry, partitionable split), the
+    split is computed in numpy (`_threefry2x32`: the same key data, checked against
+    ``jr.split`` in tests/test_plan.py): no program for the seed, the split and the unstack
+    (~0.2 CPU-s of every cold run); any other key is split by ``jr.split``."""
+    if (key is None and 0 <= int(seed) < 2**31 and jax.config.jax_threefry_partitionable
+            and jax.config.jax_default_prng_impl == "threefry2x32"):
+        b1, b2 = _threefry2x32(0, int(seed), np.zeros(2, np.uint32), np.arange(2, dtype=np.uint32))
+        return tuple(jr.wrap_key_data(np.array([b1[i], b2[i]], np.uint32), impl="threefry2x32")
+                     for i in range(2))
+    return tuple(jr.split(jr.key(seed) if key is None else key))
 
 
 def assign_problem(scenario, pairs: PairsSolution, *,
@@ -321,20 +362,38 @@ def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact
 
 
 @filter_jit(options=CHECK_OPTIONS)  # the classic emitters: the same floats, a cheaper compile
-def _check(check_problem: AssignProblem, pairs: PairsSolution, perm, threats, speed=None,
-           wait=None):
-    """Re-score the chosen assignment on the fine grid and gather its routes' checks (under
-    the timing rule, or the timing ``speed``, ``wait`` of `fdsjax._deconflict`)."""
+def _check(check_problem: AssignProblem, pairs: PairsSolution, perm, speed=None, wait=None):
+    """Re-score the chosen assignment on the fine grid and gather its routes (under the timing
+    rule, or the timing ``speed``, ``wait`` of `fdsjax._deconflict`): ``(result, traj, time_h,
+    ctrl, length)``, the clock and length from the check problem's ``arclen``. The routes'
+    threat checks are `_flown_checks`' (no copy of `route_checks` here: ~0.55 of this
+    stage's 1.7 CPU-s of compile on Experiment 2)."""
     result = evaluate_assignment(check_problem, perm, speed=speed, wait=wait)
     n = pairs.length.shape[0]
     idx = jnp.arange(n)
     perm = result.perm
     traj = pairs.trajectory[idx, perm]
     ctrl = pairs.control_points[idx, perm]
-    arc = _arclen(traj)
+    # The arc lengths the separation check flew the routes by (`assign_problem`'s, one small
+    # program): not a second cumulative sum here, whose float32 rounding XLA may change
+    # with the program around it.
+    arc = check_problem.arclen[idx, perm]
     t = result.wait[:, None] + arc / result.speed[:, None]
-    rd, nd, zmax = jax.vmap(lambda x: route_checks(x, threats))(traj)
-    return result, traj, t, ctrl, arc[:, -1], rd, nd, zmax
+    return result, traj, t, ctrl, arc[:, -1]
+
+
+def _flown_checks(scenario, routes: PairsSolution, perm):
+    """`route_checks` of each UAV's flown route ``routes.trajectory[i, perm[i]]``: ``(radar
+    [N, R], nofly [N, Z], zmax [N])``, by `check_pairs`' own program on every pair's route
+    (`_pairs._pair_route_checks`, the [N, M] shapes it compiled for, through the stage cache):
+    no program of its own, and the very numbers `check_pairs` judged the pairs by."""
+    from ._cache import stage_call
+    from ._pairs import _pair_route_checks
+
+    traj = np.asarray(routes.trajectory)
+    rd, nd, zmax = stage_call(_pair_route_checks, traj, scenario.threats())
+    idx = (np.arange(traj.shape[0]), np.asarray(perm))
+    return tuple(jax.device_put(np.asarray(a)[idx]) for a in (rd, nd, zmax))
 
 
 def _keep_where(keep, new, old):
@@ -454,7 +513,7 @@ def _polish_rounds(run, pairs, searched):
         if not take:
             break
         ids = np.asarray(take + take[-1:] * (B - len(take)), np.int32)
-        cur, info = run(cur, jnp.asarray(ids))
+        cur, info = run(cur, _put(ids))
         calls += 1
         got = np.asarray(info.accepted).reshape(-1)[ids]
         new_len = np.asarray(info.length_after, np.float64).reshape(-1)[ids]
@@ -468,8 +527,8 @@ def _polish_rounds(run, pairs, searched):
         shrink = L1[done & acc] / L0.reshape(-1)[done & acc]
         rho = min(float(shrink.min()), 1.0) if shrink.size else 1.0
     dt = np.asarray(pairs.length).dtype
-    un = lambda x, t: jnp.asarray(x.reshape(n, m).astype(t))
-    info = PolishInfo(accepted=un(acc, bool), length_before=jnp.asarray(pairs.length),
+    un = lambda x, t: _put(x.reshape(n, m).astype(t))
+    info = PolishInfo(accepted=un(acc, bool), length_before=pairs.length,
                       length_after=un(after, dt), checks_ok=un(checks, bool),
                       violation=un(worst, dt), polished=un(done, bool))
     return cur, info, calls
@@ -514,7 +573,7 @@ def _polish_stage(scenario, problem, pairs, steps):
     t0 = time.perf_counter()
     new, info, calls, c_s = _run_polish(problem, pairs, _polish_kwargs(scenario, steps))
     keep = _polish_gate(scenario, problem, new, pairs, np.asarray(info.accepted))
-    keep_j = jnp.asarray(keep)
+    keep_j = _put(keep)
     merged = _keep_where(keep_j, new, pairs)
     jax.block_until_ready(merged.length)
     r_s = time.perf_counter() - t0 - c_s
@@ -568,7 +627,7 @@ def _horizontal_polish(scenario, problem, pairs, steps):
     (the terrain laid flat far below, no AGL top): each pair's horizontal route shortened
     around the threats, its heights left to the terrain following. Returns (the polished
     pairs, accepted [N, M] bool, compile_s, run_s); the caller keeps them where it follows."""
-    kw = {**_polish_kwargs(scenario, steps), "max_agl": jnp.float32(jnp.inf)}
+    kw = {**_polish_kwargs(scenario, steps), "max_agl": _put(np.float32(np.inf))}
     t0 = time.perf_counter()
     new, info, _, c_s = _run_polish(flat_problem(problem), pairs, kw)
     acc = np.asarray(info.accepted, bool) & _searched(pairs)
@@ -633,14 +692,13 @@ def plan(
         the `Plan`.
     """
     p = scenario.planner
-    key = jr.key(p.seed) if key is None else key
     solver = solver or solver_from_planner(p)
     assignment_solver = assignment_solver or ADEA(population=p.population, groups=p.groups)
     gens = generations or p.generations
     agens = assignment_generations or p.generations
     n = scenario.n_uavs
     exact = (n <= EXACT_MAX_N) if exact is None else exact
-    k_pairs, k_assign = jr.split(key)
+    k_pairs, k_assign = _plan_keys(p.seed, key)
     stages: dict[str, dict] = {}
 
     def took(name, c_s, r_s):
@@ -788,7 +846,7 @@ def plan(
                           "branch and bound")
                        + "), beside the optimal pair-cost assignment (scipy LSA)")
         # Compiled ahead of time, so compilation and run are timed apart.
-        seed = jnp.asarray(seeded["perm"])
+        seed = _put(seeded["perm"])
         t0 = time.perf_counter()
         # First without the table's fallback (a cheaper compile); strictly only if some lookup
         # missed (the same outputs either way, see `_assign_stage`).
@@ -842,7 +900,7 @@ def plan(
             x = np.unique(fly[lost])
             cand = repair_candidates(scenario.starts(), scenario.target_positions(),
                                      np.asarray(pairs.searched), "target", x, kc)
-            more = search_more(eqx.tree_at(lambda q: q.candidates, problem, jnp.asarray(cand)),
+            more = search_more(eqx.tree_at(lambda q: q.candidates, problem, _put(cand)),
                                jr.fold_in(k_pairs, (1 << 16) + r))
             pairs = merge_pairs(pairs, check_pairs(scenario, more))
             jax.block_until_ready(pairs.length)
@@ -877,28 +935,28 @@ def plan(
                            f"ran in {r_s:.2f} s")
 
     _say(progress, "[3/3] route checks")
-    threats = scenario.threats()
     # The search scored separation on a coarse grid; the plan reports the fine one.
     t0 = time.perf_counter()
     flown = pairs if refined is None else _with_routes(pairs, perm, refined, scenario)
     check_problem = assign_problem(scenario, flown, n_time=_CHECK_TIMES)
     t_host = time.perf_counter() - t0
     t0 = time.perf_counter()
-    check = compile_stage(_check, check_problem, flown, perm, threats)
+    check = compile_stage(_check, check_problem, flown, perm)
     t1 = time.perf_counter()
 
     def checked(problem, routes, q=None):
         """The check of assignment ``q`` (default the chosen one); where separation
         conflicts remain, again after de-confliction by timing (one UAV's speed or wait at a
-        time, `fdsjax._deconflict`)."""
+        time, `fdsjax._deconflict`); then the routes' threat checks (`_flown_checks`: the
+        timing does not change them)."""
         q = perm if q is None else q
 
         def timed(speed, wait):
-            args = (problem, routes, q, threats, speed, wait)
+            args = (problem, routes, q, speed, wait)
             return compile_stage(_check, *args)(*args)
 
-        return deconflict_check(problem, check(problem, routes, q, threats), timed, took,
-                                progress)
+        out = deconflict_check(problem, check(problem, routes, q), timed, took, progress)
+        return tuple(out) + _flown_checks(scenario, routes, out[0].perm)
 
     out = checked(check_problem, flown)
     if refined is not None and int(out[0].n_violations) > 0:
@@ -918,14 +976,14 @@ def plan(
         key = lambda r: (int(r.n_violations), float(r.total))
         for q in _other_perms(assignment_info, out[0].perm):
             check_problem0 = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
-            out0 = checked(check_problem0, pairs, jnp.asarray(q, jnp.int32))
+            out0 = checked(check_problem0, pairs, _put(q, np.int32))
             if key(out0[0]) < key(out[0]):
                 _say(progress, f"      assignment {q.tolist()} (another method's) re-timed "
                                f"has {int(out0[0].n_violations)} violation(s): it stands")
                 refined, flown, check_problem, out = None, pairs, check_problem0, out0
     result, traj, t, ctrl, length, rd, nd, zmax = out
     if refined is not None:
-        ctrl = jnp.asarray(refined["control_points"], ctrl.dtype)
+        ctrl = _put(refined["control_points"], ctrl.dtype)
         # Lower bounds of the pair matrices that hold the refined routes (each bound
         # holds for every assignment of them, the chosen one included).
         seeded = assignment_seed(assign_problem(scenario, flown))
@@ -933,8 +991,8 @@ def plan(
         assignment_info["distance_lower_bound"] = seeded["distance_lower_bound"]
         if best is not None and np.array_equal(np.asarray(best.perm), np.asarray(result.perm)):
             best = result  # refining the optimum's own routes keeps it the optimum
-    clear = jnp.asarray(route_clearances(np.asarray(traj), scenario.terrain))
-    turn = jnp.asarray(route_turns_deg(np.asarray(ctrl)))
+    clear = _put(route_clearances(np.asarray(traj), scenario.terrain))
+    turn = _put(route_turns_deg(np.asarray(ctrl)))
     t2 = time.perf_counter()
     t_dc = stages.get("deconflict", {}).get("run_s", 0.0)  # a stage of its own
     took("checks", t1 - t0, t2 - t1 + t_host - t_dc)
@@ -965,8 +1023,8 @@ def plan(
         perm=result.perm,
         polish=polish_info,
         refine=_follow_refine(follow, perm, length) if refined is None else {
-            "factor": factor, "accepted": jnp.asarray(refined["accepted"]),
-            "length_before": jnp.asarray(refined["length_before"])},
+            "factor": factor, "accepted": _put(refined["accepted"]),
+            "length_before": _put(refined["length_before"])},
     )
 
 
@@ -992,8 +1050,8 @@ def _follow_refine(follow, perm, length):
     idx = (np.arange(n), np.asarray(perm))
     acc = follow["followed"][idx]
     before = np.where(acc, follow["length_before"][idx], np.asarray(length))
-    return {"factor": int(follow["factor"]), "accepted": jnp.asarray(acc),
-            "length_before": jnp.asarray(before, jnp.asarray(length).dtype), "follow": True}
+    return {"factor": int(follow["factor"]), "accepted": _put(acc),
+            "length_before": _put(before, np.asarray(length).dtype), "follow": True}
 
 
 # --------------------------------------------------------------------------- plan.json

@@ -52,7 +52,6 @@ from ._polish import _checks, _polish_one, airspace_limits
 from ._routecheck import (
     plan_scale,
     route_bands,
-    route_checks,
     route_clearances,
     route_turns_deg,
     route_violations,
@@ -130,8 +129,8 @@ class Refined(eqx.Module):
     inserted: [N, C_f, 3] each route's control points after knot insertion (its own curve);
     candidate_ctrl / candidate: [N, C_f, 3] / [N, S, 3] the refined route; length /
     length_before: [N] flown length of the candidate and of the route; ok: [N] the candidate
-    passed the JAX checks and is shorter; radar / nofly / zmax: the candidates' threat checks
-    (`route_checks`).
+    passed the JAX checks and is shorter. (The candidates' threat checks, `route_checks`, are
+    `refine_assigned`'s, by `check_pairs`' program: no copy of them in this program.)
     """
 
     inserted: Float[Array, "N C 3"]
@@ -140,9 +139,6 @@ class Refined(eqx.Module):
     length: Float[Array, " N"]
     length_before: Float[Array, " N"]
     ok: Bool[Array, " N"]
-    radar: Float[Array, "N R"]
-    nofly: Float[Array, "N Z"]
-    zmax: Float[Array, " N"]
 
 
 @filter_jit(options=POLISH_OPTIONS)
@@ -235,9 +231,23 @@ def refine_routes(
     args = (doms, ctrl0, traj0) + (() if starts_xy is None else (jnp.asarray(starts_xy),))
     fine, ctrl_r, traj_r, length, ok = jax.vmap(one)(*args)
     ok = ok & (length < pairs.length[ii, perm])
-    rd, nd, zmax = jax.vmap(lambda t: route_checks(t, threats))(traj_r)
     return Refined(inserted=fine, candidate_ctrl=ctrl_r, candidate=traj_r, length=length,
-                   length_before=pairs.length[ii, perm], ok=ok, radar=rd, nofly=nd, zmax=zmax)
+                   length_before=pairs.length[ii, perm], ok=ok)
+
+
+def _candidate_checks(scenario, pairs, perm, candidate):
+    """`route_checks` of the candidates ([N, S, 3], UAV ``i``'s to ``perm[i]``): ``(radar
+    [N, R], nofly [N, Z], zmax [N])``, by `check_pairs`' own program (`_pair_route_checks` on
+    every pair's route, the candidates in their pairs' places: the [N, M] shapes it compiled
+    for, through the stage cache), so the refinement compiles no copy of them."""
+    from ._cache import stage_call
+    from ._pairs import _pair_route_checks
+
+    traj = np.array(pairs.trajectory)
+    idx = (np.arange(traj.shape[0]), np.asarray(perm))
+    traj[idx] = candidate
+    out = stage_call(_pair_route_checks, traj, scenario.threats())
+    return tuple(np.asarray(a)[idx] for a in out)
 
 
 def _refine_kwargs(scenario, factor, steps):
@@ -256,8 +266,8 @@ def refine_assigned(scenario, problem, pairs, perm, *, factor: int, steps: int =
     """
     kw = _refine_kwargs(scenario, factor, steps)
     if starts_xy is not None:  # refine_routes' starts_xy
-        kw["starts_xy"] = jnp.asarray(starts_xy)
-    perm = jnp.asarray(np.asarray(perm), jnp.int32)
+        kw["starts_xy"] = jax.device_put(np.asarray(starts_xy))
+    perm = jax.device_put(np.asarray(perm, np.int32))  # jnp.asarray would compile a program
     t0 = time.perf_counter()
     run = (compile_stage(refine_routes, problem, pairs, perm, **kw) if compile_stage
            else refine_routes)
@@ -279,11 +289,12 @@ def refine_assigned(scenario, problem, pairs, perm, *, factor: int, steps: int =
         scale = plan_scale(terrain, r.candidate, r.candidate_ctrl)
         ok &= c_new >= need - np.array([length_slack(x, scale) for x in need])
         # Every route-level check of the plan itself, on the candidates: none may fail.
+        rd, nd, zmax = _candidate_checks(scenario, pairs, pj, r.candidate)
         band = route_bands(r.candidate, terrain, air.min_clearance, air.max_agl)
         viol = route_violations(
             scenario, pj, clearance=band["clearance"], clearance_limit=band["clearance_limit"],
             agl=band["agl"], agl_limit=band["agl_limit"], turn=route_turns_deg(r.candidate_ctrl),
-            radar_distance=r.radar, nofly_distance=r.nofly, max_z=r.zmax, scale=scale)
+            radar_distance=rd, nofly_distance=nd, max_z=zmax, scale=scale)
         ok &= ~np.isin(idx, sorted({int(v["uav"]) for v in viol if "uav" in v}))
         ok &= window_turn_deg(r.candidate_ctrl, factor) <= lim
     out = None

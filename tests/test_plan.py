@@ -122,3 +122,28 @@ def test_plan_runs_the_strict_assignment_stage_when_a_lookup_missed(scenario, mo
     assert calls == [False, True]
     assert any("lookup missed" in s for s in said)
     assert got == want
+
+
+def test_plan_keys_are_jax_split_without_a_program():
+    # plan()'s two keys (pairs, assignment) for a seed: jr.split(jr.key(seed))'s key data bit
+    # for bit (JAX's own split, the reference), computed without compiling a program.
+    import jax.random as jr
+
+    from fdsjax._plan import _plan_keys
+
+    seeds = [0, 1, 11, 4242, 2**31 - 1]
+    counter = _CompileCounter()
+    counter.on = True
+    got = [_plan_keys(s) for s in seeds]
+    counter.on = False
+    assert counter.n == 0
+    for s, keys in zip(seeds, got):
+        ref = jr.split(jr.key(s))
+        assert len(keys) == 2
+        for k, r in zip(keys, ref):
+            assert jr.key_impl(k) == jr.key_impl(r)
+            assert np.array_equal(np.asarray(jr.key_data(k)), np.asarray(jr.key_data(r))), s
+    # A key given is split by jr.split itself.
+    k = jr.key(7)
+    for a, b in zip(_plan_keys(0, k), jr.split(k)):
+        assert np.array_equal(np.asarray(jr.key_data(a)), np.asarray(jr.key_data(b)))

@@ -214,7 +214,7 @@ def test_check_options_give_the_check_stage_the_same_floats():
         pairs = Pairs(length, np.ones((n, m), bool), traj, ctrl, None)
         prob = _plan.assign_problem(s, pairs, n_time=_plan._CHECK_TIMES)
         perm = rng.permutation(n).astype(np.int32)
-        a, b = (jax.tree_util.tree_leaves(g(prob, pairs, perm, s.threats())) for g in (tuned, plain))
+        a, b = (jax.tree_util.tree_leaves(g(prob, pairs, perm)) for g in (tuned, plain))
         assert len(a) == len(b) > 8
         for x, y in zip(a, b):
             assert np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True), trial
