@@ -239,8 +239,10 @@ def airspace_limits(scenario) -> dict:
     ``agl_bound`` (static): whether there is a band's top to bound between samples."""
     airspace = getattr(scenario, "airspace", None)
     max_agl = getattr(airspace, "max_agl", math.inf)
-    return {"max_agl": jnp.float32(max_agl),
-            "ceiling": jnp.float32(getattr(airspace, "ceiling", math.inf)),
+    # float32 scalars put on the device (``jnp.float32`` of a Python float compiles a program)
+    put = lambda v: jax.device_put(np.float32(v))  # noqa: E731
+    return {"max_agl": put(max_agl),
+            "ceiling": put(getattr(airspace, "ceiling", math.inf)),
             "agl_bound": bool(math.isfinite(max_agl))}
 
 

@@ -54,7 +54,8 @@ every run for a compile saving paid once. Round 8's A/B that saw no difference w
 The options are passed per compilation (``jax.jit(..., compiler_options=...)``), so a user's
 own programs keep XLA's defaults. JAX accepts them only on a top-level jit: called inside
 a caller's jit/vmap, a stage is traced into the caller's program and compiled with the
-caller's options. They are checked once per process by compiling a trivial function (a
+caller's options. They are checked once per process by compiling a trivial function, every
+stage's options in one probe where this jaxlib takes them all (a
 jaxlib that does not know the option gets none), only on the CPU backend, and
 ``FDSJAX_XLA_DEFAULTS=1`` turns them off.
 
@@ -74,6 +75,7 @@ import os
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = ["ASSIGN_OPTIONS", "CHECK_OPTIONS", "CPU_OPTIONS", "POLISH_OPTIONS", "SEARCH_OPTIONS",
            "compiler_options", "filter_jit"]
@@ -131,13 +133,40 @@ def _cpu_options() -> dict:
     try:
         if jax.default_backend() != "cpu":
             return {}
-        jax.jit(lambda x: x + 1, compiler_options=CPU_OPTIONS).lower(jnp.float32(0)).compile()
+        if not _all_known():
+            _probe(CPU_OPTIONS)
     except Exception:  # noqa: BLE001 (an unknown option or an old jax: compile with defaults)
         return {}
     return dict(CPU_OPTIONS)
 
 
-compiler_options.cache_clear = _cpu_options.cache_clear  # re-check (after an env change)
+#: Every option a stage adds to `CPU_OPTIONS` (their keys, with values XLA accepts).
+_EXTRA = {**SEARCH_OPTIONS, **CHECK_OPTIONS, **POLISH_OPTIONS, **ASSIGN_OPTIONS}
+
+
+def _probe(opts: dict) -> None:
+    # Compile a trivial program with `opts` (raises where this jaxlib rejects one). Its
+    # argument is a host scalar: `jnp.float32(0)` would compile a conversion program too.
+    jax.jit(lambda x: jnp.maximum(x, 1), compiler_options=opts).lower(np.float32(0)).compile()
+
+
+@functools.cache
+def _all_known() -> bool:
+    # Whether this jaxlib accepts `CPU_OPTIONS` and every stage's extra option at once: one
+    # probe instead of one per set of options (each ~30-100 ms of a cold run).
+    try:
+        _probe({**CPU_OPTIONS, **_EXTRA})
+    except Exception:  # noqa: BLE001
+        return False
+    return True
+
+
+def _clear() -> None:
+    _cpu_options.cache_clear()
+    _all_known.cache_clear()
+
+
+compiler_options.cache_clear = _clear  # re-check (after an env change)
 
 
 def _with_extra(extra: tuple) -> dict:
@@ -146,6 +175,8 @@ def _with_extra(extra: tuple) -> dict:
     base = _cpu_options()
     if not base or not extra:
         return _leveled(base)
+    if _all_known() and all(k in CPU_OPTIONS or k in _EXTRA for k, _ in extra):
+        return _leveled({**base, **dict(extra)})  # accepted: probed with the others
     return _leveled(_accepted(tuple(sorted(base.items())) + extra))
 
 
@@ -153,7 +184,7 @@ def _with_extra(extra: tuple) -> dict:
 def _accepted(items: tuple) -> dict:
     opts = dict(items)
     try:
-        jax.jit(lambda x: jnp.maximum(x, 1), compiler_options=opts).lower(jnp.float32(0)).compile()
+        _probe(opts)
     except Exception:  # noqa: BLE001 (an option this jaxlib does not know)
         return _cpu_options()
     return opts
