@@ -1398,13 +1398,12 @@ def _codes(perm, dtype) -> Array:
 
 
 def _write_back(state: State, n: int) -> State:
-    """Rule 2: replace every individual's codes by the codes of its corrected permutation."""
+    """Rule 2: replace every individual's codes by the codes of its corrected permutation.
+    The population and the best individual in one batch (one traced correction, not two:
+    each row's codes are its own, the same values)."""
     fix = jax.vmap(lambda x: _codes(decode(x, n), x.dtype))
-    return eqx.tree_at(
-        lambda s: (s.population, s.best_x),
-        state,
-        (fix(state.population), fix(state.best_x[None])[0]),
-    )
+    both = fix(jnp.concatenate([state.population, state.best_x[None]]))
+    return eqx.tree_at(lambda s: (s.population, s.best_x), state, (both[:-1], both[-1]))
 
 
 def _redraw(key, state: State, problem: Problem, n: int, most: int) -> State:
