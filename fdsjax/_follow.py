@@ -52,8 +52,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["FOLLOW_CONTROL_SPACING", "FOLLOW_SAMPLE_SPACING", "band_blocks", "band_mode",
-           "flat_problem", "follow_pairs", "follow_route", "follow_shapes"]
+__all__ = ["FOLLOW_CONTROL_SPACING", "FOLLOW_SAMPLE_SPACING", "band_blocks", "band_columns",
+           "band_mode", "flat_problem", "follow_pairs", "follow_route", "follow_shapes"]
 
 #: Horizontal spacing of the followed route's samples, in terrain grid cells (the smaller
 #: of dx, dy): the band is kept between samples at the cost of the ground's rise over one
@@ -119,13 +119,100 @@ def band_blocks(scenario, pairs, todo) -> bool:
     return bool(np.any((b["clearance"] < b["clearance_limit"]) | (b["agl"] > b["agl_limit"])))
 
 
-def flat_problem(problem):
+def flat_problem(problem, columns: bool = False):
     """The pair problem with its terrain laid flat far below every route (the horizontal
     polish of band mode: `fdsjax.polish` on it shortens the horizontal route around the
-    threats, the terrain judging nothing; the heights come from `follow_route` after)."""
+    threats, the terrain judging nothing; the heights come from `follow_route` after).
+
+    ``columns``: the threats become what they are to a route inside the band
+    (`band_columns`): every radar and no-fly zone a no-fly column over its reach into the
+    band, as tall as the sky. On the flat problem the route's coarse height is free, so a
+    radar dome kept as a ball can be flown over (or a no-fly zone's top) where the followed
+    route, 30-130 m above the ground, then passes through it (round 13: var-band100-steep
+    seed 4's horizontally polished routes 0.54 of a radar's radius from its centre, over the
+    dome). Other shapes than the problem's: `plan()` asks for it only where the first
+    horizontal polish leaves no complete assignment.
+    """
     z = problem.terrain.z
     low = jnp.min(z) - 100.0 * (1.0 + jnp.max(z) - jnp.min(z))
-    return eqx.tree_at(lambda q: q.terrain.z, problem, jnp.full_like(z, low))
+    if not columns:
+        return eqx.tree_at(lambda q: q.terrain.z, problem, jnp.full_like(z, low))
+    cols = band_columns(problem.terrain, problem.threats, float(problem.min_clearance),
+                        float(problem.max_agl))
+    return eqx.tree_at(lambda q: (q.terrain.z, q.threats, q.search_threats), problem,
+                       (jnp.full_like(z, low), cols, cols))
+
+
+#: Height of `band_columns`' columns above the highest terrain, in units of its relief + 1.
+COLUMN_TOP = 100.0
+
+
+def band_columns(terrain, threats, min_clearance: float, max_agl: float):
+    """``threats`` as seen from inside the height-above-ground band: no radars, and every
+    radar and no-fly zone a no-fly column (``Z + R`` of them, radars last) whose radius is the
+    threat's reach into the band, as tall as the sky (host numpy, float64).
+
+    A threat's reach is the largest horizontal distance from its axis of a grid node whose
+    band can touch it: the band over a node spans ``[lo + min_clearance, hi + max_agl]``, lo
+    and hi the lowest and highest terrain over the node's neighbouring cells (the bilinear
+    terrain between nodes stays within them); a radar ball of radius R centred at height c
+    touches it where ``d² + dist(c, band)² < R²``, a no-fly zone of top h where
+    ``lo + min_clearance < h`` inside its radius. One cell's diagonal is added (a node's
+    neighbourhood), the whole radius kept at most. A threat out of the band's reach gets
+    radius 0 (no column). An infinite ``max_agl`` (no band) keeps each threat's radius."""
+    from ._threats import Threats
+
+    z = np.asarray(terrain.z)
+    x0, y0 = float(terrain.x0), float(terrain.y0)
+    sx, sy = float(terrain.dx), float(terrain.dy)
+    ny, nx = z.shape
+    diag = math.hypot(sx, sy)
+    z_max, z_min = float(z.max()), float(z.min())
+    top_h = z_max + COLUMN_TOP * (1.0 + z_max - z_min)
+
+    def reach(cx, cy, r, touches):
+        """The farthest touching node's distance + diag (at most r), on the grid's window
+        around the disc (a raster of 1e8 cells is never copied)."""
+        w = r + 2.0 * diag
+        j = np.arange(max(int(math.floor(min((cx - w - x0) / sx, (cx + w - x0) / sx))), 0),
+                      min(int(math.ceil(max((cx - w - x0) / sx, (cx + w - x0) / sx))) + 1, nx))
+        i = np.arange(max(int(math.floor(min((cy - w - y0) / sy, (cy + w - y0) / sy))), 0),
+                      min(int(math.ceil(max((cy - w - y0) / sy, (cy + w - y0) / sy))) + 1, ny))
+        if not (len(i) and len(j)):
+            return 0.0
+        # Lowest and highest ground over each node's neighbouring cells.
+        ii = np.clip(np.concatenate([[i[0] - 1], i, [i[-1] + 1]]), 0, ny - 1)
+        jj = np.clip(np.concatenate([[j[0] - 1], j, [j[-1] + 1]]), 0, nx - 1)
+        sub = np.asarray(z[np.ix_(ii, jj)], np.float64)
+        win = np.stack([sub[a:a + len(i), b:b + len(j)] for a in range(3) for b in range(3)])
+        lo, hi = win.min(0), win.max(0)
+        band_lo = lo + min_clearance
+        band_hi = hi + max_agl if math.isfinite(max_agl) else np.full_like(hi, np.inf)
+        d2 = (x0 + j[None, :] * sx - cx) ** 2 + (y0 + i[:, None] * sy - cy) ** 2
+        hit = (d2 < (r + diag) ** 2) & touches(d2, band_lo, band_hi)
+        if not hit.any():
+            return 0.0
+        return float(min(r, math.sqrt(float(d2[hit].max())) + diag))
+
+    rc = np.asarray(threats.radar_center, np.float64).reshape(-1, 3)
+    rr = np.asarray(threats.radar_radius, np.float64).reshape(-1)
+    nc = np.asarray(threats.nofly_center, np.float64).reshape(-1, 2)
+    nr = np.asarray(threats.nofly_radius, np.float64).reshape(-1)
+    nh = np.asarray(threats.nofly_height, np.float64).reshape(-1)
+    radii = []
+    for (cx, cy), r, h in zip(nc, nr, nh):
+        radii.append(reach(cx, cy, r, lambda d2, lo, hi, h=h: lo < h))
+    for (cx, cy, cz), r in zip(rc, rr):
+        def ball(d2, lo, hi, cz=cz, r=r):
+            dz = np.maximum(np.maximum(lo - cz, cz - hi), 0.0)
+            return d2 + dz * dz < r * r
+        radii.append(reach(cx, cy, r, ball))
+    dt = jnp.asarray(threats.nofly_radius).dtype
+    centers = np.concatenate([nc, rc[:, :2]], axis=0)
+    return Threats(radar_center=jnp.zeros((0, 3), dt), radar_radius=jnp.zeros((0,), dt),
+                   radar_k=jnp.zeros((0,), dt),
+                   nofly_center=jnp.asarray(centers, dt), nofly_radius=jnp.asarray(radii, dt),
+                   nofly_height=jnp.full((len(radii),), top_h, dt))
 
 
 def _grid(terrain):

@@ -63,6 +63,7 @@ from ._shard import pair_mesh, shard_pairs_problem
 from ._polish import PolishInfo, airspace_limits
 from ._refine import refine_assigned
 from ._deconflict import deconflict_check
+from ._candidates import deficient
 from ._follow import band_mode, flat_problem, follow_pairs
 from ._polish import polish as polish_pairs
 from ._tangent import route_starts
@@ -622,14 +623,21 @@ def _searched(pairs) -> np.ndarray:
             else np.asarray(pairs.searched, bool))
 
 
-def _horizontal_polish(scenario, problem, pairs, steps):
+def _horizontal_polish(scenario, problem, pairs, steps, columns: bool = False):
     """Band mode: the polish (`_polish_stage`'s program and rounds) on `_follow.flat_problem`
     (the terrain laid flat far below, no AGL top): each pair's horizontal route shortened
     around the threats, its heights left to the terrain following. Returns (the polished
-    pairs, accepted [N, M] bool, compile_s, run_s); the caller keeps them where it follows."""
+    pairs, accepted [N, M] bool, compile_s, run_s); the caller keeps them where it follows.
+    ``columns``: every threat a no-fly column over its reach into the band
+    (`_follow.band_columns`; a program of its own), and every pair also starting on both
+    sides of the obstacles nearest its line (``sides``): columns often overlap into a wall,
+    and a descent keeps the side it starts on (round 13's var-band100-steep seed 4: UAV 0's
+    routes all stayed in the wall without)."""
     kw = {**_polish_kwargs(scenario, steps), "max_agl": _put(np.float32(np.inf))}
+    if columns:
+        kw["sides"] = POLISH_SIDES
     t0 = time.perf_counter()
-    new, info, _, c_s = _run_polish(flat_problem(problem), pairs, kw)
+    new, info, _, c_s = _run_polish(flat_problem(problem, columns=columns), pairs, kw)
     acc = np.asarray(info.accepted, bool) & _searched(pairs)
     jax.block_until_ready(new.length)
     return new, acc, c_s, time.perf_counter() - t0 - c_s
@@ -779,7 +787,7 @@ def plan(
             _say(progress, f"      horizontal polish (band mode, the terrain laid flat): "
                            f"{int(hacc.sum())} of {int(todo.sum())} failing pair routes "
                            f"shortened; compiled in {c_s:.1f} s, ran in {r_s:.2f} s")
-        t0 = time.perf_counter()
+        t0, t_cols = time.perf_counter(), 0.0
         fpairs, follow = follow_pairs(scenario, src, todo)
         finfo = follow
         if follow is not None:  # each pair's length before (the search's route)
@@ -793,10 +801,30 @@ def plan(
                                       shapes=(follow["factor"], follow["n_samples"]))
                 alt = check_pairs(scenario, alt)
                 fpairs = _keep_where(redo & np.asarray(alt.feasible), alt, fpairs)
+            if do_polish and deficient(np.asarray(fpairs.feasible) | ~_searched(fpairs)):
+                # No complete assignment left: the horizontal polish again with every threat
+                # a column over its reach into the band (the flat terrain let routes pass over
+                # a radar dome the followed route then crossed: round 13's var-band100-steep
+                # seed 4 and geo-band seed 10, INFEASIBLE on a radar).
+                cpol, cacc, c_s, r_s = _horizontal_polish(scenario, problem, pairs,
+                                                          p.polish_steps, columns=True)
+                redo = cacc & todo & ~np.asarray(fpairs.feasible)
+                took("polish_columns", c_s, r_s)
+                t_cols = c_s + r_s
+                if redo.any():
+                    alt, _ = follow_pairs(scenario, _keep_where(redo, cpol, pairs), redo,
+                                          always=True,
+                                          shapes=(follow["factor"], follow["n_samples"]))
+                    alt = check_pairs(scenario, alt)
+                    fpairs = _keep_where(redo & np.asarray(alt.feasible), alt, fpairs)
+                _say(progress, f"      no complete assignment: horizontal polish with the "
+                               f"threats as columns over the band, {int(redo.sum())} pair "
+                               f"routes re-polished; compiled in {c_s:.1f} s, ran in "
+                               f"{r_s:.2f} s")
             pairs = fpairs
         else:
             follow = None
-        t_f = time.perf_counter() - t0
+        t_f = time.perf_counter() - t0 - t_cols
         took("follow", 0.0, t_f)
         nf = int(np.asarray(pairs.feasible).sum())
         fails = [(k, v) for k, v in ({} if finfo is None else finfo["status"]).items()

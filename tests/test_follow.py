@@ -314,3 +314,68 @@ def test_a_band_scenario_plans_feasible_through_the_cli_and_verify_agrees(tmp_pa
         got = doc["pairs"]["fitness"][r["uav"]][r["target"]]
         assert (got is None) if f else (got is not None)
     assert main(["verify", str(out)]) == 0, capsys.readouterr()
+
+
+def _radar_scenario(tmp_path, radars, nofly=()):
+    """`_scenario`'s ridges (500 m + 60 m every 900 m, rising 0.02 m/m north) with threats
+    given as (x, y, agl of the centre above the ground there, radius) and (x, y, r, top)."""
+    s = _scenario(tmp_path, _ridges)
+    d = s.to_dict()
+    d["terrain"] = {"source": str(tmp_path / "ground.tif")}
+    d["radar"] = [{"xy": [x, y], "agl": a, "radius": r} for x, y, a, r in radars]
+    d["nofly"] = [{"xy": [x, y], "radius": r, "height": h} for x, y, r, h in nofly]
+    return Scenario.from_dict(d)
+
+
+def test_band_columns_cover_every_point_of_the_band_a_threat_reaches(tmp_path):
+    """Round 13 (var-band100-steep seed 4, geo-band seed 10: INFEASIBLE on a radar): band
+    mode's horizontal polish lays the terrain flat, so a radar dome kept as a ball can be
+    flown over at the coarse route's height, and the followed route (in the band) then
+    crosses it. `flat_problem` turns every threat into a column over its reach into the band.
+    Reference: the band sampled every 1/4 cell (float64 bilinear terrain, 50 heights between
+    min_clearance and max_agl) against the ball or the cylinder; each column's radius must hold
+    every touching point (sound) and exceed the farthest by at most 2 cell diagonals."""
+    from fdsjax._follow import band_columns, flat_problem
+    from fdsjax._pairs import PairsProblem
+
+    radars = [(4.0, 5.0, 0.0, 1.5),      # a dome on the ground: its whole radius in the band
+              (8.0, 5.0, 0.9, 0.7),      # its bottom 0.2 km above the ground: out of reach
+              (6.0, 9.0, 0.5, 0.6)]      # reaching down into the band over part of its disc
+    nofly = [(3.0, 9.0, 0.8, 0.65), (9.0, 2.0, 0.8, 0.2)]  # a top above the ground, below it
+    s = _radar_scenario(tmp_path, radars, nofly)
+    lo_b, hi_b = s.airspace.min_clearance, s.airspace.max_agl
+    cols = band_columns(s.terrain, s.threats(), lo_b, hi_b)
+    assert np.asarray(cols.radar_radius).shape == (0,)
+    got = np.asarray(cols.nofly_radius, np.float64)
+    assert got.shape == (5,) and np.all(np.asarray(cols.nofly_height) > 100.0)
+    diag = np.hypot(float(s.terrain.dx), float(s.terrain.dy))
+    h = CELL / 1000 / 4
+    hz = np.linspace(lo_b, hi_b, 50)
+    want = []
+    for c, r, top in [(n.center, n.radius, n.height) for n in s.nofly]:
+        g = np.mgrid[-r:r:h, -r:r:h].reshape(2, -1).T
+        g = g[np.hypot(g[:, 0], g[:, 1]) < r]
+        ground = _bilinear(s, g + np.asarray(c))
+        hit = ground + lo_b < top
+        want.append(np.hypot(g[hit, 0], g[hit, 1]).max(initial=0.0))
+    for rd in s.radars:
+        c, r = np.asarray(rd.center), rd.radius
+        g = np.mgrid[-r:r:h, -r:r:h].reshape(2, -1).T
+        g = g[np.hypot(g[:, 0], g[:, 1]) < r]
+        z = _bilinear(s, g + c[:2])[:, None] + hz[None]
+        hit = np.any(np.sum(g * g, 1)[:, None] + (z - c[2]) ** 2 < r * r, axis=1)
+        want.append(np.hypot(g[hit, 0], g[hit, 1]).max(initial=0.0))
+    want = np.array(want)
+    assert np.all(got >= want - 1e-9), (got, want)
+    assert np.all(got <= np.where(want > 0, want + 2 * diag, 0.0) + 1e-9), (got, want)
+    # The cases are what they say: the no-fly zone whose top cuts the ridges reaches into
+    # the band, the low one does not; the dome its whole radius, the high ball nowhere, the
+    # hanging ball part of its disc.
+    assert want[0] > 0.5 and want[1] == 0.0 and want[2] > 1.45 and want[3] == 0.0
+    assert 0.0 < want[4] < 0.55
+    # flat_problem carries them: no ball left to fly over, the terrain far below.
+    p = flat_problem(PairsProblem.from_scenario(s), columns=True)
+    for t in (p.threats, p.search_threats):
+        assert np.asarray(t.radar_radius).shape == (0,)
+        np.testing.assert_allclose(np.asarray(t.nofly_radius), got, rtol=1e-6)
+    assert float(np.max(p.terrain.z)) < float(np.min(s.terrain.z)) - 10.0
