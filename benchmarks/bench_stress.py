@@ -28,7 +28,9 @@ The classes (each case a TOML file written under ``--out``, then ``fdsjax run`` 
   round 12 a radar dome over a start, a no-fly zone over a mission point's approach, mission
   points on ridges and in a valley in a 50-300 m band, EPSG:4326 across a UTM zone boundary,
   a nodata region between starts and mission points, a 30-130 m band over steep relief, slow
-  and fast UAVs with an order of all mission points.
+  and fast UAVs with an order of all mission points; since round 13 the heights at 1 km
+  pixels (300 km square, routes of 140-230 km, threats 8x larger), 16 more small no-fly
+  zones (0.25-0.5 km) among the threats, two more radars overlapping the first.
 
 Planner settings are left to the scenario's defaults (what a user gets), except ``--quick``,
 which plans a handful of small cases with population 20 for 50 generations.
@@ -415,7 +417,9 @@ VARIANTS = ("4326", "4326-68n", "merc60", "south-int16", "lon360", "crsxy", "abs
             "speeds", "range", "edgepoint", "hires10m",
             # round 12: what users bring that these lack
             "radar-start", "nofly-approach", "ridge-valley", "4326-utmcross", "nodata-region",
-            "band100-steep", "speeds-order")
+            "band100-steep", "speeds-order",
+            # round 13
+            "long-1km", "nofly-many", "radar-overlap")
 
 
 def _write_dem(path: Path, z: np.ndarray, crs: str, tf, *, nodata=None, units=None,
@@ -437,7 +441,8 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
     absolute z; nodata holes (declared, undeclared -9999, undeclared float32 lowest); heights
     in feet (declared) or a US-feet State Plane CRS; a radar on a mission point's approach;
     very different speeds and ranges; a UAV that can just reach its nearest mission point; a
-    mission point at the raster's north edge pixel; the heights at 10 m (1800 x 1800 nodes)."""
+    mission point at the raster's north edge pixel; the heights at 10 m (1800 x 1800 nodes);
+    round 12's and 13's in the module docstring."""
     import rasterio  # noqa: F401  (rasterio is needed; fail here, not in a writer)
     from rasterio.transform import Affine
     from rasterio.warp import transform as warp
@@ -479,6 +484,8 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
         from scipy.ndimage import zoom
 
         zf, tf = zoom(z, 6, order=1), Affine(10.0, 0, 480_000.0, 0, -10.0, 5_230_000.0)
+    elif variant == "long-1km":  # the same heights at 1 km: 300 km square, routes of 140-230 km
+        tf = Affine(1000.0, 0, 300_000.0, 0, -1000.0, 5_400_000.0)
     probe = Path(f"/tmp/fdsjax-stress-{os.getpid()}-{seed}-v.tif")
     _write_dem(probe, zf, crs, tf, **kw)
     ras = Raster(probe)
@@ -493,6 +500,8 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
     top = float(ras.z.max()) * (0.3048 if kw.get("units") else 1.0) / 1000  # km
     radii = [float(rng.uniform(1.5, 3.0)) for _ in range(2)] + [float(rng.uniform(0.9, 2.1))
                                                                for _ in range(2)]
+    if variant == "long-1km":  # threats to the raster's scale (1 km pixels)
+        radii = [8.0 * r for r in radii]
     # No point inside a threat (refused, not planned). km_xy is the CRS's own units / 1000,
     # twice the ground's in Web Mercator at 60 N (seed 3's merc60 kept a radar over a
     # start): the ground distance (haversine of the cells' lon/lat) too, the smaller counts.
@@ -595,6 +604,35 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
         scen["airspace"] = {"min_clearance": 0.03, "max_agl": 0.13}
         for d in scen["uav"] + scen["target"]:
             d["agl"] = 0.07
+    elif variant == "long-1km":  # 140-230 km from the starts to the mission points (seeds 0-3)
+        for d in scen["uav"]:
+            d.update(max_range=700.0, max_time=5.0)
+    elif variant in ("nofly-many", "radar-overlap"):
+        pts = [ras.km_xy(*q) for q in starts + targets]
+        extra = np.random.default_rng([seed, 13])
+        if variant == "nofly-many":  # 16 small no-fly zones (0.25-0.5 km) between
+            cells = ras.pick(extra, 16, (0.38, 0.68), (0.05, 0.95), by="slope", spacing_km=1.2)
+            for c in cells:
+                r = float(extra.uniform(0.25, 0.5))
+                if all(np.linalg.norm(ras.km_xy(*c) - q) > r + 0.3 for q in pts):
+                    scen["nofly"].append({"lonlat": ras.lonlat(*c), "radius": r,
+                                          "height": top + 0.5})
+        else:  # two more radars overlapping the first (centres 0.5-0.8 of its radius off)
+            c0, r0 = threats[0], radii[0]
+            P0 = ras.km_xy(*c0)
+            for _ in range(2):
+                for _try in range(50):
+                    a, f = extra.uniform(0, 2 * np.pi), extra.uniform(0.5, 0.8)
+                    P = P0 + f * r0 * np.array([np.cos(a), np.sin(a)])
+                    cell = (int(round(ras.z.shape[0] - P[1] * 1000 / abs(tf.e))),
+                            int(round(P[0] * 1000 / abs(tf.a))))
+                    r = float(extra.uniform(1.0, 2.0))
+                    inside = (0 <= cell[0] < ras.z.shape[0] and 0 <= cell[1] < ras.z.shape[1])
+                    if inside and all(np.linalg.norm(ras.km_xy(*cell) - q) > r + 0.3
+                                      for q in pts):
+                        scen["radar"].append({"lonlat": ras.lonlat(*cell), "agl": 0.0,
+                                              "radius": r})
+                        break
     elif variant == "speeds-order":  # very slow and fast UAVs, and an order of all points
         scen["uav"][0].update(speed=[20.0, 40.0], max_range=60.0, max_time=3.0)
         scen["uav"][1].update(speed=[200.0, 400.0], max_range=300.0, max_time=0.5)

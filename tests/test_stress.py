@@ -337,6 +337,18 @@ def test_every_variant_is_a_valid_scenario(tmp_path):
             assert len(notes) == 1 and warned[case.name] in notes[0], (case.name, notes)
         else:
             assert not notes, (case.name, notes)
+        # Round 13's: what each is there to bring (distances by numpy on the scenario's km).
+        st = np.array([u.start for u in s.uavs])[:, :2]
+        tg = np.array([q.position for q in s.targets])[:, :2]
+        if case.name == "var-long-1km":
+            assert np.linalg.norm(st[:, None] - tg[None], axis=-1).min() > 100.0
+        if case.name == "var-nofly-many":
+            assert len(s.nofly) >= 12 and sum(q.radius <= 0.5 for q in s.nofly) >= 10
+        if case.name == "var-radar-overlap":
+            c = np.array([r.center for r in s.radars])[:, :2]
+            r = np.array([r.radius for r in s.radars])
+            d = np.linalg.norm(c[:, None] - c[None], axis=-1)
+            assert len(s.radars) >= 3 and np.sum(np.triu(d < r[:, None] + r[None], 1)) >= 2
 
 
 def test_a_no_fly_zone_under_the_ground_is_warned():
