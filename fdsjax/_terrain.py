@@ -45,7 +45,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-__all__ = ["EARTH_RADIUS_M", "FILL_WARN_CELLS", "HEIGHT_UNITS", "MAX_ABS_HEIGHT_M", "NODATA_SENTINELS", "TRUE_SCALE_TOL", "GeoRef",
+__all__ = ["EARTH_RADIUS_M", "FILL_WARN_CELLS", "HEIGHT_UNITS", "LARGE_RASTER_CELLS",
+           "MAX_ABS_HEIGHT_M", "NODATA_SENTINELS", "TRUE_SCALE_TOL", "GeoRef",
            "Terrain", "TerrainError", "TerrainWarning", "ground_scale", "normalise_lon"]
 
 #: Mean Earth radius (IUGG), metres; the sphere of the equirectangular local frame.
@@ -114,6 +115,12 @@ _SENTINEL_ABS = 1e30
 #: `TerrainWarning` (its heights are copies of the hole's rim, not the ground's): a
 #: void of a few cells (SRTM's) is filled quietly, a region across a route is not.
 FILL_WARN_CELLS = 5.0
+
+#: A raster of more cells than this earns a `TerrainWarning`: loading, the checks and the
+#: polish grow with it (round 13: a 10000 x 10000 raster loaded in 27 CPU-s, and a 2-UAV plan
+#: had not finished in 15 minutes on the shared machine), and no route needs 10 m cells over
+#: 100 km.
+LARGE_RASTER_CELLS = 25_000_000
 
 #: Heights beyond this many metres from sea level (after the band's unit) are refused: no
 #: terrain has them (Earth's span is -11 to 9 km), and float32 geometry breaks on them.
@@ -567,6 +574,14 @@ class Terrain(eqx.Module):
                 f"terrain raster {os.fspath(path)!r}: its CRS is in {raw['crs'].linear_units} and "
                 "its band declares no height unit, so heights are read as metres; if they are "
                 "feet, set terrain.height_unit = 'ft' (or 'us-ft')"), stacklevel=2)
+        n_cells = int(np.prod(np.shape(raw["band"])))
+        if n_cells > LARGE_RASTER_CELLS:
+            ny_r, nx_r = np.shape(raw["band"])
+            warnings.warn(TerrainWarning(
+                f"terrain raster {os.fspath(path)!r} has {n_cells:.3g} cells ({nx_r} x {ny_r}): "
+                "loading and planning slow down with the raster's size (a 10^8-cell raster: "
+                "minutes to load, a small plan not done in 15); crop it to the mission area "
+                "(gdal_translate -projwin) or resample it coarser (gdalwarp -tr)"), stacklevel=2)
         if raw["sentinels"]:
             found = ", ".join(f"{v:.8g} in {c} cell(s)" for v, c in raw["sentinels"].items())
             warnings.warn(TerrainWarning(

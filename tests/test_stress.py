@@ -368,3 +368,28 @@ def test_a_no_fly_zone_under_the_ground_is_warned():
     assert zmin - 1e-3 <= low <= zmax and "restricts nothing" in w
     d["nofly"][0]["height"] = zmax + 0.01
     assert not [w for w in fdsjax.Scenario.from_dict(d).warnings if w.startswith("nofly[")]
+
+
+def test_a_very_large_raster_is_warned(tmp_path, monkeypatch):
+    """Round 13: a 10000 x 10000 raster loaded and planned without a word, slowly. Above
+    `LARGE_RASTER_CELLS` a TerrainWarning names the cell count and what to do (here the limit
+    lowered under a 60 x 40 raster's 2400 cells, and raised over it: no warning)."""
+    import warnings
+
+    import rasterio
+    from rasterio.transform import Affine
+
+    import fdsjax._terrain as T
+
+    tif = tmp_path / "r.tif"
+    with rasterio.open(tif, "w", driver="GTiff", width=60, height=40, count=1, dtype="float32",
+                       crs="EPSG:32633", transform=Affine(30.0, 0, 5e5, 0, -30.0, 5e6)) as f:
+        f.write(np.full((40, 60), 300.0, np.float32), 1)
+    for limit, want in ((2399, True), (2400, False)):
+        monkeypatch.setattr(T, "LARGE_RASTER_CELLS", limit)
+        with warnings.catch_warnings(record=True) as got:
+            warnings.simplefilter("always")
+            T.Terrain.from_raster(tif)
+        msgs = [str(w.message) for w in got if issubclass(w.category, T.TerrainWarning)]
+        hit = [m for m in msgs if "2.4e+03 cells (60 x 40)" in m and "crop it" in m]
+        assert bool(hit) is want, msgs
