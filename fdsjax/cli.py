@@ -270,8 +270,7 @@ def _summary(doc: dict, out, wall: float) -> None:
     print(f"  objective {o['total']:.6g} = distance {o['distance']:.6g} {unit}, "
           f"time {o['time']:.4g} h, penalty {o['penalty']:.6g}")
     if o["exact_optimum"] is not None:
-        gap = o["total"] - o["exact_optimum"]
-        print(f"  exact optimum {o['exact_optimum']:.6g} (the plan's gap to it {gap:.3g})")
+        print("  " + _exact_line(o["total"], o["exact_optimum"]))
     sep = doc["min_separation"]
     print(f"  smallest separation {'n/a' if sep is None else f'{sep:.4g} {unit}'}")
     for r in doc["routes"]:
@@ -285,6 +284,18 @@ def _summary(doc: dict, out, wall: float) -> None:
     t = doc["timing"]
     print(f"  time: compile {t['compile_s']:.1f} s, run {t['run_s']:.2f} s, wall {wall:.1f} s")
     print(f"  wrote {out}/")
+
+
+def _exact_line(total: float, exact: float) -> str:
+    """The summary's line on the enumerated optimum. The enumeration scores assignments with
+    the search's speeds and waits; a plan re-timed after its checks (`fdsjax._deconflict`,
+    where separation conflicts remained) can come out below it, and then says so instead of
+    printing a negative gap."""
+    gap = total - exact
+    if gap >= -1e-6 * max(abs(exact), 1.0):
+        return f"exact optimum {exact:.6g} (the plan's gap to it {gap:.3g})"
+    return (f"exact optimum {exact:.6g} under the search's speeds and waits; the plan, re-timed "
+            f"after its checks, is {-gap:.3g} below it")
 
 
 def _cmd_verify(args) -> int:

@@ -230,3 +230,15 @@ def test_atomic_output_dir_restores_the_old_folder_when_the_final_rename_fails(t
     assert len(calls) == 3 and calls[0][0] == "out" and calls[2][1] == "out"  # moved back
     assert _outputs(out) == ["old.txt"] and (out / "old.txt").read_text() == "previous result"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_exact_line_says_when_the_retimed_plan_is_below_the_enumeration():
+    # round 13 (helper r): a plan re-timed after its checks came out at 201.49 where the
+    # enumeration's best, scored with the search's speeds and waits, was 1142.66; the summary
+    # printed "gap -941".
+    from fdsjax.cli import _exact_line
+
+    assert _exact_line(81.6249, 81.6249) == "exact optimum 81.6249 (the plan's gap to it 0)"
+    assert "gap to it 0.5" in _exact_line(82.1249, 81.6249)
+    line = _exact_line(201.49, 1142.66)
+    assert "gap" not in line and "re-timed" in line and "941 below it" in line
