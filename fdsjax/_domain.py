@@ -102,6 +102,54 @@ def _section_frame(start, target):
     return e_along, e_cross, e_up
 
 
+#: Where the paper's auxiliary point (or the leg U -> A) lies inside a threat, these horizontal
+#: turns of its heading off U -> T (degrees) are tried in turn, the first clear one kept.
+AUX_TURNS_DEG = (30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 135.0, -135.0)
+#: A leg U -> A is clear of a threat where it stays this fraction of the radius outside.
+AUX_MARGIN = 0.05
+
+
+def _aux_point(start, e_along, e_cross, e_up, aux_offset, ceiling, threats):
+    """The auxiliary point A (module docstring), turned off U -> T where the leg U -> A
+    enters a threat (`AUX_TURNS_DEG`; kept as it is where none is clear). Every route's
+    control polygon holds A fixed, so a departure into a radar next to the start cannot be
+    steered out: round 13's var-hires10m seed 7, a UAV 0.40 km outside a 2.04 km radar with
+    its mission points beyond it, had A at 0.85 of the radius and all 3 of its routes
+    0.85-0.90 of the radius from the centre."""
+
+    def at(a, c):
+        p = start + aux_offset[0] * a + aux_offset[1] * c + aux_offset[2] * e_up
+        return p.at[2].set(jnp.minimum(p[2], ceiling))
+
+    aux = at(e_along, e_cross)
+    if threats is None or (threats.radar_radius.shape[0] + threats.nofly_radius.shape[0]) == 0:
+        return aux
+    dt = start.dtype
+    th = np.deg2rad(np.asarray(AUX_TURNS_DEG))
+    cands = jnp.stack([aux] + [at(np.cos(a) * e_along + np.sin(a) * e_cross,
+                                  np.cos(a) * e_cross - np.sin(a) * e_along) for a in th])
+
+    def blocked(p):
+        d = p - start
+        dd = jnp.maximum(jnp.sum(d * d), 1e-30)
+        rc = threats.radar_center.astype(dt)
+        u = jnp.clip((rc - start) @ d / dd, 0.0, 1.0)
+        q = start + u[:, None] * d[None] - rc
+        radar = jnp.sum(q * q, axis=1) < (threats.radar_radius.astype(dt) * (1 + AUX_MARGIN)) ** 2
+        d2 = d[:2]
+        nc = threats.nofly_center.astype(dt)
+        v = jnp.clip((nc - start[:2]) @ d2 / jnp.maximum(jnp.sum(d2 * d2), 1e-30), 0.0, 1.0)
+        w = start[:2] + v[:, None] * d2[None] - nc
+        low = jnp.minimum(start[2], p[2]) < threats.nofly_height.astype(dt)
+        nofly = low & (jnp.sum(w * w, axis=1)
+                       < (threats.nofly_radius.astype(dt) * (1 + AUX_MARGIN)) ** 2)
+        return jnp.any(radar) | jnp.any(nofly)
+
+    bad = jax.vmap(blocked)(cands)
+    k = jnp.argmax(~bad)
+    return jnp.where(bad[0] & ~bad[k], cands[k], aux)
+
+
 def _approach_center(start, target, center, threats, spacing):
     """The last key point's box centre: `center`, or the approach point on the threat-free
     side of the threat nearest outside T whose edge T is within `APPROACH_NEAR` of and which
@@ -167,8 +215,7 @@ def make_domain(
     target = jnp.asarray(target, dtype=start.dtype)
     e_along, e_cross, e_up = _section_frame(start, target)
     aux_offset = jnp.asarray(aux_offset, dtype=start.dtype)
-    aux = start + aux_offset[0] * e_along + aux_offset[1] * e_cross + aux_offset[2] * e_up
-    aux = aux.at[2].set(jnp.minimum(aux[2], ceiling))
+    aux = _aux_point(start, e_along, e_cross, e_up, aux_offset, ceiling, threats)
     frac = jnp.arange(1, n_key + 1, dtype=start.dtype) / (n_key + 1)
     if full_box is None:
         centers = start[None, :] + frac[:, None] * (target - start)[None, :]

@@ -393,3 +393,42 @@ def test_a_very_large_raster_is_warned(tmp_path, monkeypatch):
         msgs = [str(w.message) for w in got if issubclass(w.category, T.TerrainWarning)]
         hit = [m for m in msgs if "2.4e+03 cells (60 x 40)" in m and "crop it" in m]
         assert bool(hit) is want, msgs
+
+
+def test_the_auxiliary_point_is_turned_out_of_a_threat_next_to_the_start():
+    """Round 13 (var-hires10m seed 7): a UAV 0.40 km outside a 2.04 km radar, its mission
+    point beyond it; the paper's auxiliary point A (0.68 km ahead toward T) lay inside the
+    radar, and every route, its control polygon holding A, stayed inside. A is turned off
+    U -> T to the first clear heading; elsewhere it is the paper's, bit for bit. Reference:
+    numpy float64 segment-to-centre distances of the leg U -> A."""
+    import jax.numpy as jnp
+
+    from fdsjax._domain import AUX_MARGIN, make_domain
+    from fdsjax._threats import Threats
+
+    U = np.array([8.65, 4.31, 0.996])
+    T = np.array([5.23, 14.37, 1.279])
+    off = np.array([0.6833, 0.0, 0.3417])
+    kw = dict(pa=jnp.array([0.68, 2.5, 0.56]), aux_offset=jnp.asarray(off), ceiling=2.99,
+              min_clearance=0.08, n_key=5)
+    radar = Threats.create(radars=[((7.88, 6.61, 1.223), 2.04, 2.04)])
+    e = np.r_[(T - U)[:2] / np.linalg.norm((T - U)[:2]), 0.0]
+    paper = U + off[0] * e + off[2] * np.array([0, 0, 1.0])
+
+    def leg_gap(a, c, r):  # the leg's closest approach to c, over r
+        d = a - U
+        u = np.clip((c - U) @ d / (d @ d), 0, 1)
+        return np.linalg.norm(U + u * d - c) / r
+
+    assert leg_gap(paper, np.array([7.88, 6.61, 1.223]), 2.04) < 1.0  # the case: A inside
+    got = np.asarray(make_domain(jnp.asarray(U), jnp.asarray(T), threats=radar, **kw).aux,
+                     np.float64)
+    assert leg_gap(got, np.array([7.88, 6.61, 1.223]), 2.04) >= 1.0 + AUX_MARGIN - 1e-6
+    np.testing.assert_allclose(np.linalg.norm(got[:2] - U[:2]), off[0], rtol=1e-5)
+    assert got[2] == pytest.approx(paper[2], rel=1e-6)
+    # Far from the radar (moved 10 km east): the paper's A, exactly as without threats.
+    far = Threats.create(radars=[((17.88, 6.61, 1.223), 2.04, 2.04)])
+    a1 = make_domain(jnp.asarray(U), jnp.asarray(T), threats=far, **kw).aux
+    a0 = make_domain(jnp.asarray(U), jnp.asarray(T), threats=None, **kw).aux
+    np.testing.assert_array_equal(np.asarray(a1), np.asarray(a0))
+    np.testing.assert_allclose(np.asarray(a0, np.float64), paper, rtol=1e-6)
