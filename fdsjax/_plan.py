@@ -999,16 +999,19 @@ def plan(
             refined, flown, check_problem, out = None, pairs, check_problem0, out0
     if int(out[0].n_violations) > 0:
         # Eq. (11) counts a separation conflict as any violation, though the de-confliction
-        # may clear it: another method's assignment (the LSA seed, the DE, ...), its conflicts
-        # re-timed on the unrefined routes, may be feasible where the chosen one is not.
+        # may clear it: another method's assignment (the LSA seed, the DE, ...), or for small
+        # N one of the enumeration's next best, its conflicts re-timed on the unrefined
+        # routes, may be feasible where the chosen one is not.
         key = lambda r: (int(r.n_violations), float(r.total))
-        for q in _other_perms(assignment_info, out[0].perm):
+        for q, whose in _retime_candidates(scenario, pairs, assignment_info, out[0].perm):
             check_problem0 = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
             out0 = checked(check_problem0, pairs, _put(q, np.int32))
             if key(out0[0]) < key(out[0]):
-                _say(progress, f"      assignment {q.tolist()} (another method's) re-timed "
+                _say(progress, f"      assignment {q.tolist()} ({whose}) re-timed "
                                f"has {int(out0[0].n_violations)} violation(s): it stands")
                 refined, flown, check_problem, out = None, pairs, check_problem0, out0
+            if int(out[0].n_violations) == 0:
+                break
     result, traj, t, ctrl, length, rd, nd, zmax = out
     if refined is not None:
         ctrl = _put(refined["control_points"], ctrl.dtype)
@@ -1054,6 +1057,40 @@ def plan(
             "factor": factor, "accepted": _put(refined["accepted"]),
             "length_before": _put(refined["length_before"])},
     )
+
+
+#: Where the chosen assignment keeps violations after the de-confliction, `plan` re-times at
+#: most this many of the enumeration's next-best assignments too (after the other methods';
+#: only where every permutation is scored at once, N! <= _DIRECT_MAX). The stress harness's
+#: var-speeds-order, seed 8: the optimum of Eq. (11) under the search's timing breaks the
+#: mission order, which no timing mends; the runner-up keeps it and its one separation
+#: conflict is for the de-confliction to clear.
+RETIME_RUNNERS_UP = 5
+
+
+@filter_jit(options=ASSIGN_OPTIONS)
+def _ranked_perms(problem: AssignProblem, table, k: int):
+    """The ``k`` permutations of ``table`` of lowest Eq. (11) total, lowest first (ties in the
+    table's order; NaN last)."""
+    res, _ = _exact_all(problem, table)
+    total = jnp.where(jnp.isnan(res.total), jnp.inf, res.total)
+    return table[jnp.argsort(total, stable=True)[:k]]
+
+
+def _retime_candidates(scenario, pairs, assignment_info, perm) -> list:
+    """``(assignment, whose)`` for `plan` to re-time where the chosen ``perm`` keeps
+    violations: the other methods' (`_other_perms`), then up to `RETIME_RUNNERS_UP` of the
+    enumeration's next best (N! <= _DIRECT_MAX), each once, none equal to ``perm``."""
+    out = [(q, "another method's") for q in _other_perms(assignment_info, perm)]
+    n = int(np.asarray(perm).shape[0])
+    if n < 2 or math.factorial(n) > _DIRECT_MAX:
+        return out
+    seen = {tuple(np.asarray(perm).tolist())} | {tuple(q.tolist()) for q, _ in out}
+    table = _permutation_table(n)
+    k = min(len(table), RETIME_RUNNERS_UP + len(seen))
+    ranked = np.asarray(_ranked_perms(assign_problem(scenario, pairs), jnp.asarray(table), k))
+    extra = [q for q in ranked if tuple(q.tolist()) not in seen][:RETIME_RUNNERS_UP]
+    return out + [(q, "the enumeration's next best") for q in extra]
 
 
 def _other_perms(assignment_info, perm) -> list:

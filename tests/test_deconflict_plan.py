@@ -59,3 +59,38 @@ def test_plan_retimes_a_same_time_crossing():
     assert np.all(speed >= 60 * (1 - 1e-4)) and np.all(speed <= 100 * (1 + 1e-4))
     assert speed.min() < 100 * (1 - 1e-3)  # one of them was slowed
     assert plan_violations(pl, s) == []
+
+
+def test_retime_candidates_are_the_other_methods_then_the_next_best_by_eq11():
+    # Reference: every permutation scored one at a time (evaluate_assignment), sorted by
+    # total (ties by lexicographic order); the candidates skip the chosen one and the other
+    # methods' and keep at most RETIME_RUNNERS_UP.
+    import itertools
+
+    import jax.numpy as jnp
+
+    from fdsjax._assign import MethodScore, evaluate_assignment
+    from fdsjax._plan import RETIME_RUNNERS_UP, _retime_candidates, assign_problem
+
+    s = Scenario.from_dict({
+        "name": "three", "unit": "km",
+        "terrain": {"source": "flat", "height": 0.0, "fit_box": [-10, 110, -10, 110]},
+        "uav": [{"start": [0.0, 10.0 * i, 1.0], "max_range": 400, "speed": [60, 100],
+                 "max_time": 5, "payload": 1} for i in range(3)],
+        "target": [{"position": [100.0, 30.0 * j, 1.0]} for j in range(3)],
+        "planner": {"population": 10, "generations": 10, "key_points": 4, "groups": 5},
+    })
+    pl = plan(s, polish=False)  # the DE's routes: no polish or refinement to compile
+    aprob = assign_problem(s, pl.pairs)
+    perms = list(itertools.permutations(range(3)))
+    totals = [float(evaluate_assignment(aprob, jnp.asarray(q)).total) for q in perms]
+    order = [perms[i] for i in sorted(range(len(perms)), key=lambda i: (totals[i], i))]
+    chosen, other = order[0], order[3]
+    info = {"methods": {"x": MethodScore(np.asarray(other), np.float32(totals[perms.index(other)]),
+                                         np.int32(0))}}
+    got = _retime_candidates(s, pl.pairs, info, np.asarray(chosen))
+    assert [tuple(q.tolist()) for q, _ in got][0] == other
+    assert got[0][1] == "another method's"
+    want = [q for q in order if q not in (chosen, other)][:RETIME_RUNNERS_UP]
+    assert [tuple(q.tolist()) for q, _ in got[1:]] == want
+    assert all(w == "the enumeration's next best" for _, w in got[1:])
