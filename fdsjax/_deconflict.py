@@ -25,8 +25,9 @@ the check and the verifier judge it as they judge any timing.
 Eq. (11) counts a separation conflict as any other violation, so the assignment may prefer
 an assignment with a violation no timing changes (a payload, say) to one whose only conflict
 a timing clears: where the chosen assignment keeps violations, `plan()` also checks the
-other methods' assignments (the LSA seed, the DE, ...) with their conflicts re-timed here
-(`fdsjax._plan._other_perms`) and keeps the one with the fewest violations.
+other methods' assignments (the LSA seed, the DE, ...) and, for N! <= 720, up to 5 of the
+enumeration's next best, with their conflicts re-timed here (`fdsjax._plan._retime_candidates`),
+and keeps the one with the fewest violations.
 """
 
 from __future__ import annotations
