@@ -987,12 +987,15 @@ def plan(
         return tuple(out) + _flown_checks(scenario, routes, out[0].perm)
 
     out = checked(check_problem, flown)
+    key = lambda r: (int(r.n_violations), float(r.total))
+    # The check problem of the unrefined routes: the one above where nothing was refined,
+    # else built once, where violations call for it.
+    check_problem0 = check_problem if refined is None else None
     if refined is not None and int(out[0].n_violations) > 0:
         # Separation or timing may break on the refined routes: keep them only where the
         # unrefined ones have no fewer violations (and no lower total at as many).
         check_problem0 = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
         out0 = checked(check_problem0, pairs)
-        key = lambda r: (int(r.n_violations), float(r.total))
         if key(out0[0]) < key(out[0]):
             _say(progress, "      the refined routes break separation or timing: the "
                            "unrefined routes stand")
@@ -1002,9 +1005,9 @@ def plan(
         # may clear it: another method's assignment (the LSA seed, the DE, ...), or for small
         # N one of the enumeration's next best, its conflicts re-timed on the unrefined
         # routes, may be feasible where the chosen one is not.
-        key = lambda r: (int(r.n_violations), float(r.total))
-        for q, whose in _retime_candidates(scenario, pairs, assignment_info, out[0].perm):
+        if check_problem0 is None:
             check_problem0 = assign_problem(scenario, pairs, n_time=_CHECK_TIMES)
+        for q, whose in _retime_candidates(scenario, pairs, assignment_info, out[0].perm):
             out0 = checked(check_problem0, pairs, _put(q, np.int32))
             if key(out0[0]) < key(out[0]):
                 _say(progress, f"      assignment {q.tolist()} ({whose}) re-timed "
