@@ -639,10 +639,14 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
 
         from ._terrain import TerrainWarning
 
+        window = _scenario_window(tspec, unit, uavs, targets, radars, nofly, planner,
+                                  airspace, source)
+        if window is not None:
+            terrain_notes.append(window[1])
         try:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", TerrainWarning)
-                terrain = make_terrain(tspec, unit)
+                terrain = make_terrain(tspec, unit, window=None if window is None else window[0])
         except ValueError as e:
             raise ScenarioError([f"terrain.source: {e}"], source=source) from None
         for w in caught:  # the terrain's guesses become the scenario's warnings
@@ -771,18 +775,14 @@ def _point(f: dict, legacy: str, w: str, err: _Errors, *, vertical: bool = True)
     return _PointSpec((hk, hv), vspec)
 
 
-def _place(pt, w: str, terrain, err: _Errors):
-    """Local coordinates of a point read by `_point` (needs the terrain for geo or agl)."""
+def _horizontal(pt, w: str, geo, err: _Errors):
+    """``(x, y)`` in the local frame of a point read by `_point`, by the terrain's `GeoRef`
+    ``geo`` (None: a terrain without one), or None after recording the problem."""
     if not isinstance(pt, _PointSpec):
-        return pt
+        return (float(pt[0]), float(pt[1]))
     hk, hv = pt.horizontal
-    if terrain is None:
-        err.add(w + (hk if hk != "xy" else pt.vertical[0]),
-                "needs the terrain to place the point (load_terrain=False)")
-        return None
     xy = np.asarray(hv, dtype=np.float64)
     if hk in ("lonlat", "crs_xy"):
-        geo = terrain.georef
         if geo is None or (hk == "lonlat" and not geo.crs_wkt):
             err.add(w + hk, f"the terrain ({'flat' if geo is None else 'a raster without CRS'}) "
                     "has no geo-reference: give the point as xy (local frame) instead")
@@ -795,7 +795,22 @@ def _place(pt, w: str, terrain, err: _Errors):
         if not np.all(np.isfinite(xy)):
             err.add(w + hk, f"{list(hv)} has no place in the terrain's CRS")
             return None
-    x, y = (float(v) for v in xy)
+    return tuple(float(v) for v in xy)
+
+
+def _place(pt, w: str, terrain, err: _Errors):
+    """Local coordinates of a point read by `_point` (needs the terrain for geo or agl)."""
+    if not isinstance(pt, _PointSpec):
+        return pt
+    hk, hv = pt.horizontal
+    if terrain is None:
+        err.add(w + (hk if hk != "xy" else pt.vertical[0]),
+                "needs the terrain to place the point (load_terrain=False)")
+        return None
+    xy = _horizontal(pt, w, terrain.georef, err)
+    if xy is None:
+        return None
+    x, y = xy
     if pt.vertical is None:
         return (x, y)
     vk, vv = pt.vertical
@@ -971,8 +986,9 @@ def _airspace(at, err: _Errors) -> Airspace:
     return Airspace(ceiling=ceiling, min_clearance=clear, max_agl=agl)
 
 
-def make_terrain(spec: TerrainSpec, unit: str):
-    """Load the terrain a `TerrainSpec` names, in the scenario's length unit."""
+def make_terrain(spec: TerrainSpec, unit: str, *, window=None):
+    """Load the terrain a `TerrainSpec` names, in the scenario's length unit (a raster file:
+    only ``window``, ``(xmin, xmax, ymin, ymax)`` local, where given; `_scenario_window`)."""
     from ._terrain import Terrain
 
     if spec.source == "flat":
@@ -982,8 +998,141 @@ def make_terrain(spec: TerrainSpec, unit: str):
         return Terrain.builtin(unit=unit, fit_box=spec.fit_box, height_range=spec.height_range)
     return Terrain.from_raster(
         spec.source, unit=unit, fit_box=spec.fit_box, height_range=spec.height_range,
-        nodata=spec.nodata, height_unit=spec.height_unit,
+        nodata=spec.nodata, height_unit=spec.height_unit, window=window,
     )
+
+
+#: A raster file of more cells than this is read only over the window the scenario needs
+#: (`_scenario_window`); smaller ones (the built-in DEM's 1.4e5, a 1800 x 1800 10 m DEM's
+#: 3.2e6) are read whole, as before.
+WINDOW_MIN_CELLS = 4_000_000
+#: A window of more than this fraction of the raster's cells reads the whole raster instead.
+WINDOW_MAX_FRACTION = 0.5
+#: Each threat's disc is taken this much wider (x its radius) into the window: a route
+#: round it passes outside its edge.
+WINDOW_THREAT_PAD = 0.25
+#: The window's box is grown by this fraction of its larger side on every side.
+WINDOW_PAD = 0.05
+
+
+def _pair_reach(U, T, pa, aux, n_key: int, growth: bool, ranges) -> np.ndarray:
+    """Per pair ``[N, M, 4]`` (xmin, xmax, ymin, ymax): a box holding every route the search
+    can fly between U_i and T_j, cut to the ellipse of the UAV's range where that is smaller.
+
+    The route is a B-spline inside the convex hull of its control points U, A, the K key
+    points and T (`_domain`). Key point i lies in a box centred on the segment U-T with
+    half-widths a Pa_x along it and c Pa_y across it ((a, c) = (1, 1), or a rung of
+    `_pairs.GROWTH_LADDER` where the domain grows): along x such a box reaches
+    ``h_x = a Pa_x |cos t| + c Pa_y |sin t|`` from its centre, along y ``h_y = a Pa_x |sin t|
+    + c Pa_y |cos t|`` (t the heading U -> T). The last box's centre may move off the segment
+    by at most a key-point spacing |T - U|/(K+1) round T (the approach point), and A lies at
+    |aux_offset| from U (turned off the track or not). So the hull lies in the union of
+    bbox(U, T) grown by (h_x, h_y), T's box grown by the spacing more, and U's by |aux_xy|.
+    A route of horizontal length at most the UAV's range R lies in the ellipse with foci U, T
+    and major axis R: where R > |T - U| the box is cut to that ellipse's bounding box."""
+    from ._pairs import GROWTH_LADDER
+
+    rungs = [(1.0, 1.0)] + ([(a, c) for a, c, _ in GROWTH_LADDER] if growth else [])
+    u, t = U[:, None, :2], T[None, :, :2]
+    d = t - u
+    L = np.hypot(d[..., 0], d[..., 1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cs = np.abs(np.where(L > 0, d[..., 0] / L, 1.0))
+        sn = np.abs(np.where(L > 0, d[..., 1] / L, 1.0))
+    hx = np.max([a * pa[0] * cs + c * pa[1] * sn for a, c in rungs], axis=0)
+    hy = np.max([a * pa[0] * sn + c * pa[1] * cs for a, c in rungs], axis=0)
+    h = np.stack([hx, hy], axis=-1)
+    sp = (L / (n_key + 1))[..., None]
+    ra = math.hypot(aux[0], aux[1])
+    lo = np.minimum.reduce([np.minimum(u, t) - h, t - h - sp, u - ra + 0 * t])
+    hi = np.maximum.reduce([np.maximum(u, t) + h, t + h + sp, u + ra + 0 * t])
+    R = np.asarray(ranges, np.float64)[:, None] * np.ones_like(L)
+    a = 0.5 * R
+    b = np.sqrt(np.maximum(a * a - 0.25 * L * L, 0.0))
+    e = np.stack([np.hypot(a * cs, b * sn), np.hypot(a * sn, b * cs)], axis=-1)
+    m = 0.5 * (u + t)
+    cut = (R > L)[..., None]
+    lo = np.where(cut, np.maximum(lo, m - e), lo)
+    hi = np.where(cut, np.minimum(hi, m + e), hi)
+    return np.stack([lo[..., 0], hi[..., 0], lo[..., 1], hi[..., 1]], axis=-1)
+
+
+def _scenario_window(tspec, unit, uavs, targets, radars, nofly, planner, airspace, source):
+    """The part of a large raster file the scenario needs: ``((xmin, xmax, ymin, ymax),
+    note)`` in the local frame, or None to read it whole.
+
+    The rule: the box of every start, mission point and threat disc (each disc
+    `WINDOW_THREAT_PAD` wider), and of every UAV-mission-point pair's search domain with its
+    growth (`_pair_reach`: the convex hull of the route's control points, cut to the range
+    ellipse), grown by `WINDOW_PAD` of its larger side. Pa and the auxiliary point are the
+    file's or derived as `_defaults.derived_defaults` derives them on the whole raster's
+    extent (so they bound the ones derived on the window). Only for a raster file of more
+    than `WINDOW_MIN_CELLS` cells, without ``fit_box``/``height_range``, in the FDS domain
+    (full space spans the terrain); a window over `WINDOW_MAX_FRACTION` of the raster reads
+    it whole. A start or mission point off the raster is refused here, before any pixel is
+    read (the message `_geometry_problems` gives)."""
+    if (tspec.source in ("builtin", "flat") or tspec.fit_box is not None
+            or tspec.height_range is not None or planner.domain != "fds"):
+        return None
+    from ._terrain import Terrain, TerrainError, raster_frame
+
+    try:
+        fr = raster_frame(tspec.source, unit=unit)
+    except TerrainError:
+        return None  # the full read says what is wrong
+    if fr is None or fr["shape"][0] * fr["shape"][1] <= WINDOW_MIN_CELLS:
+        return None
+    geo, (xmin, xmax, ymin, ymax) = fr["georef"], fr["extent"]
+    scratch = _Errors()
+    place = lambda pts, w: [_horizontal(p, w.format(k), geo, scratch)  # noqa: E731
+                            for k, p in enumerate(pts)]
+    S = place([u.start for u in uavs], "uav[{}].")
+    T = place([g.position for g in targets], "target[{}].")
+    C = place([r.center for r in radars] + [z.center for z in nofly], "threat[{}].")
+    if scratch.items:
+        return None  # placed again on the whole raster, with their errors
+    proxy = Terrain.from_array(np.zeros((2, 2)), x0=xmin, y0=ymin, dx=xmax - xmin,
+                               dy=ymax - ymin, georef=geo)
+    hx, hy = 0.5 * fr["dx"] * (1 + 1e-6), 0.5 * fr["dy"] * (1 + 1e-6)
+    off = [f"{field}: ({_fmt(x)}, {_fmt(y)}) is outside the terrain x [{_fmt(xmin)}, "
+           f"{_fmt(xmax)}], y [{_fmt(ymin)}, {_fmt(ymax)}]" + _lonlat_hint(proxy, x, y)
+           for field, (x, y) in [(f"uav[{i}].start", p) for i, p in enumerate(S)]
+           + [(f"target[{j}].position", p) for j, p in enumerate(T)]
+           if not (xmin - hx <= x <= xmax + hx and ymin - hy <= y <= ymax + hy)]
+    if off:
+        raise ScenarioError(off, source=source)
+    from ._defaults import derived_defaults
+
+    rough = Scenario(
+        name="window", unit=unit,
+        uavs=tuple(dataclasses.replace(u, start=(*p, 0.0)) for u, p in zip(uavs, S)),
+        targets=tuple(dataclasses.replace(g, position=(*p, 0.0)) for g, p in zip(targets, T)),
+        radars=tuple(dataclasses.replace(r, center=(*p, 0.0)) for r, p in zip(radars, C)),
+        nofly=tuple(dataclasses.replace(z, center=p) for z, p in zip(nofly, C[len(radars):])),
+        airspace=airspace, planner=planner, terrain=proxy)
+    d = derived_defaults(rough, pa=planner.pa)
+    aux = planner.aux_offset if planner.aux_offset is not None else d["aux_offset"]
+    U, Tg = np.asarray(S, np.float64), np.asarray(T, np.float64)
+    reach = _pair_reach(U, Tg, d["pa"], aux, planner.key_points, planner.domain_growth,
+                        [u.max_range for u in uavs]).reshape(-1, 4)
+    radii = [r.radius for r in radars] + [z.radius for z in nofly]
+    discs = np.array([[c[0] - q, c[0] + q, c[1] - q, c[1] + q] for c, r0 in zip(C, radii)
+                      for q in [(1.0 + WINDOW_THREAT_PAD) * r0]]).reshape(-1, 4)
+    allb = np.concatenate([reach, discs])
+    box = [allb[:, 0].min(), allb[:, 1].max(), allb[:, 2].min(), allb[:, 3].max()]
+    pad = WINDOW_PAD * max(box[1] - box[0], box[3] - box[2])
+    box = (max(box[0] - pad, xmin), min(box[1] + pad, xmax),
+           max(box[2] - pad, ymin), min(box[3] + pad, ymax))
+    ny, nx = fr["shape"]
+    cells = ((box[1] - box[0]) / fr["dx"] + 3) * ((box[3] - box[2]) / fr["dy"] + 3)
+    if not (box[0] < box[1] and box[2] < box[3]) or cells > WINDOW_MAX_FRACTION * nx * ny:
+        return None
+    note = (f"terrain: read only the window x [{_fmt(box[0])}, {_fmt(box[1])}], y "
+            f"[{_fmt(box[2])}, {_fmt(box[3])}] {unit} of the {nx} x {ny} raster (about "
+            f"{100 * cells / (nx * ny):.2g} % of its cells): every start, mission point and "
+            "threat, and every pair's search domain with its growth, cut to the UAV's range "
+            "(routes are planned on it, and terrain.tif is it)")
+    return box, note
 
 
 def _lonlat_hint(terrain, x: float, y: float) -> str:

@@ -47,7 +47,8 @@ from jaxtyping import Array, ArrayLike, Float
 
 __all__ = ["EARTH_RADIUS_M", "FILL_WARN_CELLS", "HEIGHT_UNITS", "LARGE_RASTER_CELLS",
            "MAX_ABS_HEIGHT_M", "NODATA_SENTINELS", "TRUE_SCALE_TOL", "GeoRef",
-           "Terrain", "TerrainError", "TerrainWarning", "ground_scale", "normalise_lon"]
+           "Terrain", "TerrainError", "TerrainWarning", "ground_scale", "normalise_lon",
+           "raster_frame"]
 
 #: Mean Earth radius (IUGG), metres; the sphere of the equirectangular local frame.
 EARTH_RADIUS_M = 6371008.8
@@ -516,6 +517,7 @@ class Terrain(eqx.Module):
         height_range: tuple[float, float] | None = None,
         nodata: str = "fill",
         height_unit: str | None = None,
+        window: tuple[float, float, float, float] | None = None,
     ) -> Terrain:
         """Read band 1 of any raster rasterio reads (GeoTIFF, USGS ASCII DEM, ...) on the host.
 
@@ -543,6 +545,13 @@ class Terrain(eqx.Module):
                 ``"ft"``, ``"us-ft"``, ...); ``None`` (default) takes the band's declared unit,
                 else metres (with a `TerrainWarning` where the CRS is in feet: such DEMs
                 often have heights in feet too).
+            window: ``(xmin, xmax, ymin, ymax)`` in the local frame (``unit``): read only the
+                pixels whose centres cover it, one more on each side, clipped to the raster
+                (a rasterio windowed read). The local frame stays the whole raster's (the
+                grid's first node at ``x0, y0`` off its origin, the same `GeoRef`), so every
+                height inside the window is the whole raster's; nodata is filled from the
+                window's own valid cells. Not with ``fit_box``, ``height_range`` (they need
+                the whole raster) or a file written by :meth:`to_geotiff`.
 
         Raises:
             TerrainError: unreadable or missing file (with rasterio's message), nodata under
@@ -559,7 +568,13 @@ class Terrain(eqx.Module):
         box = None if fit_box is None else _interval(fit_box, "fit_box", 4)
         hrange = None if height_range is None else _interval(height_range, "height_range", 2)
 
-        raw = _read_band(path)
+        if window is not None:
+            win_box = _interval(window, "window", 4)
+            if box is not None or hrange is not None:
+                raise TerrainError("window cannot be combined with fit_box or height_range "
+                                   "(they rescale by the whole raster)")
+        raw = _read_band(path, None if window is None else (
+            lambda meta: _pixel_window(meta, win_box, unit, path)))
         if height_unit is not None:
             raw["height_unit"] = height_unit
         elif raw["height_unit"] not in _HEIGHT_UNIT_M:
@@ -577,11 +592,14 @@ class Terrain(eqx.Module):
         n_cells = int(np.prod(np.shape(raw["band"])))
         if n_cells > LARGE_RASTER_CELLS:
             ny_r, nx_r = np.shape(raw["band"])
+            what = (f"terrain raster {os.fspath(path)!r} has" if raw["window"] is None else
+                    f"the window of terrain raster {os.fspath(path)!r} the scenario needs has")
             warnings.warn(TerrainWarning(
-                f"terrain raster {os.fspath(path)!r} has {n_cells:.3g} cells ({nx_r} x {ny_r}): "
-                "loading and planning slow down with the raster's size (a 10^8-cell raster: "
-                "minutes to load, a small plan not done in 15); crop it to the mission area "
-                "(gdal_translate -projwin) or resample it coarser (gdalwarp -tr)"), stacklevel=2)
+                f"{what} {n_cells:.3g} cells ({nx_r} x {ny_r}): loading and planning slow "
+                "down with the grid's size (10^8 cells: minutes to load, a small plan not done "
+                "in 15); resample it coarser (gdalwarp -tr, e.g. to 30 m: routes keep their "
+                "clearance above the bilinear ground of the grid they are planned on) or crop "
+                "it to the mission area (gdal_translate -projwin)"), stacklevel=2)
         if raw["sentinels"]:
             found = ", ".join(f"{v:.8g} in {c} cell(s)" for v, c in raw["sentinels"].items())
             warnings.warn(TerrainWarning(
@@ -674,10 +692,15 @@ class Terrain(eqx.Module):
 # ---------------------------------------------------------------------- raster reading
 
 
-def _read_band(path: str | os.PathLike) -> dict[str, Any]:
-    """Band 1 (float64, scale/offset applied), its invalid mask and the raster metadata."""
+def _read_band(path: str | os.PathLike, window=None) -> dict[str, Any]:
+    """Band 1 (float64, scale/offset applied), its invalid mask and the raster metadata.
+
+    ``window``: ``None`` (the whole band), or a callable of the metadata dict giving the file
+    pixels to read, ``(row_off, col_off, height, width)``; ``out["window"]`` records them
+    (the whole raster's transform and shape stay in ``transform`` and ``shape``)."""
     import rasterio
     from rasterio.errors import NotGeoreferencedWarning, RasterioError
+    from rasterio.windows import Window
 
     name = os.fspath(path)
     try:
@@ -687,17 +710,21 @@ def _read_band(path: str | os.PathLike) -> dict[str, Any]:
             with rasterio.open(name) as src:
                 if src.count < 1:
                     raise TerrainError(f"terrain raster {name!r} has no bands")
-                band = src.read(1).astype(np.float64)
-                valid = src.read_masks(1) != 0
+                meta = {"transform": src.transform, "crs": src.crs, "tags": src.tags(),
+                        "height_unit": (src.units[0] or "").strip().lower(),
+                        "shape": (src.height, src.width)}
+                win = None if window is None else window(meta)
+                if win is not None:
+                    r0, c0, h, w = win
+                    if (r0, c0, h, w) == (0, 0, src.height, src.width):
+                        win = None
+                rw = None if win is None else Window(win[1], win[0], win[3], win[2])
+                band = src.read(1, window=rw).astype(np.float64)
+                valid = src.read_masks(1, window=rw) != 0
                 declared = src.nodata is not None or any(
                     f.name != "all_valid" for f in src.mask_flag_enums[0])
                 scale, offset = src.scales[0], src.offsets[0]
-                out = {
-                    "transform": src.transform,
-                    "crs": src.crs,
-                    "tags": src.tags(),
-                    "height_unit": (src.units[0] or "").strip().lower(),
-                }
+                out = {**meta, "window": win}
     except TerrainError:
         raise
     except (RasterioError, OSError) as err:
@@ -720,8 +747,8 @@ def _read_band(path: str | os.PathLike) -> dict[str, Any]:
         )
     if t.a == 0.0 or t.e == 0.0:
         raise TerrainError(f"terrain raster {name!r} has a zero pixel size in its transform")
-    if band.shape[0] < 2 or band.shape[1] < 2:
-        raise TerrainError(f"terrain raster {name!r} must be at least 2x2, got {band.shape}")
+    if out["shape"][0] < 2 or out["shape"][1] < 2:
+        raise TerrainError(f"terrain raster {name!r} must be at least 2x2, got {out['shape']}")
     out["band"] = band
     out["invalid"] = ~valid | ~np.isfinite(band)
     out["res"] = (abs(t.e), abs(t.a))
@@ -757,24 +784,27 @@ def _handle_nodata(band, invalid, res, path, nodata: str) -> np.ndarray:
     return band[rows, cols]
 
 
-def _local_grid(raw: dict[str, Any], band: np.ndarray, unit: str | None, path) -> dict[str, Any]:
-    """Map the north-up (or south-up) raster to the south-to-north local grid."""
+def _frame(raw: dict[str, Any], unit: str | None, path) -> dict[str, Any]:
+    """The whole raster's local frame from its metadata alone (transform, CRS, shape, band
+    unit): the south-west pixel centre ``x_min, y_min`` and pixel size ``d_x, d_y`` in the CRS,
+    the flips to south-to-north rows, and, for an ordinary raster, the scales ``kx, ky`` to
+    local units, ``z_scale`` and the `GeoRef` (``None`` for a file of `Terrain.to_geotiff`,
+    whose frame its tags say)."""
     t, crs, tags = raw["transform"], raw["crs"], raw["tags"]
-    H, W = band.shape
+    H, W = raw["shape"]
     # Pixel centres: X_j = c + (j + 1/2) a, Y_r = f + (r + 1/2) e.
     if t.e < 0:
-        band = band[::-1]
         y_min, d_y = t.f + (H - 0.5) * t.e, -t.e
     else:
         y_min, d_y = t.f + 0.5 * t.e, t.e
     if t.a < 0:
-        band = band[:, ::-1]
         x_min, d_x = t.c + (W - 0.5) * t.a, -t.a
     else:
         x_min, d_x = t.c + 0.5 * t.a, t.a
-
-    if tags.get(_TAG_FORMAT):
-        return _fdsjax_grid(tags, band, x_min, y_min, d_x, d_y, unit, path)
+    out = {"x_min": x_min, "y_min": y_min, "d_x": d_x, "d_y": d_y, "flip_rows": t.e < 0,
+           "flip_cols": t.a < 0, "shape": (H, W), "fdsjax": bool(tags.get(_TAG_FORMAT))}
+    if out["fdsjax"]:
+        return out
 
     unit_m = _unit_m(unit or "km")
     z_scale = _HEIGHT_UNIT_M.get(raw["height_unit"], 1.0) / unit_m
@@ -807,15 +837,105 @@ def _local_grid(raw: dict[str, Any], band: np.ndarray, unit: str | None, path) -
             f"terrain raster {os.fspath(path)!r}: CRS {crs} is neither projected nor "
             "geographic; reproject it first"
         )
-    georef = GeoRef(wkt, (1.0 / kx, 0.0, x_min, 0.0, 1.0 / ky, y_min), geographic)
+    out.update(kx=kx, ky=ky, z_scale=z_scale,
+               georef=GeoRef(wkt, (1.0 / kx, 0.0, x_min, 0.0, 1.0 / ky, y_min), geographic))
+    return out
+
+
+def _local_grid(raw: dict[str, Any], band: np.ndarray, unit: str | None, path) -> dict[str, Any]:
+    """Map the north-up (or south-up) raster (or its window) to the south-to-north local grid.
+
+    A window keeps the whole raster's frame: its first node is at ``(j0*dx, i0*dy)``, ``i0,
+    j0`` its south-west pixel's row and column in the whole raster's south-to-north grid."""
+    fr = _frame(raw, unit, path)
+    H, W = fr["shape"]
+    r0, c0, h, w = raw.get("window") or (0, 0, H, W)
+    if fr["flip_rows"]:
+        band = band[::-1]
+    if fr["flip_cols"]:
+        band = band[:, ::-1]
+    i0 = H - r0 - h if fr["flip_rows"] else r0
+    j0 = W - c0 - w if fr["flip_cols"] else c0
+
+    if fr["fdsjax"]:
+        if (i0, j0) != (0, 0) or (h, w) != (H, W):
+            raise TerrainError(f"terrain raster {os.fspath(path)!r}: a file written by fdsjax "
+                               "is read whole, not by a window")
+        return _fdsjax_grid(raw["tags"], band, fr["x_min"], fr["y_min"], fr["d_x"], fr["d_y"],
+                            unit, path)
+    dx, dy = fr["d_x"] * fr["kx"], fr["d_y"] * fr["ky"]
     return {
-        "z": band * z_scale,
-        "x0": 0.0,
-        "y0": 0.0,
-        "dx": d_x * kx,
-        "dy": d_y * ky,
-        "georef": georef,
+        "z": band * fr["z_scale"],
+        "x0": j0 * dx,
+        "y0": i0 * dy,
+        "dx": dx,
+        "dy": dy,
+        "georef": fr["georef"],
     }
+
+
+def raster_frame(path: str | os.PathLike, *, unit: str | None = None) -> dict[str, Any]:
+    """The local frame of an ordinary raster from its metadata alone (no pixel is read):
+    ``georef`` (`GeoRef`), ``extent`` ``(xmin, xmax, ymin, ymax)`` of its pixel centres and
+    ``dx, dy`` in ``unit`` (default km), ``shape`` ``(ny, nx)``; ``None`` for a file written
+    by `Terrain.to_geotiff` (read whole, its frame is in its tags).
+
+    Raises:
+        TerrainError: unreadable file, or a frame `Terrain.from_raster` would refuse.
+    """
+    import rasterio
+    from rasterio.errors import NotGeoreferencedWarning, RasterioError
+
+    name = os.fspath(path)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            with rasterio.open(name) as src:
+                if src.count < 1:
+                    raise TerrainError(f"terrain raster {name!r} has no bands")
+                box = {"transform": src.transform, "crs": src.crs, "tags": src.tags(),
+                       "height_unit": (src.units[0] or "").strip().lower(),
+                       "shape": (src.height, src.width)}
+    except TerrainError:
+        raise
+    except (RasterioError, OSError) as err:
+        raise TerrainError(f"cannot read terrain raster {name!r}: {err}") from err
+    t = box["transform"]
+    if t.b != 0.0 or t.d != 0.0 or t.a == 0.0 or t.e == 0.0 or min(box["shape"]) < 2:
+        return None  # from_raster's own error says what is wrong
+    fr = _frame(box, unit, path)
+    if fr["fdsjax"]:
+        return None
+    H, W = fr["shape"]
+    dx, dy = fr["d_x"] * fr["kx"], fr["d_y"] * fr["ky"]
+    return {"georef": fr["georef"], "extent": (0.0, (W - 1) * dx, 0.0, (H - 1) * dy),
+            "dx": dx, "dy": dy, "shape": (H, W)}
+
+
+def _pixel_window(raw: dict[str, Any], box, unit: str | None, path, pad: int = 1):
+    """File pixels ``(row_off, col_off, height, width)`` whose centres cover the local box
+    ``(xmin, xmax, ymin, ymax)`` with ``pad`` pixels beyond each side, inside the raster."""
+    t = raw["transform"]
+    if t.b != 0.0 or t.d != 0.0 or t.a == 0.0 or t.e == 0.0 or min(raw["shape"]) < 2:
+        return None  # read whole: _read_band's own error says what is wrong
+    fr = _frame(raw, unit, path)
+    H, W = fr["shape"]
+    if fr["fdsjax"]:
+        return None
+    dx, dy = fr["d_x"] * fr["kx"], fr["d_y"] * fr["ky"]
+    xmin, xmax, ymin, ymax = box
+    j_lo = max(0, int(math.floor(xmin / dx)) - pad)
+    j_hi = min(W - 1, int(math.ceil(xmax / dx)) + pad)
+    i_lo = max(0, int(math.floor(ymin / dy)) - pad)
+    i_hi = min(H - 1, int(math.ceil(ymax / dy)) + pad)
+    if j_hi - j_lo < 1 or i_hi - i_lo < 1:  # a box off the raster: the nearest edge pixels
+        j_lo, j_hi = min(max(j_lo, 0), W - 2), max(min(j_hi, W - 1), 1)
+        i_lo, i_hi = min(max(i_lo, 0), H - 2), max(min(i_hi, H - 1), 1)
+        j_hi, i_hi = max(j_hi, j_lo + 1), max(i_hi, i_lo + 1)
+    h, w = i_hi - i_lo + 1, j_hi - j_lo + 1
+    r0 = H - 1 - i_hi if fr["flip_rows"] else i_lo
+    c0 = W - 1 - j_hi if fr["flip_cols"] else j_lo
+    return (r0, c0, h, w)
 
 
 def _fdsjax_grid(tags, band, x_min, y_min, d_x, d_y, unit, path) -> dict[str, Any]:

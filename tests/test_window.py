@@ -1,0 +1,206 @@
+"""A large raster is read only over the window the scenario needs (`_scenario._scenario_window`).
+
+References: the raster itself read whole with rasterio (a window node's height is the band's
+value at the pixel rasterio's own transform puts under it), the feasible domain of `_domain`
+sampled at its box corners for every growth rung (every control point of every route the
+search can fly must lie in the window), the range ellipse sampled on its boundary, and the
+same scenario planned on the whole raster.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import rasterio
+from rasterio.transform import Affine
+
+from fdsjax import Scenario, ScenarioError
+from fdsjax import _scenario
+from fdsjax._terrain import Terrain
+
+
+def _write(path, z, crs, tf):
+    with rasterio.open(path, "w", driver="GTiff", width=z.shape[1], height=z.shape[0], count=1,
+                       dtype="float32", crs=crs, transform=tf) as ds:
+        ds.write(z.astype("float32"), 1)
+    return str(path)
+
+
+def _relief(ny, nx, step_m):
+    y, x = np.mgrid[0:ny, 0:nx] * step_m
+    return 400 + 150 * np.sin(x / 2100.0) * np.cos(y / 1700.0) + 30 * np.sin(x / 400 + y / 650)
+
+
+@pytest.mark.parametrize("crs,tf", [
+    ("EPSG:32633", Affine(30.0, 0, 400_000.0, 0, -30.0, 5_300_000.0)),     # north-up UTM
+    ("EPSG:4326", Affine(1 / 1200, 0, 11.0, 0, 1 / 1200, -46.0)),          # south-up degrees
+    ("EPSG:32633", Affine(-30.0, 0, 404_500.0, 0, -30.0, 5_300_000.0)),    # columns east-west
+    ("EPSG:3857", Affine(30.0, 0, 1.0e6, 0, -30.0, 8.0e6)),                # off true scale
+], ids=["utm", "4326-south-up", "flipped-x", "merc"])
+def test_a_window_holds_the_whole_rasters_heights(tmp_path, crs, tf):
+    z = np.random.default_rng(0).normal(500.0, 50.0, size=(90, 110))
+    path = _write(tmp_path / "r.tif", z, crs, tf)
+    full = Terrain.from_raster(path)
+    xmin, xmax, ymin, ymax = full.extent
+    box = (xmin + 0.3 * (xmax - xmin), xmin + 0.55 * (xmax - xmin),
+           ymin + 0.2 * (ymax - ymin), ymin + 0.4 * (ymax - ymin))
+    win = Terrain.from_raster(path, window=box)
+    assert win.georef == full.georef  # the same local frame
+    ex = win.extent
+    assert ex[0] <= box[0] and ex[1] >= box[1] and ex[2] <= box[2] and ex[3] >= box[3]
+    assert win.shape[0] * win.shape[1] < 0.15 * z.size
+    # Every window node against the band at the pixel rasterio's transform puts there.
+    X, Y = np.meshgrid(win.xs(), win.ys())
+    XY = win.georef.local_to_crs_xy(np.stack([X, Y], -1))
+    with rasterio.open(path) as src:
+        band = src.read(1).astype(np.float64)
+        r, c = rasterio.transform.rowcol(src.transform, XY[..., 0].ravel(), XY[..., 1].ravel(),
+                                         op=np.floor)
+    np.testing.assert_allclose(np.asarray(win.z).ravel(), band[np.asarray(r, int), np.asarray(c, int)] / 1000,
+                               rtol=1e-6)
+
+
+def _scenario_dict(path, *, ranges=(60.0, 60.0), planner=None):
+    # 600 x 450 pixels of 30 m (18 x 13.5 km); the mission (3 km across) in the middle.
+    uav = lambda xy, rng: {"crs_xy": xy, "agl": 0.1, "max_range": rng, "speed": [80, 150],  # noqa: E731
+                           "max_time": 3, "payload": 1}
+    return {
+        "unit": "km", "min_separation": 0.2,
+        "terrain": {"source": path},
+        "airspace": {"min_clearance": 0.05},
+        "uav": [uav([407_900.0, 5_291_400.0], ranges[0]), uav([408_500.0, 5_291_100.0], ranges[1])],
+        "target": [{"crs_xy": [410_200.0, 5_293_600.0], "agl": 0.2},
+                   {"crs_xy": [410_700.0, 5_293_000.0], "agl": 0.2}],
+        "radar": [{"crs_xy": [409_500.0, 5_292_600.0], "agl": 0.0, "radius": 0.35}],
+        "nofly": [{"crs_xy": [409_000.0, 5_293_200.0], "radius": 0.2, "height": 3.0}],
+        **({"planner": planner} if planner else {}),
+    }
+
+
+@pytest.fixture
+def windowed(monkeypatch):
+    """Windows on for the tests' small rasters (the rule's threshold is for large ones)."""
+    monkeypatch.setattr(_scenario, "WINDOW_MIN_CELLS", 0)
+    monkeypatch.setattr(_scenario, "WINDOW_MAX_FRACTION", 1.0)
+
+
+@pytest.fixture(scope="module")
+def utm(tmp_path_factory):
+    return _write(tmp_path_factory.mktemp("win") / "utm.tif", _relief(450, 600, 30.0),
+                  "EPSG:32633", Affine(30.0, 0, 400_000.0, 0, -30.0, 5_300_000.0))
+
+
+@pytest.mark.parametrize("ranges", [(60.0, 60.0), (4.4, 60.0)], ids=["wide", "tight-range"])
+def test_the_window_holds_every_route_the_search_can_fly(utm, windowed, monkeypatch, ranges):
+    import jax
+    import jax.numpy as jnp
+
+    from fdsjax._domain import control_points, genes_to_key_points, make_domain
+    from fdsjax._pairs import GROWTH_LADDER
+
+    # The rule's own reach, without the pads on top of it.
+    monkeypatch.setattr(_scenario, "WINDOW_PAD", 0.0)
+    monkeypatch.setattr(_scenario, "WINDOW_THREAT_PAD", 0.0)
+    s = Scenario.from_dict(_scenario_dict(utm, ranges=ranges))
+    full = Terrain.from_raster(utm)
+    assert s.terrain.shape[0] * s.terrain.shape[1] < 0.5 * full.shape[0] * full.shape[1]
+    assert any("read only the window" in w for w in s.warnings)
+    xmin, xmax, ymin, ymax = s.terrain.extent
+    p, K = s.planner, s.planner.key_points
+    # Every corner of every key point's box (genes 0 or 1 per axis), for every growth rung.
+    corners = np.array(list(itertools.product([0.0, 1.0], repeat=3)))
+    genes = jnp.asarray(np.tile(corners, (1, K)).reshape(8, K * 3), jnp.float32)
+    threats, f32 = s.threats(), jnp.float32
+
+    @jax.jit
+    def polygons(U, T, pa):
+        dom = make_domain(U, T, pa=pa, aux_offset=jnp.asarray(p.aux_offset, f32),
+                          ceiling=p.ceiling, min_clearance=0.05, n_key=K, threats=threats)
+        return jax.vmap(lambda g: control_points(dom, genes_to_key_points(dom, g, s.terrain)))(genes)
+
+    for u in s.uavs:
+        for g in s.targets:
+            U, T = np.asarray(u.start), np.asarray(g.position)
+            for rung in [(1.0, 1.0, 1.0), *GROWTH_LADDER]:
+                pts = np.asarray(polygons(jnp.asarray(U, f32), jnp.asarray(T, f32),
+                                          jnp.asarray(np.multiply(p.pa, rung), f32)))
+                pts = pts.reshape(-1, 3)[:, :2].astype(np.float64)
+                # A route of horizontal length <= the range stays in the range's ellipse:
+                # only those points need the real ground (the rule cuts the rest).
+                d = np.hypot(*(pts - U[:2]).T) + np.hypot(*(pts - T[:2]).T)
+                need = pts[d <= u.max_range]
+                tol = 1e-5
+                inside = ((need[:, 0] >= xmin - tol) & (need[:, 0] <= xmax + tol)
+                          & (need[:, 1] >= ymin - tol) & (need[:, 1] <= ymax + tol))
+                fx0, fx1, fy0, fy1 = full.extent
+                off_raster = ((need[:, 0] < fx0) | (need[:, 0] > fx1)
+                              | (need[:, 1] < fy0) | (need[:, 1] > fy1))
+                assert np.all(inside | off_raster), (rung, need[~inside])
+    if ranges[0] < 10:
+        # The tight range cuts UAV 0's domain: its ellipse's boundary, sampled, bounds the box.
+        U, T = np.asarray(s.uavs[0].start[:2]), np.asarray(s.targets[0].position[:2])
+        a, c = 0.5 * ranges[0], 0.5 * np.hypot(*(T - U))
+        th = np.linspace(0, 2 * np.pi, 4001)
+        e = np.stack([a * np.cos(th), math.sqrt(a * a - c * c) * np.sin(th)], -1)
+        ang = math.atan2(*(T - U)[::-1])
+        rot = np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
+        e = 0.5 * (U + T) + e @ rot.T
+        reach = _scenario._pair_reach(U[None], T[None], p.pa, p.aux_offset, K, True,
+                                      [ranges[0]])[0, 0]
+        np.testing.assert_allclose(reach, [e[:, 0].min(), e[:, 0].max(), e[:, 1].min(),
+                                           e[:, 1].max()], atol=1e-4)
+
+
+def test_a_point_off_a_large_raster_is_refused_before_its_pixels_are_read(utm, windowed,
+                                                                          monkeypatch):
+    from fdsjax import _terrain
+
+    def no_read(*a, **k):
+        raise AssertionError("pixels read")
+
+    monkeypatch.setattr(_terrain, "_read_band", no_read)
+    d = _scenario_dict(utm)
+    d["target"][1] = {"lonlat": [16.0, 47.5], "agl": 0.2}
+    with pytest.raises(ScenarioError) as e:
+        Scenario.from_dict(d)
+    msg = str(e.value)
+    assert "target[1].position" in msg and "is outside the terrain" in msg
+    assert "as lon/lat [16, 47.5], where the terrain spans lon" in msg
+
+
+TINY = {"population": 10, "generations": 3, "key_points": 2, "samples": 16, "groups": 5,
+        "gradient_polish": False}
+
+
+def test_a_windowed_plan_is_the_whole_rasters_plan(utm, tmp_path, monkeypatch):
+    from fdsjax import plan, plan_document, write_outputs
+    from fdsjax._verify import verify_plan
+
+    d = _scenario_dict(utm, planner=TINY)
+    whole = Scenario.from_dict(d)
+    monkeypatch.setattr(_scenario, "WINDOW_MIN_CELLS", 0)
+    monkeypatch.setattr(_scenario, "WINDOW_MAX_FRACTION", 1.0)
+    win = Scenario.from_dict(d)
+    assert win.terrain.shape[0] * win.terrain.shape[1] < 0.5 * whole.terrain.shape[0] * whole.terrain.shape[1]
+    # The same points and derived settings on both.
+    np.testing.assert_allclose(win.starts(), whole.starts(), atol=1e-6)
+    np.testing.assert_allclose(win.target_positions(), whole.target_positions(), atol=1e-6)
+    np.testing.assert_allclose(win.planner.pa, whole.planner.pa, rtol=1e-9)
+    pa, pb = plan(win), plan(whole)
+    a, b = plan_document(pa, win), plan_document(pb, whole)
+    assert a["assignment"] == b["assignment"] and a["feasible"] == b["feasible"]
+    # The window's nodes are the raster's; its heights differ in float32 rounding only (its
+    # first node is not at 0), so the search's fitness does too.
+    np.testing.assert_allclose(a["objective"]["total"], b["objective"]["total"], rtol=1e-4)
+    for ra, rb in zip(a["routes"], b["routes"]):
+        np.testing.assert_allclose(ra["trajectory"], rb["trajectory"], atol=2e-3)
+    # terrain.tif is the window, and the verifier reading it agrees with the plan.
+    out = tmp_path / "plan"
+    out.mkdir()
+    write_outputs(a, win, out, figures=False)
+    with rasterio.open(out / "terrain.tif") as src:
+        assert (src.height, src.width) == win.terrain.shape
+    assert len(verify_plan(out)) == len(a["violations"])
