@@ -470,6 +470,7 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
             "nofly": [],
             "airspace": {},
             "planner": {},
+            "frame": {},
         },
         "",
         err,
@@ -622,6 +623,9 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
     tspec = TerrainSpec(tsrc or "builtin", fit_box, hr, th if th is not None else 0.0,
                         nodata or "fill", h_unit)
 
+    # -- the CRS of crs_xy points
+    frame = _frame_crs(top["frame"], err)
+
     # -- airspace and planner
     airspace = _airspace(top["airspace"], err)
     planner = _planner(top["planner"], err)
@@ -640,7 +644,7 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
         from ._terrain import TerrainWarning
 
         window = _scenario_window(tspec, unit, uavs, targets, radars, nofly, planner,
-                                  airspace, source)
+                                  airspace, source, frame)
         if window is not None:
             terrain_notes.append(window[1])
         try:
@@ -655,17 +659,24 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
             else:
                 warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     # Points given in lon/lat, raster CRS or above ground become local [x, y, z] here.
-    uavs = [dataclasses.replace(u, start=_place(u.start, f"uav[{i}].", terrain, err))
+    spec_uavs, spec_targets, spec_radars = uavs, targets, radars
+    uavs = [dataclasses.replace(u, start=_place(u.start, f"uav[{i}].", terrain, err, frame))
             for i, u in enumerate(uavs)]
-    targets = [dataclasses.replace(g, position=_place(g.position, f"target[{j}].", terrain, err))
+    targets = [dataclasses.replace(g, position=_place(g.position, f"target[{j}].", terrain, err, frame))
                for j, g in enumerate(targets)]
-    radars = [dataclasses.replace(r, center=_place(r.center, f"radar[{k}].", terrain, err))
+    radars = [dataclasses.replace(r, center=_place(r.center, f"radar[{k}].", terrain, err, frame))
               for k, r in enumerate(radars)]
-    nofly = [dataclasses.replace(z, center=_place(z.center, f"nofly[{k}].", terrain, err))
+    nofly = [dataclasses.replace(z, center=_place(z.center, f"nofly[{k}].", terrain, err, frame))
              for k, z in enumerate(nofly)]
     if err.items:
         raise ScenarioError(err.items, source=source)
     if terrain is not None:
+        terrain_notes += _agl_over_nodata(tspec, unit, [
+            (f"uav[{i}].start", u0.start, u.start) for i, (u0, u) in enumerate(zip(spec_uavs, uavs))
+        ] + [(f"target[{j}].position", g0.position, g.position)
+             for j, (g0, g) in enumerate(zip(spec_targets, targets))
+        ] + [(f"radar[{k}].center", r0.center, r.center)
+             for k, (r0, r) in enumerate(zip(spec_radars, radars))])
         uavs = [dataclasses.replace(u, start=_onto_grid(u.start, f"uav[{i}].start", terrain, tspec,
                                                         terrain_notes))
                 for i, u in enumerate(uavs)]
@@ -694,7 +705,8 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
         scen = dataclasses.replace(scen, planner=derive_planner(scen))
         geo = _geometry_problems(scen)
         if geo:
-            raise ScenarioError(geo, source=source)
+            raise ScenarioError(geo + _crs_xy_hint(geo, spec_uavs, spec_targets, terrain, frame),
+                                source=source)
         scen = dataclasses.replace(
             scen, warnings=tuple(terrain_notes + _height_warnings(scen) + domain_warnings(scen)))
     return scen
@@ -775,20 +787,24 @@ def _point(f: dict, legacy: str, w: str, err: _Errors, *, vertical: bool = True)
     return _PointSpec((hk, hv), vspec)
 
 
-def _horizontal(pt, w: str, geo, err: _Errors):
+def _horizontal(pt, w: str, geo, err: _Errors, frame=None):
     """``(x, y)`` in the local frame of a point read by `_point`, by the terrain's `GeoRef`
-    ``geo`` (None: a terrain without one), or None after recording the problem."""
+    ``geo`` (None: a terrain without one), or None after recording the problem. ``frame``:
+    the CRS (``[frame] crs``, a rasterio ``CRS``) ``crs_xy`` points are in; None: the raster's."""
     if not isinstance(pt, _PointSpec):
         return (float(pt[0]), float(pt[1]))
     hk, hv = pt.horizontal
     xy = np.asarray(hv, dtype=np.float64)
     if hk in ("lonlat", "crs_xy"):
-        if geo is None or (hk == "lonlat" and not geo.crs_wkt):
+        if geo is None or ((hk == "lonlat" or frame is not None) and not geo.crs_wkt):
             err.add(w + hk, f"the terrain ({'flat' if geo is None else 'a raster without CRS'}) "
                     "has no geo-reference: give the point as xy (local frame) instead")
             return None
         try:
-            xy = geo.lonlat_to_local(xy) if hk == "lonlat" else geo.crs_xy_to_local(xy)
+            if hk == "crs_xy" and frame is not None:
+                xy = _from_frame(xy, frame, geo)
+            else:
+                xy = geo.lonlat_to_local(xy) if hk == "lonlat" else geo.crs_xy_to_local(xy)
         except Exception as e:  # rasterio/PROJ refusing a transform
             err.add(w + hk, f"cannot map {list(hv)} to the local frame: {e}")
             return None
@@ -798,7 +814,94 @@ def _horizontal(pt, w: str, geo, err: _Errors):
     return tuple(float(v) for v in xy)
 
 
-def _place(pt, w: str, terrain, err: _Errors):
+def _agl_over_nodata(tspec, unit, points) -> list[str]:
+    """Notes for points given by ``agl`` whose bilinear ground comes from a nodata cell of the
+    raster (filled from the nearest valid cell, or undeclared -9999-like values): their
+    altitude is a guess too (over sea stored as nodata, the coast's height). ``points``:
+    ``(field, the point as written, placed (x, y, z))``; each reads the raster's 2 x 2 pixels
+    under it (a windowed read)."""
+    if tspec.source in ("builtin", "flat") or tspec.nodata != "fill":
+        return []
+    from ._terrain import TerrainError, _pixel_window, _read_band
+
+    out = []
+    for field, spec, (x, y, z) in points:
+        if not (isinstance(spec, _PointSpec) and spec.vertical and spec.vertical[0] == "agl"):
+            continue
+        try:
+            raw = _read_band(tspec.source, window=lambda m, x=x, y=y: _pixel_window(
+                m, (x, x, y, y), unit, tspec.source, pad=0))
+        except TerrainError:
+            return out
+        if raw["window"] is None and raw["band"].size > 4:
+            continue  # a file read whole (fdsjax's own): no window to look at
+        if raw["invalid"].any():
+            out.append(f"{field}: agl = {_fmt(spec.vertical[1])} over nodata of the raster "
+                       f"(filled from the nearest valid cell): its ground there, {z - spec.vertical[1]:.4g} "
+                       f"{unit}, is a guess, and so is its z = {_fmt(z)}; over sea or a void give z "
+                       "(absolute altitude) instead, or fill the raster's nodata first "
+                       "(gdal_fillnodata.py; sea: its height)")
+    return out
+
+
+def _crs_xy_hint(problems, uavs, targets, terrain, frame) -> list[str]:
+    """Where a start or mission point given as ``crs_xy`` is off the terrain: which CRS its
+    numbers were read in, and how to give another (one line, or none)."""
+    given = {f"uav[{i}].start" for i, u in enumerate(uavs)
+             if isinstance(u.start, _PointSpec) and u.start.horizontal[0] == "crs_xy"}
+    given |= {f"target[{j}].position" for j, g in enumerate(targets)
+              if isinstance(g.position, _PointSpec) and g.position.horizontal[0] == "crs_xy"}
+    off = [p.split(":")[0] for p in problems if "is outside the terrain" in p]
+    if not any(f in given for f in off) or terrain.georef is None or not terrain.georef.crs_wkt:
+        return []
+    if frame is not None:
+        name = frame.to_string()
+        return [f"frame.crs: crs_xy points are read in {name}; is that their CRS?"]
+    from rasterio.crs import CRS
+
+    crs = CRS.from_wkt(terrain.georef.crs_wkt)
+    name = crs.to_string() if crs.to_epsg() else "the raster's CRS"
+    return [f"frame.crs: crs_xy points are read in the raster's CRS ({name}); points in another "
+            "CRS need [frame] crs = \"EPSG:...\" (or give them as lonlat)"]
+
+
+def _from_frame(XY, frame, geo) -> np.ndarray:
+    """``crs_xy`` in the CRS ``frame`` to the local frame of `GeoRef` ``geo``."""
+    from rasterio.crs import CRS
+    from rasterio.warp import transform
+
+    crs = CRS.from_wkt(geo.crs_wkt)
+    if geo.geographic:  # through lon/lat: the raster may number longitudes 0..360
+        lon, lat = transform(frame, "EPSG:4326", [XY[0]], [XY[1]])
+        return geo.lonlat_to_local(np.array([lon[0], lat[0]]))
+    X, Y = transform(frame, crs, [XY[0]], [XY[1]])
+    return geo.crs_xy_to_local(np.array([X[0], Y[0]]))
+
+
+def _frame_crs(ft, err: _Errors):
+    """``[frame] crs``: the CRS every ``crs_xy`` point is given in (a rasterio ``CRS``), or
+    None (the raster's own CRS)."""
+    if not isinstance(ft, dict):
+        err.add("frame", f"expected a table, got {_describe(ft)}")
+        return None
+    f = _take(ft, {"crs": None}, "frame.", err)
+    if f["crs"] is None:
+        return None
+    name = _string(f["crs"], "frame.crs", err)
+    if name is None:
+        return None
+    from rasterio.crs import CRS
+    from rasterio.errors import CRSError
+
+    try:
+        return CRS.from_user_input(name)
+    except CRSError as e:
+        err.add("frame.crs", f"not a CRS PROJ knows (an 'EPSG:32633' code, WKT or a PROJ "
+                f"string): {name!r} ({e})")
+        return None
+
+
+def _place(pt, w: str, terrain, err: _Errors, frame=None):
     """Local coordinates of a point read by `_point` (needs the terrain for geo or agl)."""
     if not isinstance(pt, _PointSpec):
         return pt
@@ -807,7 +910,7 @@ def _place(pt, w: str, terrain, err: _Errors):
         err.add(w + (hk if hk != "xy" else pt.vertical[0]),
                 "needs the terrain to place the point (load_terrain=False)")
         return None
-    xy = _horizontal(pt, w, terrain.georef, err)
+    xy = _horizontal(pt, w, terrain.georef, err, frame)
     if xy is None:
         return None
     x, y = xy
@@ -1057,7 +1160,8 @@ def _pair_reach(U, T, pa, aux, n_key: int, growth: bool, ranges) -> np.ndarray:
     return np.stack([lo[..., 0], hi[..., 0], lo[..., 1], hi[..., 1]], axis=-1)
 
 
-def _scenario_window(tspec, unit, uavs, targets, radars, nofly, planner, airspace, source):
+def _scenario_window(tspec, unit, uavs, targets, radars, nofly, planner, airspace, source,
+                     frame=None):
     """The part of a large raster file the scenario needs: ``((xmin, xmax, ymin, ymax),
     note)`` in the local frame, or None to read it whole.
 
@@ -1084,7 +1188,7 @@ def _scenario_window(tspec, unit, uavs, targets, radars, nofly, planner, airspac
         return None
     geo, (xmin, xmax, ymin, ymax) = fr["georef"], fr["extent"]
     scratch = _Errors()
-    place = lambda pts, w: [_horizontal(p, w.format(k), geo, scratch)  # noqa: E731
+    place = lambda pts, w: [_horizontal(p, w.format(k), geo, scratch, frame)  # noqa: E731
                             for k, p in enumerate(pts)]
     S = place([u.start for u in uavs], "uav[{}].")
     T = place([g.position for g in targets], "target[{}].")
@@ -1100,7 +1204,7 @@ def _scenario_window(tspec, unit, uavs, targets, radars, nofly, planner, airspac
            + [(f"target[{j}].position", p) for j, p in enumerate(T)]
            if not (xmin - hx <= x <= xmax + hx and ymin - hy <= y <= ymax + hy)]
     if off:
-        raise ScenarioError(off, source=source)
+        raise ScenarioError(off + _crs_xy_hint(off, uavs, targets, proxy, frame), source=source)
     from ._defaults import derived_defaults
 
     rough = Scenario(

@@ -122,3 +122,69 @@ def test_agl_needs_the_terrain_and_a_georef():
     assert s.uavs[0].start == (1.0, 1.0, 0.1)
     with pytest.raises(ScenarioError, match=r"uav\[0\]\.agl: needs the terrain"):
         Scenario.from_dict(d, load_terrain=False)
+
+
+def _utm_raster(tmp_path, *, nodata_cols=0):
+    """60 x 80 pixels of 50 m in UTM 33N; with ``nodata_cols``, its western columns nodata."""
+    z = np.random.default_rng(5).uniform(200, 400, size=(60, 80)).astype(np.float32)
+    if nodata_cols:
+        z[:, :nodata_cols] = -32768
+    path = tmp_path / "utm33.tif"
+    with rasterio.open(path, "w", driver="GTiff", width=80, height=60, count=1, dtype="float32",
+                       transform=Affine(50.0, 0, 400_000.0, 0, -50.0, 5_300_000.0),
+                       crs="EPSG:32633", nodata=-32768 if nodata_cols else None) as dst:
+        dst.write(z, 1)
+    return path
+
+
+@pytest.mark.parametrize("frame", ["EPSG:3857", "EPSG:32632", "EPSG:4326"])
+def test_crs_xy_in_the_frames_crs(tmp_path, frame):
+    """[frame] crs: crs_xy points in another CRS land where the raster's own numbers put them."""
+    from rasterio.warp import transform
+
+    path = _utm_raster(tmp_path)
+    (X, Y), h, ny = _node(path, 40, 10)
+    (X2, Y2), _, _ = _node(path, 5, 70)
+    (a,), (b,) = transform("EPSG:32633", frame, [X], [Y])
+    (a2,), (b2,) = transform("EPSG:32633", frame, [X2], [Y2])
+    s = _scenario({"source": str(path)}, {"crs_xy": [a, b], "agl": 0.05},
+                  {"crs_xy": [a2, b2], "agl": 0.1}, frame={"crs": frame})
+    np.testing.assert_allclose(s.uavs[0].start, [10 * 0.05, (ny - 1 - 40) * 0.05, h / 1000 + 0.05],
+                               atol=1e-6)
+    np.testing.assert_allclose(s.targets[0].position[:2], [70 * 0.05, (ny - 1 - 5) * 0.05], atol=1e-6)
+
+
+def test_a_crs_xy_point_off_the_raster_says_which_crs_it_was_read_in(tmp_path):
+    path = _utm_raster(tmp_path)
+    (X2, Y2), _, _ = _node(path, 5, 70)
+    # Web Mercator numbers of the same place, read as UTM: far off the raster.
+    with pytest.raises(ScenarioError) as e:
+        _scenario({"source": str(path)}, {"crs_xy": [1.52e6, 6.07e6], "agl": 0.05},
+                  {"crs_xy": [X2, Y2], "agl": 0.1})
+    msg = str(e.value)
+    assert "uav[0].start" in msg and "is outside the terrain" in msg
+    assert "crs_xy points are read in the raster's CRS (EPSG:32633)" in msg
+    for bad, words in [("EPSG:999999", "EPSG code is unknown"), (3857, "expected")]:
+        with pytest.raises(ScenarioError, match="frame.crs") as e:
+            _scenario({"source": str(path)}, {"crs_xy": [X2, Y2], "agl": 0.05},
+                      {"crs_xy": [X2, Y2], "agl": 0.1}, frame={"crs": bad})
+        assert words in str(e.value)
+
+
+def test_agl_over_a_filled_nodata_cell_is_noted(tmp_path):
+    """A point given by agl over nodata (sea stored as nodata, a void) has a guessed ground:
+    the scenario's warnings say so; a point over valid cells earns no note."""
+    path = _utm_raster(tmp_path, nodata_cols=20)
+    (Xs, Ys), _, ny = _node(path, 30, 8)     # in the nodata columns
+    (Xl, Yl), h, _ = _node(path, 30, 50)     # on valid ground
+    with rasterio.open(path) as src:          # the filled ground: the nearest valid cell's
+        coast = float(src.read(1)[30, 20]) / 1000
+    s = _scenario({"source": str(path)}, {"crs_xy": [Xs, Ys], "agl": 0.1},
+                  {"crs_xy": [Xl, Yl], "agl": 0.1})
+    np.testing.assert_allclose(s.uavs[0].start[2], coast + 0.1, atol=1e-5)
+    notes = [w for w in s.warnings if "over nodata" in w]
+    assert len(notes) == 1 and notes[0].startswith("uav[0].start: agl = 0.1 over nodata")
+    # The same place given by absolute z: no guess to note.
+    s = _scenario({"source": str(path)}, {"crs_xy": [Xs, Ys], "z": 0.6},
+                  {"crs_xy": [Xl, Yl], "agl": 0.1})
+    assert not [w for w in s.warnings if "over nodata" in w]
