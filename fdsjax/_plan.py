@@ -61,7 +61,7 @@ from ._pairs import (PairsProblem, PairsSolution, check_pairs, merge_pairs, repa
                      solve_pairs)
 from ._shard import pair_mesh, shard_pairs_problem
 from ._polish import PolishInfo, airspace_limits
-from ._refine import refine_assigned
+from ._refine import flown_checks, refine_assigned
 from ._deconflict import deconflict_check
 from ._candidates import deficient
 from ._follow import band_mode, flat_problem, follow_pairs
@@ -367,7 +367,7 @@ def _check(check_problem: AssignProblem, pairs: PairsSolution, perm, speed=None,
     """Re-score the chosen assignment on the fine grid and gather its routes (under the timing
     rule, or the timing ``speed``, ``wait`` of `fdsjax._deconflict`): ``(result, traj, time_h,
     ctrl, length)``, the clock and length from the check problem's ``arclen``. The routes'
-    threat checks are `_flown_checks`' (no copy of `route_checks` here: ~0.55 of this
+    threat checks are `_refine.flown_checks`' (no copy of `route_checks` here: ~0.55 of this
     stage's 1.7 CPU-s of compile on Experiment 2)."""
     result = evaluate_assignment(check_problem, perm, speed=speed, wait=wait)
     n = pairs.length.shape[0]
@@ -381,20 +381,6 @@ def _check(check_problem: AssignProblem, pairs: PairsSolution, perm, speed=None,
     arc = check_problem.arclen[idx, perm]
     t = result.wait[:, None] + arc / result.speed[:, None]
     return result, traj, t, ctrl, arc[:, -1]
-
-
-def _flown_checks(scenario, routes: PairsSolution, perm):
-    """`route_checks` of each UAV's flown route ``routes.trajectory[i, perm[i]]``: ``(radar
-    [N, R], nofly [N, Z], zmax [N])``, by `check_pairs`' own program on every pair's route
-    (`_pairs._pair_route_checks`, the [N, M] shapes it compiled for, through the stage cache):
-    no program of its own, and the very numbers `check_pairs` judged the pairs by."""
-    from ._cache import stage_call
-    from ._pairs import _pair_route_checks
-
-    traj = np.asarray(routes.trajectory)
-    rd, nd, zmax = stage_call(_pair_route_checks, traj, scenario.threats())
-    idx = (np.arange(traj.shape[0]), np.asarray(perm))
-    return tuple(jax.device_put(np.asarray(a)[idx]) for a in (rd, nd, zmax))
 
 
 def _keep_where(keep, new, old):
@@ -793,14 +779,20 @@ def plan(
         if follow is not None:  # each pair's length before (the search's route)
             follow["length_before"] = np.asarray(pairs.length)
         if follow is not None and follow["followed"].any():
+
+            def refollow(src, redo, fpairs):
+                # The pairs ``redo`` of ``src`` followed again on the first follow's shapes
+                # and checked: in ``fpairs`` where they pass.
+                alt, _ = follow_pairs(scenario, src, redo, always=True,
+                                      shapes=(follow["factor"], follow["n_samples"]))
+                alt = check_pairs(scenario, alt)
+                return _keep_where(redo & np.asarray(alt.feasible), alt, fpairs)
+
             fpairs = check_pairs(scenario, fpairs)
             redo = (np.zeros_like(todo) if hacc is None
                     else hacc & ~np.asarray(fpairs.feasible))
             if redo.any():  # a followed horizontal route that fails: the DE's, followed
-                alt, _ = follow_pairs(scenario, pairs, redo, always=True,
-                                      shapes=(follow["factor"], follow["n_samples"]))
-                alt = check_pairs(scenario, alt)
-                fpairs = _keep_where(redo & np.asarray(alt.feasible), alt, fpairs)
+                fpairs = refollow(pairs, redo, fpairs)
             if do_polish and deficient(np.asarray(fpairs.feasible) | ~_searched(fpairs)):
                 # No complete assignment left: the horizontal polish again with every threat
                 # a column over its reach into the band (the flat terrain let routes pass over
@@ -812,11 +804,7 @@ def plan(
                 took("polish_columns", c_s, r_s)
                 t_cols = c_s + r_s
                 if redo.any():
-                    alt, _ = follow_pairs(scenario, _keep_where(redo, cpol, pairs), redo,
-                                          always=True,
-                                          shapes=(follow["factor"], follow["n_samples"]))
-                    alt = check_pairs(scenario, alt)
-                    fpairs = _keep_where(redo & np.asarray(alt.feasible), alt, fpairs)
+                    fpairs = refollow(_keep_where(redo, cpol, pairs), redo, fpairs)
                 _say(progress, f"      no complete assignment: horizontal polish with the "
                                f"threats as columns over the band, {int(redo.sum())} pair "
                                f"routes re-polished; compiled in {c_s:.1f} s, ran in "
@@ -975,7 +963,7 @@ def plan(
     def checked(problem, routes, q=None):
         """The check of assignment ``q`` (default the chosen one); where separation
         conflicts remain, again after de-confliction by timing (one UAV's speed or wait at a
-        time, `fdsjax._deconflict`); then the routes' threat checks (`_flown_checks`: the
+        time, `fdsjax._deconflict`); then the routes' threat checks (`_refine.flown_checks`: the
         timing does not change them)."""
         q = perm if q is None else q
 
@@ -984,7 +972,8 @@ def plan(
             return compile_stage(_check, *args)(*args)
 
         out = deconflict_check(problem, check(problem, routes, q), timed, took, progress)
-        return tuple(out) + _flown_checks(scenario, routes, out[0].perm)
+        checks = flown_checks(scenario, routes, out[0].perm)
+        return tuple(out) + tuple(jax.device_put(a) for a in checks)
 
     out = checked(check_problem, flown)
     key = lambda r: (int(r.n_violations), float(r.total))

@@ -235,17 +235,21 @@ def refine_routes(
                    length_before=pairs.length[ii, perm], ok=ok)
 
 
-def _candidate_checks(scenario, pairs, perm, candidate):
-    """`route_checks` of the candidates ([N, S, 3], UAV ``i``'s to ``perm[i]``): ``(radar
+def flown_checks(scenario, pairs, perm, candidate=None):
+    """`route_checks` of each UAV's flown route (``pairs.trajectory[i, perm[i]]``, or where
+    given the candidates ``candidate`` [N, S, 3] in their pairs' places): host ``(radar
     [N, R], nofly [N, Z], zmax [N])``, by `check_pairs`' own program (`_pair_route_checks` on
-    every pair's route, the candidates in their pairs' places: the [N, M] shapes it compiled
-    for, through the stage cache), so the refinement compiles no copy of them."""
+    every pair's route: the [N, M] shapes it compiled for, through the stage cache), so
+    neither the plan's check nor the refinement compiles a copy of it, and the numbers are
+    the very ones `check_pairs` judged the pairs by."""
     from ._cache import stage_call
     from ._pairs import _pair_route_checks
 
-    traj = np.array(pairs.trajectory)
+    traj = np.asarray(pairs.trajectory)
     idx = (np.arange(traj.shape[0]), np.asarray(perm))
-    traj[idx] = candidate
+    if candidate is not None:
+        traj = traj.copy()
+        traj[idx] = candidate
     out = stage_call(_pair_route_checks, traj, scenario.threats())
     return tuple(np.asarray(a)[idx] for a in out)
 
@@ -289,7 +293,7 @@ def refine_assigned(scenario, problem, pairs, perm, *, factor: int, steps: int =
         scale = plan_scale(terrain, r.candidate, r.candidate_ctrl)
         ok &= c_new >= need - np.array([length_slack(x, scale) for x in need])
         # Every route-level check of the plan itself, on the candidates: none may fail.
-        rd, nd, zmax = _candidate_checks(scenario, pairs, pj, r.candidate)
+        rd, nd, zmax = flown_checks(scenario, pairs, pj, r.candidate)
         band = route_bands(r.candidate, terrain, air.min_clearance, air.max_agl)
         viol = route_violations(
             scenario, pj, clearance=band["clearance"], clearance_limit=band["clearance_limit"],
