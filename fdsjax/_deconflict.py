@@ -38,8 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._assign import (AssignProblem, AssignResult, _base, _cpa, _given_timing, _lattice_ends,
-                      _positions, _row_distances, _separation, _total, _uav_deviation, _uav_points,
-                      _with_deviation)
+                      _positions, _row_distances, _separation, _total, _uav_points)
 
 __all__ = ["ROUNDS", "deconflict", "deconflict_check"]
 
@@ -100,10 +99,7 @@ def _score(problem: AssignProblem, perm, speed0, wait0, others, speed, wait, k):
     mine = jax.vmap(lambda sc, kk, t: _uav_points(p, perm, sc, kk[None], t[None])[0])(
         scheds, k, q)  # [B, T + 2N, 3]
     theirs = _uav_points(p, perm, sched0, jnp.arange(n), jnp.concatenate([lo.T, hi.T], axis=1))
-    lat = mine[:, :nt]
-    if p.sep_bound:  # the check's problem has none; as the search's would, all the same
-        lat = _with_deviation(p, lat, jax.vmap(lambda sc, kk, x: _uav_deviation(
-            p, perm, sc, kk[None], times, x[None])[0])(scheds, k, lat))
+    lat = mine[:, :nt]  # the check's problem: no sep_bound channel (`deconflict` asks)
     pos = jnp.concatenate([_positions(p, perm, sched0, times, jnp.arange(n)),
                            jnp.transpose(lat, (1, 2, 0))], axis=2)  # [T, C, N + B]
     r_lo = jnp.moveaxis(mine[:, nt:nt + n] - jnp.swapaxes(theirs[:, :b], 0, 1), -1, 0)
@@ -159,7 +155,8 @@ def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = RO
     """A timing with fewer separation conflicts than ``result``'s, or None.
 
     Args:
-        problem: the plan's check problem (the instants the check judges separation on).
+        problem: the plan's check problem (the instants the check judges separation on;
+            ``sep_bound`` off, else ValueError).
         result: the checked assignment (``evaluate_assignment(problem, perm)``).
         rounds: at most this many single-UAV changes.
         progress: optional callable taking a progress line.
@@ -171,6 +168,8 @@ def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = RO
         the new timing, with that margin), ``"conflicts_before"`` and
         ``"conflicts_after"`` (UAV pairs closer than ``min_sep`` on the check's instants).
     """
+    if problem.sep_bound:  # the search's bound between instants: never the check's problem
+        raise ValueError("deconflict scores on the check's problem (sep_bound=False)")
     perm = result.perm
     if not np.asarray(result.violations.pair_violated).any():
         return None
