@@ -481,14 +481,17 @@ def _followed_report(scenario, report, followed, traj, ctrl, length, traj32):
     routes (before, they described the search's route, the one that failed its checks):
     length (the polyline's), min_clearance and clearance_bound (both the exact clearance,
     `route_clearances`), max_turn_deg (the control polygon's), radar and no-fly intrusion
-    and above_ceiling (`route_checks`' exact distances, without tolerance), above_agl
-    (`route_bands`, the endpoints exempt), feasible (none of these, clearance at least its
-    limit); fitness, range_cost and threat +inf: the search never scored that route
+    and above_ceiling (`route_checks`' exact distances), above_agl (`route_bands`, the
+    endpoints exempt), feasible (none of these, clearance at least its limit, the turn
+    within its limit); each judged by `route_violations`' rule (the contract's
+    `length_slack` at the pairs' `plan_scale`, `ANGLE_TOL_DEG`), as `check_pairs` then
+    judges the pairs; fitness, range_cost and threat +inf: the search never scored that route
     (plan.json writes no report; its `pairs.fitness` is null there). ``traj32``: every
     pair's new trajectory as stored (the threat distances run on it, as `check_pairs`')."""
     from ._cache import stage_call
+    from ._contract import ANGLE_TOL_DEG, length_slack
     from ._pairs import _pair_route_checks
-    from ._routecheck import route_bands, route_clearances, route_turns_deg
+    from ._routecheck import plan_scale, route_bands, route_clearances, route_turns_deg
 
     air = scenario.airspace
     f = followed
@@ -499,13 +502,21 @@ def _followed_report(scenario, report, followed, traj, ctrl, length, traj32):
     # All pairs, as `check_pairs` then calls it on them (the same compiled program).
     rd, nd, zmax = (np.asarray(a, np.float64)[f] for a in
                     stage_call(_pair_route_checks, traj32, scenario.threats()))
-    radar = (rd < np.array([r.radius for r in scenario.radars])).any(axis=-1)
-    nofly = (nd < np.array([z.radius for z in scenario.nofly])).any(axis=-1)
+    # `route_violations`' rule: a length limit passed beyond its `length_slack` at the
+    # scale of every pair's route (as `check_pairs` measures it), a turn beyond ANGLE_TOL_DEG.
+    scale = plan_scale(scenario.terrain, traj32, ctrl)
+    slack = np.vectorize(lambda x: length_slack(float(x), scale), otypes=[np.float64])
+    r_lim = np.array([r.radius for r in scenario.radars], np.float64)
+    z_lim = np.array([z.radius for z in scenario.nofly], np.float64)
+    radar = (rd < r_lim - slack(r_lim)).any(axis=-1)
+    nofly = (nd < z_lim - slack(z_lim)).any(axis=-1)
     ceiling = min(scenario.planner.ceiling, air.ceiling)
-    high = zmax > ceiling
-    agl = bands["agl"] > bands["agl_limit"]
-    low = bands["clearance"] < bands["clearance_limit"]
-    ok = ~(radar | nofly | high | agl | low | (turn > scenario.planner.max_turn_deg))
+    high = zmax > ceiling + slack(ceiling)
+    top, need = np.asarray(bands["agl_limit"]), np.asarray(bands["clearance_limit"])
+    agl = np.isfinite(top) & (np.asarray(bands["agl"]) > top + slack(top))
+    low = np.asarray(bands["clearance"]) < need - slack(need)
+    ok = ~(radar | nofly | high | agl | low
+           | (turn > scenario.planner.max_turn_deg + ANGLE_TOL_DEG))
     vals = {"length": length[f], "fitness": np.inf, "range_cost": np.inf, "threat": np.inf,
             "min_clearance": clear, "clearance_bound": clear, "max_turn_deg": turn,
             "radar_intrusion": radar, "nofly_intrusion": nofly, "above_ceiling": high,
