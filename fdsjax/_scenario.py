@@ -103,7 +103,8 @@ class TerrainSpec:
     (xmin, xmax, ymin, ymax) the raster is stretched onto; height_range: optional (lo, hi)
     the heights are rescaled to; height: the flat terrain's height; nodata: ``"fill"``
     or ``"error"``; height_unit: the raster's height unit (``None``: the band's declared
-    unit, else metres).
+    unit, else metres); resample: cells of so many x so many raster pixels, each the highest
+    (``None``: the raster's own, as 1).
     """
 
     source: str = "builtin"
@@ -112,6 +113,7 @@ class TerrainSpec:
     height: float = 0.0
     nodata: str = "fill"
     height_unit: str | None = None
+    resample: int | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -590,7 +592,7 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
     f = _take(
         tt,
         {"source": "builtin", "fit_box": None, "height_range": None, "height": 0.0, "nodata": "fill",
-         "height_unit": None},
+         "height_unit": None, "resample": None},
         "terrain.",
         err,
     )
@@ -610,6 +612,10 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
 
     h_unit = None if f["height_unit"] is None else _string(
         f["height_unit"], "terrain.height_unit", err, choices=HEIGHT_UNITS)
+    resample = None if f["resample"] is None else _integer(
+        f["resample"], "terrain.resample", err, minimum=1)
+    if resample is not None and tsrc in ("builtin", "flat"):
+        err.add("terrain.resample", f"only for a raster file (source = {tsrc!r})")
     if h_unit is not None and tsrc in ("builtin", "flat"):
         err.add("terrain.height_unit", f"only for a raster file (source = {tsrc!r} has heights "
                 "in metres, or the scenario's unit for 'flat')")
@@ -621,7 +627,7 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
             err.add("terrain.source", f"raster file not found: {p}")
         tsrc = str(p)
     tspec = TerrainSpec(tsrc or "builtin", fit_box, hr, th if th is not None else 0.0,
-                        nodata or "fill", h_unit)
+                        nodata or "fill", h_unit, resample)
 
     # -- the CRS of crs_xy points
     frame = _frame_crs(top["frame"], err)
@@ -1102,6 +1108,7 @@ def make_terrain(spec: TerrainSpec, unit: str, *, window=None):
     return Terrain.from_raster(
         spec.source, unit=unit, fit_box=spec.fit_box, height_range=spec.height_range,
         nodata=spec.nodata, height_unit=spec.height_unit, window=window,
+        resample=spec.resample or 1,
     )
 
 

@@ -518,6 +518,7 @@ class Terrain(eqx.Module):
         nodata: str = "fill",
         height_unit: str | None = None,
         window: tuple[float, float, float, float] | None = None,
+        resample: int = 1,
     ) -> Terrain:
         """Read band 1 of any raster rasterio reads (GeoTIFF, USGS ASCII DEM, ...) on the host.
 
@@ -552,6 +553,10 @@ class Terrain(eqx.Module):
                 height inside the window is the whole raster's; nodata is filled from the
                 window's own valid cells. Not with ``fit_box``, ``height_range`` (they need
                 the whole raster) or a file written by :meth:`to_geotiff`.
+            resample: an integer f >= 1: the grid's cells are blocks of f x f raster pixels
+                (of the window, from its north-west corner), each the highest valid height
+                in its block (so the ground is never lower than any pixel's at a node), its
+                node at the block's centre; a block of nodata only is nodata. 1: as read.
 
         Raises:
             TerrainError: unreadable or missing file (with rasterio's message), nodata under
@@ -573,8 +578,15 @@ class Terrain(eqx.Module):
             if box is not None or hrange is not None:
                 raise TerrainError("window cannot be combined with fit_box or height_range "
                                    "(they rescale by the whole raster)")
+        if isinstance(resample, bool) or not isinstance(resample, (int, np.integer)) or resample < 1:
+            raise TerrainError(f"resample must be an integer >= 1, got {resample!r}")
         raw = _read_band(path, None if window is None else (
-            lambda meta: _pixel_window(meta, win_box, unit, path)))
+            lambda meta: _pixel_window(meta, win_box, unit, path, block=int(resample))))
+        if resample > 1:
+            if raw["tags"].get(_TAG_FORMAT):
+                raise TerrainError(f"terrain raster {os.fspath(path)!r}: a file written by "
+                                   "fdsjax is read as written, not resampled")
+            raw = _block_max(raw, int(resample))
         if height_unit is not None:
             raw["height_unit"] = height_unit
         elif raw["height_unit"] not in _HEIGHT_UNIT_M:
@@ -597,9 +609,9 @@ class Terrain(eqx.Module):
             warnings.warn(TerrainWarning(
                 f"{what} {n_cells:.3g} cells ({nx_r} x {ny_r}): loading and planning slow "
                 "down with the grid's size (10^8 cells: minutes to load, a small plan not done "
-                "in 15); resample it coarser (gdalwarp -tr, e.g. to 30 m: routes keep their "
-                "clearance above the bilinear ground of the grid they are planned on) or crop "
-                "it to the mission area (gdal_translate -projwin)"), stacklevel=2)
+                "in 15); plan on a coarser grid: terrain.resample = 3 (cells of 3 x 3 pixels, "
+                "each the highest of them; or gdalwarp -tr), or crop it to the mission area "
+                "(gdal_translate -projwin)"), stacklevel=2)
         if raw["sentinels"]:
             found = ", ".join(f"{v:.8g} in {c} cell(s)" for v, c in raw["sentinels"].items())
             warnings.warn(TerrainWarning(
@@ -755,6 +767,23 @@ def _read_band(path: str | os.PathLike, window=None) -> dict[str, Any]:
     return out
 
 
+def _block_max(raw: dict[str, Any], f: int) -> dict[str, Any]:
+    """`_read_band`'s band as blocks of f x f pixels from its first row and column (the last
+    ones partial), each the highest valid value in it; a block of invalid pixels only is
+    invalid. ``raw["resample"]`` records f (`_local_grid` places the nodes at the blocks'
+    centres)."""
+    band, invalid = raw["band"], raw["invalid"]
+    h, w = band.shape
+    hc, wc = -(-h // f), -(-w // f)
+    b = np.full((hc * f, wc * f), -np.inf)
+    b[:h, :w] = np.where(invalid, -np.inf, band)
+    bm = b.reshape(hc, f, wc, f).max(axis=(1, 3))
+    bad = ~np.isfinite(bm)
+    res = raw["res"]
+    return {**raw, "band": np.where(bad, 0.0, bm), "invalid": bad, "resample": f,
+            "res": (res[0] * f, res[1] * f)}
+
+
 def _handle_nodata(band, invalid, res, path, nodata: str) -> np.ndarray:
     name = os.fspath(path)
     count = int(np.count_nonzero(invalid))
@@ -850,15 +879,19 @@ def _local_grid(raw: dict[str, Any], band: np.ndarray, unit: str | None, path) -
     fr = _frame(raw, unit, path)
     H, W = fr["shape"]
     r0, c0, h, w = raw.get("window") or (0, 0, H, W)
+    f = raw.get("resample", 1)
+    hc, wc = band.shape  # (h, w), or the blocks of f x f pixels (`_block_max`)
     if fr["flip_rows"]:
         band = band[::-1]
     if fr["flip_cols"]:
         band = band[:, ::-1]
-    i0 = H - r0 - h if fr["flip_rows"] else r0
-    j0 = W - c0 - w if fr["flip_cols"] else c0
+    # The first node's row and column in the whole raster's south-to-north pixel grid (a
+    # block's centre: a half-integer where f is even).
+    i0 = H - 1 - r0 - (hc - 1) * f - 0.5 * (f - 1) if fr["flip_rows"] else r0 + 0.5 * (f - 1)
+    j0 = W - 1 - c0 - (wc - 1) * f - 0.5 * (f - 1) if fr["flip_cols"] else c0 + 0.5 * (f - 1)
 
     if fr["fdsjax"]:
-        if (i0, j0) != (0, 0) or (h, w) != (H, W):
+        if (i0, j0) != (0, 0) or (hc, wc) != (H, W):
             raise TerrainError(f"terrain raster {os.fspath(path)!r}: a file written by fdsjax "
                                "is read whole, not by a window")
         return _fdsjax_grid(raw["tags"], band, fr["x_min"], fr["y_min"], fr["d_x"], fr["d_y"],
@@ -868,8 +901,8 @@ def _local_grid(raw: dict[str, Any], band: np.ndarray, unit: str | None, path) -
         "z": band * fr["z_scale"],
         "x0": j0 * dx,
         "y0": i0 * dy,
-        "dx": dx,
-        "dy": dy,
+        "dx": f * dx,
+        "dy": f * dy,
         "georef": fr["georef"],
     }
 
@@ -912,9 +945,12 @@ def raster_frame(path: str | os.PathLike, *, unit: str | None = None) -> dict[st
             "dx": dx, "dy": dy, "shape": (H, W)}
 
 
-def _pixel_window(raw: dict[str, Any], box, unit: str | None, path, pad: int = 1):
+def _pixel_window(raw: dict[str, Any], box, unit: str | None, path, pad: int = 1,
+                  block: int = 1):
     """File pixels ``(row_off, col_off, height, width)`` whose centres cover the local box
-    ``(xmin, xmax, ymin, ymax)`` with ``pad`` pixels beyond each side, inside the raster."""
+    ``(xmin, xmax, ymin, ymax)`` with ``pad`` pixels beyond each side, inside the raster;
+    with ``block``, the height and width made whole blocks of so many pixels where the raster
+    has them (`_block_max` then takes whole blocks but at the raster's own edge)."""
     t = raw["transform"]
     if t.b != 0.0 or t.d != 0.0 or t.a == 0.0 or t.e == 0.0 or min(raw["shape"]) < 2:
         return None  # read whole: _read_band's own error says what is wrong
@@ -935,6 +971,8 @@ def _pixel_window(raw: dict[str, Any], box, unit: str | None, path, pad: int = 1
     h, w = i_hi - i_lo + 1, j_hi - j_lo + 1
     r0 = H - 1 - i_hi if fr["flip_rows"] else i_lo
     c0 = W - 1 - j_hi if fr["flip_cols"] else j_lo
+    h = min(-(-h // block) * block, H - r0)
+    w = min(-(-w // block) * block, W - c0)
     return (r0, c0, h, w)
 
 

@@ -204,3 +204,54 @@ def test_a_windowed_plan_is_the_whole_rasters_plan(utm, tmp_path, monkeypatch):
     with rasterio.open(out / "terrain.tif") as src:
         assert (src.height, src.width) == win.terrain.shape
     assert len(verify_plan(out)) == len(a["violations"])
+
+
+@pytest.mark.parametrize("crs,tf", [
+    ("EPSG:32633", Affine(30.0, 0, 400_000.0, 0, -30.0, 5_300_000.0)),
+    ("EPSG:4326", Affine(1 / 1200, 0, 11.0, 0, 1 / 1200, -46.0)),
+], ids=["utm", "4326-south-up"])
+@pytest.mark.parametrize("f", [2, 3])
+def test_resample_takes_each_blocks_highest_pixel_at_its_centre(tmp_path, crs, tf, f):
+    z = np.random.default_rng(1).normal(500.0, 50.0, size=(31, 44))
+    z[4, 7] = -9999.0  # one nodata pixel: its block's highest valid one stands
+    path = tmp_path / "r.tif"
+    with rasterio.open(path, "w", driver="GTiff", width=44, height=31, count=1, dtype="float32",
+                       crs=crs, transform=tf, nodata=-9999.0) as ds:
+        ds.write(z.astype("float32"), 1)
+    whole = Terrain.from_raster(path, resample=f)
+    assert whole.shape == (-(-31 // f), -(-44 // f))
+    xmin, xmax, ymin, ymax = whole.extent
+    win = Terrain.from_raster(path, resample=f, window=(
+        xmin + 0.3 * (xmax - xmin), xmin + 0.6 * (xmax - xmin), ymin + 0.1 * (ymax - ymin),
+        ymin + 0.5 * (ymax - ymin)))
+    assert win.shape[0] < whole.shape[0] and win.shape[1] < whole.shape[1]
+    with rasterio.open(path) as src:
+        band = np.ma.masked_equal(src.read(1).astype(np.float64), -9999.0)
+        T = src.transform
+    for t in (whole, win):
+        X, Y = np.meshgrid(t.xs(), t.ys())
+        XY = t.georef.local_to_crs_xy(np.stack([X, Y], -1))
+        # The node's fractional pixel (row, col): a block's centre is f/2 pixels in.
+        cols, rows = (XY[..., 0].ravel() - T.c) / T.a, (XY[..., 1].ravel() - T.f) / T.e
+        r0 = np.rint(np.asarray(rows) - f / 2).astype(int)
+        c0 = np.rint(np.asarray(cols) - f / 2).astype(int)
+        np.testing.assert_allclose(rows - r0, f / 2, atol=1e-4)  # float32 x0, dx
+        np.testing.assert_allclose(cols - c0, f / 2, atol=1e-4)
+        ref = np.array([band[max(r, 0):r + f, max(c, 0):c + f].max() for r, c in zip(r0, c0)])
+        np.testing.assert_allclose(np.asarray(t.z).ravel(), ref / 1000, rtol=1e-6)
+
+
+def test_terrain_resample_in_a_scenario(utm):
+    d = _scenario_dict(utm)
+    d["terrain"]["resample"] = 4
+    s = Scenario.from_dict(d)
+    full = Terrain.from_raster(utm)
+    assert s.terrain.shape == (-(-full.shape[0] // 4), -(-full.shape[1] // 4))
+    assert s.to_dict()["terrain"]["resample"] == 4
+    assert "resample" not in Scenario.from_dict(_scenario_dict(utm)).to_dict()["terrain"]
+    for source, value, words in [("builtin", 2, "only for a raster file"), (utm, 0, "must be >= 1"),
+                                 (utm, 1.5, "expected an integer")]:
+        d["terrain"] = {"source": source, "resample": value}
+        with pytest.raises(ScenarioError, match="terrain.resample") as e:
+            Scenario.from_dict(d)
+        assert words in str(e.value)
