@@ -1175,7 +1175,8 @@ def _scenario_window(tspec, unit, uavs, targets, radars, nofly, planner, airspac
     The rule: the box of every start, mission point and threat disc (each disc
     `WINDOW_THREAT_PAD` wider), and of every UAV-mission-point pair's search domain with its
     growth (`_pair_reach`: the convex hull of the route's control points, cut to the range
-    ellipse), grown by `WINDOW_PAD` of its larger side. Pa and the auxiliary point are the
+    ellipse), and of the endpoints grown by Pa_y (what the derived defaults read of the
+    terrain), grown by `WINDOW_PAD` of its larger side. Pa and the auxiliary point are the
     file's or derived as `_defaults.derived_defaults` derives them on the whole raster's
     extent (so they bound the ones derived on the window). Only for a raster file of more
     than `WINDOW_MIN_CELLS` cells, without ``fit_box``/``height_range``, in the FDS domain
@@ -1229,7 +1230,13 @@ def _scenario_window(tspec, unit, uavs, targets, radars, nofly, planner, airspac
     radii = [r.radius for r in radars] + [z.radius for z in nofly]
     discs = np.array([[c[0] - q, c[0] + q, c[1] - q, c[1] + q] for c, r0 in zip(C, radii)
                       for q in [(1.0 + WINDOW_THREAT_PAD) * r0]]).reshape(-1, 4)
-    allb = np.concatenate([reach, discs])
+    # The derived settings read the terrain over the endpoints' box grown by Pa_y
+    # (`_defaults._terrain_box`): the window holds it, so they are the whole raster's.
+    P = np.concatenate([U, Tg])
+    dy = float(d["pa"][1])
+    ends = np.array([[P[:, 0].min() - dy, P[:, 0].max() + dy, P[:, 1].min() - dy,
+                      P[:, 1].max() + dy]])
+    allb = np.concatenate([reach, discs, ends])
     box = [allb[:, 0].min(), allb[:, 1].max(), allb[:, 2].min(), allb[:, 3].max()]
     pad = WINDOW_PAD * max(box[1] - box[0], box[3] - box[2])
     box = (max(box[0] - pad, xmin), min(box[1] + pad, xmax),

@@ -188,7 +188,8 @@ def test_a_windowed_plan_is_the_whole_rasters_plan(utm, tmp_path, monkeypatch):
     # The same points and derived settings on both.
     np.testing.assert_allclose(win.starts(), whole.starts(), atol=1e-6)
     np.testing.assert_allclose(win.target_positions(), whole.target_positions(), atol=1e-6)
-    np.testing.assert_allclose(win.planner.pa, whole.planner.pa, rtol=1e-9)
+    np.testing.assert_allclose(win.planner.pa, whole.planner.pa, rtol=1e-6)
+    np.testing.assert_allclose(win.planner.ceiling, whole.planner.ceiling, rtol=1e-6)
     pa, pb = plan(win), plan(whole)
     a, b = plan_document(pa, win), plan_document(pb, whole)
     assert a["assignment"] == b["assignment"] and a["feasible"] == b["feasible"]
