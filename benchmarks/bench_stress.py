@@ -30,7 +30,9 @@ The classes (each case a TOML file written under ``--out``, then ``fdsjax run`` 
   a nodata region between starts and mission points, a 30-130 m band over steep relief, slow
   and fast UAVs with an order of all mission points; since round 13 the heights at 1 km
   pixels (300 km square, routes of 140-230 km, threats 8x larger), 16 more small no-fly
-  zones (0.25-0.5 km) among the threats, two more radars overlapping the first.
+  zones (0.25-0.5 km) among the threats, two more radars overlapping the first; since round
+  14 the heights at 30 m mirrored out to a 126 km square (4200 x 4200, 1.76e7 cells: an SRTM
+  1-arcsec tile's size, read by a window).
 
 Planner settings are left to the scenario's defaults (what a user gets), except ``--quick``,
 which plans a handful of small cases with population 20 for 50 generations.
@@ -419,14 +421,18 @@ VARIANTS = ("4326", "4326-68n", "merc60", "south-int16", "lon360", "crsxy", "abs
             "radar-start", "nofly-approach", "ridge-valley", "4326-utmcross", "nodata-region",
             "band100-steep", "speeds-order",
             # round 13
-            "long-1km", "nofly-many", "radar-overlap")
+            "long-1km", "nofly-many", "radar-overlap",
+            # round 14
+            "big30m")
 
 
 def _write_dem(path: Path, z: np.ndarray, crs: str, tf, *, nodata=None, units=None,
-               dtype="float32") -> None:
+               dtype="float32", tiled=False) -> None:
     import rasterio
 
     kw = {} if nodata is None else {"nodata": nodata}
+    if tiled:  # a large DEM as GIS tools write it: 512-pixel tiles, deflate
+        kw.update(tiled=True, blockxsize=512, blockysize=512, compress="deflate")
     with rasterio.open(path, "w", driver="GTiff", width=z.shape[1], height=z.shape[0], count=1,
                        dtype=dtype, crs=crs, transform=tf, **kw) as ds:
         ds.write(z.astype(dtype), 1)
@@ -484,6 +490,10 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
         from scipy.ndimage import zoom
 
         zf, tf = zoom(z, 6, order=1), Affine(10.0, 0, 480_000.0, 0, -10.0, 5_230_000.0)
+    elif variant == "big30m":  # the same heights at 30 m (600 x 600), padded below
+        from scipy.ndimage import zoom
+
+        zf, tf = zoom(z, 2, order=1), Affine(30.0, 0, 480_000.0, 0, -30.0, 5_230_000.0)
     elif variant == "long-1km":  # the same heights at 1 km: 300 km square, routes of 140-230 km
         tf = Affine(1000.0, 0, 300_000.0, 0, -1000.0, 5_400_000.0)
     probe = Path(f"/tmp/fdsjax-stress-{os.getpid()}-{seed}-v.tif")
@@ -640,6 +650,14 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
         scen["order"] = [[0, 1], [1, 2]]
     if (p := _planner(quick, tiny)):
         scen["planner"] = p
+    if variant == "big30m":
+        # The points over a 30 m DEM of 4200 x 4200 (1.76e7 cells, 126 km square, an SRTM
+        # 1-arcsec tile's size): the heights mirrored 54 km out on every side (read by a
+        # window, `_scenario_window`).
+        pad = 1800
+        zf = np.pad(zf, pad, mode="reflect")
+        tf = Affine(tf.a, 0, tf.c - pad * tf.a, 0, tf.e, tf.f - pad * tf.e)
+        kw = {**kw, "tiled": True}
     write = lambda path, zf=zf, crs=crs, tf=tf, kw=kw: _write_dem(path, zf, crs, tf, **kw)
     return Case(f"var-{variant}", "variant", scen, {"terrain.tif": write})
 

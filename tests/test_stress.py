@@ -323,7 +323,7 @@ def test_every_variant_is_a_valid_scenario(tmp_path):
               "var-nodata-region": "21600 nodata cell(s) (24 % of the raster) filled from the "
                                    "nearest valid cell, some 45 cells from one"}
     for case in bench.cases(1, False, variants=True):
-        if case.name == "var-hires10m":  # the heights of var-crsxy at 10 m: 36x the raster
+        if case.name in ("var-hires10m", "var-big30m"):  # 36x and 196x the raster
             continue
         d = tmp_path / case.name
         d.mkdir()
