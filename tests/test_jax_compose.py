@@ -23,6 +23,15 @@ def _no_callbacks(fn, *args):
     assert "callback" not in text, "a host callback inside the traced function"
 
 
+def _jit_no_callbacks(fn, *args):
+    """``jax.jit(fn)(*args)`` from one trace, whose jaxpr (nested jaxprs printed in full) is
+    searched for callbacks as `_no_callbacks` searches its own (no second trace of ``fn``:
+    the DE and the polish take ~4 CPU-s to trace)."""
+    traced = jax.jit(fn).trace(*args)
+    assert "callback" not in str(traced.jaxpr), "a host callback inside the traced function"
+    return traced.lower().compile()(*args)
+
+
 @pytest.fixture(scope="module")
 def setup():
     s = Scenario.from_dict({
@@ -77,11 +86,10 @@ def test_path_cost_grad_and_solvers_inside_a_users_jit(setup):
         return path_fitness(genes, dom, *shared)
 
     genes = jr.uniform(jr.key(0), (5, prob.n_genes))
-    f = jax.jit(jax.vmap(cost))(genes)
+    f = _jit_no_callbacks(jax.vmap(cost), genes)
     assert np.all(np.isfinite(f))
     g = jax.jit(jax.grad(cost))(genes[0])
     assert np.all(np.isfinite(g))
-    _no_callbacks(jax.vmap(cost), genes)
 
     # A user's own jitted function: the DE then the polish, vmapped over two seeds.
     @jax.jit
@@ -91,7 +99,6 @@ def test_path_cost_grad_and_solvers_inside_a_users_jit(setup):
         return sol.length[0, 0], new.length[0, 0], info.accepted[0, 0]
 
     keys = jr.split(jr.key(1), 2)
-    before, after, acc = jax.vmap(best_length)(keys)
+    before, after, acc = _jit_no_callbacks(jax.vmap(best_length), keys)
     assert np.all(np.asarray(after) <= np.asarray(before) + 1e-4 * np.asarray(before))
     assert np.all(np.isfinite(np.asarray(after)))
-    _no_callbacks(best_length, keys[0])
