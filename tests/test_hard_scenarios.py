@@ -6,7 +6,9 @@ message naming the problem. An exception out of `main` (exit 1 for a user) fails
 
 All cases share one shape (2 UAVs, 1 key point, 16 samples, 1 radar, 1 no-fly zone, one
 generation), so with the session's persistent compilation cache (tests/conftest.py) the table
-costs one compile.
+costs one compile. After it, each case's cost is its run (level-0 programs): 12 polish steps
+and refine factor 2 (not 90 and 8) take the table from 78 to 62 CPU-s (-n 0, loaded); every
+stage still runs (a refinement that raises on a short route fails "target at the start").
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ BASE = {
     "unit": "km",
     "terrain": {"source": "flat", "fit_box": [0, 50, 0, 50]},
     "planner": {"population": 10, "generations": 1, "key_points": 1, "samples": 16,
-                "groups": 5, "polish": 0},
+                "groups": 5, "polish": 0, "polish_steps": 12, "refine_factor": 2},
     "uav": [
         {"start": [5, 5, 1], "max_range": 500, "speed": [20, 30], "max_time": 10, "payload": 1},
         {"start": [10, 5, 1], "max_range": 500, "speed": [20, 30], "max_time": 10, "payload": 1},
