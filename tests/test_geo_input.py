@@ -188,3 +188,20 @@ def test_agl_over_a_filled_nodata_cell_is_noted(tmp_path):
     s = _scenario({"source": str(path)}, {"crs_xy": [Xs, Ys], "z": 0.6},
                   {"crs_xy": [Xl, Yl], "agl": 0.1})
     assert not [w for w in s.warnings if "over nodata" in w]
+
+
+def test_crs_xy_in_a_utm_frame_over_the_builtin_degrees_dem():
+    """A geographic raster (the built-in DEM, EPSG:4326) with points in UTM 16N metres."""
+    from rasterio.warp import transform
+
+    path = _builtin_path()
+    (lon, lat), h, ny = _node(path, 300, 40)
+    (X,), (Y,) = transform("EPSG:4326", "EPSG:32616", [lon], [lat])
+    (lon2, lat2), _, _ = _node(path, 20, 310)
+    (X2,), (Y2,) = transform("EPSG:4326", "EPSG:32616", [lon2], [lat2])
+    s = _scenario({"source": "builtin"}, {"crs_xy": [X, Y], "agl": 0.15},
+                  {"crs_xy": [X2, Y2], "z": 1.3}, frame={"crs": "EPSG:32616"})
+    t = s.terrain
+    np.testing.assert_allclose(s.uavs[0].start[:2], [t.xs()[40], t.ys()[ny - 1 - 300]], atol=1e-6)
+    np.testing.assert_allclose(s.targets[0].position[:2], [t.xs()[310], t.ys()[ny - 1 - 20]],
+                               atol=1e-6)
