@@ -76,6 +76,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from ._coding import codes_from_permutation, correct_permutation
 from ._de import Problem, solve
 from ._de.base import AbstractSolver, Info, State, evaluate, random_words, stable_ranks
+from ._xla import host_put
 
 __all__ = [
     "EXACT_MAX_N",
@@ -102,20 +103,23 @@ UAV_CONSTRAINTS = ("max_range", "speed", "max_time", "payload", "wait", "path")
 EXACT_MAX_N = 8
 
 
+# The converters of host values compile nothing (`host_put`: a transfer, not a program).
 def _float(x) -> Array:
-    return jnp.asarray(x, dtype=jnp.result_type(float))
+    return host_put(x, jnp.result_type(float))
 
 
 def _bool(x) -> Array:
-    return jnp.asarray(x, dtype=bool)
+    return host_put(x, bool)
 
 
 def _order(x) -> Array:
-    return jnp.asarray(x, dtype=jnp.int32).reshape(-1, 2)
+    if isinstance(x, (jax.Array, jax.core.Tracer)):
+        return jnp.asarray(x, dtype=jnp.int32).reshape(-1, 2)
+    return host_put(np.asarray(x, np.int32).reshape(-1, 2))
 
 
 def _routes(x):
-    return None if x is None else jnp.asarray(x, dtype=jnp.int32)
+    return None if x is None else host_put(x, jnp.int32)
 
 
 def _concrete(x) -> np.ndarray | None:

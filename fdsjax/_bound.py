@@ -38,6 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._xla import host_put
+
 __all__ = ["MAX_TABLE_ELEMENTS", "TerrainBound", "polyline_clearance"]
 
 #: Largest number of entries of each of the two range tables (levels x ny x nx).
@@ -87,7 +89,7 @@ def _range_tables(z, levels: int, pool: int = 1):
         hi.append(h)
         lo.append(m)
     out = xp.stack(hi), xp.stack(lo), xp.max(z), xp.min(z)
-    return tuple(jnp.asarray(a) for a in out)
+    return tuple(host_put(a) for a in out)
 
 
 class TerrainBound(eqx.Module):

@@ -48,7 +48,7 @@ from ._path_cost import (
     search_geometry,
 )
 from ._spline import bspline_matrix
-from ._xla import SEARCH_OPTIONS, filter_jit
+from ._xla import SEARCH_OPTIONS, filter_jit, host_put
 
 __all__ = ["PairsProblem", "PairsSolution", "solve_pairs", "pair_domains", "check_pairs",
            "merge_pairs", "GROWTH_LADDER"]
@@ -148,33 +148,33 @@ class PairsProblem(eqx.Module):
         growth = p.domain_growth if domain_growth is None else domain_growth
         pc = getattr(p, "pair_candidates", "all") if pair_candidates is None else pair_candidates
         kc = candidates_per_uav(pc, scenario.n_targets)
-        cand = None if kc is None else jnp.asarray(
+        cand = None if kc is None else host_put(
             candidate_pairs(scenario.starts(), scenario.target_positions(), kc))
         n_pairs = scenario.n_uavs * (scenario.n_targets if kc is None else kc)  # searched
         return cls(
-            starts=jnp.asarray(scenario.starts(), f32),
-            targets=jnp.asarray(scenario.target_positions(), f32),
-            vmax=jnp.asarray([u.speed[1] for u in scenario.uavs], f32),
-            pa=jnp.asarray(p.pa, f32),
-            aux_offset=jnp.asarray(p.aux_offset, f32),
-            ceiling=jnp.asarray(min(p.ceiling, scenario.airspace.ceiling), f32),
-            min_clearance=jnp.asarray(min_clear, f32),
-            max_agl=jnp.asarray(max_agl, f32),
+            starts=host_put(scenario.starts(), f32),
+            targets=host_put(scenario.target_positions(), f32),
+            vmax=host_put([u.speed[1] for u in scenario.uavs], f32),
+            pa=host_put(p.pa, f32),
+            aux_offset=host_put(p.aux_offset, f32),
+            ceiling=host_put(min(p.ceiling, scenario.airspace.ceiling), f32),
+            min_clearance=host_put(min_clear, f32),
+            max_agl=host_put(max_agl, f32),
             weights=PathWeights(
-                threat=jnp.asarray(w.threat, f32),
-                terrain=jnp.asarray(w.terrain, f32),
-                turn=jnp.asarray(w.turn, f32),
-                max_turn_deg=jnp.asarray(p.max_turn_deg, f32),
+                threat=host_put(w.threat, f32),
+                terrain=host_put(w.terrain, f32),
+                turn=host_put(w.turn, f32),
+                max_turn_deg=host_put(p.max_turn_deg, f32),
             ),
             terrain=terrain,
             threats=scenario.threats(),
             search_threats=scenario.threats(margin=p.threat_margin),
-            full_box=jnp.asarray([[xmin, ymin, zmin], [xmax, ymax, p.ceiling]], f32),
-            basis=jnp.asarray(bspline_matrix(n_ctrl, s), f32),
-            report_basis=jnp.asarray(bspline_matrix(n_ctrl, r), f32),
+            full_box=host_put([[xmin, ymin, zmin], [xmax, ymax, p.ceiling]], f32),
+            basis=host_put(bspline_matrix(n_ctrl, s), f32),
+            report_basis=host_put(bspline_matrix(n_ctrl, r), f32),
             geom=search_geometry(terrain, n_ctrl, s, r, bound=TerrainBound.from_terrain(terrain),
                                  band=math.isfinite(max_agl)),
-            growth=jnp.asarray(GROWTH_LADDER, f32),
+            growth=host_put(GROWTH_LADDER, f32),
             n_key=k,
             n_candidates=p.candidates,
             full_space=domain == "full",
@@ -649,7 +649,7 @@ def check_pairs(scenario, pairs: PairsSolution) -> PairsSolution:
     # Nor is a pair not searched (not a candidate): its route is a placeholder, not judged.
     if pairs.searched is not None:
         ok &= np.asarray(pairs.searched)
-    return eqx.tree_at(lambda s: s.feasible, pairs, jnp.asarray(ok))
+    return eqx.tree_at(lambda s: s.feasible, pairs, host_put(ok))
 
 
 def merge_pairs(a: PairsSolution, b: PairsSolution) -> PairsSolution:

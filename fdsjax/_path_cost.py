@@ -32,6 +32,7 @@ from ._bound import TerrainBound, polyline_clearance
 from ._contract import ANGLE_TOL_DEG, REL_TOL
 from ._domain import PairDomain, control_points, genes_to_key_points, turn_cosines
 from ._spline import _basis, _clamped_knots
+from ._xla import host_put
 
 __all__ = ["PathWeights", "PathReport", "SearchGeometry", "search_geometry", "segment_terms",
            "range_cost", "path_terms", "path_fitness", "path_fitness_batch", "path_fitness_lanes",
@@ -131,8 +132,8 @@ def search_geometry(terrain, n_control: int, samples: int, report_samples: int |
     dtype = jnp.asarray(terrain.z).dtype
     return SearchGeometry(
         bound=TerrainBound.from_terrain(terrain) if bound is None else bound,
-        curvature=jnp.asarray(curv, dtype),
-        margin=jnp.asarray(margin, dtype),
+        curvature=host_put(curv, dtype),
+        margin=host_put(margin, dtype),
         band=band,
     )
 

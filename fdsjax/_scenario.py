@@ -1294,13 +1294,14 @@ def _height_warnings(s: Scenario) -> list[str]:
     under it (its height written above the ground), and points higher above the ground than
     the terrain is wide (metres in a km scenario: z = 600 for 600 m plans 600 km up)."""
     import equinox as eqx
-    import jax.numpy as jnp
+
+    from ._xla import host_put
 
     xmin, xmax, ymin, ymax = s.terrain.extent
     wide = max(xmax - xmin, ymax - ymin)
     pts = [(f"uav[{i}].start", u.start) for i, u in enumerate(s.uavs)]
     pts += [(f"target[{j}].position", t.position) for j, t in enumerate(s.targets)]
-    xy = jnp.asarray(np.array([p[:2] for _, p in pts], dtype=np.float32))
+    xy = host_put(np.array([p[:2] for _, p in pts], dtype=np.float32))
     ground = np.asarray(eqx.filter_jit(type(s.terrain).height)(s.terrain, xy), dtype=np.float64)
     out = []
     # A no-fly zone is z in [0, height]: a height read as above the ground can leave it
@@ -1336,14 +1337,15 @@ def _geometry_problems(s: Scenario) -> list[str]:
     fine); above ``max_agl`` no route could start or end there, so that is refused.
     """
     import equinox as eqx
-    import jax.numpy as jnp
+
+    from ._xla import host_put
 
     out = []
     xmin, xmax, ymin, ymax = s.terrain.extent
     ceiling = s.planner.ceiling
     pts = [(f"uav[{i}].start", u.start) for i, u in enumerate(s.uavs)]
     pts += [(f"target[{j}].position", t.position) for j, t in enumerate(s.targets)]
-    xy = jnp.asarray(np.array([p[:2] for _, p in pts], dtype=np.float32))
+    xy = host_put(np.array([p[:2] for _, p in pts], dtype=np.float32))
     # Jitted: one program, not a dozen op-by-op dispatches compiled anew in every process.
     ground = np.asarray(eqx.filter_jit(type(s.terrain).height)(s.terrain, xy), dtype=np.float64)
     tol = 1e-6 * max(1.0, float(np.abs(ground).max()))

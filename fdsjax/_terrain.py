@@ -45,6 +45,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._xla import host_put
+
 __all__ = ["EARTH_RADIUS_M", "FILL_WARN_CELLS", "HEIGHT_UNITS", "LARGE_RASTER_CELLS",
            "MAX_ABS_HEIGHT_M", "NODATA_SENTINELS", "TRUE_SCALE_TOL", "GeoRef",
            "Terrain", "TerrainError", "TerrainWarning", "ground_scale", "normalise_lon",
@@ -461,10 +463,10 @@ class Terrain(eqx.Module):
             v = _finite_float(value, name)
             if name in ("dx", "dy") and not np.float32(v) > 0:
                 raise TerrainError(f"{name} must be > 0, got {v}")
-            scalars[name] = jnp.asarray(v, dtype=jnp.float32)
+            scalars[name] = host_put(v, jnp.float32)
         if georef is not None and not isinstance(georef, GeoRef):
             raise TerrainError(f"georef must be a GeoRef or None, got {type(georef).__name__}")
-        return cls(z=jnp.asarray(z32), georef=georef, **scalars)
+        return cls(z=host_put(z32), georef=georef, **scalars)
 
     @classmethod
     def flat(

@@ -43,6 +43,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
+from ._xla import host_put
+
 __all__ = ["RADAR_EPS_FRACTION", "RADAR_MAX_K_RATIO", "Threats", "nofly_threat", "radar_threat"]
 
 RADAR_EPS_FRACTION = 1e-3
@@ -186,7 +188,7 @@ class Threats(eqx.Module):
             nh.append(_finite(f"nofly[{i}].height", height))
 
         def arr(values, shape):
-            return jnp.asarray(np.asarray(values, dtype=np.float64).reshape(shape), dtype=dtype)
+            return host_put(np.asarray(values, dtype=np.float64).reshape(shape), dtype)
 
         return cls(
             radar_center=arr(rc, (len(rc), 3)),

@@ -78,7 +78,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["ASSIGN_OPTIONS", "CHECK_OPTIONS", "CPU_OPTIONS", "POLISH_OPTIONS", "SEARCH_OPTIONS",
-           "compiler_options", "filter_jit"]
+           "compiler_options", "filter_jit", "host_put"]
 
 #: The options fdsjax's stages compile with on CPU.
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_backend_optimization_level": 2}
@@ -250,3 +250,19 @@ def filter_jit(fn=None, *, options: dict | None = None, **kwargs):
     if fn is None:
         return lambda f: _LazyJit(f, kwargs, options)
     return _LazyJit(fn, kwargs, options)
+
+
+def host_put(x, dtype=None):
+    """``jnp.asarray(x, dtype)`` without compiling: a host value (numpy array, Python or numpy
+    scalar, list) is converted in numpy and transferred (``jax.device_put``), where
+    ``jnp.asarray`` compiles a small program (``jit(convert_element_type)``, ``jit(stage)``)
+    for every new shape and dtype, ~10-50 ms each in every cold process. The same dtype and
+    values (numpy's float64 -> float32 rounds to nearest even, as XLA's convert does; XLA's
+    CPU flush of a float32 subnormal to zero is the one difference); a Python scalar without
+    ``dtype`` weakly typed, as there. A JAX array or tracer goes to ``jnp.asarray``."""
+    if isinstance(x, (jax.Array, jax.core.Tracer)):
+        return jnp.asarray(x, dtype)
+    if dtype is None and isinstance(x, (bool, int, float, complex)):
+        return jax.device_put(x)  # weakly typed, as jnp.asarray makes it
+    a = np.asarray(x) if dtype is None else np.asarray(x, dtype)
+    return jax.device_put(a.astype(jax.dtypes.canonicalize_dtype(a.dtype), copy=False))

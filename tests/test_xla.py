@@ -235,3 +235,41 @@ def test_polish_and_assignment_stages_take_the_classic_emitters():
     for opts in (_xla.POLISH_OPTIONS, _xla.ASSIGN_OPTIONS):
         assert opts == {"xla_cpu_use_fusion_emitters": False}
     assert "xla_cpu_use_fusion_emitters" not in solve_pairs.xla_options
+
+
+def test_host_put_is_jnp_asarray_without_a_compile():
+    # host_put replaces jnp.asarray on host values (fdsjax._terrain, _threats, _pairs, _assign,
+    # ...): the same dtype, weak type, shape and bits, and no XLA compilation, where
+    # jnp.asarray compiles a conversion program per new shape and dtype. Reference: jnp.asarray.
+    import numpy as np
+
+    rng = np.random.default_rng(3)
+    f32, i32 = jnp.float32, jnp.int32
+    cases = [
+        (rng.standard_normal((5, 7)) * 1e3, f32), (rng.standard_normal((2, 3, 4)), None),
+        (np.float64(0.1), f32), (0.3, f32), (7, f32), ([1.5, 2.25, 1e-3], f32),
+        ([[0, 1], [2, 3]], i32), (np.arange(6, dtype=np.int64), None), ((), i32),
+        (rng.random((4, 4)) > 0.5, None), ([True, False], bool), (0.7, None), (3, None),
+        (np.float32(2.5), None), (rng.standard_normal(9).astype(np.float32), f32),
+    ]
+    compiles = []
+
+    def count(name, *a, **k):
+        if name.endswith("backend_compile_duration"):
+            compiles.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(count)
+    try:
+        got = [_xla.host_put(x, d) for x, d in cases]
+        n_put = len(compiles)
+        want = [jnp.asarray(x, d) for x, d in cases]
+    finally:
+        jax.monitoring.unregister_event_duration_listener(count)
+    assert n_put == 0
+    for (x, _), g, w in zip(cases, got, want):
+        assert isinstance(g, jax.Array)
+        assert (g.dtype, g.shape, g.weak_type) == (w.dtype, w.shape, w.weak_type), x
+        assert np.array_equal(np.asarray(g), np.asarray(w)), x
+    # A JAX array passes through as jnp.asarray passes it.
+    a = jnp.ones(3)
+    assert _xla.host_put(a) is jnp.asarray(a)

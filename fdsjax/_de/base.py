@@ -40,6 +40,8 @@ import jax.random as jr
 import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray, PyTree, Shaped, UInt32
 
+from .._xla import host_put
+
 __all__ = [
     "BEST_1",
     "N_STRATEGIES",
@@ -93,7 +95,7 @@ def as_float_array(x) -> Array:
     Strong typing matters: a weakly typed leaf (from a Python float) and a strongly typed one
     have different abstract values, so mixing them between calls would recompile.
     """
-    return jnp.asarray(x, dtype=float_dtype())
+    return host_put(x, float_dtype())
 
 
 def concrete(x) -> np.ndarray | None:
