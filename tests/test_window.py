@@ -256,3 +256,19 @@ def test_terrain_resample_in_a_scenario(utm):
         with pytest.raises(ScenarioError, match="terrain.resample") as e:
             Scenario.from_dict(d)
         assert words in str(e.value)
+
+
+def test_the_builtin_dem_and_small_rasters_are_read_whole(utm):
+    """Below `WINDOW_MIN_CELLS` (and for the built-in DEM) nothing changes: the whole raster."""
+    s = Scenario.from_dict(_scenario_dict(utm))
+    assert s.terrain.shape == (450, 600) and not any("window" in w for w in s.warnings)
+    d = _scenario_dict(utm)
+    d["terrain"] = {"source": "builtin"}
+    for p in d["uav"] + d["target"] + d["radar"] + d["nofly"]:
+        p["lonlat"] = [-84.25, 36.58]
+        p.pop("crs_xy")
+    d["target"][0]["lonlat"], d["target"][1]["lonlat"] = [-84.2, 36.62], [-84.18, 36.6]
+    d["uav"][1]["lonlat"] = [-84.26, 36.56]
+    d["radar"][0]["lonlat"], d["nofly"][0]["lonlat"] = [-84.3, 36.5], [-84.12, 36.7]
+    s = Scenario.from_dict(d)
+    assert s.terrain.shape == (344, 403) and not any("window" in w for w in s.warnings)
