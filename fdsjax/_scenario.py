@@ -103,8 +103,8 @@ class TerrainSpec:
     (xmin, xmax, ymin, ymax) the raster is stretched onto; height_range: optional (lo, hi)
     the heights are rescaled to; height: the flat terrain's height; nodata: ``"fill"``
     or ``"error"``; height_unit: the raster's height unit (``None``: the band's declared
-    unit, else metres); resample: cells of so many x so many raster pixels, each the highest
-    (``None``: the raster's own, as 1).
+    unit, else metres); resample: cells of so many x so many raster pixels, each node the highest pixel within
+    reach of its cells, never under the raster's ground (``None``: the raster's own, as 1).
     """
 
     source: str = "builtin"

@@ -556,9 +556,10 @@ class Terrain(eqx.Module):
                 window's own valid cells. Not with ``fit_box``, ``height_range`` (they need
                 the whole raster) or a file written by :meth:`to_geotiff`.
             resample: an integer f >= 1: the grid's cells are blocks of f x f raster pixels
-                (of the window, from its north-west corner), each the highest valid height
-                in its block (so the ground is never lower than any pixel's at a node), its
-                node at the block's centre; a block of nodata only is nodata. 1: as read.
+                (of the window, from its north-west corner), each node at its block's
+                centre and the highest valid height within f + 1/2 pixels of it along each
+                axis, so the coarse grid's bilinear ground is nowhere under the raster's own
+                (`_block_max`); a block of nodata only is nodata. 1: as read.
 
         Raises:
             TerrainError: unreadable or missing file (with rasterio's message), nodata under
@@ -771,19 +772,39 @@ def _read_band(path: str | os.PathLike, window=None) -> dict[str, Any]:
 
 def _block_max(raw: dict[str, Any], f: int) -> dict[str, Any]:
     """`_read_band`'s band as blocks of f x f pixels from its first row and column (the last
-    ones partial), each the highest valid value in it; a block of invalid pixels only is
-    invalid. ``raw["resample"]`` records f (`_local_grid` places the nodes at the blocks'
-    centres)."""
+    ones partial), each node (at its block's centre) the highest valid pixel within f + 1/2
+    pixels of that centre along each axis (`_reach_max`): so every pixel of the four coarse
+    cells round a node is under it, and the coarse grid's bilinear ground is nowhere under
+    the raster's own (a block's own maximum alone is not: a peak at a block's edge next to a
+    low block stands above the mean of the two). A block of invalid pixels only is invalid.
+    ``raw["resample"]`` records f (`_local_grid` places the nodes at the blocks' centres)."""
     band, invalid = raw["band"], raw["invalid"]
     h, w = band.shape
     hc, wc = -(-h // f), -(-w // f)
-    b = np.full((hc * f, wc * f), -np.inf)
-    b[:h, :w] = np.where(invalid, -np.inf, band)
-    bm = b.reshape(hc, f, wc, f).max(axis=(1, 3))
-    bad = ~np.isfinite(bm)
+    b = np.where(invalid, -np.inf, band)
+    bm = _reach_max(_reach_max(b, f, 0), f, 1)
+    own = np.full((hc * f, wc * f), True)
+    own[:h, :w] = invalid
+    bad = own.reshape(hc, f, wc, f).all(axis=(1, 3))
     res = raw["res"]
     return {**raw, "band": np.where(bad, 0.0, bm), "invalid": bad, "resample": f,
             "res": (res[0] * f, res[1] * f)}
+
+
+def _reach_max(a: np.ndarray, f: int, axis: int) -> np.ndarray:
+    """Along ``axis``, for each block k of f pixels, the max of ``a`` over the pixels i with
+    ``|i - c_k| <= f + 1/2``, ``c_k = k f + (f - 1)/2`` the block's centre (pixels off the
+    array count as -inf): the pixels whose centres a coarse cell next to node k spans, and
+    the fine nodes bilinear interpolation reads there."""
+    lo = math.ceil((f - 1) / 2 - f - 0.5)
+    hi = math.floor((f - 1) / 2 + f + 0.5)
+    a = np.moveaxis(a, axis, 0)
+    n = a.shape[0]
+    nb = -(-n // f)
+    pad = [(-lo, max(0, (nb - 1) * f + hi - (n - 1)))] + [(0, 0)] * (a.ndim - 1)
+    p = np.pad(a, pad, constant_values=-np.inf)
+    win = np.lib.stride_tricks.sliding_window_view(p, hi - lo + 1, axis=0)
+    return np.moveaxis(win[0:nb * f:f].max(axis=-1), 0, axis)
 
 
 def _handle_nodata(band, invalid, res, path, nodata: str) -> np.ndarray:

@@ -212,7 +212,7 @@ def test_a_windowed_plan_is_the_whole_rasters_plan(utm, tmp_path, monkeypatch):
     ("EPSG:4326", Affine(1 / 1200, 0, 11.0, 0, 1 / 1200, -46.0)),
 ], ids=["utm", "4326-south-up"])
 @pytest.mark.parametrize("f", [2, 3])
-def test_resample_takes_each_blocks_highest_pixel_at_its_centre(tmp_path, crs, tf, f):
+def test_resample_takes_the_highest_pixel_within_reach_of_each_block_centre(tmp_path, crs, tf, f):
     z = np.random.default_rng(1).normal(500.0, 50.0, size=(31, 44))
     z[4, 7] = -9999.0  # one nodata pixel: its block's highest valid one stands
     path = tmp_path / "r.tif"
@@ -238,8 +238,40 @@ def test_resample_takes_each_blocks_highest_pixel_at_its_centre(tmp_path, crs, t
         c0 = np.rint(np.asarray(cols) - f / 2).astype(int)
         np.testing.assert_allclose(rows - r0, f / 2, atol=1e-4)  # float32 x0, dx
         np.testing.assert_allclose(cols - c0, f / 2, atol=1e-4)
-        ref = np.array([band[max(r, 0):r + f, max(c, 0):c + f].max() for r, c in zip(r0, c0)])
-        np.testing.assert_allclose(np.asarray(t.z).ravel(), ref / 1000, rtol=1e-6)
+        # Its height: the highest valid pixel whose centre (i + 1/2) lies within f + 1/2 of
+        # the node along each axis, the pixels bilinear interpolation reads in its 4 cells.
+        ii, jj = np.arange(band.shape[0]) + 0.5, np.arange(band.shape[1]) + 0.5
+        near = f + 0.5 + 1e-3  # float32 node positions
+        ref = np.array([band[np.abs(ii - r) <= near][:, np.abs(jj - c) <= near].max()
+                        for r, c in zip(rows, cols)])
+        # A window's outer ring of nodes reaches pixels it did not read: only its inner nodes
+        # equal the whole raster's (its ring is still never under the pixels it read).
+        inner = np.zeros(t.shape, bool)
+        inner[1:-1, 1:-1] = True
+        inner = inner.ravel() if t is win else np.ones(inner.size, bool)
+        np.testing.assert_allclose(np.asarray(t.z).ravel()[inner], ref[inner] / 1000, rtol=1e-6)
+
+
+@pytest.mark.parametrize("f", [2, 3, 4])
+def test_resampled_ground_is_nowhere_under_the_rasters_own(tmp_path, f):
+    # Spikes on a rough field: the coarse grid's bilinear ground, sampled densely between
+    # its nodes, against the whole raster's own bilinear ground (resample = 1) at the same
+    # points. With each block's own maximum only, the spikes at block edges stand above it.
+    rng = np.random.default_rng(f)
+    z = rng.normal(300.0, 30.0, size=(37, 41))
+    z[rng.integers(0, 37, 25), rng.integers(0, 41, 25)] += 400.0
+    path = tmp_path / "r.tif"
+    with rasterio.open(path, "w", driver="GTiff", width=41, height=37, count=1, dtype="float32",
+                       crs="EPSG:32633", transform=Affine(10.0, 0, 400_000.0, 0, -10.0,
+                                                          5_300_000.0)) as ds:
+        ds.write(z.astype("float32"), 1)
+    fine, coarse = Terrain.from_raster(path), Terrain.from_raster(path, resample=f)
+    xmin, xmax, ymin, ymax = fine.extent
+    X, Y = np.meshgrid(np.linspace(xmin, xmax, 4 * 41 + 1), np.linspace(ymin, ymax, 4 * 37 + 1))
+    xy = np.stack([X, Y], -1)
+    gap = np.asarray(coarse.height(xy)) - np.asarray(fine.height(xy))
+    assert gap.min() >= -1e-6, gap.min()
+    assert gap.max() > 0.1  # the coarse ground is a bound, not the same grid
 
 
 def test_terrain_resample_in_a_scenario(utm):
