@@ -12,9 +12,10 @@ Cases:
 
 - ``pairs_exp2``: ``solve_pairs`` on Experiment 2 (64 pairs, population 50, 500 generations);
 - ``pairs_exp1_re52``: Experiment 1's one pair, 52 copies in one call (Table 3's Re = 52);
-- ``pairs_exp2_sharded`` (not in the default set; ``--cases pairs_exp2_sharded``): ``pairs_exp2``
-  with the pair axis split over the machine's cores as host devices, against the one-device
-  program in the same process (compile, run, bit-identical results);
+- ``pairs_exp2_sharded``: ``pairs_exp2`` split over the machine's cores as host devices (at most
+  4, as ``fdsjax run``; the collective-free split `plan()` runs, `fdsjax.split_search`), against
+  the one-device program in the same process (compile, run, wall and CPU seconds, the same
+  routes?);
 - ``pairs_growth`` (not in the default set): ``solve_pairs`` with domain growth on 16 UAVs and
   16 mission points at random places (`scatter_scenario`, 256 pairs, population 30, 150
   generations), where a few pairs are infeasible after stage 0: the growth in chunks (the
@@ -23,7 +24,9 @@ Cases:
 - ``pairs_chunks_row32`` (not in the default set): the same comparison on row32's pair stage
   (12 candidate pairs per UAV, 384 searched in 6 chunks of 64, no pair grown): what the
   chunks cost where nothing grows;
-- ``plan_exp2``: ``plan()`` on Experiment 2 (pairs, assignment, checks);
+- ``plan_exp2``: ``plan()`` on Experiment 2 (pairs, assignment, checks), one device;
+- ``plan_exp2_split``: the same with the machine's cores as host devices (at most 4), the pair
+  search split over them as ``fdsjax run`` splits it;
 - ``plan_rowN``: N UAVs in a row flying to N mission points in a row across the built-in DEM
   (the demo's threats, population 30, 150 generations, launches staggered by 18 s: see
   `row_scenario`), N = 8, 16, 32 (and 64 with ``--n64``):
@@ -71,8 +74,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # runs from a clean checkout, installed or not
     sys.path.insert(0, str(ROOT))
 
-FULL_CASES = ("pairs_exp2", "pairs_exp1_re52", "plan_exp2", "plan_row8", "plan_row16",
-              "plan_row32")
+FULL_CASES = ("pairs_exp2", "pairs_exp2_sharded", "pairs_exp1_re52", "plan_exp2",
+              "plan_exp2_split", "plan_row8", "plan_row16", "plan_row32")
 
 
 def _stats(xs) -> dict:
@@ -518,32 +521,58 @@ def _alternate(probs: dict, solver, gens: int, repeats: int):
 
 
 def case_pairs_exp2_sharded(args, ceil) -> dict:
-    """``pairs_exp2`` with the pair axis split over this machine's cores, each a host device
-    (`fdsjax._shard.solve_pairs_sharded`; the case's subprocess gets
-    ``--xla_force_host_platform_device_count``, see `HOST_DEVICE_CASES`), against the
-    one-device program in the same process: compile and run times alternated, and whether
-    the results are bit-identical."""
+    """``pairs_exp2`` split over this machine's cores, each a host device (at most
+    ``cli.CPU_DEVICES_MAX``, as ``fdsjax run``; the case's subprocess gets
+    ``--xla_force_host_platform_device_count``, see `HOST_DEVICE_CASES`): the collective-free
+    split `plan()` runs (`fdsjax.split_search`) against the one-device `solve_pairs` in the
+    same process, compile and run times alternated (wall and CPU seconds), and whether the
+    routes are bit-identical."""
     import jax
+    import jax.random as jr
     import numpy as np
 
-    from fdsjax import ADEA, PairsProblem
-    from fdsjax._shard import device_mesh, shard_pairs_problem
+    from fdsjax import ADEA, PairsProblem, solve_pairs
+    from fdsjax._shard import device_mesh, split_search
 
     s = _scenario("experiment2", args.quick)
     p = s.planner
     problem = PairsProblem.from_scenario(s)
-    k = max(d for d in range(1, jax.device_count() + 1) if problem.n_uavs % d == 0)
+    k = jax.device_count()
     if k < 2:
         return {"error": "one device: run it through bench.py's own subprocess (not "
                          "--in-process), which sets --xla_force_host_platform_device_count"}
-    probs = {"single": problem,
-             "sharded": shard_pairs_problem(problem, device_mesh(jax.devices()[:k]))}
     solver = ADEA(population=p.population, groups=p.groups)
     gens = p.generations
-    first, comp, runs = _alternate(probs, solver, gens, args.repeats)
+    mesh = device_mesh(jax.devices()[:k])
+    aot = lambda fn, *a: fn.lower(*a).compile()
+    comp = {"single": [], "sharded": []}
+    cpu = {"single": [], "sharded": []}
+    for _ in range(args.repeats):
+        for n, times in comp.items():
+            jax.clear_caches()
+            t0, c0 = time.perf_counter(), time.process_time()
+            if n == "single":
+                one = solve_pairs.lower(problem, solver, key=jr.key(0), generations=gens).compile()
+            else:
+                sp = split_search(problem, solver, key=jr.key(0), generations=gens, mesh=mesh,
+                                  compile=aot)
+                sp(problem, solver, key=jr.key(0), generations=gens)  # its small finish program
+            times.append(time.perf_counter() - t0)
+            cpu[n].append(time.process_time() - c0)
+    fns = {"single": one, "sharded": sp}
+    call = lambda n, r: fns[n](problem, solver, key=jr.key(r), generations=gens)
+    first = {n: jax.block_until_ready(call(n, 1)) for n in fns}
+    runs = {n: [] for n in fns}
+    run_cpu = {n: [] for n in fns}
+    for r in range(args.repeats):
+        for n in fns:
+            t0, c0 = time.perf_counter(), time.process_time()
+            jax.block_until_ready(call(n, r + 2).fitness)
+            runs[n].append(time.perf_counter() - t0)
+            run_cpu[n].append(time.process_time() - c0)
     equal = all(np.array_equal(np.asarray(getattr(first["single"], f)),
                                np.asarray(getattr(first["sharded"], f)))
-                for f in ("fitness", "genes", "feasible"))
+                for f in ("genes", "feasible", "length", "trajectory", "history", "rung"))
     n_pairs = problem.n_uavs * problem.n_targets
     evals = n_pairs * p.population * (gens + 1)
     fit = np.asarray(first["sharded"].fitness)
@@ -552,6 +581,8 @@ def case_pairs_exp2_sharded(args, ceil) -> dict:
         "devices": k, "compile_s": _stats(comp["sharded"]),
         "compile_single_s": _stats(comp["single"]), "run_s": _stats(runs["sharded"]),
         "run_single_s": _stats(runs["single"]),
+        "compile_cpu_s": _stats(cpu["sharded"]), "compile_single_cpu_s": _stats(cpu["single"]),
+        "run_cpu_s": _stats(run_cpu["sharded"]), "run_single_cpu_s": _stats(run_cpu["single"]),
         "evals_per_s": _stats([evals / t for t in runs["sharded"]]),
         "speedup_over_single": statistics.median(
             [a / b for a, b in zip(runs["single"], runs["sharded"])]),
@@ -669,12 +700,22 @@ def _plan_case(s, args, *, straight: bool) -> dict:
         "pair_candidates": s.planner.pair_candidates,
         "candidates_per_uav": doc["pairs"].get("candidates_per_uav"),
         "pairs_searched": doc["pairs"].get("n_searched"),
+        "devices": _pair_devices(s),
     }
     if straight:
         ident = np.arange(s.n_uavs, dtype=np.int32)
         out["straight_total"] = float(evaluate_assignment(result.problem, ident).total)
         out["at_least_straight"] = out["total"] <= out["straight_total"] + 1e-6
     return out
+
+
+def _pair_devices(s) -> int:
+    """The devices `plan()` splits the pair search of ``s`` over (1: no split)."""
+    from fdsjax import PairsProblem
+    from fdsjax._shard import pair_mesh
+
+    mesh = pair_mesh(PairsProblem.from_scenario(s).n_searched)
+    return 1 if mesh is None else int(mesh.devices.size)
 
 
 def case_plan_exp2(args, ceil) -> dict:
@@ -695,6 +736,7 @@ CASES = {
     "pairs_growth": case_pairs_growth,
     "pairs_chunks_row32": case_pairs_chunks_row32,
     "plan_exp2": case_plan_exp2,
+    "plan_exp2_split": case_plan_exp2,  # the same, its subprocess with host devices
     "plan_row8": _row(8),
     "plan_row16": _row(16),
     "plan_row32": _row(32),
@@ -704,8 +746,9 @@ CASES = {
 }
 
 
-#: Cases whose subprocess sees every core as a host device (not in the default set).
-HOST_DEVICE_CASES = ("pairs_exp2_sharded",)
+#: Cases whose subprocess sees every core as a host device (at most ``cli.CPU_DEVICES_MAX``,
+#: as ``fdsjax run``): `plan()` splits its pair search over them.
+HOST_DEVICE_CASES = ("pairs_exp2_sharded", "plan_exp2_split")
 
 # --------------------------------------------------------------------------- table
 
@@ -730,10 +773,13 @@ def table(results: dict) -> str:
         if name.startswith("pairs"):
             res = f"{r['feasible_pairs']}/{r['pairs']} feasible, mean best {r['mean_best']:.4g}"
             if "speedup_over_single" in r:
-                res += (f"; {r['devices']} host devices: {r['speedup_over_single']:.3g}x the "
-                        f"one-device run ({_fmt(r['run_single_s'])}, compile "
-                        f"{_fmt(r['compile_single_s'])}), "
-                        f"{'bit-identical' if r['equal_to_single'] else 'RESULTS DIFFER'}")
+                res += (f"; split over {r['devices']} host devices: "
+                        f"{r['speedup_over_single']:.3g}x the one-device run "
+                        f"({_fmt(r['run_single_s'])}, compile {_fmt(r['compile_single_s'])})"
+                        + (f", CPU-s run {r['run_cpu_s']['median']:.3g} vs "
+                           f"{r['run_single_cpu_s']['median']:.3g}"
+                           if "run_cpu_s" in r else "")
+                        + f", {'same routes' if r['equal_to_single'] else 'RESULTS DIFFER'}")
             if "run_over_one_chunk" in r:
                 res += (f"; {r['grown']} pairs grown; {r['chunks']} chunks of "
                         f"{r['chunk_slots']}: {r['run_over_one_chunk']:.3g}x the one-chunk run "
@@ -756,6 +802,8 @@ def table(results: dict) -> str:
                         f"({r['pairs_searched']} searched)")
             elif "pair_candidates" in r:
                 res += "; all pairs"
+            if r.get("devices", 1) > 1:
+                res += f"; pair search split over {r['devices']} CPU devices"
             rows.append(f"| {name} | {_fmt(r['compile_s'])} | {_fmt(r['run_s'])}; warm wall "
                         f"{_fmt(r['warm_wall_s'])} | - | {mem} | - | - | - | {res} |")
     return "\n".join(rows)
@@ -800,8 +848,10 @@ def _run_case(name: str, args, ceil) -> dict:
     env = None
     if name in HOST_DEVICE_CASES:
         env = dict(os.environ)
+        from fdsjax.cli import CPU_DEVICES_MAX
+
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count="
-                            f"{os.cpu_count() or 1}").strip()
+                            f"{min(os.cpu_count() or 1, CPU_DEVICES_MAX)}").strip()
     p = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env)
     if p.returncode != 0:
         return {"error": (p.stderr.strip().splitlines() or ["?"])[-1][:200]}

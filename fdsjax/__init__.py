@@ -62,6 +62,7 @@ from ._shard import (
     shard_pairs_problem as shard_pairs_problem,
     solve_pairs_seeds as solve_pairs_seeds,
     solve_pairs_sharded as solve_pairs_sharded,
+    split_search as split_search,
 )
 from ._spline import bspline_eval as bspline_eval, bspline_matrix as bspline_matrix
 from ._bound import TerrainBound as TerrainBound

@@ -331,6 +331,15 @@ def _search(problem: PairsProblem, solver, flat: PairDomain, keys, generations: 
     return jax.vmap(one)(flat, keys)
 
 
+def _report(problem: PairsProblem, best_x, flat: PairDomain):
+    """`path_report` of each of a batch of genes in its domain (leading axis), as `_search`
+    reports its DE's best: (report, key points, trajectory)."""
+    report_geom = eqx.tree_at(lambda g: g.margin, problem.geom, jnp.zeros_like(problem.geom.margin))
+    return jax.vmap(lambda x, dom: path_report(x, dom, problem.report_basis, problem.terrain,
+                                               problem.threats, problem.weights, report_geom))(
+        best_x, flat)
+
+
 #: Evaluate a population with `path_fitness_batch` (False: a vmap of `path_fitness`).
 _BATCH_FITNESS = True
 #: Under the vmap over pairs, every pair's population in one pass (`path_fitness_lanes`).
@@ -517,16 +526,36 @@ def solve_pairs(problem: PairsProblem, solver, *, key: PRNGKeyArray, generations
         A `PairsSolution` indexed [UAV, mission point]. Its ``feasible`` is the device-side
         conservative verdict (`path_report`); `check_pairs` replaces it by the exact one.
     """
-    n, m = problem.n_uavs, problem.n_targets
     doms = pair_domains(problem)
-    flat = jax.tree_util.tree_map(lambda x: x.reshape((n * m,) + x.shape[2:]), doms)
-    if problem.candidates is not None:
-        return _solve_candidates(problem, solver, doms, flat, key, generations)
-    keys = jax.vmap(lambda p: jr.fold_in(key, p))(jnp.arange(n * m))
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), doms)
+    ids = _searched_ids(problem)
     if problem.domain_growth and problem.growth.shape[0] > 0:
-        out = _solve_growing(problem, solver, flat, key, generations)
+        out = (_solve_growing(problem, solver, _take(flat, ids), key, generations, ids=ids,
+                              n_all=flat.start.shape[0]) if problem.candidates is not None
+               else _solve_growing(problem, solver, flat, key, generations))
     else:
-        out = _search(problem, solver, flat, keys, generations) + (jnp.zeros((n * m,), jnp.int32),)
+        keys = jax.vmap(lambda p: jr.fold_in(key, p))(ids)
+        sub = flat if problem.candidates is None else _take(flat, ids)
+        out = _search(problem, solver, sub, keys, generations) + (jnp.zeros(ids.shape, jnp.int32),)
+    return _finish(problem, doms, flat, out)
+
+
+def _searched_ids(problem: PairsProblem):
+    """The searched pairs' indices among the N·M (``i·M + j``), in search order: every pair,
+    or UAV i's candidates (``problem.candidates``) row by row."""
+    n, m = problem.n_uavs, problem.n_targets
+    if problem.candidates is None:
+        return jnp.arange(n * m)
+    cand = problem.candidates
+    return (jnp.arange(n, dtype=cand.dtype)[:, None] * m + cand).reshape(-1)  # [N K]
+
+
+def _finish(problem: PairsProblem, doms, flat, out) -> PairsSolution:
+    """The `PairsSolution` of the searched pairs' results ``out`` (best genes, history, report,
+    key points, trajectory, rung; one row per searched pair, `_searched_ids`' order)."""
+    n, m = problem.n_uavs, problem.n_targets
+    if problem.candidates is not None:
+        return _scatter_candidates(problem, flat, out)
     unflat = lambda x: x.reshape((n, m) + x.shape[1:])
     best_x, hist, rep, kp, traj, rung = jax.tree_util.tree_map(unflat, out)
     ctrl = jnp.concatenate(
@@ -552,22 +581,16 @@ def _solution(problem, best_x, hist, rep, kp, ctrl, traj, rung, searched) -> Pai
     )
 
 
-def _solve_candidates(problem: PairsProblem, solver, doms, flat, key, generations: int):
-    """`solve_pairs` on the N·K candidate pairs only, scattered into the [N, M] layout.
+def _scatter_candidates(problem: PairsProblem, flat, out) -> PairsSolution:
+    """The N·K candidate pairs' results ``out`` scattered into the [N, M] layout.
 
     Candidate (i, j) is searched exactly as without candidates (its domain, key
     ``fold_in(key, i·M + j)``, domain growth among the candidates); every other pair gets
     the placeholder `PairsSolution` describes (not searched, never feasible, finite).
     """
     n, m = problem.n_uavs, problem.n_targets
-    cand = problem.candidates
-    ids = (jnp.arange(n, dtype=cand.dtype)[:, None] * m + cand).reshape(-1)  # [N K]
+    ids = _searched_ids(problem)
     sub = _take(flat, ids)
-    if problem.domain_growth and problem.growth.shape[0] > 0:
-        out = _solve_growing(problem, solver, sub, key, generations, ids=ids, n_all=n * m)
-    else:
-        keys = jax.vmap(lambda p: jr.fold_in(key, p))(ids)
-        out = _search(problem, solver, sub, keys, generations) + (jnp.zeros(ids.shape, jnp.int32),)
     best_x, hist, rep, kp, traj, rung = out
     ctrl = jnp.concatenate([sub.start[:, None], sub.aux[:, None], kp, sub.target[:, None]], axis=1)
     # The placeholder of a pair not searched: the straight line start -> mission point.

@@ -59,7 +59,7 @@ from ._de import ADEA
 from ._de.select import solver_from_planner
 from ._pairs import (PairsProblem, PairsSolution, check_pairs, merge_pairs, repair_pairs,
                      solve_pairs)
-from ._shard import pair_mesh, shard_pairs_problem
+from ._shard import pair_mesh, split_search
 from ._polish import PolishInfo, airspace_limits
 from ._refine import flown_checks, refine_assigned
 from ._deconflict import deconflict_check
@@ -672,11 +672,13 @@ def plan(
             (`_polish_rounds`); a polished route replaces the DE's only where it passes the
             checks, the exact float64 terrain clearance and the final route checks included,
             and is shorter. Default ``planner.gradient_polish``.
-        devices: the devices the pair search is split over (its UAV axis, `jax.sharding`;
-            bit-identical to one device): default every local device of the default backend,
-            as many of them as divide the UAV count (`fdsjax.pair_mesh`). Everything after the
-            pair search runs on the first. ``fdsjax run`` makes several CPU devices only when
-            asked (``--cpu-devices``: XLA's CPU collectives can deadlock on a busy machine).
+        devices: the devices the pair search is split over (`fdsjax.split_search`: each
+            device searches its share of the pairs, with no collective; the same routes as on
+            one device): default every local device of the default backend, at most one per
+            4 searched pairs (`fdsjax.pair_mesh`). Everything after the pair search runs on the
+            first. ``fdsjax run`` makes one CPU device per core (at most 4, `cli._cpu_devices`;
+            ``--cpu-devices 1`` for none); a library user gets several CPU devices with
+            ``jax.config.update("jax_num_cpu_devices", 2)`` before JAX starts.
         all_methods: run every assignment method even where the exact enumeration makes
             the heuristics redundant (``polish > 0`` and ``exact``); the chosen assignment is
             the same (ties go to exact), plan.json's ``objective.methods`` lists them all
@@ -701,8 +703,7 @@ def plan(
         st["run_s"] += r_s
 
     problem = PairsProblem.from_scenario(scenario)
-    mesh = pair_mesh(n, devices)
-    searched = problem if mesh is None else shard_pairs_problem(problem, mesh)
+    mesh = pair_mesh(problem.n_searched, devices)
     m = scenario.n_targets
     kc = None if problem.candidates is None else int(problem.candidates.shape[1])
     _say(progress, (f"[1/3] pair planning: {n} x {m} pairs" if kc is None else
@@ -713,15 +714,17 @@ def plan(
     do_polish = p.gradient_polish if polish is None else polish
     use_exact = bool(exact and n > 1)
     t0 = time.perf_counter()
-    compiled = compile_stage(solve_pairs, searched, solver, key=k_pairs, generations=gens)
+    compiled = (compile_stage(solve_pairs, problem, solver, key=k_pairs, generations=gens)
+                if mesh is None else  # split over the mesh with no collective; results on its first
+                split_search(problem, solver, key=k_pairs, generations=gens, mesh=mesh,
+                             compile=compile_stage))
     t1 = time.perf_counter()
-    pairs = compiled(searched, solver, key=k_pairs, generations=gens)
+    pairs = compiled(problem, solver, key=k_pairs, generations=gens)
     jax.block_until_ready(pairs.fitness)
     t2 = time.perf_counter()
+    late = 0.0 if mesh is None else compiled.finish_compile_s  # compiled in its first call
+    t1 += late
     took("pairs", t1 - t0, t2 - t1)
-    if mesh is not None:  # the later stages on one device, as without the split
-        first = mesh.devices.reshape(-1)[0]
-        pairs = jax.device_put(pairs, first)
     grown = int(np.count_nonzero(np.asarray(pairs.rung) > 0))  # -1: not searched
     _say(progress, f"      compiled in {t1 - t0:.1f} s, ran in {t2 - t1:.2f} s"
                    + (f"; {grown} pair paths from a grown domain" if grown else ""))
@@ -828,9 +831,7 @@ def plan(
     if kc is not None:  # candidates leaving no feasible assignment: search more pairs
 
         def search_more(q, k):
-            q = q if mesh is None else shard_pairs_problem(q, mesh)
             out = compiled(q, solver, key=k, generations=gens)
-            out = out if mesh is None else jax.device_put(out, mesh.devices.reshape(-1)[0])
             if follow is not None:  # onto the followed pairs' shapes, followed likewise
                 out = check_pairs(scenario, out)
                 bad = ~np.asarray(out.feasible) & np.asarray(out.searched, bool)

@@ -63,11 +63,10 @@ def _parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         metavar="N",
-        help="CPU devices the pair search is split over (also: FDSJAX_CPU_DEVICES; default 1: "
-        "no split; no effect when XLA_FLAGS sets --xla_force_host_platform_device_count). "
-        "The split is bit-identical to one device and about 1.4x faster on an idle machine, "
-        "but XLA's CPU collectives can deadlock and abort the process when the machine is "
-        "busy (3 of 11 split runs on a loaded 2-core machine), so it is opt-in",
+        help="CPU devices the pair search is split over (also: FDSJAX_CPU_DEVICES; default: one "
+        "per usable core, at most 4; 1: no split; no effect when XLA_FLAGS sets "
+        "--xla_force_host_platform_device_count). Each device searches its share of the pairs "
+        "with no collective between them; the routes are the same as on one device",
     )
     rn.add_argument(
         "--no-cache",
@@ -179,20 +178,25 @@ def _cmd_scenario(args) -> int:
     return EXIT_OK
 
 
-def _cpu_devices(requested: int | None) -> int | None:
-    """Make the CPU backend ``requested`` devices (default ``FDSJAX_CPU_DEVICES``), before JAX
-    starts it, so `plan()` splits the pair search over them (`fdsjax.pair_mesh`). Returns the
-    count set, or None where nothing was asked for (JAX's one CPU device: no split) or the
-    user's XLA_FLAGS or JAX configuration already chose one. Raises ValueError for a count
-    below 1.
+#: `fdsjax run` makes one CPU device per usable core, at most this many (`_cpu_devices`).
+CPU_DEVICES_MAX = 4
 
-    The split is opt-in. Split over host devices, the pair search is one GSPMD program whose
-    all-reduces and all-gathers (the growth loop's condition and its selection of the pairs to
-    re-search) run as XLA CPU collectives. On a busy machine XLA aborted the process after its
-    40 s rendezvous timeout, with two different all-reduces each waiting for the other device
-    (3 of 11 two-device runs on a 2-core machine at load 5-7, round 9). The log points to a
-    deadlock on XLA's CPU thread pool rather than a slow device, so a longer timeout would
-    likely turn the abort into a hang."""
+
+def _cpu_devices(requested: int | None) -> int | None:
+    """Make the CPU backend ``requested`` devices (default ``FDSJAX_CPU_DEVICES``, else one per
+    usable core, at most `CPU_DEVICES_MAX`), before JAX starts it, so `plan()` splits the pair
+    search over them (`fdsjax.split_search`). Returns the count set, or None where the user's
+    XLA_FLAGS or JAX configuration already chose one (or the CPU backend already started).
+    Raises ValueError for a count below 1.
+
+    The split is on by default since round 14: each device searches its share of the pairs
+    and nothing passes between devices inside a program (no XLA collective: the host chooses
+    the pairs domain growth re-searches between two calls), so a busy machine can slow it but
+    not deadlock it. Until round 13 the split was one GSPMD program whose all-reduces and
+    all-gathers ran as XLA CPU collectives, and on a busy machine XLA aborted the process after
+    its 40 s rendezvous timeout (3 of 11 two-device runs on a 2-core machine at load 5-7,
+    round 9), so it was opt-in. Only 2 devices on 2 cores were measured; the cap of 4 is a
+    guess that more help on more cores."""
     import os
 
     if requested is None:
@@ -203,7 +207,11 @@ def _cpu_devices(requested: int | None) -> int | None:
             except ValueError:
                 raise ValueError(f"FDSJAX_CPU_DEVICES: must be an integer, got {env!r}") from None
     if requested is None:
-        return None
+        try:
+            cores = len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):  # not Linux
+            cores = os.cpu_count() or 1
+        requested = max(1, min(cores, CPU_DEVICES_MAX))
     if requested < 1:
         raise ValueError(f"must be >= 1, got {requested}")
     import jax
