@@ -725,9 +725,7 @@ def _read_band(path: str | os.PathLike, window=None) -> dict[str, Any]:
             with rasterio.open(name) as src:
                 if src.count < 1:
                     raise TerrainError(f"terrain raster {name!r} has no bands")
-                meta = {"transform": src.transform, "crs": src.crs, "tags": src.tags(),
-                        "height_unit": (src.units[0] or "").strip().lower(),
-                        "shape": (src.height, src.width)}
+                meta = _raster_meta(src)
                 win = None if window is None else window(meta)
                 if win is not None:
                     r0, c0, h, w = win
@@ -930,6 +928,14 @@ def _local_grid(raw: dict[str, Any], band: np.ndarray, unit: str | None, path) -
     }
 
 
+def _raster_meta(src) -> dict[str, Any]:
+    """An open rasterio dataset's frame, as `_frame` reads it: ``transform``, ``crs``,
+    ``tags``, ``height_unit`` (the first band's declared unit, lower case) and ``shape``."""
+    return {"transform": src.transform, "crs": src.crs, "tags": src.tags(),
+            "height_unit": (src.units[0] or "").strip().lower(),
+            "shape": (src.height, src.width)}
+
+
 def raster_frame(path: str | os.PathLike, *, unit: str | None = None) -> dict[str, Any]:
     """The local frame of an ordinary raster from its metadata alone (no pixel is read):
     ``georef`` (`GeoRef`), ``extent`` ``(xmin, xmax, ymin, ymax)`` of its pixel centres and
@@ -949,9 +955,7 @@ def raster_frame(path: str | os.PathLike, *, unit: str | None = None) -> dict[st
             with rasterio.open(name) as src:
                 if src.count < 1:
                     raise TerrainError(f"terrain raster {name!r} has no bands")
-                box = {"transform": src.transform, "crs": src.crs, "tags": src.tags(),
-                       "height_unit": (src.units[0] or "").strip().lower(),
-                       "shape": (src.height, src.width)}
+                box = _raster_meta(src)
     except TerrainError:
         raise
     except (RasterioError, OSError) as err:
