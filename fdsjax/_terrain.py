@@ -32,6 +32,7 @@ Conventions (every reader of a ``Terrain`` relies on them):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -713,35 +714,23 @@ def _read_band(path: str | os.PathLike, window=None) -> dict[str, Any]:
     ``window``: ``None`` (the whole band), or a callable of the metadata dict giving the file
     pixels to read, ``(row_off, col_off, height, width)``; ``out["window"]`` records them
     (the whole raster's transform and shape stay in ``transform`` and ``shape``)."""
-    import rasterio
-    from rasterio.errors import NotGeoreferencedWarning, RasterioError
     from rasterio.windows import Window
 
     name = os.fspath(path)
-    try:
-        with warnings.catch_warnings():
-            # A raster without a geotransform is legal input: its pixel grid is used as is.
-            warnings.simplefilter("ignore", NotGeoreferencedWarning)
-            with rasterio.open(name) as src:
-                if src.count < 1:
-                    raise TerrainError(f"terrain raster {name!r} has no bands")
-                meta = _raster_meta(src)
-                win = None if window is None else window(meta)
-                if win is not None:
-                    r0, c0, h, w = win
-                    if (r0, c0, h, w) == (0, 0, src.height, src.width):
-                        win = None
-                rw = None if win is None else Window(win[1], win[0], win[3], win[2])
-                band = src.read(1, window=rw).astype(np.float64)
-                valid = src.read_masks(1, window=rw) != 0
-                declared = src.nodata is not None or any(
-                    f.name != "all_valid" for f in src.mask_flag_enums[0])
-                scale, offset = src.scales[0], src.offsets[0]
-                out = {**meta, "window": win}
-    except TerrainError:
-        raise
-    except (RasterioError, OSError) as err:
-        raise TerrainError(f"cannot read terrain raster {name!r}: {err}") from err
+    with _open_raster(name) as src:
+        meta = _raster_meta(src)
+        win = None if window is None else window(meta)
+        if win is not None:
+            r0, c0, h, w = win
+            if (r0, c0, h, w) == (0, 0, src.height, src.width):
+                win = None
+        rw = None if win is None else Window(win[1], win[0], win[3], win[2])
+        band = src.read(1, window=rw).astype(np.float64)
+        valid = src.read_masks(1, window=rw) != 0
+        declared = src.nodata is not None or any(
+            f.name != "all_valid" for f in src.mask_flag_enums[0])
+        scale, offset = src.scales[0], src.offsets[0]
+        out = {**meta, "window": win}
     out["sentinels"] = {}
     if not declared:
         with np.errstate(invalid="ignore"):
@@ -928,6 +917,27 @@ def _local_grid(raw: dict[str, Any], band: np.ndarray, unit: str | None, path) -
     }
 
 
+@contextlib.contextmanager
+def _open_raster(name: str):
+    """``rasterio.open(name)`` with at least one band, rasterio's and the OS's errors (also
+    those raised while the caller reads it) as `TerrainError` naming the file. A raster
+    without a geotransform is legal input: its pixel grid is used as is (no warning)."""
+    import rasterio
+    from rasterio.errors import NotGeoreferencedWarning, RasterioError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            with rasterio.open(name) as src:
+                if src.count < 1:
+                    raise TerrainError(f"terrain raster {name!r} has no bands")
+                yield src
+    except TerrainError:
+        raise
+    except (RasterioError, OSError) as err:
+        raise TerrainError(f"cannot read terrain raster {name!r}: {err}") from err
+
+
 def _raster_meta(src) -> dict[str, Any]:
     """An open rasterio dataset's frame, as `_frame` reads it: ``transform``, ``crs``,
     ``tags``, ``height_unit`` (the first band's declared unit, lower case) and ``shape``."""
@@ -945,21 +955,9 @@ def raster_frame(path: str | os.PathLike, *, unit: str | None = None) -> dict[st
     Raises:
         TerrainError: unreadable file, or a frame `Terrain.from_raster` would refuse.
     """
-    import rasterio
-    from rasterio.errors import NotGeoreferencedWarning, RasterioError
-
     name = os.fspath(path)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", NotGeoreferencedWarning)
-            with rasterio.open(name) as src:
-                if src.count < 1:
-                    raise TerrainError(f"terrain raster {name!r} has no bands")
-                box = _raster_meta(src)
-    except TerrainError:
-        raise
-    except (RasterioError, OSError) as err:
-        raise TerrainError(f"cannot read terrain raster {name!r}: {err}") from err
+    with _open_raster(name) as src:
+        box = _raster_meta(src)
     t = box["transform"]
     if t.b != 0.0 or t.d != 0.0 or t.a == 0.0 or t.e == 0.0 or min(box["shape"]) < 2:
         return None  # from_raster's own error says what is wrong
