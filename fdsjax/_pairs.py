@@ -331,15 +331,6 @@ def _search(problem: PairsProblem, solver, flat: PairDomain, keys, generations: 
     return jax.vmap(one)(flat, keys)
 
 
-def _report(problem: PairsProblem, best_x, flat: PairDomain):
-    """`path_report` of each of a batch of genes in its domain (leading axis), as `_search`
-    reports its DE's best: (report, key points, trajectory)."""
-    report_geom = eqx.tree_at(lambda g: g.margin, problem.geom, jnp.zeros_like(problem.geom.margin))
-    return jax.vmap(lambda x, dom: path_report(x, dom, problem.report_basis, problem.terrain,
-                                               problem.threats, problem.weights, report_geom))(
-        best_x, flat)
-
-
 #: Evaluate a population with `path_fitness_batch` (False: a vmap of `path_fitness`).
 _BATCH_FITNESS = True
 #: Under the vmap over pairs, every pair's population in one pass (`path_fitness_lanes`).
@@ -540,14 +531,15 @@ def solve_pairs(problem: PairsProblem, solver, *, key: PRNGKeyArray, generations
     return _finish(problem, doms, flat, out)
 
 
-def _searched_ids(problem: PairsProblem):
+def _searched_ids(problem: PairsProblem, xp=jnp):
     """The searched pairs' indices among the N·M (``i·M + j``), in search order: every pair,
-    or UAV i's candidates (``problem.candidates``) row by row."""
+    or UAV i's candidates (``problem.candidates``) row by row. ``xp``: ``jnp`` (traced), or
+    ``np`` for host int32 indices (`fdsjax._shard`)."""
     n, m = problem.n_uavs, problem.n_targets
     if problem.candidates is None:
-        return jnp.arange(n * m)
-    cand = problem.candidates
-    return (jnp.arange(n, dtype=cand.dtype)[:, None] * m + cand).reshape(-1)  # [N K]
+        return xp.arange(n * m, dtype=None if xp is jnp else np.int32)
+    cand = problem.candidates if xp is jnp else np.asarray(problem.candidates).astype(np.int32)
+    return (xp.arange(n, dtype=cand.dtype)[:, None] * m + cand).reshape(-1)  # [N K]
 
 
 def _finish(problem: PairsProblem, doms, flat, out) -> PairsSolution:

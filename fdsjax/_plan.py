@@ -36,7 +36,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._cache import compile_stage
-from ._xla import ASSIGN_OPTIONS, CHECK_OPTIONS, filter_jit
+from ._xla import ASSIGN_OPTIONS, CHECK_OPTIONS, filter_jit, host_put
 from ._assign import (
     _DIRECT_MAX,
     EXACT_MAX_N,
@@ -173,12 +173,9 @@ def _routes(searched) -> np.ndarray | None:
 
 
 def _put(x, dtype=None):
-    """A host array on the device as ``jnp.asarray(x, dtype)`` makes it (the same dtype and
-    values: numpy's float64 -> float32 rounds to nearest even as XLA's convert does), by
-    ``jax.device_put``: ``jnp.asarray`` of a host array compiles a small program per shape
-    and dtype (``jit(stage)``, ~15-40 ms each on a cold run), a transfer does not."""
-    a = np.asarray(x) if dtype is None else np.asarray(x, dtype)
-    return jax.device_put(a.astype(jax.dtypes.canonicalize_dtype(a.dtype), copy=False))
+    """A host array on the device as ``jnp.asarray(x, dtype)`` makes it, by `host_put` of
+    its numpy array (a scalar too: strongly typed, as a 0-d array): no program compiled."""
+    return host_put(np.asarray(x) if dtype is None else np.asarray(x, dtype))
 
 
 # On the host's arrays: one program each instead of one per operation (the same values).
@@ -1081,7 +1078,7 @@ def _retime_candidates(scenario, pairs, assignment_info, perm) -> list:
     seen = {tuple(np.asarray(perm).tolist())} | {tuple(q.tolist()) for q, _ in out}
     table = _permutation_table(n)
     k = min(len(table), RETIME_RUNNERS_UP + len(seen))
-    ranked = np.asarray(_ranked_perms(assign_problem(scenario, pairs), jnp.asarray(table), k))
+    ranked = np.asarray(_ranked_perms(assign_problem(scenario, pairs), host_put(table), k))
     extra = [q for q in ranked if tuple(q.tolist()) not in seen][:RETIME_RUNNERS_UP]
     return out + [(q, "the enumeration's next best") for q in extra]
 

@@ -200,14 +200,6 @@ def _finish_slots(problem, out, aux):
     return _finish(problem, doms, flat, out)
 
 
-def _ids(problem: PairsProblem) -> np.ndarray:
-    n, m = problem.n_uavs, problem.n_targets
-    if problem.candidates is None:
-        return np.arange(n * m, dtype=np.int32)
-    cand = np.asarray(problem.candidates).astype(np.int32)
-    return (np.arange(n, dtype=np.int32)[:, None] * m + cand).reshape(-1)
-
-
 def _slot_count(problem: PairsProblem, size: int) -> tuple[int, int]:
     """(slots per call, rung searches of the growth batch), static. Slots per call: `solve_pairs`'
     chunk (every pair where nothing grows), rounded up to a multiple of the device count; the
@@ -273,11 +265,11 @@ class SplitSearch:
             lambda *xs: np.concatenate([np.asarray(x) for x in xs])[:n], *runs)
 
     def __call__(self, problem: PairsProblem, solver, *, key, generations: int) -> PairsSolution:
-        from ._pairs import _growth_slots
+        from ._pairs import _growth_slots, _searched_ids
 
         if generations != self.generations:
             raise ValueError(f"compiled for {self.generations} generations, got {generations}")
-        ids = _ids(problem)
+        ids = _searched_ids(problem, np)
         p = ids.size
         zb = np.zeros(self.batch, np.int32)
         res = self._calls(problem, solver, key, False, zb, zb, 0, ids, ids)
