@@ -4,18 +4,27 @@
     python benchmarks/bench.py --quick    # tiny budgets, seconds; what the test runs
 
 Prints one table and writes it, with the machine it ran on, to ``benchmarks/results.md`` and
-``benchmarks/results.json`` (``--out DIR`` elsewhere). Every time is a median with its min-max
-over ``--repeats`` runs (default 5): compile times are measured after ``jax.clear_caches()``,
-run times on the compiled program (the first call, which also moves the inputs, not counted).
+``benchmarks/results.json`` (``--out DIR`` elsewhere).
+
+The rule, the same for every contestant (fdsjax on one device, fdsjax split over the host
+devices, scipy, evosax): each runs in its own fresh process (a subprocess per case and per
+peer; ``--in-process`` only for the test), compiles (fdsjax: ``--repeats`` times, each after
+``jax.clear_caches()``; evosax once; scipy's objective once, untimed), makes one untimed call
+(it moves the inputs), then ``--repeats`` timed calls (scipy: one DE call per pair), each to
+``jax.block_until_ready``. Every call's wall time (``time.perf_counter``) and CPU time
+(``time.process_time``: every thread of the process, XLA's own) are kept; a figure is a median
+with its min-max, and ``cores`` = median CPU-s / wall, the cores a contestant kept busy. The
+table gives every pair case's ratios against both peers and the floor, by wall time (its cores
+against the peer's) and per CPU second (evaluations per CPU-s against the peer's), so a split
+over 2 cores set against a peer on one is never hidden.
 
 Cases:
 
 - ``pairs_exp2``: ``solve_pairs`` on Experiment 2 (64 pairs, population 50, 500 generations);
 - ``pairs_exp1_re52``: Experiment 1's one pair, 52 copies in one call (Table 3's Re = 52);
 - ``pairs_exp2_sharded``: ``pairs_exp2`` split over the machine's cores as host devices (at most
-  4, as ``fdsjax run``; the collective-free split `plan()` runs, `fdsjax.split_search`), against
-  the one-device program in the same process (compile, run, wall and CPU seconds, the same
-  routes?);
+  4, as ``fdsjax run``; the collective-free split `plan()` runs, `fdsjax.split_search`), in its
+  own process under the same rule, and whether its routes are ``pairs_exp2``'s bit for bit;
 - ``pairs_growth`` (not in the default set): ``solve_pairs`` with domain growth on 16 UAVs and
   16 mission points at random places (`scatter_scenario`, 256 pairs, population 30, 150
   generations), where a few pairs are infeasible after stage 0: the growth in chunks (the
@@ -41,10 +50,14 @@ Every plan case runs the scenario's ``planner.pair_candidates`` (``"auto"``: all
 the table says which (``pairs: K of M per UAV`` or ``all pairs``).
 
 Peers, on the identical objective (fdsjax's jitted path cost of one pair) and budget (the
-same population and generations): scipy's ``differential_evolution`` (vectorised, one pair at
-a time as a scipy user would call it; timed on ``--scipy-pairs`` pairs and scaled to all) and
-evosax's ``DifferentialEvolution`` (the ``bench`` extra; vmapped over the pairs, clipped to the
-box after ``ask``). Ratios: fdsjax / peer time per generation and evaluations/s.
+same population and generations), each timed in its own process on the problem of the pair
+cases run (``scipy_exp2``, ``evosax_exp2``; ``..._exp1_re52``): scipy's
+``differential_evolution`` (vectorised, one pair at a time as a scipy user would call it;
+timed on ``--scipy-pairs`` pairs and scaled to all) and evosax's ``DifferentialEvolution`` (the
+``bench`` extra; vmapped over the pairs on the default device, as a user would call it,
+clipped to the box after ``ask``). Both evaluate the objective through XLA with its default
+CPU threads, as fdsjax does: whatever cores their programs use, the ``cores`` column shows.
+Ratios: fdsjax / peer time per generation, evaluations/s, evaluations per CPU second.
 
 Floor: XLA's cost analysis of one path-cost evaluation (flops) and the compulsory bytes of a
 generation's evaluation (its arguments and outputs) against this machine's measured ceilings
@@ -113,32 +126,51 @@ def machine() -> dict:
     }
 
 
-def _timed(fn, repeats: int) -> list[float]:
+def _timed(fn, repeats: int, cpu: list | None = None) -> list[float]:
+    """Wall seconds of ``repeats`` calls ``fn(r)``, each to ``jax.block_until_ready``, after
+    one untimed call ``fn(-1)`` (it moves the inputs). ``cpu``: a list that gets each call's
+    CPU seconds (`time.process_time`: every thread of the process, XLA's included)."""
     import jax
 
     jax.block_until_ready(fn(-1))  # moves the inputs; not counted
     out = []
     for r in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn(r))
         out.append(time.perf_counter() - t0)
+        if cpu is not None:
+            cpu.append(time.process_time() - c0)
     return out
 
 
+def _cores(walls, cpus) -> float:
+    """The cores a timed call kept busy on average: median of CPU-s / wall."""
+    return statistics.median([c / w for c, w in zip(cpus, walls) if w > 0])
+
+
 def ceilings(quick: bool) -> dict:
-    """This machine's f32 matmul flop rate and memory bandwidth (medians of 5)."""
+    """This machine's f32 matmul flop rate and memory bandwidth (medians of 5), with the cores
+    each kept busy (``matmul_cores``, ``update_cores``: CPU-s / wall). Measured in the bench's
+    main process (one host device, XLA's default CPU threads), where XLA spreads both programs
+    over its threads (per-thread CPU time, round 15: the matmul and the update each ran on 3-4
+    threads of the 2-core machine), so the ceilings are **both cores'**: the floor is the time
+    the whole machine needs, for the one-device and the split rows alike."""
     import jax
     import jax.numpy as jnp
 
     n = 512 if quick else 1536
     a = jnp.ones((n, n), jnp.float32)
     mm = jax.jit(lambda x: x @ x)
-    t = statistics.median(_timed(lambda r: mm(a), 5))
+    cm: list = []
+    tm = _timed(lambda r: mm(a), 5, cm)
     size = (1 << 22) if quick else (1 << 25)
     x = jnp.ones(size, jnp.float32)
     up = jax.jit(lambda v: v * 1.0001 + 1.0)
-    tb = statistics.median(_timed(lambda r: up(x), 5))
-    return {"flops_per_s": 2 * n**3 / t, "bytes_per_s": 2 * 4 * size / tb}
+    cb: list = []
+    tb = _timed(lambda r: up(x), 5, cb)
+    return {"flops_per_s": 2 * n**3 / statistics.median(tm),
+            "bytes_per_s": 2 * 4 * size / statistics.median(tb),
+            "matmul_cores": _cores(tm, cm), "update_cores": _cores(tb, cb)}
 
 
 # --------------------------------------------------------------------------- scenarios
@@ -348,7 +380,7 @@ def scipy_peer(problem, pop: int, gens: int, n_pairs: int) -> dict:
     # Compiled with the XLA options fdsjax's own stages use, so the ratio compares solvers.
     batch = jax.jit(jax.vmap(fn, in_axes=(0, None)), compiler_options=_options())
     d = problem.n_genes
-    times, nfev, nit, best = [], 0, 0, []
+    times, cpus, nfev, nit, best = [], [], 0, 0, []
     for p in range(n_pairs):
         args = (jax.tree_util.tree_map(lambda x, p=p: x[p], flat), shared)
 
@@ -361,17 +393,20 @@ def scipy_peer(problem, pop: int, gens: int, n_pairs: int) -> dict:
         rng = np.random.default_rng(p)
         objective(rng.random((d, pop)))  # compiles; not timed
         count[0] = 0
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = differential_evolution(objective, [(0.0, 1.0)] * d, maxiter=gens, tol=0, atol=0,
                                    polish=False, init=rng.random((pop, d)), vectorized=True,
                                    updating="deferred", seed=p, mutation=(0.5, 1.0),
                                    recombination=0.7)
         times.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
         nfev += count[0]
         nit += r.nit
         best.append(float(r.fun))
-    total = sum(times)
-    return {"pairs": n_pairs, "seconds": total, "evals": nfev, "evals_per_s": nfev / total,
+    total, total_cpu = sum(times), sum(cpus)
+    return {"pairs": n_pairs, "seconds": total, "cpu_s": total_cpu, "cores": total_cpu / total,
+            "run_s": _stats(times), "run_cpu_s": _stats(cpus), "evals": nfev,
+            "evals_per_s": nfev / total, "evals_per_cpu_s": nfev / total_cpu,
             "seconds_per_generation_all_pairs": total / nit * (problem.n_uavs * problem.n_targets),
             "best": best}
 
@@ -412,13 +447,15 @@ def evosax_peer(problem, pop: int, gens: int, repeats: int) -> dict | None:
     run = jax.jit(lambda key: jax.vmap(one)(jr.split(key, n_pairs), flat),
                   compiler_options=_options())
     t0 = time.perf_counter()
-    run.lower(jr.key(0)).compile()
+    run = run.lower(jr.key(0)).compile()
     compile_s = time.perf_counter() - t0
-    best = []
-    times = _timed(lambda r: best.append(run(jr.key(r + 1))) or best[-1], repeats)
+    best, cpus = [], []
+    times = _timed(lambda r: best.append(run(jr.key(r + 1))) or best[-1], repeats, cpus)
     evals = n_pairs * pop * (gens + 1)
-    med = statistics.median(times)
-    return {"compile_s": compile_s, "run_s": _stats(times), "evals_per_s": evals / med,
+    med, med_cpu = statistics.median(times), statistics.median(cpus)
+    return {"pairs": n_pairs, "compile_s": compile_s, "run_s": _stats(times),
+            "run_cpu_s": _stats(cpus), "cores": _cores(times, cpus), "evals": evals,
+            "evals_per_s": evals / med, "evals_per_cpu_s": evals / med_cpu,
             "seconds_per_generation": med / gens,
             "mean_best": float(jnp.mean(jnp.where(jnp.isfinite(best[-1]), best[-1], jnp.nan)))}
 
@@ -426,67 +463,124 @@ def evosax_peer(problem, pop: int, gens: int, repeats: int) -> dict | None:
 # --------------------------------------------------------------------------- cases
 
 
+def _fingerprint(sol) -> str:
+    """A digest of a pair solution's genes, feasibility, lengths, routes, histories and rungs:
+    equal digests, the same routes bit for bit (compared across the cases' processes)."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha1()
+    for f in ("genes", "feasible", "length", "trajectory", "history", "rung"):
+        v = getattr(sol, f, None)
+        if v is not None:
+            h.update(f.encode() + np.ascontiguousarray(np.asarray(v)).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _search_figures(problem, pop: int, gens: int, comp, comp_cpu, runs, cpus, sol, ceil,
+                    k_best: int) -> dict:
+    """The table's figures of one timed pair search (wall and CPU seconds per call)."""
+    import numpy as np
+
+    n_pairs = problem.n_uavs * problem.n_targets
+    evals = n_pairs * pop * (gens + 1)
+    med = statistics.median(runs)
+    floor = _floor_per_eval(problem, ceil, pop)
+    fit = np.asarray(sol.fitness)
+    return {
+        "pairs": n_pairs, "population": pop, "generations": gens, "evals": evals,
+        "compile_s": _stats(comp), "compile_cpu_s": _stats(comp_cpu),
+        "run_s": _stats(runs), "run_cpu_s": _stats(cpus), "cores": _cores(runs, cpus),
+        "evals_per_s": _stats([evals / t for t in runs]),
+        "evals_per_cpu_s": _stats([evals / c for c in cpus]),
+        "seconds_per_generation": med / gens,
+        "floor_s": evals * floor["seconds"], "eval_cost": floor,
+        "over_floor": med / (evals * floor["seconds"]) if floor["seconds"] > 0 else None,
+        "over_flops_floor": (med / (evals * floor["seconds_flops"])
+                             if floor["seconds_flops"] > 0 else None),
+        "mean_best": float(np.mean(fit[np.isfinite(fit)])) if np.isfinite(fit).any() else None,
+        "feasible_pairs": int(np.asarray(sol.feasible).sum()),
+        "best_first_pairs": [float(x) for x in fit.reshape(-1)[:k_best]],
+        "fingerprint": _fingerprint(sol),
+    }
+
+
 def _pairs_case(problem, pop: int, groups: int, gens: int, args, ceil) -> dict:
+    """`solve_pairs` on ``problem`` under the bench's rule (module docstring): ``repeats``
+    compiles after ``jax.clear_caches()``, one untimed call, ``repeats`` timed calls."""
     import jax
     import jax.random as jr
-    import numpy as np
 
     from fdsjax import ADEA, solve_pairs
 
     solver = ADEA(population=pop, groups=groups)
-    comp = []
+    comp, comp_cpu = [], []
     compiled = None
     for _ in range(args.repeats):
         jax.clear_caches()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         compiled = solve_pairs.lower(problem, solver, key=jr.key(0), generations=gens).compile()
         comp.append(time.perf_counter() - t0)
+        comp_cpu.append(time.process_time() - c0)
     sols = []
 
     def call(r):
         sols.append(compiled(problem, solver, key=jr.key(r + 1), generations=gens))
         return sols[-1].fitness
 
-    runs = _timed(call, args.repeats)
-    n_pairs = problem.n_uavs * problem.n_targets
-    evals = n_pairs * pop * (gens + 1)
-    med = statistics.median(runs)
-    floor = _floor_per_eval(problem, ceil, pop)
-    fit = np.asarray(sols[-1].fitness)
-    out = {
-        "pairs": n_pairs, "population": pop, "generations": gens, "evals": evals,
-        "compile_s": _stats(comp), "run_s": _stats(runs),
-        "evals_per_s": _stats([evals / t for t in runs]),
-        "seconds_per_generation": med / gens,
-        "floor_s": evals * floor["seconds"], "eval_cost": floor,
-        "over_floor": med / (evals * floor["seconds"]) if floor["seconds"] > 0 else None,
-        "over_flops_floor": (med / (evals * floor["seconds_flops"])
-                             if floor["seconds_flops"] > 0 else None),
-        "xla_memory_mib": _memory(compiled),
-        "mean_best": float(np.mean(fit[np.isfinite(fit)])) if np.isfinite(fit).any() else None,
-        "feasible_pairs": int(np.asarray(sols[-1].feasible).sum()),
-    }
-    if args.peers:
-        k = min(args.scipy_pairs, n_pairs)
-        sp = scipy_peer(problem, pop, gens, k)
-        sp["fdsjax_best_same_pairs"] = [float(x) for x in fit.reshape(-1)[:k]]
-        out["scipy"] = sp
-        out["evals_per_s_over_scipy"] = (evals / med) / sp["evals_per_s"]
-        ev = evosax_peer(problem, pop, gens, args.repeats)
-        if ev is not None:
-            out["evosax"] = ev
-            out["time_per_gen_over_evosax"] = (med / gens) / ev["seconds_per_generation"]
-            out["evals_per_s_over_evosax"] = (evals / med) / ev["evals_per_s"]
+    cpus: list = []
+    runs = _timed(call, args.repeats, cpus)
+    out = _search_figures(problem, pop, gens, comp, comp_cpu, runs, cpus, sols[0], ceil,
+                          args.scipy_pairs)
+    out["devices"] = 1
+    out["xla_memory_mib"] = _memory(compiled)
     return out
 
 
-def case_pairs_exp2(args, ceil) -> dict:
+#: The problems of the pair cases (`_problem`), which the peers are timed on.
+PEER_PROBLEM = {"pairs_exp2": "exp2", "pairs_exp2_sharded": "exp2",
+                "pairs_exp1_re52": "exp1_re52"}
+
+
+def _problem(name: str, quick: bool):
+    """(problem, population, groups, generations) of a pair case's problem: ``exp2``
+    (Experiment 2's 64 pairs) or ``exp1_re52`` (Experiment 1's pair, 52 copies)."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
     from fdsjax import PairsProblem
 
-    s = _scenario("experiment2", args.quick)
+    s = _scenario("experiment2" if name == "exp2" else "experiment1", quick)
     p = s.planner
-    return _pairs_case(PairsProblem.from_scenario(s), p.population, p.groups, p.generations,
-                       args, ceil)
+    prob = PairsProblem.from_scenario(s)
+    if name == "exp1_re52":
+        re = 4 if quick else 52
+        prob = eqx.tree_at(lambda q: (q.starts, q.vmax), prob,
+                           (jnp.tile(prob.starts, (re, 1)), jnp.tile(prob.vmax, re)))
+    return prob, p.population, p.groups, p.generations
+
+
+def case_pairs_exp2(args, ceil) -> dict:
+    return _pairs_case(*_problem("exp2", args.quick), args, ceil)
+
+
+def _peer_case(peer: str, problem_name: str):
+    def case(args, ceil):
+        problem, pop, _, gens = _problem(problem_name, args.quick)
+        if peer == "scipy":
+            n_pairs = problem.n_uavs * problem.n_targets
+            return scipy_peer(problem, pop, gens, min(args.scipy_pairs, n_pairs))
+        return (evosax_peer(problem, pop, gens, args.repeats)
+                or {"skipped": "evosax not installed (pip install -e .[bench])"})
+
+    return case
+
+
+#: The peers, each timed in its own process like every case: ``scipy_<problem>``,
+#: ``evosax_<problem>`` (`PEER_PROBLEM`); the bench runs those of the pair cases it ran.
+PEER_CASES = {f"{peer}_{prob}": _peer_case(peer, prob)
+              for prob in ("exp2", "exp1_re52") for peer in ("scipy", "evosax")}
 
 
 def _alternate(probs: dict, solver, gens: int, repeats: int):
@@ -524,72 +618,44 @@ def case_pairs_exp2_sharded(args, ceil) -> dict:
     """``pairs_exp2`` split over this machine's cores, each a host device (at most
     ``cli.CPU_DEVICES_MAX``, as ``fdsjax run``; the case's subprocess gets
     ``--xla_force_host_platform_device_count``, see `HOST_DEVICE_CASES`): the collective-free
-    split `plan()` runs (`fdsjax.split_search`) against the one-device `solve_pairs` in the
-    same process, compile and run times alternated (wall and CPU seconds), and whether the
-    routes are bit-identical."""
+    split `plan()` runs (`fdsjax.split_search`), under the same rule as every case (its compile
+    time includes its first call, which runs the small program that assembles the solution).
+    The parent compares its routes with ``pairs_exp2``'s (`_fingerprint`)."""
     import jax
     import jax.random as jr
-    import numpy as np
 
-    from fdsjax import ADEA, PairsProblem, solve_pairs
+    from fdsjax import ADEA
     from fdsjax._shard import device_mesh, split_search
 
-    s = _scenario("experiment2", args.quick)
-    p = s.planner
-    problem = PairsProblem.from_scenario(s)
+    problem, pop, groups, gens = _problem("exp2", args.quick)
     k = jax.device_count()
     if k < 2:
         return {"error": "one device: run it through bench.py's own subprocess (not "
                          "--in-process), which sets --xla_force_host_platform_device_count"}
-    solver = ADEA(population=p.population, groups=p.groups)
-    gens = p.generations
+    solver = ADEA(population=pop, groups=groups)
     mesh = device_mesh(jax.devices()[:k])
     aot = lambda fn, *a: fn.lower(*a).compile()
-    comp = {"single": [], "sharded": []}
-    cpu = {"single": [], "sharded": []}
+    comp, comp_cpu = [], []
     for _ in range(args.repeats):
-        for n, times in comp.items():
-            jax.clear_caches()
-            t0, c0 = time.perf_counter(), time.process_time()
-            if n == "single":
-                one = solve_pairs.lower(problem, solver, key=jr.key(0), generations=gens).compile()
-            else:
-                sp = split_search(problem, solver, key=jr.key(0), generations=gens, mesh=mesh,
-                                  compile=aot)
-                sp(problem, solver, key=jr.key(0), generations=gens)  # its small finish program
-            times.append(time.perf_counter() - t0)
-            cpu[n].append(time.process_time() - c0)
-    fns = {"single": one, "sharded": sp}
-    call = lambda n, r: fns[n](problem, solver, key=jr.key(r), generations=gens)
-    first = {n: jax.block_until_ready(call(n, 1)) for n in fns}
-    runs = {n: [] for n in fns}
-    run_cpu = {n: [] for n in fns}
-    for r in range(args.repeats):
-        for n in fns:
-            t0, c0 = time.perf_counter(), time.process_time()
-            jax.block_until_ready(call(n, r + 2).fitness)
-            runs[n].append(time.perf_counter() - t0)
-            run_cpu[n].append(time.process_time() - c0)
-    equal = all(np.array_equal(np.asarray(getattr(first["single"], f)),
-                               np.asarray(getattr(first["sharded"], f)))
-                for f in ("genes", "feasible", "length", "trajectory", "history", "rung"))
-    n_pairs = problem.n_uavs * problem.n_targets
-    evals = n_pairs * p.population * (gens + 1)
-    fit = np.asarray(first["sharded"].fitness)
-    return {
-        "pairs": n_pairs, "population": p.population, "generations": gens, "evals": evals,
-        "devices": k, "compile_s": _stats(comp["sharded"]),
-        "compile_single_s": _stats(comp["single"]), "run_s": _stats(runs["sharded"]),
-        "run_single_s": _stats(runs["single"]),
-        "compile_cpu_s": _stats(cpu["sharded"]), "compile_single_cpu_s": _stats(cpu["single"]),
-        "run_cpu_s": _stats(run_cpu["sharded"]), "run_single_cpu_s": _stats(run_cpu["single"]),
-        "evals_per_s": _stats([evals / t for t in runs["sharded"]]),
-        "speedup_over_single": statistics.median(
-            [a / b for a, b in zip(runs["single"], runs["sharded"])]),
-        "equal_to_single": equal,
-        "mean_best": float(np.mean(fit[np.isfinite(fit)])) if np.isfinite(fit).any() else None,
-        "feasible_pairs": int(np.asarray(first["sharded"].feasible).sum()),
-    }
+        jax.clear_caches()
+        t0, c0 = time.perf_counter(), time.process_time()
+        sp = split_search(problem, solver, key=jr.key(0), generations=gens, mesh=mesh,
+                          compile=aot)
+        jax.block_until_ready(sp(problem, solver, key=jr.key(0), generations=gens).fitness)
+        comp.append(time.perf_counter() - t0)
+        comp_cpu.append(time.process_time() - c0)
+    sols = []
+
+    def call(r):
+        sols.append(sp(problem, solver, key=jr.key(r + 1), generations=gens))
+        return sols[-1].fitness
+
+    cpus: list = []
+    runs = _timed(call, args.repeats, cpus)
+    out = _search_figures(problem, pop, gens, comp, comp_cpu, runs, cpus, sols[0], ceil,
+                          args.scipy_pairs)
+    out["devices"] = k
+    return out
 
 
 def _chunks_case(s, args, **kw) -> dict:
@@ -644,18 +710,7 @@ def case_pairs_chunks_row32(args, ceil) -> dict:
 
 
 def case_pairs_exp1_re52(args, ceil) -> dict:
-    import equinox as eqx
-    import jax.numpy as jnp
-
-    from fdsjax import PairsProblem
-
-    s = _scenario("experiment1", args.quick)
-    p = s.planner
-    prob = PairsProblem.from_scenario(s)
-    re = 4 if args.quick else 52
-    prob = eqx.tree_at(lambda q: (q.starts, q.vmax), prob,
-                       (jnp.tile(prob.starts, (re, 1)), jnp.tile(prob.vmax, re)))
-    return _pairs_case(prob, p.population, p.groups, p.generations, args, ceil)
+    return _pairs_case(*_problem("exp1_re52", args.quick), args, ceil)
 
 
 def _plan_case(s, args, *, straight: bool) -> dict:
@@ -759,37 +814,60 @@ def _fmt(st, unit="s", scale=1.0) -> str:
     return f"{st['median'] * scale:.3g} ({st['min'] * scale:.3g}-{st['max'] * scale:.3g}) {unit}"
 
 
+def _x(r: dict, key: str) -> str:
+    return f"{r[key]:.3g}x" if r.get(key) else "-"
+
+
 def table(results: dict) -> str:
-    head = ("| case | compile | run | evals/s | peak RSS / XLA | vs scipy (evals/s) | "
-            "vs evosax (time/gen) | over floor | result |")
-    rows = [head, "|" + "---|" * 9]
-    for name, r in results["cases"].items():
+    """One row per case, then one per peer. ``run`` is wall seconds per call, ``CPU-s`` the
+    process's CPU seconds per call and, in brackets, the cores they kept busy (CPU-s / wall).
+    Every pair case gets its ratios against both peers and the floor: by wall (evaluations/s
+    against scipy's, time per generation against evosax's: its cores against the peer's) and
+    by CPU time (evaluations per CPU second against scipy's, CPU-s per generation against
+    evosax's: the work each did, whatever its cores)."""
+    head = ("| case | compile | run | CPU-s (cores) | evals/s | evals/CPU-s | peak RSS / XLA | "
+            "vs scipy: evals/s; per CPU-s (higher: faster) | vs evosax: time/gen; CPU-s/gen (lower: "
+            "faster) | over floor "
+            "| result |")
+    rows = [head, "|" + "---|" * 11]
+    for name, r in list(results["cases"].items()) + list((results.get("peers") or {}).items()):
         if "error" in r:
-            rows.append(f"| {name} | error: {r['error']} |" + " |" * 7)
+            rows.append(f"| {name} | error: {r['error']} |" + " |" * 9)
             continue
         mem = f"{r.get('peak_rss_mib', 0):.0f} MiB"
         if r.get("xla_memory_mib") is not None:
             mem += f" / {r['xla_memory_mib']:.0f} MiB"
-        if name.startswith("pairs"):
+        cpu = (f"{_fmt(r['run_cpu_s'])} ({r['cores']:.2g})" if "run_cpu_s" in r else "-")
+        if name in PEER_CASES:
+            comp = _fmt(r["compile_s"]) if isinstance(r.get("compile_s"), dict) else (
+                f"{r['compile_s']:.3g} s" if "compile_s" in r else "-")
+            if name.startswith("scipy"):
+                res = (f"{r['pairs']} pair(s), one DE call each (run: per pair), scaled to all "
+                       f"pairs: {r['seconds_per_generation_all_pairs'] * 1e3:.3g} ms/generation")
+            else:
+                res = (f"vmapped over {r['pairs']} pairs: {r['seconds_per_generation'] * 1e3:.3g} "
+                       f"ms/generation, mean best {r['mean_best']:.4g}")
+            rows.append(f"| {name} (peer) | {comp} | {_fmt(r['run_s'])} | {cpu} | "
+                        f"{r['evals_per_s'] / 1e6:.3g} M | {r['evals_per_cpu_s'] / 1e6:.3g} M | "
+                        f"{mem} | - | - | - | {res} |")
+        elif name.startswith("pairs"):
             res = f"{r['feasible_pairs']}/{r['pairs']} feasible, mean best {r['mean_best']:.4g}"
-            if "speedup_over_single" in r:
-                res += (f"; split over {r['devices']} host devices: "
-                        f"{r['speedup_over_single']:.3g}x the one-device run "
-                        f"({_fmt(r['run_single_s'])}, compile {_fmt(r['compile_single_s'])})"
-                        + (f", CPU-s run {r['run_cpu_s']['median']:.3g} vs "
-                           f"{r['run_single_cpu_s']['median']:.3g}"
-                           if "run_cpu_s" in r else "")
-                        + f", {'same routes' if r['equal_to_single'] else 'RESULTS DIFFER'}")
+            if r.get("devices", 1) > 1:
+                res += f"; split over {r['devices']} host devices"
+            if "same_routes_as_pairs_exp2" in r:
+                res += ("; the same routes as pairs_exp2" if r["same_routes_as_pairs_exp2"]
+                        else "; ROUTES DIFFER from pairs_exp2")
             if "run_over_one_chunk" in r:
                 res += (f"; {r['grown']} pairs grown; {r['chunks']} chunks of "
                         f"{r['chunk_slots']}: {r['run_over_one_chunk']:.3g}x the one-chunk run "
                         f"({_fmt(r['run_one_chunk_s'])}, compile {_fmt(r['compile_one_chunk_s'])}),"
                         f" {'bit-identical' if r['equal_to_one_chunk'] else 'RESULTS DIFFER'}")
-            sc = f"{r['evals_per_s_over_scipy']:.3g}x" if "scipy" in r else "-"
-            ev = f"{r['time_per_gen_over_evosax']:.3g}x" if "evosax" in r else "-"
-            of = f"{r['over_floor']:.3g}x" if r.get("over_floor") else "-"
-            rows.append(f"| {name} | {_fmt(r['compile_s'])} | {_fmt(r['run_s'])} | "
-                        f"{_fmt(r['evals_per_s'], 'M', 1e-6)} | {mem} | {sc} | {ev} | {of} | {res} |")
+            sc = f"{_x(r, 'evals_per_s_over_scipy')}; {_x(r, 'evals_per_cpu_s_over_scipy')}"
+            ev = f"{_x(r, 'time_per_gen_over_evosax')}; {_x(r, 'cpu_per_gen_over_evosax')}"
+            epc = _fmt(r["evals_per_cpu_s"], "M", 1e-6) if "evals_per_cpu_s" in r else "-"
+            rows.append(f"| {name} | {_fmt(r['compile_s'])} | {_fmt(r['run_s'])} | {cpu} | "
+                        f"{_fmt(r['evals_per_s'], 'M', 1e-6)} | {epc} | {mem} | {sc} | {ev} | "
+                        f"{_x(r, 'over_floor')} | {res} |")
         else:
             res = (f"{'feasible' if r['feasible'] else 'INFEASIBLE'}, total {r['total']:.6g}"
                    f" ({r['chosen']})")
@@ -805,8 +883,36 @@ def table(results: dict) -> str:
             if r.get("devices", 1) > 1:
                 res += f"; pair search split over {r['devices']} CPU devices"
             rows.append(f"| {name} | {_fmt(r['compile_s'])} | {_fmt(r['run_s'])}; warm wall "
-                        f"{_fmt(r['warm_wall_s'])} | - | {mem} | - | - | - | {res} |")
+                        f"{_fmt(r['warm_wall_s'])} | - | - | - | {mem} | - | - | - | {res} |")
     return "\n".join(rows)
+
+
+def compare(results: dict) -> None:
+    """Add to each pair case its ratios against the peers timed on its problem (`PEER_PROBLEM`)
+    and, for a case on ``pairs_exp2``'s problem, whether its routes are ``pairs_exp2``'s bit for
+    bit: evaluations per second (wall) and per CPU second (every thread of each contestant's
+    process), and time per generation. Wall ratios set a case's cores against the peer's
+    (each row's ``cores``); the per-CPU-second ratios compare the work each did."""
+    peers = results.get("peers") or {}
+    cases = results["cases"]
+    one = cases.get("pairs_exp2", {})
+    for name, r in cases.items():
+        prob = PEER_PROBLEM.get(name)
+        if prob is None or "error" in r:
+            continue
+        med, cpu = r["run_s"]["median"], r["run_cpu_s"]["median"]
+        eps, epc = r["evals"] / med, r["evals"] / cpu
+        sp, ev = peers.get(f"scipy_{prob}"), peers.get(f"evosax_{prob}")
+        if sp and "error" not in sp:
+            r["evals_per_s_over_scipy"] = eps / sp["evals_per_s"]
+            r["evals_per_cpu_s_over_scipy"] = epc / sp["evals_per_cpu_s"]
+        if ev and "error" not in ev:
+            r["time_per_gen_over_evosax"] = (med / r["generations"]) / ev["seconds_per_generation"]
+            r["evals_per_s_over_evosax"] = eps / ev["evals_per_s"]
+            r["evals_per_cpu_s_over_evosax"] = epc / ev["evals_per_cpu_s"]
+            r["cpu_per_gen_over_evosax"] = ev["evals_per_cpu_s"] / epc  # CPU-s per generation
+        if name != "pairs_exp2" and prob == "exp2" and "fingerprint" in one:
+            r["same_routes_as_pairs_exp2"] = r["fingerprint"] == one["fingerprint"]
 
 
 #: The columns of `stage_table`, in pipeline order (`plan(timing=)`'s stages).
@@ -836,7 +942,7 @@ def stage_table(results: dict) -> str:
 
 def _run_case(name: str, args, ceil) -> dict:
     if args.in_process:
-        out = CASES[name](args, ceil)
+        out = {**CASES, **PEER_CASES}[name](args, ceil)
         out["peak_rss_mib"] = _rss_mib()
         out["rss_note"] = "in-process: the high-water mark so far"
         return out
@@ -883,7 +989,7 @@ def main(argv=None) -> dict:
     if args.repeats is None:
         args.repeats = 2 if args.quick else 5
     if args.case:  # child process: one case, JSON on stdout
-        out = CASES[args.case](args, json.loads(args.ceil))
+        out = {**CASES, **PEER_CASES}[args.case](args, json.loads(args.ceil))
         out["peak_rss_mib"] = _rss_mib()
         print(json.dumps(out))
         return out
@@ -896,13 +1002,25 @@ def main(argv=None) -> dict:
     for name in names:
         print(f"[bench] {name} ...", file=sys.stderr, flush=True)
         results["cases"][name] = _run_case(name, args, ceil)
+    if args.peers:  # each peer in its own process too, once per problem of the pair cases run
+        results["peers"] = {}
+        for prob in dict.fromkeys(PEER_PROBLEM[n] for n in names if n in PEER_PROBLEM):
+            for peer in ("scipy", "evosax"):
+                name = f"{peer}_{prob}"
+                print(f"[bench] {name} ...", file=sys.stderr, flush=True)
+                r = _run_case(name, args, ceil)
+                if "skipped" not in r:
+                    results["peers"][name] = r
+    compare(results)
     results["wall_s"] = time.perf_counter() - t_all
     tab = table(results)
     m = results["machine"]
     header = (f"fdsjax bench ({'quick' if args.quick else 'full'}, {args.repeats} runs per "
               f"figure, median (min-max)) on {m['cpu']}, {m['cores']} cores, {m['backend']} "
               f"({m['device']}), jax {m['jax']}, load average {m['load_average']}; ceilings "
-              f"{ceil['flops_per_s'] / 1e9:.3g} GFLOP/s, {ceil['bytes_per_s'] / 1e9:.3g} GB/s; "
+              f"{ceil['flops_per_s'] / 1e9:.3g} GFLOP/s ({ceil.get('matmul_cores', 0):.2g} "
+              f"cores), {ceil['bytes_per_s'] / 1e9:.3g} GB/s ({ceil.get('update_cores', 0):.2g} "
+              f"cores); "
               f"wall {results['wall_s']:.0f} s")
     stab = stage_table(results)
     if stab:
