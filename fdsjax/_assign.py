@@ -76,7 +76,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from ._coding import codes_from_permutation, correct_permutation
 from ._de import Problem, solve
 from ._de.base import AbstractSolver, Info, State, evaluate, random_words, stable_ranks
-from ._xla import host_put
+from ._xla import clip, host_put, where
 
 __all__ = [
     "EXACT_MAX_N",
@@ -465,7 +465,7 @@ def schedule(problem: AssignProblem, perm: Int[Array, " N"]) -> Schedule:
 
         def relax(_, a):
             want = a[ua] + p.order_margin
-            push = jnp.where(want <= latest[ub], want, -jnp.inf)
+            push = where(want <= latest[ub], want, -jnp.inf)
             return jnp.maximum(earliest, jnp.full_like(a, -jnp.inf).at[ub].max(push))
 
         arrival = jax.lax.fori_loop(0, min(n_order, n - 1), relax, arrival)
@@ -483,8 +483,8 @@ def _timing(d, t_fast, earliest, arrival, vmin, vmax, wmin, wmax):
     wait = jnp.minimum(wmin + jnp.minimum(delay, wmax - wmin), wmax)  # rounding
     t = t_fast + (delay - (wait - wmin))
     # Rounding may put d / t a hair outside the range; the range is the constraint.
-    speed = jnp.where(positive, jnp.clip(d / jnp.where(positive, t, 1), vmin, vmax), vmax)
-    flight_time = jnp.where(positive, d / speed, 0)
+    speed = where(positive, clip(d / where(positive, t, 1), vmin, vmax), vmax)
+    flight_time = where(positive, d / speed, 0)
     return speed, wait, flight_time
 
 
@@ -495,10 +495,10 @@ def _route_points(arc, pts, s):
     """One polyline: ``arc`` [S] cumulative arc length, ``pts`` [S, 3]; the points at arc
     lengths ``s`` [Q] by linear interpolation, [Q, 3]."""
     n_s = arc.shape[0]
-    k = jnp.clip(jnp.searchsorted(arc, s, side="right") - 1, 0, n_s - 2)
+    k = clip(jnp.searchsorted(arc, s, side="right") - 1, 0, n_s - 2)
     x0, x1 = arc[k], arc[k + 1]
     gap = x1 - x0
-    f = jnp.where(gap > 0, jnp.clip((s - x0) / jnp.where(gap > 0, gap, 1), 0, 1), 0)
+    f = where(gap > 0, clip((s - x0) / where(gap > 0, gap, 1), 0, 1), 0)
     return pts[k] + f[:, None] * (pts[k + 1] - pts[k])
 
 
@@ -540,15 +540,15 @@ def _uav_points(problem: AssignProblem, perm, sched: Schedule, idx, t):
     j = perm[idx]
     arc = p.arclen[idx, j]  # [k, S]
     ft = sched.flight_time[idx][:, None]
-    frac = (t - sched.wait[idx][:, None]) / jnp.where(ft > 0, ft, 1)
-    frac = jnp.clip(jnp.where(ft > 0, frac, 1), 0, 1)
+    frac = (t - sched.wait[idx][:, None]) / where(ft > 0, ft, 1)
+    frac = clip(where(ft > 0, frac, 1), 0, 1)
     s = frac * arc[:, -1:]
-    k = jnp.clip(jax.vmap(lambda a, x: jnp.searchsorted(a, x, side="right"))(arc, s) - 1,
+    k = clip(jax.vmap(lambda a, x: jnp.searchsorted(a, x, side="right"))(arc, s) - 1,
                  0, n_s - 2)
     x0 = jnp.take_along_axis(arc, k, axis=1)
     x1 = jnp.take_along_axis(arc, k + 1, axis=1)
     gap = x1 - x0
-    f = jnp.where(gap > 0, jnp.clip((s - x0) / jnp.where(gap > 0, gap, 1), 0, 1), 0)
+    f = where(gap > 0, clip((s - x0) / where(gap > 0, gap, 1), 0, 1), 0)
     at = ((idx * m + j) * n_s)[:, None] + k  # [k, Q] rows of the flat samples
     flat = p.traj.reshape(-1, 3)
     p0, p1 = flat[at], flat[at + 1]
@@ -560,8 +560,8 @@ def _points_on(arc, pts, wait, flight_time, t):
     ([k, S] cumulative arc length), ``pts`` ([k, S, 3]), leaving at ``wait`` ([k]) for a flight of
     ``flight_time`` ([k]) at constant speed."""
     ft = flight_time[:, None]
-    frac = (t - wait[:, None]) / jnp.where(ft > 0, ft, 1)
-    frac = jnp.clip(jnp.where(ft > 0, frac, 1), 0, 1)
+    frac = (t - wait[:, None]) / where(ft > 0, ft, 1)
+    frac = clip(where(ft > 0, frac, 1), 0, 1)
     return jax.vmap(_route_points)(arc, pts, frac * arc[:, -1:])
 
 
@@ -579,14 +579,14 @@ def _deviation(arc, pts, wait, flight_time, times, lat):
     k, nt = lat.shape[0], times.shape[0]
     end = arc[:, -1:]
     ft = flight_time[:, None]
-    tb = wait[:, None] + jnp.where((ft > 0) & (end > 0), arc / jnp.where(end > 0, end, 1) * ft, 0)
+    tb = wait[:, None] + where((ft > 0) & (end > 0), arc / where(end > 0, end, 1) * ft, 0)
     # The interval of each sample, by arithmetic on the evenly spaced lattice (a sample an
     # ulp off its interval lies at a lattice instant, where the chord meets the route).
     step = (times[-1] - times[0]) / (nt - 1)
-    at = jnp.floor((tb - times[0]) / jnp.where(step > 0, step, 1)).astype(jnp.int32) + 1
-    j = jnp.clip(at, 1, nt - 1)  # [k, S]
+    at = jnp.floor((tb - times[0]) / where(step > 0, step, 1)).astype(jnp.int32) + 1
+    j = clip(at, 1, nt - 1)  # [k, S]
     t0, t1 = times[j - 1], times[j]
-    f = jnp.clip((tb - t0) / jnp.where(t1 > t0, t1 - t0, 1), 0, 1)[..., None]
+    f = clip((tb - t0) / where(t1 > t0, t1 - t0, 1), 0, 1)[..., None]
     a0 = jnp.take_along_axis(lat, (j - 1)[..., None], axis=1)
     a1 = jnp.take_along_axis(lat, j[..., None], axis=1)
     e = jnp.sqrt(jnp.sum((pts - (a0 + f * (a1 - a0))) ** 2, axis=-1))  # [k, S]
@@ -642,7 +642,7 @@ def _cpa(times, pos, ia, ib, r_lo, r_hi, lo, hi, with_time: bool):
 
     def rel(t, x):
         r = x[:3, ia] - x[:3, ib]  # [3, *P]
-        return jnp.where(t < lo, r_lo, jnp.where(t > hi, r_hi, r))
+        return where(t < lo, r_lo, where(t > hi, r_hi, r))
 
     def step(carry, x):
         best, when, r0, t0 = carry
@@ -650,17 +650,17 @@ def _cpa(times, pos, ia, ib, r_lo, r_hi, lo, hi, with_time: bool):
         r1 = rel(t1, x1)
         dr = r1 - r0
         dd = jnp.sum(dr * dr, axis=0)
-        s = jnp.clip(-jnp.sum(r0 * dr, axis=0) / jnp.where(dd > 0, dd, 1), 0, 1)
+        s = clip(-jnp.sum(r0 * dr, axis=0) / where(dd > 0, dd, 1), 0, 1)
         gap = r0 + s * dr
         sq = jnp.sum(gap * gap, axis=0)
         if bounded:
-            cut = jnp.where((t1 <= lo) | (t0 >= hi), 0.0, jnp.where((t0 < lo) | (t1 > hi), 2.0, 1.0))
+            cut = where((t1 <= lo) | (t0 >= hi), 0.0, where((t0 < lo) | (t1 > hi), 2.0, 1.0))
             sq = jnp.maximum(jnp.sqrt(sq) - cut * (x1[3, ia] + x1[3, ib]), 0) ** 2
         better = sq < best
-        best = jnp.where(better, sq, best)
+        best = where(better, sq, best)
         if with_time:
-            a0, a1 = jnp.clip(t0, lo, hi), jnp.clip(t1, lo, hi)
-            when = jnp.where(better, a0 + s * (a1 - a0), when)
+            a0, a1 = clip(t0, lo, hi), clip(t1, lo, hi)
+            when = where(better, a0 + s * (a1 - a0), when)
         return (best, when, r1, t1), None
 
     r0 = rel(times[0], pos[0])
@@ -743,10 +743,10 @@ def _separation(problem: AssignProblem, perm, sched: Schedule, with_time: bool =
     iu, ju = (jnp.asarray(x) for x in np.triu_indices(n, 1))
     times, pos, r_lo, r_hi, lo, hi = _cpa_inputs(problem, perm, sched)
     sq, when = _cpa(times, pos, iu, ju, r_lo, r_hi, lo, hi, with_time)
-    d = jnp.where(lo > hi, jnp.inf, jnp.sqrt(sq))
+    d = where(lo > hi, jnp.inf, jnp.sqrt(sq))
     if problem.routes is not None:  # a UAV on a placeholder (no route) takes no part
         on = _on_route(problem, perm)
-        d = jnp.where(on[iu] & on[ju], d, jnp.inf)
+        d = where(on[iu] & on[ju], d, jnp.inf)
     dist = jnp.full((n, n), jnp.inf, dtype).at[iu, ju].set(d).at[ju, iu].set(d)
     time = jnp.zeros((n, n), dtype)
     if with_time:
@@ -806,10 +806,10 @@ def _batch_n_sep(p: AssignProblem, perms, sched: Schedule) -> Array:
     times, pos, r_lo, r_hi, lo, hi = jax.vmap(lambda q, s: _cpa_inputs(p, q, s))(perms, sched)
     last = lambda x: jnp.moveaxis(x, 0, -1)  # noqa: E731 (the batch axis last)
     sq, _ = _cpa(times.T, last(pos), iu, ju, last(r_lo), last(r_hi), lo.T, hi.T, False)
-    d = jnp.where(lo.T > hi.T, jnp.inf, jnp.sqrt(sq))  # [P, B]
+    d = where(lo.T > hi.T, jnp.inf, jnp.sqrt(sq))  # [P, B]
     if p.routes is not None:
         on = jax.vmap(lambda q: _on_route(p, q))(perms).T  # [N, B]
-        d = jnp.where(on[iu] & on[ju], d, jnp.inf)
+        d = where(on[iu] & on[ju], d, jnp.inf)
     return jnp.sum(d < p.min_sep, axis=0, dtype=jnp.int32)
 
 
@@ -831,16 +831,16 @@ def _row_distances(problem: AssignProblem, perm, sq, lo, hi, uav):
     itself, where the two are never both airborne, and (with ``routes``) where either flies
     a placeholder, as in :func:`_separation`."""
     ib = jnp.arange(problem.n)[None, :]
-    d = jnp.where((lo > hi) | (ib == uav[:, None]), jnp.inf, jnp.sqrt(sq))
+    d = where((lo > hi) | (ib == uav[:, None]), jnp.inf, jnp.sqrt(sq))
     if problem.routes is not None:  # as in _separation: placeholders take no part
         on = _on_route(problem, perm)
-        d = jnp.where(on[uav][:, None] & on[ib], d, jnp.inf)
+        d = where(on[uav][:, None] & on[ib], d, jnp.inf)
     return d
 
 
 def _given_timing(problem: AssignProblem, perm, speed, wait) -> Schedule:
     d = problem.length[jnp.arange(problem.n), perm]
-    ft = jnp.where(d > 0, d / jnp.where(d > 0, speed, 1), 0)
+    ft = where(d > 0, d / where(d > 0, speed, 1), 0)
     return Schedule(speed=speed, wait=wait, flight_time=ft, arrival=wait + ft)
 
 
@@ -1101,7 +1101,7 @@ def _motion_table(problem: AssignProblem, route, wait, ft, arr, chunk: int = 409
     k0 = (np.arange(nw) * (nt - 1)) // nw
     k1 = (np.arange(1, nw + 1) * (nt - 1)) // nw
     t0, t1 = times[k0], times[k1]
-    speed = jnp.where(ft > 0, arc[..., -1] / jnp.where(ft > 0, ft, 1), 0)  # [N, R]
+    speed = where(ft > 0, arc[..., -1] / where(ft > 0, ft, 1), 0)  # [N, R]
     radius = jnp.swapaxes(speed[..., None] * ((t1 - t0) * 0.5005), 1, 2)  # [N, W, R]
     if p.sep_bound:  # the bound is at most 4 deviations below the motions' own distance
         radius = radius + 4.004 * jnp.max(pos[..., 3], axis=-1)[:, None, :]
@@ -1136,7 +1136,7 @@ def _motion_table(problem: AssignProblem, route, wait, ft, arr, chunk: int = 409
 
     def quads(ids):
         valid = ids < size
-        q = jnp.where(valid, ids, 0)
+        q = where(valid, ids, 0)
         pr, ab = q // k2, q % k2
         a, b = ab // k, ab % k
         i, j = iu[pr], ju[pr]
@@ -1151,8 +1151,8 @@ def _motion_table(problem: AssignProblem, route, wait, ft, arr, chunk: int = 409
         r_lo = (ends[:c, 0] - ends[c:, 0]).T
         r_hi = (ends[:c, 1] - ends[c:, 1]).T
         sq, _ = _cpa(times, flat_pos, i * k + a, j * k + b, r_lo, r_hi, lo, hi, False)
-        d = jnp.where(lo > hi, jnp.inf, jnp.sqrt(sq))
-        return jnp.where(valid, ids, size), d < p.min_sep
+        d = where(lo > hi, jnp.inf, jnp.sqrt(sq))
+        return where(valid, ids, size), d < p.min_sep
 
     def body(c):
         step, viol = c
@@ -1224,7 +1224,7 @@ def _timed_table(problem: AssignProblem, chunk: int = 4096) -> _TimedTable:
     # Delayed by (o, u): UAV i flies to b_o, pushed to E(u, a_o) + margin when that is <= L.
     want = (earliest[a] + p.order_margin)[:, :, None]  # [O, N (u), 1]
     e_b, l_b = earliest[b][:, None], latest[b][:, None]  # [O, 1, N (i)]
-    arr_d = jnp.maximum(e_b, jnp.where(want <= l_b, want, -jnp.inf))  # [O, N (u), N (i)]
+    arr_d = jnp.maximum(e_b, where(want <= l_b, want, -jnp.inf))  # [O, N (u), N (i)]
     full = lambda x: jnp.broadcast_to(x[b][:, None], (o, n, n)).reshape(o * n, n)  # noqa: E731
     _, wait, ft = _timing(jnp.concatenate([d, full(d)]), jnp.concatenate([t_fast, full(t_fast)]),
                           jnp.concatenate([earliest, full(earliest)]),
@@ -1436,15 +1436,15 @@ def _replace_duplicates(state: State, new, new_f) -> State:
     rank = stable_ranks((~dup).astype(jnp.int32))
     idx = jnp.argmax(rank[None, :] == jnp.arange(most)[:, None], axis=1)
     take = dup[idx]
-    pop = pop.at[idx].set(jnp.where(take[:, None], new, pop[idx]))
-    fit = fit.at[idx].set(jnp.where(take, new_f, fit[idx]))
+    pop = pop.at[idx].set(where(take[:, None], new, pop[idx]))
+    fit = fit.at[idx].set(where(take, new_f, fit[idx]))
     i = jnp.argmin(fit)
     better = fit[i] < state.best_f
     return State(
         population=pop,
         fitness=fit,
-        best_x=jnp.where(better, pop[i], state.best_x),
-        best_f=jnp.where(better, fit[i], state.best_f),
+        best_x=where(better, pop[i], state.best_x),
+        best_f=where(better, fit[i], state.best_f),
         generation=state.generation,
     )
 
@@ -1472,7 +1472,7 @@ class _RuleTwo(AbstractSolver):
             return super().evaluate(problem, x)
         f = _batch_totals(problem.args, jax.vmap(lambda c: decode(c, self.n))(x))
         f = f.astype(x.dtype)  # as `evaluate`: non-finite values count as +inf
-        return jnp.where(jnp.isfinite(f), f, jnp.inf), None
+        return where(jnp.isfinite(f), f, jnp.inf), None
 
     @property
     def fusable(self) -> bool:
@@ -1558,7 +1558,7 @@ class _RuleTwoTable(_RuleTwo):
                             self.strict)
         f, found = (out, None) if self.strict else out
         f = f.astype(x.dtype)  # as `evaluate`: non-finite values count as +inf
-        return jnp.where(jnp.isfinite(f), f, jnp.inf), found
+        return where(jnp.isfinite(f), f, jnp.inf), found
 
     def _inner(self, state: State) -> State:
         return state if self.strict else eqx.tree_at(lambda s: s.extra, state, state.extra[0],
@@ -1658,7 +1658,7 @@ def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int, cu
 
     def cond(c):
         i, f = c[0], c[1]
-        nxt = lb_sorted[jnp.clip(i * chunk, 0, n_chunks * chunk - 1)]
+        nxt = lb_sorted[clip(i * chunk, 0, n_chunks * chunk - 1)]
         go = (i < min(n_chunks, max_chunks)) & (nxt <= f)
         return go if current is None else go | (i < 0)
 
@@ -1669,26 +1669,26 @@ def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int, cu
         ok = jax.lax.dynamic_slice(real, (at,), (chunk,))
         if current is not None:
             first = i < 0
-            ids = jnp.where(first, -1, ids)
+            ids = where(first, -1, ids)
             ok = ok | first
         got = score(ids)
         if flagged:
             got, found = got
-        tot = jnp.where(ok, got, jnp.inf)
+        tot = where(ok, got, jnp.inf)
         m = jnp.min(tot)
-        j = jnp.min(jnp.where(tot == m, ids, k))
+        j = jnp.min(where(tot == m, ids, k))
         take = (m < f) | ((m == f) & (j < b))
-        f2, b2 = jnp.where(take, m, f), jnp.where(take, j, b)
+        f2, b2 = where(take, m, f), where(take, j, b)
         if current is None:
             new = (i + 1, f2, b2)
         else:
-            new = (i + 1, jnp.where(first, tot[0], f2), jnp.where(first, b, b2),
-                   jnp.where(first, tot[0], c[3]))
+            new = (i + 1, where(first, tot[0], f2), where(first, b, b2),
+                   where(first, tot[0], c[3]))
         return new + ((c[-1] & found,) if flagged else ())
 
     init = (jnp.array(0), best_f, best_i)
     if current is not None:
-        init = (jnp.where(current, -1, 0), best_f, best_i, best_f)
+        init = (where(current, -1, 0), best_f, best_i, best_f)
     if flagged:
         init = init + (jnp.array(True),)
     out = jax.lax.while_loop(cond, body, init)
@@ -1752,15 +1752,15 @@ def _local_search_perm(problem: AssignProblem, perm, rounds: int, chunk: int = 6
             ext = jnp.concatenate([cands, q[None]])  # id -1: the incumbent
 
             def score(ids):
-                return _table_totals(p, table, ext[jnp.where(ids < 0, k, ids)], strict)
+                return _table_totals(p, table, ext[where(ids < 0, k, ids)], strict)
 
             f, b, _, cur, *got = _branch_and_bound(bounds(cands), score, total, jnp.array(k),
                                                    chunk, max_chunks, current=r == 0,
                                                    flagged=flagged)
             better = (b < k) & (f < cur)
             new = cands[jnp.minimum(b, k - 1)]
-            return (r + better.astype(r.dtype), jnp.where(better, new, q),
-                    jnp.where(better, f, cur), found & got[0] if flagged else found, better)
+            return (r + better.astype(r.dtype), where(better, new, q),
+                    where(better, f, cur), found & got[0] if flagged else found, better)
 
         dtype = p.length.dtype
         out = jax.lax.while_loop(cond, body_t, (jnp.array(0), perm, jnp.array(jnp.inf, dtype),
@@ -1782,7 +1782,7 @@ def _local_search_perm(problem: AssignProblem, perm, rounds: int, chunk: int = 6
         new = cands[jnp.minimum(b, k - 1)]
         new_total, new_sched, new_dist = light(new)
         better = (b < k) & (new_total < total)
-        pick = functools.partial(jax.tree_util.tree_map, lambda x, y: jnp.where(better, x, y))
+        pick = functools.partial(jax.tree_util.tree_map, lambda x, y: where(better, x, y))
         return (r + better.astype(r.dtype), pick(new, q), pick(new_total, total),
                 pick(new_sched, sched), pick(new_dist, dist), better)
 
@@ -2057,7 +2057,7 @@ def _exact_all(problem: AssignProblem, table):
     branch and bound's own program costs more to compile than scoring all ``N!``."""
     table = jax.lax.optimization_barrier(table)
     res = jax.vmap(lambda q: _evaluate(problem, q))(table)
-    return res, jnp.argmin(jnp.where(jnp.isnan(res.total), jnp.inf, res.total))
+    return res, jnp.argmin(where(jnp.isnan(res.total), jnp.inf, res.total))
 
 
 def _exact(problem: AssignProblem, table, chunk: int):

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._xla import host_put
+from ._xla import clip, host_put, where
 
 __all__ = ["MAX_TABLE_ELEMENTS", "TerrainBound", "polyline_clearance"]
 
@@ -147,17 +147,17 @@ class TerrainBound(eqx.Module):
         # The smallest level whose block from (i0, j0) covers the node rectangle, and
         # whether even the top level is too small.
         n = jnp.maximum(j1 - j0, i1 - i0)  # nodes - 1 on the longer axis
-        lvl = jnp.where(n > 0, 32 - jax.lax.clz(jnp.maximum(n, 1).astype(jnp.int32)), 0)
+        lvl = where(n > 0, 32 - jax.lax.clz(jnp.maximum(n, 1).astype(jnp.int32)), 0)
         return jnp.minimum(lvl, self.levels - 1), lvl > self.levels - 1
 
     def _nodes(self, xlo, xhi, ylo, yhi):
         ny, nx = self.nodes if self.pool > 1 else self.hi.shape[1:]
         # One reciprocal per call (a division per box costs several multiplications on CPU).
         rx, ry = 1.0 / self.dx, 1.0 / self.dy
-        fx0 = jnp.clip((xlo - self.x0) * rx, 0.0, nx - 1)
-        fx1 = jnp.clip((xhi - self.x0) * rx, 0.0, nx - 1)
-        fy0 = jnp.clip((ylo - self.y0) * ry, 0.0, ny - 1)
-        fy1 = jnp.clip((yhi - self.y0) * ry, 0.0, ny - 1)
+        fx0 = clip((xlo - self.x0) * rx, 0.0, nx - 1)
+        fx1 = clip((xhi - self.x0) * rx, 0.0, nx - 1)
+        fy0 = clip((ylo - self.y0) * ry, 0.0, ny - 1)
+        fy1 = clip((yhi - self.y0) * ry, 0.0, ny - 1)
         return (jnp.floor(fx0).astype(jnp.int32), jnp.ceil(fx1).astype(jnp.int32),
                 jnp.floor(fy0).astype(jnp.int32), jnp.ceil(fy1).astype(jnp.int32))
 
@@ -179,18 +179,18 @@ class TerrainBound(eqx.Module):
         per box: the block of level ``ceil(log2(nodes))`` starting at the box's first node.
         """
         k, big = self._index(xlo, xhi, ylo, yhi)
-        return jnp.where(big, self.zmax, self.hi.reshape(-1)[k])
+        return where(big, self.zmax, self.hi.reshape(-1)[k])
 
     def min_over(self, xlo, xhi, ylo, yhi):
         """Lower bound of the terrain height over the boxes (as `max_over`)."""
         k, big = self._index(xlo, xhi, ylo, yhi)
-        return jnp.where(big, self.zmin, self.lo.reshape(-1)[k])
+        return where(big, self.zmin, self.lo.reshape(-1)[k])
 
     def max_min_over(self, xlo, xhi, ylo, yhi):
         """``(max_over(...), min_over(...))`` from one index computation."""
         k, big = self._index(xlo, xhi, ylo, yhi)
-        return (jnp.where(big, self.zmax, self.hi.reshape(-1)[k]),
-                jnp.where(big, self.zmin, self.lo.reshape(-1)[k]))
+        return (where(big, self.zmax, self.hi.reshape(-1)[k]),
+                where(big, self.zmin, self.lo.reshape(-1)[k]))
 
 
 def polyline_clearance(traj, terrain, bound: TerrainBound, *, max_cross: int = 8):
@@ -215,12 +215,12 @@ def polyline_clearance(traj, terrain, bound: TerrainBound, *, max_cross: int = 8
     for axis, n in ((0, nx), (1, ny)):
         lo = jnp.minimum(fa[:, axis], fb[:, axis])
         hi = jnp.maximum(fa[:, axis], fb[:, axis])
-        first = jnp.floor(jnp.clip(lo, 0.0, n - 1.0))
+        first = jnp.floor(clip(lo, 0.0, n - 1.0))
         lines = first[:, None] + k[None, :]
         ok = (lines > lo[:, None]) & (lines < hi[:, None]) & (lines <= n - 1)
         d = df[:, axis][:, None]
-        t = (lines - fa[:, axis][:, None]) / jnp.where(ok, d, 1.0)
-        cuts.append(jnp.where(ok, t, 1.0))
+        t = (lines - fa[:, axis][:, None]) / where(ok, d, 1.0)
+        cuts.append(where(ok, t, 1.0))
         first_in = jnp.maximum(jnp.floor(lo) + 1.0, 0.0)
         last_in = jnp.minimum(jnp.ceil(hi) - 1.0, n - 1.0)
         over = over | (last_in - first_in + 1.0 > max_cross)
@@ -236,11 +236,11 @@ def polyline_clearance(traj, terrain, bound: TerrainBound, *, max_cross: int = 8
     c0, cm, c1 = clear(ta), clear(tm), clear(tb)
     qa = 2.0 * (c0 + c1 - 2.0 * cm)
     qb = c1 - c0 - qa
-    u = jnp.where(qa > 0, -qb / jnp.where(qa > 0, 2.0 * qa, 1.0), 0.0)
+    u = where(qa > 0, -qb / where(qa > 0, 2.0 * qa, 1.0), 0.0)
     inside = (u > 0) & (u < 1)
-    cv = jnp.where(inside, c0 + qb * u + qa * u * u, jnp.inf)
+    cv = where(inside, c0 + qb * u + qa * u * u, jnp.inf)
     exact = jnp.min(jnp.minimum(jnp.minimum(c0, c1), cv), axis=1)
     box = bound.max_over(jnp.minimum(a[:, 0], b[:, 0]), jnp.maximum(a[:, 0], b[:, 0]),
                          jnp.minimum(a[:, 1], b[:, 1]), jnp.maximum(a[:, 1], b[:, 1]))
     safe = jnp.minimum(a[:, 2], b[:, 2]) - box
-    return jnp.where(over, safe, exact)
+    return where(over, safe, exact)

@@ -40,6 +40,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, Real
 
+from ._xla import clip, where
+
 __all__ = ["codes_from_permutation", "correct_permutation"]
 
 
@@ -80,32 +82,32 @@ def correct_permutation(
     if jnp.issubdtype(codes.dtype, jnp.floating):
         valid = ~jnp.isnan(codes)
         # Clip before rounding (same result, integer bounds) so huge codes and +-inf are safe.
-        value = jnp.round(jnp.clip(jnp.where(valid, codes, 0), 0, m - 1)).astype(jnp.int32)
+        value = jnp.round(clip(where(valid, codes, 0), 0, m - 1)).astype(jnp.int32)
     else:
         valid = jnp.ones(n, bool)
-        value = jnp.clip(codes, 0, m - 1).astype(jnp.int32)
+        value = clip(codes, 0, m - 1).astype(jnp.int32)
     pos = jnp.arange(n, dtype=jnp.int32)
     if prefer is not None:
         prefer = jnp.asarray(prefer, bool)
         if prefer.shape != (n,):
             raise ValueError(f"prefer must have shape [{n}], got {prefer.shape}")
-        rank = jnp.where(prefer, pos, pos + n)  # preferred positions first, then left to right
+        rank = where(prefer, pos, pos + n)  # preferred positions first, then left to right
     else:
         rank = pos
     # first[v] = the winning rank holding value v (2n if none); invalid positions are dropped.
-    first = jnp.full(m, 2 * n, jnp.int32).at[jnp.where(valid, value, m)].min(rank, mode="drop")
+    first = jnp.full(m, 2 * n, jnp.int32).at[where(valid, value, m)].min(rank, mode="drop")
     keep = valid & (first[value] == rank)
     used = first < 2 * n
     # free_list[k] = the k-th smallest value nobody kept.
     free_rank = jnp.cumsum(~used) - 1
     free_list = (
         jnp.zeros(m, jnp.int32)
-        .at[jnp.where(used, m, free_rank)]
+        .at[where(used, m, free_rank)]
         .set(jnp.arange(m, dtype=jnp.int32), mode="drop")
     )
     # The k-th position (left to right) that keeps nothing takes the k-th free value.
     need_rank = jnp.cumsum(~keep) - 1
-    return jnp.where(keep, value, free_list[jnp.clip(need_rank, 0, m - 1)])
+    return where(keep, value, free_list[clip(need_rank, 0, m - 1)])
 
 
 def codes_from_permutation(perm: Int[Array, " n"]) -> Float[Array, " n"]:

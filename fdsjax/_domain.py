@@ -51,6 +51,7 @@ import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from ._de.base import random_words, words_to_uniform
+from ._xla import clip, where
 
 __all__ = ["PairDomain", "make_domain", "genes_to_key_points", "control_points", "sample_genes",
            "turn_cosines"]
@@ -96,7 +97,7 @@ def _section_frame(start, target):
     hn = jnp.sqrt(h[0] ** 2 + h[1] ** 2)
     # A UAV straight above/below its mission point has no horizontal direction: use +x.
     safe = hn > 1e-9
-    e_along = jnp.where(safe, h / jnp.where(safe, hn, 1.0), jnp.array([1.0, 0.0, 0.0], d.dtype))
+    e_along = where(safe, h / where(safe, hn, 1.0), jnp.array([1.0, 0.0, 0.0], d.dtype))
     e_up = jnp.array([0.0, 0.0, 1.0], dtype=d.dtype)
     e_cross = jnp.cross(e_up, e_along)
     return e_along, e_cross, e_up
@@ -133,12 +134,12 @@ def _aux_point(start, e_along, e_cross, e_up, aux_offset, ceiling, threats):
         d = p - start
         dd = jnp.maximum(jnp.sum(d * d), 1e-30)
         rc = threats.radar_center.astype(dt)
-        u = jnp.clip((rc - start) @ d / dd, 0.0, 1.0)
+        u = clip((rc - start) @ d / dd, 0.0, 1.0)
         q = start + u[:, None] * d[None] - rc
         radar = jnp.sum(q * q, axis=1) < (threats.radar_radius.astype(dt) * (1 + AUX_MARGIN)) ** 2
         d2 = d[:2]
         nc = threats.nofly_center.astype(dt)
-        v = jnp.clip((nc - start[:2]) @ d2 / jnp.maximum(jnp.sum(d2 * d2), 1e-30), 0.0, 1.0)
+        v = clip((nc - start[:2]) @ d2 / jnp.maximum(jnp.sum(d2 * d2), 1e-30), 0.0, 1.0)
         w = start[:2] + v[:, None] * d2[None] - nc
         low = jnp.minimum(start[2], p[2]) < threats.nofly_height.astype(dt)
         nofly = low & (jnp.sum(w * w, axis=1)
@@ -147,7 +148,7 @@ def _aux_point(start, e_along, e_cross, e_up, aux_offset, ceiling, threats):
 
     bad = jax.vmap(blocked)(cands)
     k = jnp.argmax(~bad)
-    return jnp.where(bad[0] & ~bad[k], cands[k], aux)
+    return where(bad[0] & ~bad[k], cands[k], aux)
 
 
 def _approach_center(start, target, center, threats, spacing):
@@ -161,25 +162,25 @@ def _approach_center(start, target, center, threats, spacing):
     dt = start.dtype
     dz = target[2] - threats.radar_center[:, 2]
     r_radar = jnp.sqrt(jnp.maximum(threats.radar_radius ** 2 - dz * dz, 0.0))
-    r_nofly = jnp.where(target[2] <= threats.nofly_height, threats.nofly_radius, 0.0)
+    r_nofly = where(target[2] <= threats.nofly_height, threats.nofly_radius, 0.0)
     rs = jnp.concatenate([r_radar, r_nofly]).astype(dt)
     rel = target[:2] - cs
     dist = jnp.sqrt(jnp.sum(rel * rel, axis=1))
     gap = dist - rs
     near = (rs > 0) & (gap >= 0) & (gap <= APPROACH_NEAR * rs)
     a, d = center[:2], target[:2] - center[:2]
-    u = jnp.clip(jnp.sum((cs - a) * d, axis=1) / jnp.maximum(jnp.sum(d * d), 1e-30), 0.0, 1.0)
+    u = clip(jnp.sum((cs - a) * d, axis=1) / jnp.maximum(jnp.sum(d * d), 1e-30), 0.0, 1.0)
     q = a + u[:, None] * d - cs
     crosses = jnp.sum(q * q, axis=1) < rs * rs
-    score = jnp.where(near & crosses, gap / jnp.where(rs > 0, rs, 1.0), jnp.inf)
+    score = where(near & crosses, gap / where(rs > 0, rs, 1.0), jnp.inf)
     k = jnp.argmin(score)
     n = rel[k] / jnp.maximum(dist[k], 1e-30)
     perp = jnp.stack([-n[1], n[0]])
-    t = jnp.where(jnp.sum(perp * (start[:2] - target[:2])) >= 0, perp, -perp)
+    t = where(jnp.sum(perp * (start[:2] - target[:2])) >= 0, perp, -perp)
     th = np.deg2rad(APPROACH_TILT_DEG)
     v = np.cos(th) * t + np.sin(th) * n
     p = target[:2] + jnp.minimum(APPROACH_LENGTH * rs[k], spacing) * v
-    return jnp.where(jnp.isfinite(score[k]), center.at[:2].set(p.astype(dt)), center)
+    return where(jnp.isfinite(score[k]), center.at[:2].set(p.astype(dt)), center)
 
 
 def make_domain(
@@ -274,7 +275,7 @@ def _sort_rows(s: Float[Array, " K"], pts: Float[Array, "K 3"]) -> Float[Array, 
     before = (s[None, :] < s[:, None]) | ((s[None, :] == s[:, None]) & (i[None, :] < i[:, None]))
     rank = jnp.sum(before, axis=1)
     onehot = rank[None, :] == i[:, None]  # [r, j]: row j goes to place r
-    return jnp.sum(jnp.where(onehot[:, :, None], pts[None, :, :], 0.0), axis=1)
+    return jnp.sum(where(onehot[:, :, None], pts[None, :, :], 0.0), axis=1)
 
 
 def control_points(dom: PairDomain, key_points: Float[Array, "K 3"]) -> Float[Array, "C 3"]:
@@ -293,9 +294,9 @@ def turn_cosines(polyline: Float[Array, "C 3"]) -> Float[Array, " C-2"]:
     na2 = jnp.sum(a * a, axis=-1)
     nb2 = jnp.sum(b * b, axis=-1)
     ok = (na2 > 1e-18) & (nb2 > 1e-18)
-    denom = jnp.sqrt(jnp.where(ok, na2 * nb2, 1.0))
-    c = jnp.where(ok, jnp.sum(a * b, axis=-1) / denom, -1.0)
-    return jnp.clip(c, -1.0, 1.0)
+    denom = jnp.sqrt(where(ok, na2 * nb2, 1.0))
+    c = where(ok, jnp.sum(a * b, axis=-1) / denom, -1.0)
+    return clip(c, -1.0, 1.0)
 
 
 def sample_genes(
@@ -333,7 +334,7 @@ def sample_genes(
         angle_violation = jnp.maximum(c - cos_lim, 0.0)
         ok = (inside == 0) & (angle_violation <= 0.0)
         score = inside.astype(g.dtype) + angle_violation
-        pick = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmin(score))
+        pick = where(jnp.any(ok), jnp.argmax(ok), jnp.argmin(score))
         return (prev, pts[pick]), g[pick]
 
     _, genes = jax.lax.scan(body, (dom.start, dom.aux), (cands, dom.centers))

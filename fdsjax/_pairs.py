@@ -48,7 +48,7 @@ from ._path_cost import (
     search_geometry,
 )
 from ._spline import bspline_matrix
-from ._xla import SEARCH_OPTIONS, filter_jit, host_put
+from ._xla import SEARCH_OPTIONS, filter_jit, host_put, where
 
 __all__ = ["PairsProblem", "PairsSolution", "solve_pairs", "pair_domains", "check_pairs",
            "merge_pairs", "GROWTH_LADDER"]
@@ -450,16 +450,16 @@ def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generat
         t = jnp.minimum(it, n0 - 1)
         off = (jnp.maximum(it - n0, 0) % n0) * c
         doms = jax.tree_util.tree_map(
-            lambda x, z: jnp.where(first, col(x, t), jax.lax.dynamic_slice_in_dim(z, off, c)),
+            lambda x, z: where(first, col(x, t), jax.lax.dynamic_slice_in_dim(z, off, c)),
             flat0, rungs)
         r = jnp.maximum(it - n0, 0) * c + q
         idx = jnp.minimum(r, b * g - 1)
         pair = sel[idx // g]
         # Stage 0: slot q of chunk t has key fold_in(key, ids0[q·n0 + t]); growth: fold_in(gkey, r).
         # One fold_in call site for both (each is a threefry program of its own).
-        k_data = jnp.where(first, jr.key_data(key), jr.key_data(gkey))
+        k_data = where(first, jr.key_data(key), jr.key_data(gkey))
         keys = jax.vmap(lambda i: jr.fold_in(jr.wrap_key_data(k_data, impl=jr.key_impl(key)), i))(
-            jnp.where(first, col(ids0, t), r))
+            where(first, col(ids0, t), r))
         res = _search(problem, solver, doms, keys, generations)
         # Stage 0: the chunk's results are its pairs'.
         put = jax.tree_util.tree_map(
@@ -467,27 +467,27 @@ def _solve_growing(problem: PairsProblem, solver, flat: PairDomain, key, generat
             best, res)
         # Growth: the shortest feasible rung of each pair (owners are only pairs infeasible
         # after stage 0): the pair enters Eq. (11) by its length.
-        owner = jnp.where((r < b * g) & (idx // g < k), pair, -1)
-        score = jnp.where(res[2].feasible, res[2].length, jnp.inf)
+        owner = where((r < b * g) & (idx // g < k), pair, -1)
+        score = where(res[2].feasible, res[2].length, jnp.inf)
         mine = owner[None, :] == jnp.arange(slots)[:, None]  # [slots, c]
         # (A pair with no feasible slot this iteration must not take another pair's: its
         # `cand` is the minimum over its own slots, +inf, never the score of argmin's slot 0.)
-        mine_score = jnp.where(mine, score[None, :], jnp.inf)
+        mine_score = where(mine, score[None, :], jnp.inf)
         pick = jnp.argmin(mine_score, axis=1)
         cand = jnp.min(mine_score, axis=1)
-        cur = jnp.where(best[2].feasible, best[2].length, jnp.inf)
+        cur = where(best[2].feasible, best[2].length, jnp.inf)
         better = jnp.any(mine, axis=1) & (cand < cur) & ~first
         new = _take(res, pick)
         best = jax.tree_util.tree_map(
-            lambda o, n, u: jnp.where(first, u, jnp.where(
+            lambda o, n, u: where(first, u, where(
                 better.reshape((slots,) + (1,) * (o.ndim - 1)), n, o)), best, new, put)
-        rung = jnp.where(better, (idx % g + 1).astype(jnp.int32)[pick], rung)
+        rung = where(better, (idx % g + 1).astype(jnp.int32)[pick], rung)
         # After stage 0: the b infeasible pairs of lowest fitness; the first k of them are
         # infeasible (feasible pairs sort last).
         last0 = it == n0 - 1
         fe, fi = best[2].feasible[:p], best[2].fitness[:p]
-        sel = jnp.where(last0, jnp.argsort(jnp.where(fe, jnp.inf, fi))[:b].astype(sel.dtype), sel)
-        k = jnp.where(last0, jnp.sum(~fe[sel]), k)
+        sel = where(last0, jnp.argsort(where(fe, jnp.inf, fi))[:b].astype(sel.dtype), sel)
+        k = where(last0, jnp.sum(~fe[sel]), k)
         return it + 1, grown(it + 1, sel), best, rung, sel, k
 
     def cond(carry):
@@ -675,7 +675,7 @@ def merge_pairs(a: PairsSolution, b: PairsSolution) -> PairsSolution:
     sa = jnp.ones(a.length.shape, bool) if a.searched is None else a.searched
     sb = jnp.ones(b.length.shape, bool) if b.searched is None else b.searched
     take = sb & (~sa | (b.feasible & (~a.feasible | (b.length < a.length))))
-    pick = lambda x, y: jnp.where(take.reshape(take.shape + (1,) * (x.ndim - 2)), y, x)
+    pick = lambda x, y: where(take.reshape(take.shape + (1,) * (x.ndim - 2)), y, x)
     out = jax.tree_util.tree_map(pick, eqx.filter(a, eqx.is_array), eqx.filter(b, eqx.is_array))
     out = eqx.combine(out, eqx.filter(a, eqx.is_array, inverse=True))
     return eqx.tree_at(lambda s: s.searched, out, sa | sb, is_leaf=lambda x: x is None)

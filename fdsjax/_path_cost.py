@@ -32,7 +32,7 @@ from ._bound import TerrainBound, polyline_clearance
 from ._contract import ANGLE_TOL_DEG, REL_TOL
 from ._domain import PairDomain, control_points, genes_to_key_points, turn_cosines
 from ._spline import _basis, _clamped_knots
-from ._xla import host_put
+from ._xla import clip, host_put, where
 
 __all__ = ["PathWeights", "PathReport", "SearchGeometry", "search_geometry", "segment_terms",
            "range_cost", "path_terms", "path_fitness", "path_fitness_batch", "path_fitness_lanes",
@@ -248,7 +248,7 @@ def _segment_parts(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, 
     req_u = jnp.minimum(dom.min_clearance, c_u)
     req_t = jnp.minimum(dom.min_clearance, c_t)
     box = jnp.maximum(dom.min_clearance - clear_lb, 0.0)
-    box = jnp.where(ends, 0.0, box)
+    box = where(ends, 0.0, box)
     # The end segments' own bound, against the end's requirement: the segment touching U or
     # T by the mean deficit of its sub-chords (the one at the endpoint left to the samples:
     # a ground take-off's first piece cannot be bounded above the ground), the others by
@@ -282,29 +282,29 @@ def _segment_parts(x, y, z, err, dom: PairDomain, terrain, bound: TerrainBound, 
         wx = threats.radar_center[r, 0] - xa
         wy = threats.radar_center[r, 1] - ya
         wz = threats.radar_center[r, 2] - za
-        t = jnp.clip((wx * dx + wy * dy + wz * dz) * inv3, 0.0, 1.0)
+        t = clip((wx * dx + wy * dy + wz * dz) * inv3, 0.0, 1.0)
         qx, qy, qz = t * dx - wx, t * dy - wy, t * dz - wz
         d = jnp.sqrt(qx * qx + qy * qy + qz * qz)
         radar = radar + jnp.maximum(threats.radar_radius[r] - (d - e3), 0.0)
     nofly = jnp.zeros_like(xa)
-    inv_dz = 1.0 / jnp.where(dz == 0, 1.0, dz)
+    inv_dz = 1.0 / where(dz == 0, 1.0, dz)
     zmin = jnp.minimum(za, zb)
     for k in range(threats.n_nofly):
         # The part of the chord with z - ez <= top (z is linear along it): [t0, t1]. It is
         # not empty exactly when the chord's lower end is below the top (then t0 <= t1: for
         # dz < 0, t0 = clip(tz) <= 1 = t1; for dz > 0, za <= top gives t1 = clip(tz) >= 0).
         top = threats.nofly_height[k] + ez
-        tz = jnp.clip((top - za) * inv_dz, 0.0, 1.0)
-        t0 = jnp.where(dz < 0, tz, 0.0)
-        t1 = jnp.where(dz > 0, tz, 1.0)
+        tz = clip((top - za) * inv_dz, 0.0, 1.0)
+        t0 = where(dz < 0, tz, 0.0)
+        t1 = where(dz > 0, tz, 1.0)
         below = zmin <= top
         wx = threats.nofly_center[k, 0] - xa
         wy = threats.nofly_center[k, 1] - ya
-        t = jnp.clip((wx * dx + wy * dy) * inv2, t0, t1)
+        t = clip((wx * dx + wy * dy) * inv2, t0, t1)
         qx, qy = t * dx - wx, t * dy - wy
         d = jnp.sqrt(qx * qx + qy * qy)
-        nofly = nofly + jnp.where(below, jnp.maximum(threats.nofly_radius[k] - (d - e2), 0.0), 0.0)
-    clear_lb = jnp.where(ends, jnp.inf, clear_lb)
+        nofly = nofly + where(below, jnp.maximum(threats.nofly_radius[k] - (d - e2), 0.0), 0.0)
+    clear_lb = where(ends, jnp.inf, clear_lb)
     return box, end_def, over, agl, radar, nofly, jnp.min(clear_lb, axis=0)
 
 
@@ -377,7 +377,7 @@ def path_fitness(genes, dom: PairDomain, basis, terrain, threats, weights: PathW
     """Fitness of one individual (genes in [0, 1]^{3K}) of one pair; NaN is mapped to +inf."""
     kp = genes_to_key_points(dom, genes, terrain)
     f, _, _ = path_terms(dom, kp, basis, terrain, threats, weights, geom)
-    return jnp.where(jnp.isnan(f), jnp.inf, f)
+    return where(jnp.isnan(f), jnp.inf, f)
 
 
 class _Limits(NamedTuple):
@@ -422,8 +422,8 @@ def _fitness_ctrl(ctrl, c_end, lim, basis, terrain, threats, weights: PathWeight
     na2 = ax * ax + ay * ay + az * az
     nb2 = bx * bx + by * by + bz * bz
     ok = (na2 > 1e-18) & (nb2 > 1e-18)
-    denom = jnp.sqrt(jnp.where(ok, na2 * nb2, 1.0))
-    cosines = jnp.clip(jnp.where(ok, (ax * bx + ay * by + az * bz) / denom, -1.0), -1.0, 1.0)
+    denom = jnp.sqrt(where(ok, na2 * nb2, 1.0))
+    cosines = clip(where(ok, (ax * bx + ay * by + az * bz) / denom, -1.0), -1.0, 1.0)
     cos_lim = jnp.cos(jnp.pi - jnp.deg2rad(weights.max_turn_deg))
     turn = jnp.maximum(cosines - cos_lim, 0.0)
 
@@ -452,7 +452,7 @@ def _fitness_ctrl(ctrl, c_end, lim, basis, terrain, threats, weights: PathWeight
     ]
     w = jnp.concatenate([jnp.broadcast_to(jnp.asarray(c, dt), (r.shape[0],)) for c, r in rows])
     f = w @ jnp.concatenate([r for _, r in rows])
-    return jnp.where(jnp.isnan(f), jnp.inf, f)
+    return where(jnp.isnan(f), jnp.inf, f)
 
 
 def _end_clearance(dom: PairDomain, terrain):
@@ -522,9 +522,9 @@ def path_objectives(genes, dom: PairDomain, basis, terrain, threats, weights: Pa
     sum is the fitness). NaN → +inf in both."""
     kp = genes_to_key_points(dom, genes, terrain)
     f, _, t = path_terms(dom, kp, basis, terrain, threats, weights, geom)
-    f = jnp.where(jnp.isnan(f), jnp.inf, f)
+    f = where(jnp.isnan(f), jnp.inf, f)
     o = jnp.stack([t["range_cost"], f - t["range_cost"]])
-    return f, jnp.where(jnp.isnan(o), jnp.inf, o)
+    return f, where(jnp.isnan(o), jnp.inf, o)
 
 
 def path_report(genes, dom: PairDomain, basis, terrain, threats, weights: PathWeights,
@@ -562,7 +562,7 @@ def path_report(genes, dom: PairDomain, basis, terrain, threats, weights: PathWe
     )
     rep = PathReport(
         length=t["length"],
-        fitness=jnp.where(jnp.isnan(f), jnp.inf, f),
+        fitness=where(jnp.isnan(f), jnp.inf, f),
         range_cost=t["range_cost"],
         threat=t["threat"],
         min_clearance=min_clear,

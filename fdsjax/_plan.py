@@ -36,7 +36,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._cache import compile_stage
-from ._xla import ASSIGN_OPTIONS, CHECK_OPTIONS, filter_jit, host_put
+from ._xla import ASSIGN_OPTIONS, CHECK_OPTIONS, filter_jit, host_put, where
 from ._assign import (
     _DIRECT_MAX,
     EXACT_MAX_N,
@@ -1063,7 +1063,7 @@ def _ranked_perms(problem: AssignProblem, table, k: int):
     """The ``k`` permutations of ``table`` of lowest Eq. (11) total, lowest first (ties in the
     table's order; NaN last)."""
     res, _ = _exact_all(problem, table)
-    total = jnp.where(jnp.isnan(res.total), jnp.inf, res.total)
+    total = where(jnp.isnan(res.total), jnp.inf, res.total)
     return table[jnp.argsort(total, stable=True)[:k]]
 
 

@@ -72,7 +72,7 @@ from ._contract import ANGLE_TOL_DEG, REL_TOL
 from ._domain import control_points, turn_cosines
 from ._pairs import PairsProblem, PairsSolution, pair_domains
 from ._path_cost import path_terms
-from ._xla import POLISH_OPTIONS, filter_jit
+from ._xla import POLISH_OPTIONS, clip, filter_jit, where
 
 __all__ = ["PolishInfo", "polish", "polish_cost"]
 
@@ -99,8 +99,8 @@ class PolishInfo(eqx.Module):
 def _seg_point_dist(c, a, d):
     """Distance from point c to each segment a + t·d, t in [0, 1] (any dimension)."""
     dd = jnp.sum(d * d, axis=-1)
-    t = jnp.sum((c - a) * d, axis=-1) / jnp.where(dd > 0, dd, 1.0)
-    t = jnp.clip(jnp.where(dd > 0, t, 0.0), 0.0, 1.0)
+    t = jnp.sum((c - a) * d, axis=-1) / where(dd > 0, dd, 1.0)
+    t = clip(where(dd > 0, t, 0.0), 0.0, 1.0)
     q = a + t[..., None] * d
     return jnp.sqrt(jnp.sum((q - c) ** 2, axis=-1) + 1e-20)
 
@@ -200,9 +200,9 @@ def _side_starts(k0, dom, threats, sides: int):
     rel = cs - a2
     t = rel @ u / LL
     e = rel @ nrm
-    score = jnp.where((t > 0) & (t < 1), jnp.abs(e) / jnp.maximum(rs, 1e-9), jnp.inf)
+    score = where((t > 0) & (t < 1), jnp.abs(e) / jnp.maximum(rs, 1e-9), jnp.inf)
     idx = jnp.argsort(score)[:b]
-    tb, eb, rb = jnp.clip(t[idx], 0.02, 0.98), e[idx], rs[idx]
+    tb, eb, rb = clip(t[idx], 0.02, 0.98), e[idx], rs[idx]
     signs = jnp.asarray([[1.0 if (c >> i) & 1 else -1.0 for i in range(b)] for c in range(2**b)],
                         k0.dtype)
     order = jnp.argsort(tb)
@@ -271,7 +271,7 @@ def _polish_one(kp0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0,
             x, state = carry
             mu = mu0 * (mu1 / mu0) ** (t / jnp.maximum(steps - 1, 1))
             g = grad(x, mu)
-            g = jnp.where(jnp.isfinite(g), g, 0.0)
+            g = where(jnp.isfinite(g), g, 0.0)
             upd, state = opt.update(g, state, x)
             return (optax.apply_updates(x, upd), state), None
 
@@ -291,36 +291,36 @@ def _polish_one(kp0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0,
             x, x_prev, g_prev, H, fresh, h, better_prev = carry
             mu, first = inp
             v, g = vg(x, mu)
-            gf = jnp.where(jnp.isfinite(g), g, 0.0).ravel()
+            gf = where(jnp.isfinite(g), g, 0.0).ravel()
             # The previous step's BFGS update (x_prev -> x), within a stage only.
             s_, y_ = (x - x_prev).ravel(), gf - g_prev
             sy = jnp.vdot(s_, y_)
             good = (~first & better_prev
                     & (sy > 1e-12 * jnp.sqrt(jnp.vdot(s_, s_) * jnp.vdot(y_, y_))))
-            rho = 1.0 / jnp.where(good, sy, 1.0)
+            rho = 1.0 / where(good, sy, 1.0)
             # First update of a stage: from the scaled identity (Nocedal & Wright, 6.20).
-            Hs = jnp.where(fresh, sy / jnp.maximum(jnp.vdot(y_, y_), 1e-30) * eye, H)
+            Hs = where(fresh, sy / jnp.maximum(jnp.vdot(y_, y_), 1e-30) * eye, H)
             V = eye - rho * jnp.outer(s_, y_)
-            H = jnp.where(good, V @ Hs @ V.T + rho * jnp.outer(s_, s_), H)
+            H = where(good, V @ Hs @ V.T + rho * jnp.outer(s_, s_), H)
             # No trial step decreased J: restart from steepest descent, shorter steps.
-            h = jnp.where(better_prev, h, h * _ALPHAS[-1] / 2)
-            fresh = jnp.where(better_prev, fresh & ~good, True)
+            h = where(better_prev, h, h * _ALPHAS[-1] / 2)
+            fresh = where(better_prev, fresh & ~good, True)
             # A new stage (penalty level): restart from steepest descent, first step h·D.
-            H = jnp.where(first, eye, H)
-            h = jnp.where(first, jnp.asarray(_H0, x.dtype), h)
+            H = where(first, eye, H)
+            h = where(first, jnp.asarray(_H0, x.dtype), h)
             fresh = fresh | first
             sd = -h / jnp.maximum(jnp.linalg.norm(gf), 1e-30) * gf
-            d = jnp.where(fresh, sd, -(H @ gf))
+            d = where(fresh, sd, -(H @ gf))
             bad = ~(jnp.vdot(gf, d) < 0.0) | ~jnp.all(jnp.isfinite(d))
-            d = jnp.where(bad, sd, d)
+            d = where(bad, sd, d)
             fresh = fresh | bad
             d = d.reshape(x.shape)
             # Every trial step at once (a fixed set), the lowest one wins.
             fs = jax.vmap(lambda a: objective(x + a * d, mu))(alphas)
-            fs = jnp.where(jnp.isfinite(fs), fs, jnp.inf)
+            fs = where(jnp.isfinite(fs), fs, jnp.inf)
             k = jnp.argmin(fs)
             better = fs[k] < v
-            x_new = jnp.where(better, x + alphas[k] * d, x)
+            x_new = where(better, x + alphas[k] * d, x)
             return (x_new, x, gf, H, fresh, h, better), None
 
         mus = mu0 * (mu1 / mu0) ** (jnp.arange(stages, dtype=x0.dtype) / max(stages - 1, 1))
@@ -348,7 +348,7 @@ def _polish_one(kp0, dom, basis, terrain, threats, cos_lim, max_agl, steps, mu0,
                 v, g = vg(x, state=state)
                 upd, state = opt.update(g, state, x, value=v, grad=g, value_fn=f)
                 x_new = optax.apply_updates(x, upd)
-                x_new = jnp.where(jnp.all(jnp.isfinite(x_new)), x_new, x)
+                x_new = where(jnp.all(jnp.isfinite(x_new)), x_new, x)
                 return (x_new, state), None
 
             (x, _), _ = jax.lax.scan(step, (x, opt.init(x)), None, length=per)
@@ -508,7 +508,7 @@ def polish(
             cost = jax.vmap(lambda k: _objective(k, dom, basis[rows], terrain, threats,
                                                  c_req[rows], cos_lim, max_agl, margin, mu1,
                                                  tb))(kps)
-            top = jnp.argsort(jnp.where(jnp.isfinite(cost), cost, jnp.inf))[:min(keep, len(cands))]
+            top = jnp.argsort(where(jnp.isfinite(cost), cost, jnp.inf))[:min(keep, len(cands))]
             kps = over(descend(basis, c_req, refine, mu1, 1), kps[top])
         else:
             kps = over(descend(basis, c_req, steps, mu0, stages), cands)
@@ -518,7 +518,7 @@ def polish(
         )(jnp.concatenate([kps, k0[None]], axis=0))
         ok0, length0 = oks[-1], lengths[-1]
         oks, lengths = oks[:-1], lengths[:-1]
-        b = jnp.argmin(jnp.where(oks, lengths, jnp.inf))
+        b = jnp.argmin(where(oks, lengths, jnp.inf))
         kp, ctrl, traj, length, ok, worst = kps[b], ctrls[b], trajs[b], lengths[b], oks[b], worsts[b]
         accept = ok & ((length < length0) | ~ok0)
         return kp, ctrl, traj, length, length0, ok, accept, worst
@@ -554,7 +554,7 @@ def polish(
 
     def pick(new, old):
         a = accept.reshape(accept.shape + (1,) * (old.ndim - 2))
-        return jnp.where(a, new.astype(old.dtype), old)
+        return where(a, new.astype(old.dtype), old)
 
     rep = eqx.tree_at(
         lambda r: (r.length, r.fitness, r.range_cost, r.threat, r.min_clearance,
@@ -563,7 +563,7 @@ def polish(
         r0,
         (
             pick(length, r0.length),
-            pick(jnp.where(jnp.isnan(f), jnp.inf, f), r0.fitness),
+            pick(where(jnp.isnan(f), jnp.inf, f), r0.fitness),
             pick(rc, r0.range_cost),
             pick(thr, r0.threat),
             pick(mclear, r0.min_clearance),

@@ -57,7 +57,7 @@ from ._routecheck import (
     route_violations,
 )
 from ._spline import bspline_matrix
-from ._xla import POLISH_OPTIONS, filter_jit
+from ._xla import POLISH_OPTIONS, filter_jit, where
 
 __all__ = ["Refined", "fine_count", "insertion_matrix", "refine_assigned", "refine_routes",
            "window_turn_deg"]
@@ -221,7 +221,7 @@ def refine_routes(
             hz = jnp.broadcast_to(k0[None, :, 2:], sxy.shape[:2] + (1,))
             cands = jnp.concatenate([k0[None], jnp.concatenate([sxy.astype(dtype), hz], -1)])
             oks, lengths, ctrls, trajs, _ = jax.vmap(lambda k: check(descend(k)))(cands)
-            b = jnp.argmin(jnp.where(oks, lengths, jnp.inf))
+            b = jnp.argmin(where(oks, lengths, jnp.inf))
             ok, length, ctrl_r, traj_r = oks[b], lengths[b], ctrls[b], trajs[b]
         seg = traj[1:] - traj[:-1]  # the route's own length, measured as `_checks` does
         length0 = jnp.sum(jnp.sqrt(jnp.sum(seg * seg, axis=-1) + 1e-20))

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._contract import ANGLE_TOL_DEG, length_slack, scene_scale
+from ._xla import clip, where
 
 __all__ = [
     "plan_scale",
@@ -57,8 +58,8 @@ def route_checks(traj, threats):
     def seg_point_t(c, a, d, lo, hi):
         # Parameter in [lo, hi] of the point of a + t·d closest to c (d may be zero).
         dd = jnp.sum(d * d)
-        t = jnp.where(dd > 0, jnp.sum((c - a) * d) / jnp.where(dd > 0, dd, 1.0), 0.0)
-        return jnp.clip(t, lo, hi)
+        t = where(dd > 0, jnp.sum((c - a) * d) / where(dd > 0, dd, 1.0), 0.0)
+        return clip(t, lo, hi)
 
     def radar_dist(c):
         t = jax.vmap(lambda aa, dd: seg_point_t(c, aa, dd, 0.0, 1.0))(a, d)
@@ -68,13 +69,13 @@ def route_checks(traj, threats):
     def nofly_dist(c2, h):
         # Sub-interval [t0, t1] of each segment with z <= h (z is linear along it).
         dz = d[:, 2]
-        tz = (h - a[:, 2]) / jnp.where(dz == 0, 1.0, dz)
-        t0 = jnp.where(dz < 0, jnp.maximum(tz, 0.0), 0.0)
-        t1 = jnp.where(dz > 0, jnp.minimum(tz, 1.0), 1.0)
+        tz = (h - a[:, 2]) / where(dz == 0, 1.0, dz)
+        t0 = where(dz < 0, jnp.maximum(tz, 0.0), 0.0)
+        t1 = where(dz > 0, jnp.minimum(tz, 1.0), 1.0)
         never = (t0 > t1) | (a[:, 2] + 0.5 * (t0 + t1) * dz > h)
         t = jax.vmap(lambda aa, dd, lo, hi: seg_point_t(c2, aa[:2], dd[:2], lo, hi))(a, d, t0, t1)
         q = a[:, :2] + t[:, None] * d[:, :2]
-        d2 = jnp.where(never, jnp.inf, jnp.sum((q - c2) ** 2, axis=-1))
+        d2 = where(never, jnp.inf, jnp.sum((q - c2) ** 2, axis=-1))
         return jnp.sqrt(jnp.min(d2))
 
     rd = jax.vmap(radar_dist)(threats.radar_center)

@@ -35,7 +35,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._pairs import PairsProblem, PairsSolution, solve_pairs
-from ._xla import SEARCH_OPTIONS, filter_jit
+from ._xla import SEARCH_OPTIONS, clip, filter_jit, where
 
 __all__ = ["SplitSearch", "device_mesh", "pair_mesh", "shard_pairs_problem", "solve_pairs_seeds",
            "solve_pairs_sharded", "split_search"]
@@ -147,10 +147,10 @@ def _slots_local(problem, solver, key_data, grow, gpair, grung, goff, pair, kid,
         # domain's rounding may depend on its batch), then taken per slot.
         wide = jax.vmap(lambda u, v, m: _domain(problem, u, v, problem.pa * m))(
             flat.start[gpair], flat.target[gpair], problem.growth[jnp.maximum(grung - 1, 0)])
-        wide = _take(wide, jnp.clip(kid - goff, 0, gpair.shape[0] - 1))
-        dom = jax.tree_util.tree_map(lambda a, b: jnp.where(grow, b, a), own, wide)
+        wide = _take(wide, clip(kid - goff, 0, gpair.shape[0] - 1))
+        dom = jax.tree_util.tree_map(lambda a, b: where(grow, b, a), own, wide)
     key = jr.wrap_key_data(key_data, impl=impl)
-    base = jnp.where(grow, jr.key_data(jr.fold_in(key, n_all)), key_data)
+    base = where(grow, jr.key_data(jr.fold_in(key, n_all)), key_data)
     keys = jax.vmap(lambda i: jr.fold_in(jr.wrap_key_data(base, impl=impl), i))(kid)
     # `_search`'s outputs and the pair's auxiliary point (its control points: U, A, key points, T)
     return _search(problem, solver, dom, keys, generations) + (own.aux,)

@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._xla import host_put
+from ._xla import clip, host_put
 
 __all__ = ["EARTH_RADIUS_M", "FILL_WARN_CELLS", "HEIGHT_UNITS", "LARGE_RASTER_CELLS",
            "MAX_ABS_HEIGHT_M", "NODATA_SENTINELS", "TRUE_SCALE_TOL", "GeoRef",
@@ -382,12 +382,12 @@ class Terrain(eqx.Module):
         xy = jnp.asarray(xy)
         ny, nx = self.z.shape
         # One reciprocal per call, not a division per point (several multiplications' cost).
-        fx = jnp.clip((xy[..., 0] - self.x0) * (1.0 / self.dx), 0.0, nx - 1)
-        fy = jnp.clip((xy[..., 1] - self.y0) * (1.0 / self.dy), 0.0, ny - 1)
+        fx = clip((xy[..., 0] - self.x0) * (1.0 / self.dx), 0.0, nx - 1)
+        fy = clip((xy[..., 1] - self.y0) * (1.0 / self.dy), 0.0, ny - 1)
         # The floor index stops at n-2 so the last node is reached with weight 1, not by
         # reading past the grid.
-        j0 = jnp.clip(jnp.floor(fx), 0, nx - 2).astype(jnp.int32)
-        i0 = jnp.clip(jnp.floor(fy), 0, ny - 2).astype(jnp.int32)
+        j0 = clip(jnp.floor(fx), 0, nx - 2).astype(jnp.int32)
+        i0 = clip(jnp.floor(fy), 0, ny - 2).astype(jnp.int32)
         tx = fx - j0
         ty = fy - i0
         # One flat index into the raveled grid: four 1-D gathers are several times cheaper

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._xla import host_put
+from ._xla import host_put, where
 
 __all__ = ["RADAR_EPS_FRACTION", "RADAR_MAX_K_RATIO", "Threats", "nofly_threat", "radar_threat"]
 
@@ -86,11 +86,11 @@ def radar_threat(
     inside = d2 < radius**2
     # Double where: the branch that jnp.where discards still gets differentiated, so it is fed
     # a harmless value outside the ball.
-    s2 = jnp.where(inside, d2 / radius**2, 0.0)
+    s2 = where(inside, d2 / radius**2, 0.0)
     # Squared ratio, not k^4 / (.)^2: keeps every intermediate of the value and its gradient
     # below ~1e30 even at the centre (a/b^2-style derivatives would reach 1e36).
     ratio = (k / radius) ** 2 / (s2 + RADAR_EPS_FRACTION**2)
-    return jnp.where(inside, ratio**2, 0.0)
+    return where(inside, ratio**2, 0.0)
 
 
 def nofly_threat(
@@ -116,8 +116,8 @@ def nofly_threat(
     point, center = jnp.asarray(point), jnp.asarray(center)
     s2 = jnp.sum((point[:2] - center) ** 2) / radius**2
     inside = _in_nofly(s2, point[2], height)
-    s2 = jnp.where(inside, s2, 0.0)
-    return jnp.where(inside, 1.0 / (1.0 + s2**2), 0.0)
+    s2 = where(inside, s2, 0.0)
+    return where(inside, 1.0 / (1.0 + s2**2), 0.0)
 
 
 class Threats(eqx.Module):
@@ -259,15 +259,15 @@ class Threats(eqx.Module):
                 1.0 / self.radar_radius[r] ** 2)
             inside = s2 < 1.0
             ratio = (self.radar_k[r] / self.radar_radius[r]) ** 2 / (
-                jnp.where(inside, s2, 0.0) + RADAR_EPS_FRACTION**2
+                where(inside, s2, 0.0) + RADAR_EPS_FRACTION**2
             )
-            total = total + jnp.where(inside, ratio * ratio, 0.0)
+            total = total + where(inside, ratio * ratio, 0.0)
         for k in range(self.n_nofly):
             c = self.nofly_center[k]
             q = ((x - c[0]) ** 2 + (y - c[1]) ** 2) * (1.0 / self.nofly_radius[k] ** 2)
             inside = _in_nofly(q, z, self.nofly_height[k])
-            q = jnp.where(inside, q, 0.0)
-            total = total + jnp.where(inside, 1.0 / (1.0 + q * q), 0.0)
+            q = where(inside, q, 0.0)
+            total = total + where(inside, 1.0 / (1.0 + q * q), 0.0)
         return total
 
     def inside_any(self, points: Float[ArrayLike, "*batch 3"]) -> tuple[Bool[Array, "*batch"], Bool[Array, "*batch"]]:

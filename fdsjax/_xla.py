@@ -78,7 +78,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["ASSIGN_OPTIONS", "CHECK_OPTIONS", "CPU_OPTIONS", "POLISH_OPTIONS", "SEARCH_OPTIONS",
-           "compiler_options", "filter_jit", "host_put"]
+           "clip", "compiler_options", "filter_jit", "host_put", "where"]
 
 #: The options fdsjax's stages compile with on CPU.
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_backend_optimization_level": 2}
@@ -266,3 +266,52 @@ def host_put(x, dtype=None):
         return jax.device_put(x)  # weakly typed, as jnp.asarray makes it
     a = np.asarray(x) if dtype is None else np.asarray(x, dtype)
     return jax.device_put(a.astype(jax.dtypes.canonicalize_dtype(a.dtype), copy=False))
+
+
+try:  # jnp's own dtype promotion (weak types kept), the conversion jnp.where's promotion uses
+    from jax._src.core import trace_state_clean as _trace_state_clean
+    from jax._src.lax.lax import _convert_element_type
+except ImportError:  # pragma: no cover (another jax: `where`/`clip` are jnp's)
+    _convert_element_type = _trace_state_clean = None
+
+
+def _inline() -> bool:
+    # Inside a trace (jit, vmap, grad, ...) with this jax's internals at hand: the inline forms.
+    return _convert_element_type is not None and not _trace_state_clean()
+
+
+def where(condition, x, y):
+    """``jnp.where(condition, x, y)`` (the three-argument form) traced inline: ``jnp.where`` is
+    a nested non-inline jit (``pjit[_where]``), which every call adds to its caller's jaxpr and
+    lowers as a function of its own; the pair search traced 133 on Experiment 2, the polish 82,
+    the refinement 45, and tracing and lowering them cost ~0.1-0.5 CPU-s per cold stage.
+    The same program otherwise: ``condition`` made bool (``!= 0``), ``x`` and ``y`` promoted as
+    ``jnp`` promotes them (weak types too), all three broadcast (a scalar ``condition`` not),
+    then ``lax.select``; the same values, dtype, weak type and gradients. Outside a trace
+    (eager) it is ``jnp.where`` itself (one compiled program, not one per primitive)."""
+    if not _inline():
+        return jnp.where(condition, x, y)
+    condition = jnp.asarray(condition)
+    if condition.dtype != np.bool_:
+        condition = condition != 0
+    dtype, weak = jax.dtypes.result_type(x, y, return_weak_type_flag=True)
+    x, y = (_convert_element_type(v, dtype, weak) for v in (x, y))
+    shape = jnp.broadcast_shapes(x.shape, y.shape, *([condition.shape] if condition.ndim else []))
+    if condition.ndim:
+        condition = jnp.broadcast_to(condition, shape)
+    x, y = jnp.broadcast_to(x, shape), jnp.broadcast_to(y, shape)
+    return jax.lax.select(condition, x, y)
+
+
+def clip(x, lo=None, hi=None):
+    """``jnp.clip(x, lo, hi)`` traced inline (``jnp.clip`` is a nested non-inline jit, like
+    ``jnp.where``: see `where`): ``jnp.minimum(hi, jnp.maximum(lo, x))``, jnp.clip's own body,
+    in its operand order (the same values, NaNs, dtype promotion, weak types and gradients).
+    Outside a trace it is ``jnp.clip`` itself."""
+    if not _inline():
+        return jnp.clip(x, lo, hi)
+    if lo is not None:
+        x = jnp.maximum(lo, x)
+    if hi is not None:
+        x = jnp.minimum(hi, x)
+    return jnp.asarray(x)

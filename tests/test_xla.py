@@ -2,6 +2,7 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from fdsjax import _xla
@@ -273,3 +274,74 @@ def test_host_put_is_jnp_asarray_without_a_compile():
     # A JAX array passes through as jnp.asarray passes it.
     a = jnp.ones(3)
     assert _xla.host_put(a) is jnp.asarray(a)
+
+
+def _where_cases(s, n, f32, i32, b, f16, u8):
+    # (condition, x, y): bool/int/float conditions, scalar and broadcast shapes, Python
+    # scalars and weakly typed tracers (s: float, n: int), mixed dtypes, NaNs.
+    return [(b, f32, 0.0), (b, 1, 0.5), (np.bool_(True), f32, i32), (True, 2, i32),
+            (i32, i32, 2), (f32, f32[:1], i32), (b[:, :1], i32, 7), (b, s, n), (b, n, 3),
+            (b, s, f32), (b, n, f16), (b, u8, 300), (b, f16, 0.5), (i32 > 0, s, 2.0)]
+
+
+def _clip_cases(s, n, f32, i32, f16, u8):
+    # (x, lo, hi): NaNs, int x with float bounds, one bound None, array bounds, lo > hi.
+    return [(f32, 0.0, 1.0), (i32, 0, 2.5), (i32, None, 1), (f32, f32[1], None),
+            (s, 0, 1), (n, 0, 2), (f32, 1.0, 0.0), (f16, 0.0, 1.0), (u8, 3, 200),
+            (f32, i32, s), (n, s, None)]
+
+
+def test_where_and_clip_helpers_are_jnps_inline():
+    # _xla.where/clip against jnp.where/jnp.clip themselves, in one jit: the same values
+    # (NaNs included), dtypes, weak types and shapes, and no nested jit in their jaxpr.
+    import numpy as np
+
+    r = np.random.default_rng(0)
+    f32 = r.standard_normal((2, 3)).astype(np.float32)
+    f32[0, 1] = np.nan
+    i32 = r.integers(-3, 4, 3).astype(np.int32)
+    b = r.random((2, 3)) > 0.5
+    f16 = r.standard_normal(3).astype(np.float16)
+    u8 = r.integers(0, 255, (2, 3)).astype(np.uint8)
+
+    def both(s, n, f32, i32, b, f16, u8):
+        w = [(jnp.where(*c), _xla.where(*c)) for c in _where_cases(s, n, f32, i32, b, f16, u8)]
+        c = [(jnp.clip(*c), _xla.clip(*c)) for c in _clip_cases(s, n, f32, i32, f16, u8)]
+        return w + c
+
+    args = (0.75, 2, f32, i32, b, f16, u8)  # s, n: weakly typed tracers inside the jit
+    closed = jax.make_jaxpr(both)(*args)
+    outs = closed.out_avals
+    for ref, got in zip(outs[0::2], outs[1::2]):
+        assert (ref.shape, ref.dtype, ref.weak_type) == (got.shape, got.dtype, got.weak_type)
+    weak = [a.weak_type for a in outs[0::2]]
+    assert any(weak) and not all(weak)  # the cases hold weak and strong results
+
+    def ours(s, n, f32, i32, b, f16, u8):
+        return ([_xla.where(*c) for c in _where_cases(s, n, f32, i32, b, f16, u8)]
+                + [_xla.clip(*c) for c in _clip_cases(s, n, f32, i32, f16, u8)])
+
+    inner = jax.make_jaxpr(ours)(*args).jaxpr
+    assert not [e for e in inner.eqns if e.primitive.name in ("pjit", "jit")]
+    vals = jax.jit(both)(*args)
+    for ref, got in vals:
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))  # NaN == NaN here
+    # Eager (outside a trace) they are jnp's own.
+    e = _xla.where(b, f32, 0.0)
+    assert e.dtype == jnp.float32 and not e.weak_type
+    np.testing.assert_array_equal(np.asarray(e), np.asarray(jnp.where(b, f32, 0.0)))
+    np.testing.assert_array_equal(np.asarray(_xla.clip(f32, 0.0, 1.0)),
+                                  np.asarray(jnp.clip(f32, 0.0, 1.0)))
+
+
+def test_where_and_clip_helpers_have_jnps_gradients():
+    x = jnp.asarray([-1.0, 0.0, 0.25, 1.0, 2.0], jnp.float32)  # ties with the bounds at 0, 1
+
+    def f(where, clip):
+        def g(x, lo, hi):
+            c = clip(x, lo, hi)
+            return jnp.sum(where(x > 0.1, c * c * x, jnp.sin(x) * lo) + where(x < 1.5, hi, x))
+        return jax.jit(jax.grad(g, argnums=(0, 1, 2)))(x, 0.0, 1.0)
+
+    for ref, got in zip(f(jnp.where, jnp.clip), f(_xla.where, _xla.clip)):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))

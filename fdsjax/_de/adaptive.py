@@ -32,6 +32,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt32
 
+from .._xla import where
 from .base import (
     BEST_1,
     N_STRATEGIES,
@@ -86,7 +87,7 @@ def classify(
     pos = stable_ranks(words)
     slot_holds = jnp.zeros(n, jnp.int32).at[pos].set(jnp.arange(n, dtype=jnp.int32))
     rank = stable_ranks(fitness[slot_holds].reshape(groups, size)).reshape(n)
-    klass_slots = jnp.where(rank < edge, BETTER, jnp.where(rank >= size - edge, INFERIOR, MODERATE))
+    klass_slots = where(rank < edge, BETTER, where(rank >= size - edge, INFERIOR, MODERATE))
     klass = klass_slots[pos].astype(jnp.int32)
     group = pos // size
     return group, klass
@@ -107,7 +108,7 @@ def draw_strategies(words: UInt32[Array, " NP"], klass: Int[Array, " NP"]) -> In
     u = words_to_uniform(words)
     moderate = TARGET_TO_BEST_2 + (u >= 0.5)
     inferior = jnp.minimum(jnp.floor(3 * u), N_STRATEGIES - 1)
-    s = jnp.where(klass == BETTER, BEST_1, jnp.where(klass == MODERATE, moderate, inferior))
+    s = where(klass == BETTER, BEST_1, where(klass == MODERATE, moderate, inferior))
     return s.astype(jnp.int32)
 
 

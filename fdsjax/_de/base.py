@@ -40,7 +40,7 @@ import jax.random as jr
 import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray, PyTree, Shaped, UInt32
 
-from .._xla import host_put
+from .._xla import clip, host_put, where
 
 __all__ = [
     "BEST_1",
@@ -478,7 +478,7 @@ def evaluate(problem: Problem, population: Float[Array, "NP D"]) -> Float[Array,
     if f.shape != population.shape[:1]:
         raise ValueError(f"problem.fn must return a scalar per individual, got shape {f.shape[1:]}")
     f = f.astype(population.dtype)
-    return jnp.where(jnp.isfinite(f), f, jnp.inf)
+    return where(jnp.isfinite(f), f, jnp.inf)
 
 
 def reflect(
@@ -508,13 +508,13 @@ def reflect(
     if unit:
         y = _mod2(x - lower)
     else:
-        y = jnp.mod(x - lower, jnp.where(period > 0, period, 1))
-    y = jnp.where(y > width, period - y, y)
-    out = jnp.clip(lower + y, lower, upper)
-    out = jnp.where((x >= lower) & (x <= upper), x, out)
-    out = jnp.where(x == jnp.inf, upper, out)
-    out = jnp.where(x == -jnp.inf, lower, out)
-    return jnp.where(jnp.isnan(x), jnp.clip((lower + upper) / 2, lower, upper), out)
+        y = jnp.mod(x - lower, where(period > 0, period, 1))
+    y = where(y > width, period - y, y)
+    out = clip(lower + y, lower, upper)
+    out = where((x >= lower) & (x <= upper), x, out)
+    out = where(x == jnp.inf, upper, out)
+    out = where(x == -jnp.inf, lower, out)
+    return where(jnp.isnan(x), clip((lower + upper) / 2, lower, upper), out)
 
 
 def _mod2(a: Float[Array, "*s"]) -> Float[Array, "*s"]:
@@ -537,8 +537,8 @@ def _mod2(a: Float[Array, "*s"]) -> Float[Array, "*s"]:
     checks several ranges in full.
     """
     r = a - 2.0 * jnp.floor(a * 0.5)
-    r = jnp.where(r < 0, r + 2.0, r)
-    return jnp.where(r == 0, jnp.copysign(jnp.zeros_like(r), a), r)
+    r = where(r < 0, r + 2.0, r)
+    return where(r == 0, jnp.copysign(jnp.zeros_like(r), a), r)
 
 
 def draw_indices(words: UInt32[Array, "NP 3"]) -> Int[Array, "NP 3"]:
@@ -627,10 +627,10 @@ def mutate(
     x = population
     f = F[:, None]
     s = strategy[:, None]
-    base = jnp.where(
+    base = where(
         s == RAND_1,
         x[indices[:, 0]],
-        jnp.where(s == TARGET_TO_BEST_2, x + f * (best_x - x), best_x),
+        where(s == TARGET_TO_BEST_2, x + f * (best_x - x), best_x),
     )
     return base + f * (x[indices[:, 1]] - x[indices[:, 2]])
 
@@ -661,7 +661,7 @@ def binomial_crossover(
     j_rand = words_to_int(words[:, d:], d)
     rand = words_to_uniform(words[:, :d], CR.dtype)
     take = (rand < CR[:, None]) | (jnp.arange(d) == j_rand)
-    return jnp.where(take, mutants, population)
+    return where(take, mutants, population)
 
 
 def greedy_select(
@@ -677,8 +677,8 @@ def greedy_select(
     """
     take = trial_fitness <= fitness
     return (
-        jnp.where(take[:, None], trials, population),
-        jnp.where(take, trial_fitness, fitness),
+        where(take[:, None], trials, population),
+        where(take, trial_fitness, fitness),
     )
 
 
@@ -792,7 +792,7 @@ def de_generation(
 
 
 def _tree_where(cond, a, b):
-    return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
+    return jax.tree_util.tree_map(lambda x, y: where(cond, x, y), a, b)
 
 
 def _solve_fused(solver: AbstractSolver, problem: Problem, keys, generations: int):
@@ -815,7 +815,7 @@ def _solve_fused(solver: AbstractSolver, problem: Problem, keys, generations: in
     def body(state, g):
         trials, aux = solver.propose(keys[jnp.maximum(g, 1)], state, problem)
         first = g == 0
-        x = jnp.where(first, x0, trials)
+        x = where(first, x0, trials)
         f, e = solver.evaluate(problem, x)
         stepped, info = solver.accept(state, x, f, e, aux, problem)
         return _tree_where(first, solver.start(x, f, e), stepped), info

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
+from .._xla import where
 from .base import (
     AbstractSolver,
     Info,
@@ -65,7 +66,7 @@ def evaluate_objectives(problem: Problem, population) -> tuple[Float[Array, " NP
     f = jnp.asarray(f).astype(population.dtype)
     o = o.astype(population.dtype)
     ok = jnp.isfinite(f) & jnp.all(jnp.isfinite(o), axis=1)
-    return jnp.where(ok, f, jnp.inf), jnp.where(ok[:, None], o, jnp.inf)
+    return where(ok, f, jnp.inf), where(ok[:, None], o, jnp.inf)
 
 
 def pareto_ranks(o: Float[Array, "NP M"]) -> Int[Array, " NP"]:
@@ -78,20 +79,20 @@ def pareto_ranks(o: Float[Array, "NP M"]) -> Int[Array, " NP"]:
 def niche_counts(o: Float[Array, "NP M"], rank: Int[Array, " NP"], share) -> Float[Array, " NP"]:
     """Fitness-sharing niche count among individuals of equal rank (normalised objectives)."""
     fin = jnp.isfinite(o)
-    lo = jnp.min(jnp.where(fin, o, jnp.inf), axis=0)
-    hi = jnp.max(jnp.where(fin, o, -jnp.inf), axis=0)
-    lo = jnp.where(jnp.isfinite(lo), lo, 0.0)
-    hi = jnp.where(jnp.isfinite(hi), hi, 1.0)
-    z = jnp.where(fin, (o - lo) / jnp.maximum(hi - lo, 1e-12), 10.0)
+    lo = jnp.min(where(fin, o, jnp.inf), axis=0)
+    hi = jnp.max(where(fin, o, -jnp.inf), axis=0)
+    lo = where(jnp.isfinite(lo), lo, 0.0)
+    hi = where(jnp.isfinite(hi), hi, 1.0)
+    z = where(fin, (o - lo) / jnp.maximum(hi - lo, 1e-12), 10.0)
     d = jnp.sqrt(jnp.sum((z[:, None, :] - z[None, :, :]) ** 2, axis=-1) + 1e-30)
     sh = jnp.maximum(0.0, 1.0 - d / share)
-    return jnp.sum(jnp.where(rank[:, None] == rank[None, :], sh, 0.0), axis=1)
+    return jnp.sum(where(rank[:, None] == rank[None, :], sh, 0.0), axis=1)
 
 
 def sbx(p1, p2, u, eta):
     """Simulated binary crossover of parents ``p1, p2`` with uniforms ``u`` (same shape)."""
     e = 1.0 / (eta + 1.0)
-    beta = jnp.where(u <= 0.5, (2.0 * u) ** e, (1.0 / (2.0 * (1.0 - u))) ** e)
+    beta = where(u <= 0.5, (2.0 * u) ** e, (1.0 / (2.0 * (1.0 - u))) ** e)
     c1 = 0.5 * ((1.0 + beta) * p1 + (1.0 - beta) * p2)
     c2 = 0.5 * ((1.0 - beta) * p1 + (1.0 + beta) * p2)
     return c1, c2
@@ -153,16 +154,16 @@ class MOGA(AbstractSolver):
         score = rank.astype(x.dtype) + niche_counts(o, rank, self.share) / (n + 1)
         # Binary tournaments.
         a, b = words_to_int(w[:, 0], n), words_to_int(w[:, 1], n)
-        parents = x[jnp.where(score[a] <= score[b], a, b)]
+        parents = x[where(score[a] <= score[b], a, b)]
         p1, p2 = parents[0::2], parents[1::2]
         cross = words_to_uniform(w[0::2, 2], x.dtype) < self.crossover  # [n/2]
         c1, c2 = sbx(p1, p2, words_to_uniform(w[0::2, 3 : 3 + d], x.dtype), self.eta)
-        c1 = jnp.where(cross[:, None], c1, p1)
-        c2 = jnp.where(cross[:, None], c2, p2)
+        c1 = where(cross[:, None], c1, p1)
+        c2 = where(cross[:, None], c2, p2)
         kids = jnp.stack([c1, c2], axis=1).reshape(n, d)
         mut = words_to_uniform(w[:, 3 + d : 3 + 2 * d], x.dtype) < self.mutation
         noise = self.sigma * (problem.upper - problem.lower) * words_to_normal(w[:, 3 + 2 * d :], x.dtype)
-        kids = reflect(jnp.where(mut, kids + noise, kids), problem.lower, problem.upper,
+        kids = reflect(where(mut, kids + noise, kids), problem.lower, problem.upper,
                        unit=problem.unit_box)
         counts = jnp.stack(
             [2 * jnp.sum(cross, dtype=jnp.int32), jnp.sum(jnp.any(mut, axis=1), dtype=jnp.int32)]

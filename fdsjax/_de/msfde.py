@@ -35,6 +35,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
+from .._xla import clip, where
 from .base import (
     AbstractSolver,
     Info,
@@ -84,8 +85,8 @@ def msfde_mutants(x, best_x, idx, strategy, F, K):
     rand2 = r[0] + f * (r[1] - r[2]) + f * (r[3] - r[4])
     cur_rand1 = x + k * (r[0] - x) + f * (r[1] - r[2])
     s = strategy[:, None]
-    return jnp.where(
-        s == RAND_1, rand1, jnp.where(s == RAND_TO_BEST_2, to_best2, jnp.where(s == RAND_2, rand2, cur_rand1))
+    return where(
+        s == RAND_1, rand1, where(s == RAND_TO_BEST_2, to_best2, where(s == RAND_2, rand2, cur_rand1))
     )
 
 
@@ -138,9 +139,9 @@ class MSFDE(AbstractSolver):
         ns = jnp.sum(mem.success, axis=0).astype(state.fitness.dtype)
         nf = jnp.sum(mem.failure, axis=0).astype(state.fitness.dtype)
         tot = ns + nf
-        s = jnp.where(tot > 0, ns / jnp.where(tot > 0, tot, 1.0), 0.0) + self.epsilon
+        s = where(tot > 0, ns / where(tot > 0, tot, 1.0), 0.0) + self.epsilon
         learnt = s / jnp.sum(s)
-        return jnp.where(state.generation >= self.learning_period, learnt, jnp.full((_K,), 1.0 / _K))
+        return where(state.generation >= self.learning_period, learnt, jnp.full((_K,), 1.0 / _K))
 
     def propose(self, key: PRNGKeyArray, state: State, problem: Problem):
         for name in ("F_mean", "F_sd", "CR_init", "CR_sd", "epsilon"):
@@ -161,10 +162,10 @@ class MSFDE(AbstractSolver):
         idx = draw_distinct(words[:, 2:7])
         z = words_to_normal(words[:, 8 + d :].T, x.dtype)
         F = self.F_mean + self.F_sd * z[0]
-        CR = jnp.clip(mem.crm[strategy] + self.CR_sd * z[1], 0.0, 1.0)
+        CR = clip(mem.crm[strategy] + self.CR_sd * z[1], 0.0, 1.0)
         v = msfde_mutants(x, state.best_x, idx, strategy, F, K)
         crossed = binomial_crossover(words[:, 7 : 8 + d], x, v, CR)
-        trial = jnp.where((strategy == CURRENT_TO_RAND_1)[:, None], v, crossed)
+        trial = where((strategy == CURRENT_TO_RAND_1)[:, None], v, crossed)
         return reflect(trial, problem.lower, problem.upper, unit=problem.unit_box), (strategy, CR)
 
     def accept(self, state: State, trial, tf, e, aux, problem: Problem) -> tuple[State, Info]:
@@ -177,7 +178,7 @@ class MSFDE(AbstractSolver):
         slot = state.generation % self.learning_period
         succ = jnp.sum(onehot & improved[:, None], axis=0, dtype=jnp.int32)
         fail = jnp.sum(onehot & ~improved[:, None], axis=0, dtype=jnp.int32)
-        cr_sum = jnp.sum(jnp.where(onehot & improved[:, None], CR[:, None], 0.0), axis=0)
+        cr_sum = jnp.sum(where(onehot & improved[:, None], CR[:, None], 0.0), axis=0)
         mem = MSFDEMemory(
             success=mem.success.at[slot].set(succ),
             failure=mem.failure.at[slot].set(fail),
@@ -189,7 +190,7 @@ class MSFDE(AbstractSolver):
         cnt = jnp.sum(mem.cr_count, axis=0)
         mean_cr = jnp.sum(mem.cr_sum, axis=0) / jnp.maximum(cnt, 1).astype(mem.cr_sum.dtype)
         ready = (state.generation + 1 >= self.learning_period) & (cnt > 0)
-        mem = eqx.tree_at(lambda m: m.crm, mem, jnp.where(ready, mean_cr, mem.crm))
+        mem = eqx.tree_at(lambda m: m.crm, mem, where(ready, mean_cr, mem.crm))
         i = jnp.argmin(fit)
         new = State(pop, fit, pop[i], fit[i], state.generation + 1, mem)
         counts = jnp.sum(onehot, axis=0, dtype=jnp.int32)
