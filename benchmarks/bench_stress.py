@@ -423,7 +423,11 @@ VARIANTS = ("4326", "4326-68n", "merc60", "south-int16", "lon360", "crsxy", "abs
             # round 13
             "long-1km", "nofly-many", "radar-overlap",
             # round 14
-            "big30m")
+            "big30m",
+            # round 15: swarms over a large or degrees raster, terrain and threats at the ends
+            "big30m-swarm32", "big30m-swarm64", "4326-swarm32", "radar-peak",
+            "valley-under-ridge", "nodata-lake", "edge-points", "short-long", "metres",
+            "utm-offzone", "threat-beside-ends")
 
 
 def _write_dem(path: Path, z: np.ndarray, crs: str, tf, *, nodata=None, units=None,
@@ -455,6 +459,8 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
 
     if variant not in VARIANTS:
         raise ValueError(variant)
+    n_uav = int(variant.rsplit("-swarm", 1)[1]) if "-swarm" in variant else 3
+    base = variant.rsplit("-swarm", 1)[0]  # big30m-swarm32: big30m's raster
     probe = Path(f"/tmp/fdsjax-stress-{os.getpid()}-{seed}-v.tif")
     write_synthetic_geotiff(probe, seed)
     with __import__("rasterio").open(probe) as ds:
@@ -469,10 +475,10 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
                 else Affine(dlon, 0, lon0, 0, -dlat, lat0))
 
     zf, crs, tf, kw = z, *utm, {}
-    if variant in ("4326", "4326-68n", "lon360", "4326-utmcross"):
+    if base in ("4326", "4326-68n", "lon360", "4326-utmcross"):
         crs, tf = geographic({"4326": 47.3, "4326-68n": 68.5, "lon360": 21.0,
-                              "4326-utmcross": 47.3}[variant],
-                             {"lon360": 200.0, "4326-utmcross": 17.88}.get(variant, 14.5))
+                              "4326-utmcross": 47.3}[base],
+                             {"lon360": 200.0, "4326-utmcross": 17.88}.get(base, 14.5))
     elif variant == "merc60":
         X, Y = warp("EPSG:4326", "EPSG:3857", [10.0], [60.2])
         crs, tf = "EPSG:3857", Affine(120.0, 0, X[0], 0, -120.0, Y[0])
@@ -490,7 +496,13 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
         from scipy.ndimage import zoom
 
         zf, tf = zoom(z, 6, order=1), Affine(10.0, 0, 480_000.0, 0, -10.0, 5_230_000.0)
-    elif variant == "big30m":  # the same heights at 30 m (600 x 600), padded below
+    elif variant == "utm-offzone":
+        # The heights at 47.2 N 14.5 E in UTM zone 31N (central meridian 3 E, 11.5 degrees
+        # west): a projected CRS about 1 % off true scale there (a raster exported in the
+        # wrong zone, or a national grid stretched across a country).
+        X, Y = warp("EPSG:4326", "EPSG:32631", [14.5], [47.2])
+        crs, tf = "EPSG:32631", Affine(60.0, 0, X[0], 0, -60.0, Y[0])
+    elif base == "big30m":  # the same heights at 30 m (600 x 600), padded below
         from scipy.ndimage import zoom
 
         zf, tf = zoom(z, 2, order=1), Affine(30.0, 0, 480_000.0, 0, -30.0, 5_230_000.0)
@@ -501,8 +513,49 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
     ras = Raster(probe)
     probe.unlink()
     rng = np.random.default_rng(seed)
-    starts = ras.pick(rng, 3, (0.75, 0.95), (0.1, 0.9), by="valley", spacing_km=1.0)
-    targets = ras.pick(rng, 3, (0.08, 0.35), (0.1, 0.9), by="slope", spacing_km=1.0)
+    starts = ras.pick(rng, n_uav, (0.75, 0.95), (0.1, 0.9), by="valley", spacing_km=1.0)
+    targets = ras.pick(rng, n_uav, (0.08, 0.35), (0.1, 0.9), by="slope", spacing_km=1.0)
+    extra15 = np.random.default_rng([seed, 15])  # round 15's draws (the others stay put)
+    if variant == "valley-under-ridge":
+        # Starts at the valley cells (lowest fifth) with the most relief within 1 km: a
+        # take-off under a ridge, the climb out steep.
+        R, C = ras.z.shape
+        px = max(1, int(round(1.0 / (ras.km_xy(0, 1) - ras.km_xy(0, 0))[0])))
+        from scipy.ndimage import maximum_filter
+
+        relief = maximum_filter(ras.z, size=2 * px + 1) - ras.z
+        r0, r1, c0, c1 = int(0.75 * (R - 1)), int(0.95 * (R - 1)), int(0.1 * (C - 1)), int(0.9 * (C - 1))
+        sub, rel = ras.z[r0:r1, c0:c1], relief[r0:r1, c0:c1]
+        cand = np.argwhere(sub <= np.quantile(sub, 0.2))
+        cand = cand[np.argsort(-rel[cand[:, 0], cand[:, 1]], kind="stable")] + [r0, c0]
+        starts = []
+        for r, c in cand:
+            if all(np.linalg.norm(ras.km_xy(r, c) - ras.km_xy(*q)) >= 1.0 for q in starts):
+                starts.append((int(r), int(c)))
+            if len(starts) == n_uav:
+                break
+    elif variant == "edge-points":
+        # Every mission point within 2 pixels of the north edge, one start within 2 pixels of
+        # the east edge: routes run along the raster's edges.
+        R, C = ras.z.shape
+        targets = ras.pick(rng, n_uav, (0.0, 2.0 / (R - 1)), (0.1, 0.9), by="slope",
+                           spacing_km=1.0)
+        starts[0] = (starts[0][0], C - 1 - int(extra15.integers(0, 3)))
+    elif variant == "short-long":
+        # One mission point 0.5-1.0 km from UAV 0's start (a short hop), the others the
+        # recipe's 8-15 km away.
+        R, C = ras.z.shape
+        for _ in range(200):
+            a = extra15.uniform(0, 2 * np.pi)
+            dkm = extra15.uniform(0.5, 1.0)
+            step = ras.km_xy(0, 1) - ras.km_xy(0, 0)
+            cell = (int(round(starts[0][0] - dkm * np.sin(a) / step[0])),
+                    int(round(starts[0][1] + dkm * np.cos(a) / step[0])))
+            if (0 <= cell[0] < R and 0 <= cell[1] < C
+                    and all(np.linalg.norm(ras.km_xy(*cell) - ras.km_xy(*q)) > 0.4
+                            for q in starts[1:])):
+                targets[0] = cell
+                break
     if variant == "ridge-valley":  # two mission points on ridge tops, one in a valley bottom
         targets = (ras.pick(rng, 2, (0.08, 0.35), (0.1, 0.9), by="ridge", spacing_km=1.0)
                    + ras.pick(rng, 1, (0.08, 0.35), (0.1, 0.9), by="valley", spacing_km=1.0))
@@ -512,6 +565,11 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
                                                                for _ in range(2)]
     if variant == "long-1km":  # threats to the raster's scale (1 km pixels)
         radii = [8.0 * r for r in radii]
+    if variant == "radar-peak":  # radar 0 on the highest cell between starts and mission points
+        R, C = ras.z.shape
+        r0, r1, c0, c1 = int(0.4 * (R - 1)), int(0.65 * (R - 1)), int(0.15 * (C - 1)), int(0.85 * (C - 1))
+        i, j = np.unravel_index(np.argmax(ras.z[r0:r1, c0:c1]), (r1 - r0, c1 - c0))
+        threats[0] = (int(i + r0), int(j + c0))
     # No point inside a threat (refused, not planned). km_xy is the CRS's own units / 1000,
     # twice the ground's in Web Mercator at 60 N (seed 3's merc60 kept a radar over a
     # start): the ground distance (haversine of the cells' lon/lat) too, the smaller counts.
@@ -648,9 +706,54 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
         scen["uav"][1].update(speed=[200.0, 400.0], max_range=300.0, max_time=0.5)
         scen["uav"][2].update(speed=[60.0, 90.0], max_range=40.0, max_time=1.0)
         scen["order"] = [[0, 1], [1, 2]]
+    elif variant == "threat-beside-ends":
+        # A tall no-fly zone whose edge passes 0.15 km beside UAV 0's start, a radar at the
+        # flight level whose edge passes 0.12 km beside mission point 1 (off the approach:
+        # perpendicular to it), both across the endpoints' neighbourhood.
+        S = np.mean([cell_xy(c) for c in starts], axis=0)
+
+        def beside(c, gap_m, r_km, along):
+            """The centre gap_m outside a disc of r_km round point c: across its approach
+            from the starts' mean (along) or east/west of it, the first side clear of every
+            other point by 0.3 km."""
+            P = cell_xy(c)
+            u = (S - P) / np.linalg.norm(S - P)
+            n = np.array([-u[1], u[0]]) if along else np.array([1.0, 0.0])
+            others = [cell_xy(q) for q in starts + targets if q != c]
+            for side in (n, -n):
+                X, Y = P + side * (gap_m + 1000.0 * r_km)
+                if all(np.linalg.norm(q - (X, Y)) > 1000.0 * (r_km + 0.3) for q in others):
+                    break
+            lon, lat = warp(crs, "EPSG:4326", [float(X)], [float(Y)])
+            return [float(lon[0]), float(lat[0])]
+
+        scen["nofly"] = [{"lonlat": beside(starts[0], 150.0, 1.0, False), "radius": 1.0,
+                          "height": top + 0.5}, *scen["nofly"][1:]]
+        scen["radar"] = [{"lonlat": beside(targets[1], 120.0, 1.2, True), "agl": 0.25,
+                          "radius": 1.2}, *scen["radar"][1:]]
+    elif variant == "nodata-lake":
+        # A declared-nodata disc (a lake masked out) of 1.2 km radius across UAV 0's
+        # straight line to mission point 0, halfway: filled from its shores, all round.
+        zf = z.copy()
+        mid = (np.array(starts[0]) + np.array(targets[0])) / 2
+        rr, cc = np.mgrid[0:z.shape[0], 0:z.shape[1]]
+        zf[np.hypot(rr - mid[0], cc - mid[1]) * 0.06 <= 1.2] = -9999.0
+        kw = {"nodata": -9999.0}
+    elif variant == "metres":  # the recipe in metres: every length and height x 1000
+        scen["unit"] = "m"
+        scen["min_separation"] = 300.0
+        scen["airspace"] = {"min_clearance": 80.0, "max_agl": 1200.0}
+        for d in scen["uav"]:
+            d.update(agl=120.0, max_range=120_000.0, speed=[80_000.0, 150_000.0])
+        for d in scen["target"]:
+            d["agl"] = 250.0
+        for d in scen["radar"] + scen["nofly"]:
+            d["radius"] = 1000.0 * d["radius"]
+        for d in scen["nofly"]:
+            d["height"] = 1000.0 * d["height"]
     if (p := _planner(quick, tiny)):
         scen["planner"] = p
-    if variant == "big30m":
+    if base == "big30m":
         # The points over a 30 m DEM of 4200 x 4200 (1.76e7 cells, 126 km square, an SRTM
         # 1-arcsec tile's size): the heights mirrored 54 km out on every side (read by a
         # window, `_scenario_window`).

@@ -321,9 +321,10 @@ def test_every_variant_is_a_valid_scenario(tmp_path):
     warned = {"var-south-int16": "holds -32768 in 40 cell(s)",
               "var-nodata-unflagged": "holds -9999 in", "var-nodata-f32min": "holds -3.4028235e+38",
               "var-nodata-region": "21600 nodata cell(s) (24 % of the raster) filled from the "
-                                   "nearest valid cell, some 45 cells from one"}
+                                   "nearest valid cell, some 45 cells from one",
+              "var-nodata-lake": "nodata cell(s) ("}
     for case in bench.cases(1, False, variants=True):
-        if case.name in ("var-hires10m", "var-big30m"):  # 36x and 196x the raster
+        if case.name in ("var-hires10m",) or case.name.startswith("var-big30m"):  # 36x, 196x
             continue
         d = tmp_path / case.name
         d.mkdir()
@@ -331,7 +332,7 @@ def test_every_variant_is_a_valid_scenario(tmp_path):
             writer(d / fname)
         (d / "scenario.toml").write_text(bench.toml_text(case.scenario))
         s = fdsjax.load_scenario(d / "scenario.toml")
-        assert s.n_uavs == 3, case.name
+        assert s.n_uavs == (32 if case.name == "var-4326-swarm32" else 3), case.name
         notes = [w for w in s.warnings if w.startswith("terrain: ")]
         if case.name in warned:
             assert len(notes) == 1 and warned[case.name] in notes[0], (case.name, notes)
@@ -349,6 +350,32 @@ def test_every_variant_is_a_valid_scenario(tmp_path):
             r = np.array([r.radius for r in s.radars])
             d = np.linalg.norm(c[:, None] - c[None], axis=-1)
             assert len(s.radars) >= 3 and np.sum(np.triu(d < r[:, None] + r[None], 1)) >= 2
+        # Round 15's.
+        dist = np.linalg.norm(st[:, None] - tg[None], axis=-1)
+        xmin, xmax, _, ymax = s.terrain.extent
+        if case.name == "var-short-long":
+            assert dist[0].min() < 1.1 and dist.max() > 5.0
+        if case.name == "var-edge-points":
+            assert np.all(ymax - tg[:, 1] < 2.01 * float(s.terrain.dy))
+            assert xmax - st[0, 0] < 3.01 * float(s.terrain.dx)
+        if case.name == "var-threat-beside-ends":
+            z0, r0 = s.nofly[0], s.radars[0]
+            gap = np.hypot(*(st[0] - z0.center)) - z0.radius
+            assert gap == pytest.approx(0.15, abs=0.02)
+            gap = np.linalg.norm(np.array(r0.center) - s.targets[1].position) - r0.radius
+            assert gap == pytest.approx(0.12, abs=0.03)
+        if case.name == "var-radar-peak":  # on the highest node of the middle band
+            z = np.asarray(s.terrain.z)
+            R, C = z.shape
+            band = z[R - 1 - int(0.65 * (R - 1)):R - int(0.4 * (R - 1)),
+                     int(0.15 * (C - 1)):int(0.85 * (C - 1))]
+            at = [z[int(round(r.center[1] / float(s.terrain.dy))),
+                    int(round(r.center[0] / float(s.terrain.dx)))] for r in s.radars]
+            assert max(at) >= band.max() - 1e-6
+        if case.name == "var-utm-offzone":  # scaled to ground metres: about 1.2 % smaller
+            assert 0.980 < (xmax - xmin) / 17.94 < 0.995
+        if case.name == "var-metres":
+            assert s.unit == "m" and xmax > 1e4 and s.min_separation == 300.0
 
 
 def test_a_no_fly_zone_under_the_ground_is_warned():
