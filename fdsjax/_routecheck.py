@@ -11,6 +11,9 @@ A route is flown as the straight segments between its trajectory samples (the ge
   clearance is a quadratic in the segment parameter whose coefficients are written out from the
   cell's four corners; each segment is cut where it crosses a grid line and each piece's
   minimum is at an end or at the quadratic's vertex;
+* `route_off_grid` (host, float64): how far a route leaves the terrain grid (beyond it the
+  terrain is the edge's heights, clamped: ground the raster, or the window read of it,
+  does not have), for the warning `off_grid_warnings` words;
 * `route_turn_deg` (host, float64): the largest heading change between consecutive legs of the
   control polygon;
 * `route_violations`: those measurements against the limits, with the plan contract's
@@ -35,6 +38,8 @@ __all__ = [
     "route_band",
     "route_bands",
     "route_clearances",
+    "route_off_grid",
+    "off_grid_warnings",
     "route_turn_deg",
     "route_turns_deg",
     "segment_band",
@@ -324,6 +329,48 @@ def route_clearance(traj, terrain) -> float:
     brute force and against the verifier's independent code.
     """
     return float(route_clearances(np.asarray(traj)[None], terrain)[0])
+
+
+def route_off_grid(trajs, terrain) -> np.ndarray:
+    """How far each route ``[..., S, 3]`` leaves the terrain grid: the largest horizontal
+    distance of its samples outside the box of the grid's nodes, ``[...]`` (float64; 0 where
+    it stays on the grid, and within ``1e-6`` of the box's larger side, the rounding of a
+    point moved onto the edge). The box is convex, so a straight segment between two
+    samples is never farther out than its ends: the samples bound the flown polyline.
+
+    Outside the grid `Terrain.height` holds the edge's heights (clamped), so the clearance
+    checks there judge ground the raster does not have; past the edge of a window read from
+    a large raster (`Terrain.from_raster(window=)`) the raster had ground there that was not
+    read."""
+    p = np.asarray(trajs, np.float64)
+    x0, y0, dx, dy = (float(v) for v in (terrain.x0, terrain.y0, terrain.dx, terrain.dy))
+    ny, nx = np.asarray(terrain.z).shape
+    lo, hi = np.array([x0, y0]), np.array([x0 + (nx - 1) * dx, y0 + (ny - 1) * dy])
+    out = np.maximum(np.maximum(lo - p[..., :2], p[..., :2] - hi), 0.0)
+    d = np.sqrt(np.sum(out * out, axis=-1)).max(axis=-1, initial=0.0)
+    return np.where(d > 1e-6 * float(np.max(hi - lo)), d, 0.0)
+
+
+def off_grid_warnings(trajs, terrain, unit: str, perm=None) -> list[str]:
+    """One warning per route of ``trajs`` [N, S, 3] that leaves the terrain grid
+    (`route_off_grid`): UAV, mission point (``perm``), how far and past which edge, and
+    what the plan took for the ground there."""
+    p = np.asarray(trajs, np.float64)
+    far = route_off_grid(p, terrain)
+    xmin, xmax, ymin, ymax = terrain.extent
+    out = []
+    for i in np.flatnonzero(far):
+        q = p[i, :, :2]
+        edges = [name for name, past in (("west", q[:, 0] < xmin), ("east", q[:, 0] > xmax),
+                                         ("south", q[:, 1] < ymin), ("north", q[:, 1] > ymax))
+                 if past.any()]
+        j = "" if perm is None else f" -> mission point {int(np.asarray(perm)[i])}"
+        out.append(f"route of UAV {int(i)}{j} leaves the terrain grid by {far[i]:.3g} {unit} "
+                   f"past its {'/'.join(edges)} edge (x [{xmin:.6g}, {xmax:.6g}], y "
+                   f"[{ymin:.6g}, {ymax:.6g}]): there the plan took the ground as the edge's "
+                   "heights (ground it did not read: beyond the raster, or beyond the window "
+                   "read of it); check the clearance there on a larger DEM")
+    return out
 
 
 def route_turn_deg(control_points) -> float:

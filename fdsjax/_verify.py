@@ -810,12 +810,38 @@ def verify_document(doc: dict, grid: TerrainGrid, *, tol: float = REL_TOL) -> li
     return out
 
 
-def verify_plan(out_dir: str | os.PathLike, *, tol: float = REL_TOL) -> list[dict]:
+def off_grid_notes(doc: dict, grid: TerrainGrid) -> list[str]:
+    """Notes (not violations) on routes that leave the terrain grid: each route whose
+    trajectory samples lie outside the box of the grid's nodes by more than 1e-6 of its
+    larger side. The box is convex, so the straight segments between the samples, and the
+    mission legs (between a subset of them), are never farther out. Outside the grid the
+    height is the edge's (clamped, as the plan judged it): ground the file does not have,
+    so the clearance there is only as good as that guess."""
+    lo = np.array([grid.x0, grid.y0])
+    hi = np.array([grid.xs[-1], grid.ys[-1]])
+    unit = doc["units"]["length"]
+    out = []
+    for r in doc["routes"]:
+        p = np.asarray(r["trajectory"], dtype=np.float64)[:, :2]
+        past = np.maximum(np.maximum(lo - p, p - hi), 0.0)
+        far = float(np.max(np.hypot(past[:, 0], past[:, 1]), initial=0.0))
+        if far > 1e-6 * float(np.max(hi - lo)):
+            out.append(f"UAV {r['uav']} -> mission point {r['target']}: the route leaves the "
+                       f"terrain grid by {_fmt(far)} {unit} (grid x [{_fmt(lo[0])}, "
+                       f"{_fmt(hi[0])}], y [{_fmt(lo[1])}, {_fmt(hi[1])}]); its clearance there "
+                       "is checked against the edge's heights, not ground the file has")
+    return out
+
+
+def verify_plan(out_dir: str | os.PathLike, *, tol: float = REL_TOL,
+                notes: list | None = None) -> list[dict]:
     """Re-check a written plan folder: ``plan.json`` against its terrain GeoTIFF.
 
     Args:
         out_dir: the folder with ``plan.json`` and the terrain file it names.
         tol: relative tolerance (module docstring).
+        notes: a list to which what is not a violation but worth a look is appended
+            (`off_grid_notes`).
 
     Returns:
         The violations found (module docstring); empty when the plan satisfies everything.
@@ -829,6 +855,8 @@ def verify_plan(out_dir: str | os.PathLike, *, tol: float = REL_TOL) -> list[dic
         raise PlanError([f"{folder}: not a folder"], source=str(folder))
     doc = load_plan(folder / "plan.json")
     grid = read_terrain(folder / doc["scenario"]["terrain"], unit=doc["units"]["length"])
+    if notes is not None:
+        notes.extend(off_grid_notes(doc, grid))
     return verify_document(doc, grid, tol=tol) + _mission_files(folder, doc)
 
 

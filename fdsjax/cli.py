@@ -262,6 +262,11 @@ def _cmd_run(args) -> int:
     timing: dict = {}
     result = plan(scen, progress=say, timing=timing, polish=args.polish)
     doc = plan_document(result, scen, timing=timing)
+    from ._routecheck import off_grid_warnings
+
+    # Routes past the terrain grid's edge were judged over the edge's heights (clamped).
+    for w in off_grid_warnings(result.trajectory, scen.terrain, scen.unit, result.perm):
+        print(f"fdsjax: warning: {w}", file=sys.stderr)
     with atomic_output_dir(args.out, force=args.force) as tmp:
         write_outputs(doc, scen, tmp, figures=not args.no_figures)
     wall = time.perf_counter() - t0
@@ -312,7 +317,8 @@ def _cmd_verify(args) -> int:
 
     try:
         doc = load_plan(Path(args.dir) / "plan.json")
-        found = verify_plan(args.dir)
+        notes: list[str] = []
+        found = verify_plan(args.dir, notes=notes)
     except (PlanError, ValueError, OSError) as e:
         _err(str(e))
         return EXIT_BAD_INPUT
@@ -325,6 +331,8 @@ def _cmd_verify(args) -> int:
               f"value {v['value']:.6g}, limit {v['limit']:.6g}{mark}")
         if v.get("detail"):
             print(f"    {v['detail']}")
+    for n in notes:
+        print(f"note: {n}")
     print(f"verify {args.dir}: {len(found)} violation(s), {len(unreported)} not reported by the plan")
     return EXIT_OK if not found else EXIT_INFEASIBLE
 

@@ -304,3 +304,40 @@ def test_the_builtin_dem_and_small_rasters_are_read_whole(utm):
     d["radar"][0]["lonlat"], d["nofly"][0]["lonlat"] = [-84.3, 36.5], [-84.12, 36.7]
     s = Scenario.from_dict(d)
     assert s.terrain.shape == (344, 403) and not any("window" in w for w in s.warnings)
+
+
+def test_a_route_off_the_terrain_grid_is_measured_and_flagged():
+    """Routes that leave the grid (a window's or the raster's edge, where the height is the
+    edge's, clamped) are measured by `route_off_grid` against a brute-force reference (the
+    distance to the nodes' box as the smallest distance to a dense sampling of it), and
+    warned by the planner's wording and noted by `verify`'s own code, naming the edges."""
+    from fdsjax._routecheck import off_grid_warnings, route_off_grid
+    from fdsjax._verify import TerrainGrid, off_grid_notes
+
+    z = np.arange(20.0).reshape(4, 5)
+    t = Terrain.from_array(z, x0=1.0, y0=2.0, dx=0.5, dy=0.25)  # box x [1, 3], y [2, 2.75]
+    rng = np.random.default_rng(3)
+    routes = np.stack([
+        np.c_[np.linspace(1.2, 2.9, 7), np.linspace(2.1, 2.7, 7), np.ones(7)],  # on the grid
+        np.c_[np.linspace(1.5, 3.4, 7), np.full(7, 2.5), np.ones(7)],           # east 0.4
+        np.c_[rng.uniform(0.5, 3.5, 7), rng.uniform(1.5, 3.2, 7), np.ones(7)],  # anywhere
+        np.c_[np.full(7, 3.0 + 1e-7), np.linspace(2.0, 2.75, 7), np.ones(7)],   # rounding
+    ])
+    gx, gy = np.meshgrid(np.linspace(1, 3, 601), np.linspace(2, 2.75, 226))
+    box = np.c_[gx.ravel(), gy.ravel()]
+    ref = [max(float(np.min(np.hypot(*(box - q).T))) for q in r[:, :2]) for r in routes]
+    ref[3] = 0.0  # within 1e-6 of the box's side: a point moved onto the edge
+    got = route_off_grid(routes, t)
+    np.testing.assert_allclose(got, ref, atol=3e-3)
+    assert got[0] == 0.0 and got[3] == 0.0 and got[1] == pytest.approx(0.4, abs=1e-9)
+    warned = off_grid_warnings(routes, t, "km", perm=[2, 0, 1, 3])
+    assert len(warned) == 2 and "UAV 1 -> mission point 0" in warned[0]
+    assert "by 0.4 km past its east edge" in warned[0]
+    grid = TerrainGrid(z, 1.0, 2.0, 0.5, 0.25)
+    doc = {"units": {"length": "km"},
+           "routes": [{"uav": i, "target": j, "trajectory": r.tolist()}
+                      for i, (j, r) in enumerate(zip([2, 0, 1, 3], routes))]}
+    notes = off_grid_notes(doc, grid)
+    assert [n.split(":")[0] for n in notes] == ["UAV 1 -> mission point 0",
+                                                "UAV 2 -> mission point 1"]
+    assert "by 0.4 km" in notes[0]
