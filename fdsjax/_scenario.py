@@ -711,7 +711,8 @@ def _build(data: dict, *, base_dir, source, load_terrain: bool) -> Scenario:
         scen = dataclasses.replace(scen, planner=derive_planner(scen))
         geo = _geometry_problems(scen)
         if geo:
-            raise ScenarioError(geo + _crs_xy_hint(geo, spec_uavs, spec_targets, terrain, frame),
+            off = _off_terrain(_endpoints(scen.uavs, scen.targets), terrain)
+            raise ScenarioError(geo + _crs_xy_hint(off, spec_uavs, spec_targets, terrain, frame),
                                 source=source)
         scen = dataclasses.replace(
             scen, warnings=tuple(terrain_notes + _height_warnings(scen) + domain_warnings(scen)))
@@ -850,14 +851,14 @@ def _agl_over_nodata(tspec, unit, points) -> list[str]:
     return out
 
 
-def _crs_xy_hint(problems, uavs, targets, terrain, frame) -> list[str]:
-    """Where a start or mission point given as ``crs_xy`` is off the terrain: which CRS its
-    numbers were read in, and how to give another (one line, or none)."""
+def _crs_xy_hint(off, uavs, targets, terrain, frame) -> list[str]:
+    """Where a start or mission point given as ``crs_xy`` is off the terrain (``off``: the
+    fields `_off_terrain` names): which CRS its numbers were read in, and how to give
+    another (one line, or none)."""
     given = {f"uav[{i}].start" for i, u in enumerate(uavs)
              if isinstance(u.start, _PointSpec) and u.start.horizontal[0] == "crs_xy"}
     given |= {f"target[{j}].position" for j, g in enumerate(targets)
               if isinstance(g.position, _PointSpec) and g.position.horizontal[0] == "crs_xy"}
-    off = [p.split(":")[0] for p in problems if "is outside the terrain" in p]
     if not any(f in given for f in off) or terrain.georef is None or not terrain.georef.crs_wkt:
         return []
     if frame is not None:
@@ -1206,13 +1207,11 @@ def _scenario_window(tspec, unit, uavs, targets, radars, nofly, planner, airspac
     proxy = Terrain.from_array(np.zeros((2, 2)), x0=xmin, y0=ymin, dx=xmax - xmin,
                                dy=ymax - ymin, georef=geo)
     hx, hy = 0.5 * fr["dx"] * (1 + 1e-6), 0.5 * fr["dy"] * (1 + 1e-6)
-    off = [f"{field}: ({_fmt(x)}, {_fmt(y)}) is outside the terrain x [{_fmt(xmin)}, "
-           f"{_fmt(xmax)}], y [{_fmt(ymin)}, {_fmt(ymax)}]" + _lonlat_hint(proxy, x, y)
-           for field, (x, y) in [(f"uav[{i}].start", p) for i, p in enumerate(S)]
-           + [(f"target[{j}].position", p) for j, p in enumerate(T)]
-           if not (xmin - hx <= x <= xmax + hx and ymin - hy <= y <= ymax + hy)]
+    off = _off_terrain([(f"uav[{i}].start", p) for i, p in enumerate(S)]
+                       + [(f"target[{j}].position", p) for j, p in enumerate(T)], proxy, hx, hy)
     if off:
-        raise ScenarioError(off + _crs_xy_hint(off, uavs, targets, proxy, frame), source=source)
+        raise ScenarioError(list(off.values()) + _crs_xy_hint(off, uavs, targets, proxy, frame),
+                            source=source)
     from ._defaults import derived_defaults
 
     rough = Scenario(
@@ -1251,6 +1250,24 @@ def _scenario_window(tspec, unit, uavs, targets, radars, nofly, planner, airspac
             "threat, and every pair's search domain with its growth, cut to the UAV's range "
             "(routes are planned on it, and terrain.tif is it)")
     return box, note
+
+
+def _off_terrain(pts, terrain, hx: float = 0.0, hy: float = 0.0) -> dict[str, str]:
+    """The message of each point of ``pts`` (``(field, (x, y, ...))``) outside the terrain's
+    grid by more than ``hx``, ``hy`` (the one wording of "outside the terrain": the window's
+    early refusal, `_scenario_window`, and `_geometry_problems` give it), by field."""
+    xmin, xmax, ymin, ymax = terrain.extent
+    return {field: f"{field}: ({_fmt(p[0])}, {_fmt(p[1])}) is outside the terrain "
+                   f"x [{_fmt(xmin)}, {_fmt(xmax)}], y [{_fmt(ymin)}, {_fmt(ymax)}]"
+                   + _lonlat_hint(terrain, p[0], p[1])
+            for field, p in pts
+            if not (xmin - hx <= p[0] <= xmax + hx and ymin - hy <= p[1] <= ymax + hy)}
+
+
+def _endpoints(uavs, targets) -> list[tuple[str, Any]]:
+    """``(field, point)`` of every start and mission point, as the messages name them."""
+    return ([(f"uav[{i}].start", u.start) for i, u in enumerate(uavs)]
+            + [(f"target[{j}].position", t.position) for j, t in enumerate(targets)])
 
 
 def _lonlat_hint(terrain, x: float, y: float) -> str:
@@ -1299,8 +1316,7 @@ def _height_warnings(s: Scenario) -> list[str]:
 
     xmin, xmax, ymin, ymax = s.terrain.extent
     wide = max(xmax - xmin, ymax - ymin)
-    pts = [(f"uav[{i}].start", u.start) for i, u in enumerate(s.uavs)]
-    pts += [(f"target[{j}].position", t.position) for j, t in enumerate(s.targets)]
+    pts = _endpoints(s.uavs, s.targets)
     xy = host_put(np.array([p[:2] for _, p in pts], dtype=np.float32))
     ground = np.asarray(eqx.filter_jit(type(s.terrain).height)(s.terrain, xy), dtype=np.float64)
     out = []
@@ -1341,22 +1357,17 @@ def _geometry_problems(s: Scenario) -> list[str]:
     from ._xla import host_put
 
     out = []
-    xmin, xmax, ymin, ymax = s.terrain.extent
     ceiling = s.planner.ceiling
-    pts = [(f"uav[{i}].start", u.start) for i, u in enumerate(s.uavs)]
-    pts += [(f"target[{j}].position", t.position) for j, t in enumerate(s.targets)]
+    pts = _endpoints(s.uavs, s.targets)
+    off = _off_terrain(pts, s.terrain)
     xy = host_put(np.array([p[:2] for _, p in pts], dtype=np.float32))
     # Jitted: one program, not a dozen op-by-op dispatches compiled anew in every process.
     ground = np.asarray(eqx.filter_jit(type(s.terrain).height)(s.terrain, xy), dtype=np.float64)
     tol = 1e-6 * max(1.0, float(np.abs(ground).max()))
     for (field, p), g in zip(pts, ground):
         x, y, z = p
-        if not (xmin <= x <= xmax and ymin <= y <= ymax):
-            out.append(
-                f"{field}: ({_fmt(x)}, {_fmt(y)}) is outside the terrain "
-                f"x [{_fmt(xmin)}, {_fmt(xmax)}], y [{_fmt(ymin)}, {_fmt(ymax)}]"
-                + _lonlat_hint(s.terrain, x, y)
-            )
+        if field in off:
+            out.append(off[field])
         elif z < g - tol:
             out.append(f"{field}: z = {_fmt(z)} is under the terrain (ground height {g:.4g} there)")
         if z > ceiling:
