@@ -553,8 +553,9 @@ class Terrain(eqx.Module):
                 pixels whose centres cover it, one more on each side, clipped to the raster
                 (a rasterio windowed read). The local frame stays the whole raster's (the
                 grid's first node at ``x0, y0`` off its origin, the same `GeoRef`), so every
-                height inside the window is the whole raster's; nodata is filled from the
-                window's own valid cells. Not with ``fit_box``, ``height_range`` (they need
+                height inside the window is the whole raster's; nodata is filled as the
+                whole raster fills it (from beyond the window's edge where that is nearer,
+                `_fill_window`; with ``resample`` > 1 from the window's own cells). Not with ``fit_box``, ``height_range`` (they need
                 the whole raster) or a file written by :meth:`to_geotiff`.
             resample: an integer f >= 1: the grid's cells are blocks of f x f raster pixels
                 (of the window, from its north-west corner), each node at its block's
@@ -623,7 +624,11 @@ class Terrain(eqx.Module):
                 f"taken as nodata ({'filled from the nearest valid cell' if nodata == 'fill' else 'refused'}); "
                 "declare the nodata value in the file (gdal_edit.py -a_nodata) to say so"),
                 stacklevel=2)
-        band = _handle_nodata(raw["band"], raw["invalid"], raw["res"], path, nodata)
+        if (raw["window"] is not None and resample == 1 and nodata == "fill"
+                and raw["invalid"].any()):
+            band = _fill_window(path, raw)  # from beyond the window's edge too
+        else:
+            band = _handle_nodata(raw["band"], raw["invalid"], raw["res"], path, nodata)
         h_m = float(np.max(np.abs(band))) * _HEIGHT_UNIT_M.get(raw["height_unit"], 1.0)
         if h_m > MAX_ABS_HEIGHT_M:
             raise TerrainError(
@@ -812,15 +817,71 @@ def _handle_nodata(band, invalid, res, path, nodata: str) -> np.ndarray:
     dist, (rows, cols) = distance_transform_edt(
         invalid, sampling=res, return_distances=True, return_indices=True
     )
-    far = float(dist.max()) / min(res)  # the farthest filled cell from a valid one, in cells
+    _fill_warning(name, count, band.size, float(dist.max()) / min(res), "the raster")
+    return band[rows, cols]
+
+
+def _fill_warning(name: str, count: int, size: int, far: float, what: str) -> None:
+    """The warning on filled nodata cells where one is more than `FILL_WARN_CELLS` cells
+    (``far``) from a valid one."""
     if far > FILL_WARN_CELLS:
         warnings.warn(TerrainWarning(
-            f"terrain raster {name!r}: {count} nodata cell(s) ({100 * count / band.size:.3g} % "
-            f"of the raster) filled from the nearest valid cell, some {far:.0f} cells from one: "
+            f"terrain raster {name!r}: {count} nodata cell(s) ({100 * count / size:.3g} % "
+            f"of {what}) filled from the nearest valid cell, some {far:.0f} cells from one: "
             "the heights there are guesses (a route over them keeps its clearance from "
             "guessed ground); fill the holes from another DEM, or keep the mission off them"),
-            stacklevel=3)
-    return band[rows, cols]
+            stacklevel=4)
+
+
+#: Pixels read beyond a window's edge to fill its nodata from (`_fill_window`), at first.
+FILL_MARGIN = 32
+
+
+def _fill_window(path, raw: dict[str, Any]) -> np.ndarray:
+    """A window's nodata cells filled from the nearest valid cell of the whole raster, as a
+    whole read fills them (`_handle_nodata`), without reading it whole: the window is read
+    again with a margin of `FILL_MARGIN` pixels (4 x more each time) until every nodata
+    cell's nearest valid cell in that read is nearer than anything outside it (the read's
+    cut sides, those not at the raster's edge), or the read is the whole raster. Equal
+    distances may pick another cell of the same distance than the whole read."""
+    from scipy.ndimage import distance_transform_edt
+
+    name = os.fspath(path)
+    H, W = raw["shape"]
+    r0, c0, h, w = raw["window"]
+    ry, rx = raw["res"]
+    m = FILL_MARGIN
+    while True:
+        R0, C0 = max(r0 - m, 0), max(c0 - m, 0)
+        R1, C1 = min(r0 + h + m, H), min(c0 + w + m, W)
+        big = _read_band(path, lambda meta, b=(R0, C0, R1 - R0, C1 - C0): b)
+        inv = big["invalid"]
+        if inv.all():
+            if (R0, C0, R1, C1) == (0, 0, H, W):
+                raise TerrainError(f"terrain raster {name!r} is all nodata ({inv.size} cells)")
+            m *= 4
+            continue
+        dist, (rows, cols) = distance_transform_edt(inv, sampling=raw["res"],
+                                                    return_distances=True, return_indices=True)
+        sl = (slice(r0 - R0, r0 - R0 + h), slice(c0 - C0, c0 - C0 + w))
+        rr, cc = np.mgrid[sl]
+        # The distance from each cell to the nearest pixel outside the read (its cut sides).
+        out = np.full((h, w), np.inf)
+        if R0 > 0:
+            out = np.minimum(out, (rr + 1) * ry)
+        if R1 < H:
+            out = np.minimum(out, (R1 - R0 - rr) * ry)
+        if C0 > 0:
+            out = np.minimum(out, (cc + 1) * rx)
+        if C1 < W:
+            out = np.minimum(out, (C1 - C0 - cc) * rx)
+        inner = raw["invalid"]
+        if np.all(dist[sl][inner] < out[inner]):
+            break
+        m *= 4
+    _fill_warning(name, int(inner.sum()), inner.size, float(dist[sl][inner].max()) / min(ry, rx),
+                  "the window read")
+    return big["band"][rows[sl], cols[sl]]
 
 
 def _frame(raw: dict[str, Any], unit: str | None, path) -> dict[str, Any]:

@@ -341,3 +341,44 @@ def test_a_route_off_the_terrain_grid_is_measured_and_flagged():
     assert [n.split(":")[0] for n in notes] == ["UAV 1 -> mission point 0",
                                                 "UAV 2 -> mission point 1"]
     assert "by 0.4 km" in notes[0]
+
+
+@pytest.mark.parametrize("margin", [32, 2])
+def test_nodata_cut_by_the_windows_edge_fills_as_the_whole_raster(tmp_path, monkeypatch, margin):
+    """Nodata voids the window's edges cut, some of their cells nearest to valid pixels
+    outside the window: filled as the whole raster's read fills them
+    (the reference: the whole raster read by rasterio, its nodata filled by brute force from
+    the nearest valid pixel in map distance); with a margin of 2 pixels the read grows."""
+    from fdsjax import _terrain
+
+    monkeypatch.setattr(_terrain, "FILL_MARGIN", margin, raising=False)
+    rng = np.random.default_rng(5)
+    z = rng.normal(500.0, 50.0, size=(60, 80))
+    z[20:41, 30:38] = -9999.0  # crossed by the window's west edge (column ~33)
+    z[5:12, 50:70] = -9999.0   # cut by the window's north edge (row ~8)
+    tf = Affine(30.0, 0, 400_000.0, 0, -30.0, 5_300_000.0)
+    path = tmp_path / "v.tif"
+    with rasterio.open(path, "w", driver="GTiff", width=80, height=60, count=1,
+                       dtype="float32", crs="EPSG:32633", transform=tf, nodata=-9999.0) as ds:
+        ds.write(z.astype("float32"), 1)
+    # The window: file columns ~33-62, rows ~8-45 (north-up rows; local y from the south).
+    box = (34 * 0.03, 61 * 0.03, (59 - 44) * 0.03, (59 - 9) * 0.03)
+    win = Terrain.from_raster(str(path), window=box)
+    valid = np.argwhere(z != -9999.0)
+    ref = z.copy()
+    for r, c in np.argwhere(z == -9999.0):
+        k = np.argmin(np.hypot(*(valid - (r, c)).T))
+        ref[r, c] = z[tuple(valid[k])]
+    X, Y = np.meshgrid(win.xs(), win.ys())
+    XY = win.georef.local_to_crs_xy(np.stack([X, Y], -1))
+    r, c = rasterio.transform.rowcol(tf, XY[..., 0].ravel(), XY[..., 1].ravel(), op=np.floor)
+    r, c = np.asarray(r, int), np.asarray(c, int)
+    assert (z[r, c] == -9999.0).sum() > 50  # the window holds both voids' cells
+    got = np.asarray(win.z).ravel() * 1000
+    # Equal distances may pick another cell of the same distance: compare where the nearest
+    # valid pixel is unique.
+    d = np.hypot(*(valid[None] - np.c_[r, c][:, None]).transpose(2, 0, 1))
+    dmin = d.min(axis=1)
+    unique = (np.sum(d <= dmin[:, None] + 1e-9, axis=1) == 1) | (z[r, c] != -9999.0)
+    assert unique.mean() > 0.5
+    np.testing.assert_allclose(got[unique], ref[r, c][unique].astype(np.float32), rtol=1e-6)
