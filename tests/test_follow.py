@@ -379,3 +379,69 @@ def test_band_columns_cover_every_point_of_the_band_a_threat_reaches(tmp_path):
         assert np.asarray(t.radar_radius).shape == (0,)
         np.testing.assert_allclose(np.asarray(t.nofly_radius), got, rtol=1e-6)
     assert float(np.max(p.terrain.z)) < float(np.min(s.terrain.z)) - 10.0
+
+
+def test_the_followed_report_flags_each_limit_its_route_breaks(tmp_path):
+    """`_followed_report` (the report of followed pairs) on six routes, each breaking one
+    limit or none: a radar crossed, a no-fly zone crossed, above max_agl between the
+    endpoints, under min_clearance between them, a control polygon turning 120 degrees.
+    Reference: the polylines sampled densely on the float64 numpy bilinear terrain, the
+    threats by distance, the turns by `_turns_deg`."""
+    import jax.numpy as jnp
+
+    from fdsjax._follow import _followed_report
+    from fdsjax._path_cost import PathReport
+
+    s = _radar_scenario(tmp_path, [(5.0, 6.5, 0.06, 0.8)], [(8.0, 6.0, 0.5, 2.0)])
+    ground = lambda xy: _bilinear(s, xy)  # noqa: E731
+
+    def route(a, b, agl_mid, n=120):
+        xy = np.linspace(a, b, n)
+        agl = np.full(n, 0.06)
+        agl[n // 4:3 * n // 4] = agl_mid
+        return np.column_stack([xy, ground(xy) + agl])
+
+    trajs = [route((1.0, 3.0), (4.0, 3.5), 0.06),      # within every limit
+             route((3.5, 6.5), (6.5, 6.5), 0.06),      # through the radar
+             route((7.0, 6.0), (9.0, 6.0), 0.06),      # through the no-fly zone
+             route((1.0, 8.0), (4.0, 8.0), 0.20),      # above max_agl 0.12
+             route((1.0, 10.0), (4.0, 10.0), 0.01),    # under min_clearance 0.03
+             route((9.0, 1.0), (11.0, 1.0), 0.06)]     # its polygon turns 120 degrees
+    ctrl = [np.linspace(t[0], t[-1], 5) for t in trajs]
+    ctrl[5] = np.array([trajs[5][0], [9.5, 1.0, 0.6], [10.0, 1.0, 0.6], [9.8, 1.3, 0.6],
+                        trajs[5][-1]])
+    traj = np.array(trajs)[None]
+    cp = np.array(ctrl)[None]
+    k = len(trajs)
+    length = np.linalg.norm(np.diff(traj, axis=-2), axis=-1).sum(-1)
+    f = lambda v, d=jnp.float32: jnp.full((1, k), v, d)  # noqa: E731
+    stale = PathReport(length=f(1.0), fitness=f(2.0), range_cost=f(3.0), threat=f(0.0),
+                       min_clearance=f(-0.5), clearance_bound=f(-0.5),
+                       radar_intrusion=f(False, bool), nofly_intrusion=f(False, bool),
+                       max_turn_deg=f(0.0), above_ceiling=f(False, bool),
+                       above_agl=f(False, bool), feasible=f(True, bool))
+    rep = _followed_report(s, stale, np.ones((1, k), bool), traj, cp, length,
+                           jnp.asarray(traj, jnp.float32))
+    rep = {n: np.asarray(getattr(rep, n))[0] for n in ("radar_intrusion", "nofly_intrusion",
+                                                      "above_agl", "min_clearance",
+                                                      "max_turn_deg", "feasible")}
+    # The reference.
+    dense = [_dense(t, per=30) for t in trajs]
+    agl = [d[:, 2] - ground(d[:, :2]) for d in dense]
+    mid = [a[len(a) // 4:3 * len(a) // 4] for a in agl]  # away from the exempt endpoints
+    rc, rr = np.asarray(s.radars[0].center), s.radars[0].radius
+    zc, zr, zh = np.asarray(s.nofly[0].center), s.nofly[0].radius, s.nofly[0].height
+    radar = [np.linalg.norm(d - rc, axis=1).min() < rr for d in dense]
+    nofly = [(np.linalg.norm(d[:, :2] - zc, axis=1)[d[:, 2] <= zh] < zr).any() for d in dense]
+    high = [m.max() > 0.12 for m in mid]
+    low = [m.min() < 0.03 for m in mid]
+    turn = [_turns_deg(c).max() for c in ctrl]
+    assert list(rep["radar_intrusion"]) == radar == [False, True, False, False, False, False]
+    assert list(rep["nofly_intrusion"]) == nofly == [False, False, True, False, False, False]
+    assert list(rep["above_agl"]) == high == [False, False, False, True, False, False]
+    assert low == [False, False, False, False, True, False]
+    np.testing.assert_allclose(rep["max_turn_deg"], turn, atol=1e-3)
+    assert turn[5] > 100 and max(turn[:5]) < 1e-3
+    for a, got in zip(agl, rep["min_clearance"]):
+        assert a.min() - 1e-3 <= got <= a.min() + 1e-6
+    assert list(rep["feasible"]) == [True] + [False] * 5
