@@ -926,9 +926,14 @@ def _place(pt, w: str, terrain, err: _Errors, frame=None):
     vk, vv = pt.vertical
     if vk == "z":
         return (x, y, vv)
-    import jax.numpy as jnp
+    import equinox as eqx
 
-    ground = float(terrain.height(jnp.asarray([x, y], dtype=jnp.float32)))
+    from ._xla import host_put
+
+    # Jitted, one program for every point (op by op, Terrain.height is ~20 eager programs,
+    # each compiled in every cold process).
+    ground = float(eqx.filter_jit(type(terrain).height)(
+        terrain, host_put(np.array([x, y], dtype=np.float32))))
     return (x, y, ground + vv)
 
 
