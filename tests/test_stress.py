@@ -362,8 +362,8 @@ def test_every_variant_is_a_valid_scenario(tmp_path):
             z0, r0 = s.nofly[0], s.radars[0]
             gap = np.hypot(*(st[0] - z0.center)) - z0.radius
             assert gap == pytest.approx(0.15, abs=0.02)
-            gap = np.linalg.norm(np.array(r0.center) - s.targets[1].position) - r0.radius
-            assert gap == pytest.approx(0.12, abs=0.03)
+            gap = np.hypot(*(np.array(r0.center[:2]) - tg[1])) - r0.radius  # horizontal
+            assert gap == pytest.approx(0.12, abs=0.02)
         if case.name == "var-radar-peak":  # on the highest node of the middle band
             z = np.asarray(s.terrain.z)
             R, C = z.shape
