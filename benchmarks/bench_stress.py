@@ -32,7 +32,14 @@ The classes (each case a TOML file written under ``--out``, then ``fdsjax run`` 
   pixels (300 km square, routes of 140-230 km, threats 8x larger), 16 more small no-fly
   zones (0.25-0.5 km) among the threats, two more radars overlapping the first; since round
   14 the heights at 30 m mirrored out to a 126 km square (4200 x 4200, 1.76e7 cells: an SRTM
-  1-arcsec tile's size, read by a window).
+  1-arcsec tile's size, read by a window); since round 15 swarms of 32 and 64 over that
+  tile and of 32 over EPSG:4326 (``-swarmN``), a radar on the highest peak between starts
+  and mission points, starts in valleys under the most relief within 1 km, a declared-nodata
+  lake across a route, every mission point on the raster's north edge (and a start on its
+  east edge), a 0.5-1 km hop beside 8-15 km routes, the recipe in metres, the UTM zone 11.5
+  degrees west of the data (about 1.2 % off true scale), a no-fly zone 0.15 km beside a
+  start and a radar 0.12 km beside a mission point, every UAV's range 1.03 x the straight
+  line to its own mission point.
 
 Planner settings are left to the scenario's defaults (what a user gets), except ``--quick``,
 which plans a handful of small cases with population 20 for 50 generations.
@@ -427,7 +434,7 @@ VARIANTS = ("4326", "4326-68n", "merc60", "south-int16", "lon360", "crsxy", "abs
             # round 15: swarms over a large or degrees raster, terrain and threats at the ends
             "big30m-swarm32", "big30m-swarm64", "4326-swarm32", "radar-peak",
             "valley-under-ridge", "nodata-lake", "edge-points", "short-long", "metres",
-            "utm-offzone", "threat-beside-ends")
+            "utm-offzone", "threat-beside-ends", "range-tight")
 
 
 def _write_dem(path: Path, z: np.ndarray, crs: str, tf, *, nodata=None, units=None,
@@ -452,7 +459,7 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
     in feet (declared) or a US-feet State Plane CRS; a radar on a mission point's approach;
     very different speeds and ranges; a UAV that can just reach its nearest mission point; a
     mission point at the raster's north edge pixel; the heights at 10 m (1800 x 1800 nodes);
-    round 12's and 13's in the module docstring."""
+    round 12's to 15's in the module docstring."""
     import rasterio  # noqa: F401  (rasterio is needed; fail here, not in a writer)
     from rasterio.transform import Affine
     from rasterio.warp import transform as warp
@@ -644,6 +651,13 @@ def gen_variant(variant: str, seed: int, *, quick=False, tiny=False) -> Case:
         P = np.array([ras.km_xy(*c) for c in targets])
         near = float(np.min(np.linalg.norm(P - ras.km_xy(*starts[0]), axis=1)))
         scen["uav"][0].update(max_range=1.08 * near)
+    elif variant == "range-tight":
+        # Every UAV's range 1.03 x the straight line (ground distance, heights included) to
+        # its own mission point (UAV i to point i): one assignment, each route within 3 % of
+        # straight over the relief, or none (then INFEASIBLE on max_range, named).
+        for d, a, b in zip(scen["uav"], starts, targets):
+            dz = (ras.z[b] - ras.z[a]) / 1000 + 0.25 - 0.12
+            d.update(max_range=1.03 * math.hypot(ground(a, b), dz))
     elif variant == "edgepoint":
         scen["target"][0]["lonlat"] = ras.lonlat(0, targets[0][1])
     elif variant == "radar-start":

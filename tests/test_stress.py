@@ -374,6 +374,11 @@ def test_every_variant_is_a_valid_scenario(tmp_path):
             assert max(at) >= band.max() - 1e-6
         if case.name == "var-utm-offzone":  # scaled to ground metres: about 1.2 % smaller
             assert 0.980 < (xmax - xmin) / 17.94 < 0.995
+        if case.name == "var-range-tight":  # 1.03 x each UAV's own straight line (3-D)
+            own = [np.linalg.norm(np.subtract(u.start, q.position)) for u, q in
+                   zip(s.uavs, s.targets)]
+            np.testing.assert_allclose([u.max_range for u in s.uavs], 1.03 * np.array(own),
+                                       rtol=2e-3)
         if case.name == "var-metres":
             assert s.unit == "m" and xmax > 1e4 and s.min_separation == 300.0
 
