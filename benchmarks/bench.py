@@ -126,20 +126,26 @@ def machine() -> dict:
     }
 
 
-def _timed(fn, repeats: int, cpu: list | None = None) -> list[float]:
+def _timed(fn, repeats: int, cpu: list | None = None, switches: list | None = None) -> list[float]:
     """Wall seconds of ``repeats`` calls ``fn(r)``, each to ``jax.block_until_ready``, after
     one untimed call ``fn(-1)`` (it moves the inputs). ``cpu``: a list that gets each call's
-    CPU seconds (`time.process_time`: every thread of the process, XLA's included)."""
+    CPU seconds (`time.process_time`: every thread of the process, XLA's included);
+    ``switches``: each call's voluntary context switches (the process's threads going to sleep:
+    XLA's intra-op threads waiting between the parallel partitions of its ops; a figure the
+    machine's load does not change, unlike wall and CPU time)."""
     import jax
 
     jax.block_until_ready(fn(-1))  # moves the inputs; not counted
     out = []
     for r in range(repeats):
+        v0 = resource.getrusage(resource.RUSAGE_SELF).ru_nvcsw
         t0, c0 = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn(r))
         out.append(time.perf_counter() - t0)
         if cpu is not None:
             cpu.append(time.process_time() - c0)
+        if switches is not None:
+            switches.append(resource.getrusage(resource.RUSAGE_SELF).ru_nvcsw - v0)
     return out
 
 
@@ -449,12 +455,13 @@ def evosax_peer(problem, pop: int, gens: int, repeats: int) -> dict | None:
     t0 = time.perf_counter()
     run = run.lower(jr.key(0)).compile()
     compile_s = time.perf_counter() - t0
-    best, cpus = [], []
-    times = _timed(lambda r: best.append(run(jr.key(r + 1))) or best[-1], repeats, cpus)
+    best, cpus, sw = [], [], []
+    times = _timed(lambda r: best.append(run(jr.key(r + 1))) or best[-1], repeats, cpus, sw)
     evals = n_pairs * pop * (gens + 1)
     med, med_cpu = statistics.median(times), statistics.median(cpus)
     return {"pairs": n_pairs, "compile_s": compile_s, "run_s": _stats(times),
             "run_cpu_s": _stats(cpus), "cores": _cores(times, cpus), "evals": evals,
+            "voluntary_switches_per_call": _stats(sw),
             "evals_per_s": evals / med, "evals_per_cpu_s": evals / med_cpu,
             "seconds_per_generation": med / gens,
             "mean_best": float(jnp.mean(jnp.where(jnp.isfinite(best[-1]), best[-1], jnp.nan)))}
@@ -529,11 +536,12 @@ def _pairs_case(problem, pop: int, groups: int, gens: int, args, ceil) -> dict:
         sols.append(compiled(problem, solver, key=jr.key(r + 1), generations=gens))
         return sols[-1].fitness
 
-    cpus: list = []
-    runs = _timed(call, args.repeats, cpus)
+    cpus, sw = [], []
+    runs = _timed(call, args.repeats, cpus, sw)
     out = _search_figures(problem, pop, gens, comp, comp_cpu, runs, cpus, sols[0], ceil,
                           args.scipy_pairs)
     out["devices"] = 1
+    out["voluntary_switches_per_call"] = _stats(sw)
     out["xla_memory_mib"] = _memory(compiled)
     return out
 
@@ -650,11 +658,12 @@ def case_pairs_exp2_sharded(args, ceil) -> dict:
         sols.append(sp(problem, solver, key=jr.key(r + 1), generations=gens))
         return sols[-1].fitness
 
-    cpus: list = []
-    runs = _timed(call, args.repeats, cpus)
+    cpus, sw = [], []
+    runs = _timed(call, args.repeats, cpus, sw)
     out = _search_figures(problem, pop, gens, comp, comp_cpu, runs, cpus, sols[0], ceil,
                           args.scipy_pairs)
     out["devices"] = k
+    out["voluntary_switches_per_call"] = _stats(sw)
     return out
 
 
@@ -824,7 +833,9 @@ def table(results: dict) -> str:
     Every pair case gets its ratios against both peers and the floor: by wall (evaluations/s
     against scipy's, time per generation against evosax's: its cores against the peer's) and
     by CPU time (evaluations per CPU second against scipy's, CPU-s per generation against
-    evosax's: the work each did, whatever its cores)."""
+    evosax's: the work each did, whatever its cores). A pair row's result also gives its
+    thread sleeps per call (voluntary context switches: how often XLA's threads waited on one
+    another, which the machine's load does not change)."""
     head = ("| case | compile | run | CPU-s (cores) | evals/s | evals/CPU-s | peak RSS / XLA | "
             "vs scipy: evals/s; per CPU-s (higher: faster) | vs evosax: time/gen; CPU-s/gen (lower: "
             "faster) | over floor "
@@ -854,6 +865,9 @@ def table(results: dict) -> str:
             res = f"{r['feasible_pairs']}/{r['pairs']} feasible, mean best {r['mean_best']:.4g}"
             if r.get("devices", 1) > 1:
                 res += f"; split over {r['devices']} host devices"
+            if "voluntary_switches_per_call" in r:
+                res += (f"; {r['voluntary_switches_per_call']['median']:.3g} thread sleeps "
+                        "per call")
             if "same_routes_as_pairs_exp2" in r:
                 res += ("; the same routes as pairs_exp2" if r["same_routes_as_pairs_exp2"]
                         else "; ROUTES DIFFER from pairs_exp2")
