@@ -1263,9 +1263,20 @@ def _table_totals(problem: AssignProblem, table: _SepTable | _TimedTable, perms,
     the same program up to the fallback); else ``totals`` are meaningless and the caller must
     run again strictly (see `fdsjax._plan._assign_stage`).
     """
+    if isinstance(table, _TimedTable):
+        return _timed_totals(problem, table, perms, strict)
+    total, _, found = _table_scores(problem, table, perms, strict)
+    return total if strict else (total, found)
+
+
+def _table_scores(problem: AssignProblem, table: _SepTable | _TimedTable, perms,
+                  strict: bool = True):
+    """``(totals [B], violation counts [B], found)`` of the permutations ``perms`` ([B, N])
+    with separation from ``table``: :func:`_table_totals`' totals, and each one's
+    ``n_violations`` as `_evaluate` counts it (``found`` as there; True with ``strict``)."""
     p = problem
     if isinstance(table, _TimedTable):
-        return _timed_totals(p, table, perms, strict)
+        return _batch_scores(p, table, perms, strict)
     n = p.n
     kmax = min(n, p.order.shape[0])
     iu, ju = (jnp.asarray(x) for x in np.triu_indices(n, 1))
@@ -1298,21 +1309,22 @@ def _table_totals(problem: AssignProblem, table: _SepTable | _TimedTable, perms,
         else:
             extra = jnp.array(0, jnp.int32)
         n_sep = jnp.sum(hit, dtype=jnp.int32) + extra
-        return _total(p, base, s, base.count + n_sep), ok, s, base
+        return _total(p, base, s, base.count + n_sep), base.count + n_sep, ok, s, base
 
-    fast, ok, sched, base = jax.vmap(one)(perms)
+    fast, count, ok, sched, base = jax.vmap(one)(perms)
     if not strict:
-        return fast, jnp.all(ok)
-    return _or_in_full(p, perms, fast, ok, sched, base)
+        return fast, count, jnp.all(ok)
+    return (*_or_in_full(p, perms, (fast, count), ok, sched, base), jnp.array(True))
 
 
 def _or_in_full(p: AssignProblem, perms, fast, ok, sched, base):
-    """``fast`` (totals looked up) if every ``ok``, else the batch's totals in full
-    (`_evaluate`'s: its schedule and base are ``sched`` and ``base``)."""
+    """``fast`` (totals and violation counts looked up) if every ``ok``, else the batch's
+    in full (`_evaluate`'s: its schedule and base are ``sched`` and ``base``)."""
     def full():
         def total(q, s, b):
             viol, _, _ = _separation(p, q, s, with_time=False)
-            return _total(p, b, s, b.count + jnp.sum(jnp.triu(viol, 1), dtype=jnp.int32))
+            count = b.count + jnp.sum(jnp.triu(viol, 1), dtype=jnp.int32)
+            return _total(p, b, s, count), count
 
         return jax.vmap(total)(perms, sched, base)
 
@@ -1358,12 +1370,18 @@ def _method_scores(problem: AssignProblem, table, perms, strict: bool = True):
     and times (what `fdsjax._plan._assign_stage` reports of its methods; the plan re-scores
     its chosen assignment in full). Separation counted as the searches count it: looked up in
     a :class:`_TimedTable` (:func:`_timed_lookup`; ``strict``: the batch's closest-approach
-    scan where a motion is not listed, else ``found`` says whether all were), otherwise one
+    scan where a motion is not listed, else ``found`` says whether all were), or without
+    ``strict`` in a :class:`_SepTable` (:func:`_table_scores`), otherwise one
     closest-approach scan for the batch (:func:`_batch_n_sep`). Compiles in a fraction of a
     batched `_evaluate` (Experiment 2: ~0.4 against ~1.3 CPU-s with its table)."""
     if problem.n < 2:
         res = jax.vmap(lambda q: _evaluate(problem, q, with_time=False))(perms)
         return MethodScore(res.perm, res.total, res.n_violations), jnp.array(True)
+    if isinstance(table, _SepTable) and not strict:
+        # Looked up as the searches look up (the same numbers as the scan below, which the
+        # strict stage keeps: this lookup's own fallback is a full evaluation per permutation).
+        total, count, found = _table_scores(problem, table, perms, False)
+        return MethodScore(jnp.asarray(perms, jnp.int32), total, count), found
     total, count, found = _batch_scores(problem, table, perms, strict)
     return MethodScore(jnp.asarray(perms, jnp.int32), total, count), found
 
@@ -1470,9 +1488,29 @@ class _RuleTwo(AbstractSolver):
         # The batch's Eq. (11) in one scan (`_batch_totals`: `_fitness`'s numbers).
         if problem.fn is not _fitness:
             return super().evaluate(problem, x)
-        f = _batch_totals(problem.args, jax.vmap(lambda c: decode(c, self.n))(x))
+        perms = jax.vmap(lambda c: decode(c, self.n))(x)
+        f = _batch_totals(problem.args, perms)
         f = f.astype(x.dtype)  # as `evaluate`: non-finite values count as +inf
-        return where(jnp.isfinite(f), f, jnp.inf), None
+        return where(jnp.isfinite(f), f, jnp.inf), self._wrap(perms, x.dtype, None)
+
+    @property
+    def _selects(self) -> bool:
+        # The inner solver's `accept` is DE's greedy selection (`de_accept`: by fitness
+        # alone, ADEA's and DE's): then the trials can be corrected (Rule 2) before it, by
+        # the evaluation's own decoding, and the population it selects needs no write-back
+        # (the same codes: a corrected individual decodes to itself). One decoding of the
+        # batch per generation instead of two (`accept`).
+        from ._de import ADEA, DE
+
+        return type(self.inner).accept in (ADEA.accept, DE.accept)
+
+    def _wrap(self, perms, dtype, e):
+        # The evaluation's extra: ``(the batch's corrected codes, e)`` where `_selects`.
+        return (_codes(perms, dtype), e) if self._selects else e
+
+    def _unwrap(self, x, e):
+        # (the batch to select from: its corrected codes where `_selects`, the inner extra)
+        return (e[0], e[1]) if self._selects and isinstance(e, tuple) else (x, e)
 
     @property
     def fusable(self) -> bool:
@@ -1518,6 +1556,7 @@ class _RuleTwo(AbstractSolver):
         return head(x), head(f), head(e), x[k:], f[k:]
 
     def start(self, x, f, e) -> State:
+        _, e = self._unwrap(x, e)  # x: the initial individuals, corrected by `initial`
         x, f, e, _, _ = self._split(x, f, e)
         return self.inner.start(x, f, e)
 
@@ -1530,9 +1569,11 @@ class _RuleTwo(AbstractSolver):
         return trials, aux
 
     def accept(self, state: State, x, f, e, aux, problem: Problem) -> tuple[State, Info]:
+        x, e = self._unwrap(x, e)
         x, f, e, new, new_f = self._split(x, f, e)
         state, info = self.inner.accept(state, x, f, e, aux, problem)
-        state = _write_back(state, self.n)
+        if not self._selects:
+            state = _write_back(state, self.n)
         if self.redraw:
             state = _replace_duplicates(state, new, new_f)
             info = eqx.tree_at(lambda i: i.best_f, info, state.best_f)
@@ -1554,11 +1595,11 @@ class _RuleTwoTable(_RuleTwo):
     def evaluate(self, problem: Problem, x):
         if problem.fn is not _fitness:
             return super().evaluate(problem, x)
-        out = _table_totals(problem.args, self.table, jax.vmap(lambda c: decode(c, self.n))(x),
-                            self.strict)
+        perms = jax.vmap(lambda c: decode(c, self.n))(x)
+        out = _table_totals(problem.args, self.table, perms, self.strict)
         f, found = (out, None) if self.strict else out
         f = f.astype(x.dtype)  # as `evaluate`: non-finite values count as +inf
-        return where(jnp.isfinite(f), f, jnp.inf), found
+        return where(jnp.isfinite(f), f, jnp.inf), self._wrap(perms, x.dtype, found)
 
     def _inner(self, state: State) -> State:
         return state if self.strict else eqx.tree_at(lambda s: s.extra, state, state.extra[0],
@@ -1572,7 +1613,9 @@ class _RuleTwoTable(_RuleTwo):
                      state.generation, (state.extra, jnp.asarray(missed)))
 
     def start(self, x, f, e) -> State:
-        return self._mark(super().start(x, f, None if not self.strict else e), e, False)
+        _, found = self._unwrap(x, e)
+        return self._mark(super().start(x, f, e if self.strict else self._wrap_none(e)),
+                          found, False)
 
     def propose(self, key: PRNGKeyArray, state: State, problem: Problem):
         return super().propose(key, self._inner(state), problem)
@@ -1580,8 +1623,13 @@ class _RuleTwoTable(_RuleTwo):
     def accept(self, state: State, x, f, e, aux, problem: Problem) -> tuple[State, Info]:
         if self.strict:
             return super().accept(state, x, f, e, aux, problem)
-        new, info = super().accept(self._inner(state), x, f, None, aux, problem)
-        return self._mark(new, e, state.extra[1]), info
+        _, found = self._unwrap(x, e)
+        new, info = super().accept(self._inner(state), x, f, self._wrap_none(e), aux, problem)
+        return self._mark(new, found, state.extra[1]), info
+
+    def _wrap_none(self, e):
+        # ``e`` with the inner extra (here `found`) dropped: the codes kept where `_selects`.
+        return (e[0], None) if self._selects and isinstance(e, tuple) else None
 
 
 # --------------------------------------------------------------------------- local search
@@ -1631,7 +1679,7 @@ def _rows_total(p: AssignProblem, cand, perm, sched: Schedule, dist, pos, kmax: 
 
 
 def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int, current=None,
-                      flagged: bool = False):
+                      flagged: bool = False, extra: int = 0):
     """Score candidates in increasing order of their lower bound ``lb``, a chunk at a time,
     until the next bound exceeds the best score found (or ``max_chunks`` chunks).
 
@@ -1647,8 +1695,18 @@ def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int, cu
     With ``flagged``, ``score(ids)`` returns ``(totals, found)`` (:func:`_table_totals`
     without its fallback) and the result gets one more element: whether every pass's
     ``found`` was True.
+
+    With ``extra = E > 0`` (at most ``chunk``), ``score(ids)`` returns ``(totals, counts)``
+    (violation counts; ``((totals, counts), found)`` when ``flagged``), and a first pass
+    scores ids ``-1 .. -chunk`` (id ``-1 - e``: the caller's ``e``-th extra permutation) with
+    the same compiled ``score``, taking no part in the search (the best found is as without
+    it); returns ``(best_f, best_i, chunks_scored, best's count, the extras' totals [E] and
+    counts [E])`` (+ found): `fdsjax._plan._assign_stage` scores its other methods so,
+    instead of tracing one more copy of Eq. (11). Not with ``current``.
     """
     k = lb.shape[0]
+    if extra and (current is not None or extra > chunk):
+        raise ValueError(f"extra={extra}: at most chunk={chunk}, and not with current")
     n_chunks = -(-k // chunk)
     order = jnp.argsort(lb, stable=True)
     pad = n_chunks * chunk - k
@@ -1660,7 +1718,7 @@ def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int, cu
         i, f = c[0], c[1]
         nxt = lb_sorted[clip(i * chunk, 0, n_chunks * chunk - 1)]
         go = (i < min(n_chunks, max_chunks)) & (nxt <= f)
-        return go if current is None else go | (i < 0)
+        return go if current is None and not extra else go | (i < 0)
 
     def body(c):
         i, f, b = c[:3]
@@ -1671,15 +1729,27 @@ def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int, cu
             first = i < 0
             ids = where(first, -1, ids)
             ok = ok | first
+        if extra:  # the first pass: the extras (ids -1 - e), apart from the search
+            first = i < 0
+            ids = where(first, -1 - jnp.arange(chunk, dtype=ids.dtype), ids)
+            ok = ok & ~first
         got = score(ids)
         if flagged:
             got, found = got
+        if extra:
+            got, cnt = got
         tot = where(ok, got, jnp.inf)
         m = jnp.min(tot)
         j = jnp.min(where(tot == m, ids, k))
         take = (m < f) | ((m == f) & (j < b))
+        if extra:
+            take &= ~first
         f2, b2 = where(take, m, f), where(take, j, b)
-        if current is None:
+        if extra:
+            at_j = jnp.argmin(where(tot == m, ids, k))  # j's place in the chunk
+            new = (i + 1, f2, b2, where(take, cnt[at_j], c[3]),
+                   where(first, got[:extra], c[4]), where(first, cnt[:extra], c[5]))
+        elif current is None:
             new = (i + 1, f2, b2)
         else:
             new = (i + 1, where(first, tot[0], f2), where(first, b, b2),
@@ -1689,9 +1759,14 @@ def _branch_and_bound(lb, score, best_f, best_i, chunk: int, max_chunks: int, cu
     init = (jnp.array(0), best_f, best_i)
     if current is not None:
         init = (where(current, -1, 0), best_f, best_i, best_f)
+    if extra:
+        init = (jnp.array(-1), best_f, best_i, jnp.array(0, jnp.int32),
+                jnp.zeros(extra, lb.dtype), jnp.zeros(extra, jnp.int32))
     if flagged:
         init = init + (jnp.array(True),)
     out = jax.lax.while_loop(cond, body, init)
+    if extra:
+        return out[1], out[2], out[0], out[3], out[4], out[5], *out[6:]
     return ((out[1], out[2], out[0]) + ((out[3],) if current is not None else ())
             + ((out[-1],) if flagged else ()))
 
@@ -2022,17 +2097,41 @@ def _permutation_table(n: int) -> np.ndarray:
 
 
 def _exact_perm(problem: AssignProblem, table, chunk: int,
-                sep: _SepTable | _TimedTable | None = None, strict: bool = True):
+                sep: _SepTable | _TimedTable | None = None, strict: bool = True, extra=None):
     """The optimal permutation of ``table`` (branch and bound, see :func:`exact_assignment`;
     with a separation table ``sep`` (either kind), totals from :func:`_table_totals`, the same
     numbers). ``strict=False`` with ``sep``: ``(perm, found)``, the lookups without their
-    fallback (:func:`_table_totals`), ``found`` whether every one was found."""
+    fallback (:func:`_table_totals`), ``found`` whether every one was found.
+
+    ``extra`` ([E, N] permutations, ``N >= 2``, ``E <= chunk``): the result is ``(MethodScore
+    of the optimum, MethodScore of the extras (batched), found)``, the extras scored by the
+    branch and bound's own compiled scoring in a pass of their own (`_branch_and_bound`'s
+    ``extra``; their totals and counts are `_method_scores`' numbers), the optimum the same."""
     # Not a foldable constant even when this runs inside a caller's jit: XLA would otherwise
     # spend minutes constant-folding the N! table's argsorts.
     table = jax.lax.optimization_barrier(table)
     k = table.shape[0]
     lb = _batched_map(lambda q: _bound(problem, q), table, min(k, 8192))
     flagged = sep is not None and not strict
+    if extra is not None:
+        e = extra.shape[0]
+        chunk = min(chunk, k)
+
+        def scores(ids):
+            rows = where((ids < 0)[:, None], extra[clip(-1 - ids, 0, e - 1)],
+                             table[clip(ids, 0, k - 1)])
+            if sep is None:
+                tot, cnt, _ = _batch_scores(problem, None, rows)
+                return tot, cnt
+            tot, cnt, got = _table_scores(problem, sep, rows, strict)
+            return ((tot, cnt), got) if flagged else (tot, cnt)
+
+        f, b, _, cnt, e_tot, e_cnt, *found = _branch_and_bound(
+            lb, scores, jnp.array(jnp.inf, lb.dtype), jnp.array(k), chunk, -(-k // chunk),
+            flagged=flagged, extra=e)
+        best = table[jnp.minimum(b, k - 1)]
+        return (MethodScore(best, f, cnt), MethodScore(jnp.asarray(extra, jnp.int32), e_tot, e_cnt),
+                found[0] if flagged else jnp.array(True))
     if sep is None:
         score = functools.partial(_batch_totals, problem)
     else:

@@ -340,17 +340,29 @@ def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact
                            else jax.lax.map(search, starts))
             perms["local_search"], perms["de_local_search"] = ls[0], ls[1]
             found += [jnp.all(g) for g in got]
-    if exact:
-        ex = _exact_perm(aprob, jnp.asarray(_permutation_table(n)), 256, table, strict)
-        if not strict:
-            ex, got = ex
-            found.append(got)
-        perms["exact"] = ex
-    names = [m for m in METHODS if m in perms]
-    # Each method's total and violation count, separation counted as the searches count it
-    # (its table's lookup); the plan re-scores the chosen one in full (`_check`).
-    batch, got = _method_scores(aprob, table, jnp.stack([perms[m] for m in names]), strict)
-    found.append(got)
+    names = [m for m in METHODS if m in perms or (m == "exact" and exact)]
+    others = [m for m in names if m != "exact"]
+    if exact and others:
+        # The other methods scored by the branch and bound's own scoring, in a pass of their
+        # own before its search (no second compiled Eq. (11) for them: ~0.8 of Experiment 2's
+        # ~7 CPU-s of compile); their totals and counts are `_method_scores`' numbers.
+        ex, rest, got = _exact_perm(aprob, jnp.asarray(_permutation_table(n)), 256, table,
+                                    strict, extra=jnp.stack([perms[m] for m in others]))
+        found.append(got)
+        scored = {"exact": ex, **{m: jax.tree_util.tree_map(lambda x, i=i: x[i], rest)
+                                  for i, m in enumerate(others)}}
+        batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[scored[m] for m in names])
+    else:
+        if exact:
+            ex = _exact_perm(aprob, jnp.asarray(_permutation_table(n)), 256, table, strict)
+            if not strict:
+                ex, got = ex
+                found.append(got)
+            perms["exact"] = ex
+        # Each method's total and violation count, separation counted as the searches count
+        # it (its table's lookup); the plan re-scores the chosen one in full (`_check`).
+        batch, got = _method_scores(aprob, table, jnp.stack([perms[m] for m in names]), strict)
+        found.append(got)
     res = {m: jax.tree_util.tree_map(lambda x, i=i: x[i], batch) for i, m in enumerate(names)}
     if hist is None:
         hist = (jnp.full(generations, res["de"].total) if "de" in res

@@ -1279,10 +1279,11 @@ def test_order_chains_run_the_strict_assignment_stage_first():
 def test_method_scores_match_the_float64_reference(seed, n_order):
     """`_method_scores` (what `plan()` reports of each assignment method): the total and the
     violation count of every permutation in a batch against the float64 reference, with the
-    timed table's lookup (order constraints, Experiment 2's case; strict and not), and with
-    one closest-approach scan for the batch (no order constraints, no table). N = 6, 40
-    permutations, separation conflicts among them."""
-    from fdsjax._assign import _method_scores, _timed_table, _use_timed
+    timed table's lookup (order constraints, Experiment 2's case; strict and not), with the
+    separation table's (no order constraints, the swarms' case; looked up where not strict),
+    and with one closest-approach scan for the batch (no table). N = 6, 40 permutations,
+    separation conflicts among them."""
+    from fdsjax._assign import _method_scores, _sep_table, _timed_table, _use_table, _use_timed
 
     d = random_problem(seed, 6, n_order=n_order, n_time=24)
     p = problem(d)
@@ -1296,6 +1297,9 @@ def test_method_scores_match_the_float64_reference(seed, n_order):
     if n_order:
         assert _use_timed(p)
         tables.append(jax.jit(_timed_table)(p))
+    else:
+        assert _use_table(p)
+        tables.append(jax.jit(_sep_table)(p))
     for table in tables:
         for strict in (True, False):
             score, found = jax.jit(_method_scores, static_argnums=3)(p, table, perms, strict)
@@ -1303,3 +1307,77 @@ def test_method_scores_match_the_float64_reference(seed, n_order):
             np.testing.assert_array_equal(np.asarray(score.perm), perms)
             np.testing.assert_array_equal(np.asarray(score.n_violations), want_count)
             np.testing.assert_allclose(np.asarray(score.total), want_total, rtol=1e-5)
+
+
+@pytest.mark.parametrize("seed,n_order,kind", [(4, 3, "timed"), (2, 1, "sep"), (1, 2, None)])
+def test_exact_with_extras_scores_them_and_keeps_the_optimum(seed, n_order, kind):
+    """`_exact_perm(extra=...)` (the assignment stage's other methods scored in a pass of the
+    branch and bound's own): the optimum is the float64 brute force's over all 120
+    permutations (N = 5, chunks of 16), and each extra's total and violation count are the
+    float64 reference's; with each separation table kind (a `_TimedTable`, a `_SepTable`
+    with one delayed UAV's rows recomputed, none: the full scan), strict and not."""
+    from fdsjax._assign import (_exact_perm, _maybe_table, _permutation_table, _use_table,
+                                _use_timed)
+
+    d = random_problem(seed, 5, n_order=n_order, n_time=24)
+    p = problem(d)
+    if kind is not None:
+        assert _use_timed(p) == (kind == "timed") and _use_table(p) == (kind == "sep")
+    table = None if kind is None else jax.jit(_maybe_table)(p)
+    full = _permutation_table(5)
+    refs = [ref_evaluate(d, q) for q in full]
+    tot = np.array([r["total"] for r in refs])
+    count = np.array([r["count"] for r in refs])
+    assert len(np.unique(count)) > 1  # violation counts that differ
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(full), 7, replace=False)
+    extra = jnp.asarray(full[pick])
+    for strict in (True, False) if kind else (True,):
+        ex, rest, found = jax.jit(
+            lambda p, t, e, s=strict: _exact_perm(p, jnp.asarray(full), 16, t, s, extra=e))(
+            p, table, extra)
+        assert bool(found)
+        best = int(np.flatnonzero((full == np.asarray(ex.perm)).all(axis=1))[0])
+        np.testing.assert_allclose(tot[best], tot.min(), rtol=1e-6)  # the optimum
+        assert int(ex.n_violations) == count[best]
+        np.testing.assert_allclose(float(ex.total), tot.min(), rtol=1e-5)
+        np.testing.assert_array_equal(np.asarray(rest.perm), full[pick])
+        np.testing.assert_array_equal(np.asarray(rest.n_violations), count[pick])
+        np.testing.assert_allclose(np.asarray(rest.total), tot[pick], rtol=1e-5)
+
+
+def test_de_without_the_write_back_is_the_de_with_it():
+    """The assignment DE with ADEA corrects its trials by the evaluation's own decoding before
+    the greedy selection, instead of writing the selected population back (Rule 2) after it
+    (`_RuleTwo._selects`): the same final population (integer codes), fitness, best and
+    history bit for bit as with the write-back, with either separation table (a `_SepTable`,
+    a `_TimedTable`), its lookups strict and not. N = 5, population 10, 6 generations."""
+    from fdsjax._assign import _fitness, _maybe_table, _RuleTwo, _RuleTwoTable, code_bounds
+    from fdsjax._de import ADEA, Problem, solve
+
+    runs = {}
+    for n_order in (0, 3):
+        p = problem(random_problem(3, 5, n_order=n_order, n_time=24))
+        table = jax.jit(_maybe_table)(p)
+        assert table is not None
+        for selects in (True, False):
+            prop = _RuleTwo._selects
+            try:
+                _RuleTwo._selects = property(lambda self, v=selects: v)
+                for strict in (True, False):
+                    run = _RuleTwoTable(ADEA(population=10), 5, 2, jnp.arange(5, dtype=jnp.int32),
+                                        table, strict)
+                    sol = jax.jit(lambda p, k, run=run: solve(
+                        run, Problem(_fitness, *code_bounds(5), p), key=k, generations=6))(
+                        p, jr.key(1))
+                    st = sol.state
+                    runs[selects, n_order, strict] = [np.asarray(x) for x in (
+                        st.population, st.fitness, st.best_x, st.best_f, sol.history)]
+            finally:
+                _RuleTwo._selects = prop
+    assert len(runs) == 8
+    for key in [k for k in runs if k[0]]:
+        pop = runs[key][0]
+        np.testing.assert_array_equal(pop, np.round(pop))  # Rule 2: corrected codes
+        for a, b in zip(runs[key], runs[(False,) + key[1:]], strict=True):
+            np.testing.assert_array_equal(a, b)
