@@ -591,7 +591,7 @@ def _run_polish(problem, pairs, kw):
         new, info = run(problem, pairs, **kw)
         return new, info, 1, c_s
     kw = {**kw, "chunk": POLISH_CHUNK}
-    ids0 = jnp.zeros(_round_size(n), jnp.int32)
+    ids0 = _put(np.zeros(_round_size(n), np.int32))  # (jnp.zeros: a program of its own)
     run = compile_stage(polish_pairs, problem, pairs, ids=ids0, **kw)
     c_s = time.perf_counter() - t0
     new, info, calls = _polish_rounds(lambda pa, ids: run(problem, pa, ids=ids, **kw),
