@@ -286,9 +286,11 @@ def _assign_stage(aprob, solver, key, generations: int, polish: int, seed, exact
     optimum of the same Eq. (11), so the DE and the local search could only tie it (and ties go
     to exact). The methods return permutations; all are scored in one batch (`MethodScore`:
     Eq. (11)'s total and violation count, separation looked up in the searches' table where
-    there is one, `_method_scores`; no full `AssignResult`, whose separation distances and
-    times only the chosen assignment needs, re-scored by `_check`). The history is the DE's,
-    empty when the DE does not run.
+    there is one, `_method_scores`; where the exact enumeration runs, by its branch and
+    bound's own scoring in a pass of their own, `_exact_perm`'s ``extra``: one compiled Eq.
+    (11) fewer; no full `AssignResult`, whose separation distances and times only the chosen
+    assignment needs, re-scored by `_check`). The history is the DE's, empty when the DE does
+    not run.
 
     Returns ``(perm, index of the chosen method, results (method -> `MethodScore`), history,
     found)``. ``strict=False``:
