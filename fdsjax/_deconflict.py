@@ -39,6 +39,7 @@ import numpy as np
 
 from ._assign import (AssignProblem, AssignResult, _base, _cpa, _given_timing, _lattice_ends,
                       _positions, _row_distances, _separation, _total, _uav_points)
+from ._xla import host_put
 
 __all__ = ["ROUNDS", "deconflict", "deconflict_check"]
 
@@ -58,7 +59,10 @@ SEP_MARGIN = 0.01
 
 
 def _margin(problem: AssignProblem) -> AssignProblem:
-    return eqx.tree_at(lambda q: q.min_sep, problem, problem.min_sep * (1 + SEP_MARGIN))
+    # On the host (the float32 product XLA's eager multiply gives; no program compiled).
+    ms = np.asarray(problem.min_sep)
+    return eqx.tree_at(lambda q: q.min_sep, problem,
+                       host_put(ms * np.asarray(1 + SEP_MARGIN, ms.dtype)))
 
 
 @eqx.filter_jit
@@ -115,8 +119,8 @@ def _score(problem: AssignProblem, perm, speed0, wait0, others, speed, wait, k):
 
 def _candidates(problem: AssignProblem, k: int, speed, wait):
     """UAV ``k``'s candidate timings (every other UAV as it is): ``[C, N]`` speeds, waits."""
-    vmin, vmax = float(problem.vmin[k]), float(problem.vmax[k])
-    wmin, wmax = float(problem.wmin[k]), float(problem.wmax[k])
+    vmin, vmax, wmin, wmax = (float(np.asarray(x)[k]) for x in (
+        problem.vmin, problem.vmax, problem.wmin, problem.wmax))  # host reads: no program
     x = (1 - vmin / vmax) * np.linspace(0, 1, N_SPEEDS) ** 2
     speeds = np.unique(np.clip(vmax * (1 - x), vmin, vmax))
     rows_s = np.repeat(speed[None], speeds.size, 0)
@@ -144,9 +148,9 @@ def _scores(problem: AssignProblem, perm, speed0, wait0, others, speeds, waits, 
     for i in range(0, speeds.shape[0], CHUNK):
         sl = slice(i, i + CHUNK)
         out.append([np.asarray(x) for x in _score(
-            problem, perm, jnp.asarray(speed0, dt), jnp.asarray(wait0, dt), others,
-            jnp.asarray(speeds[sl], dt), jnp.asarray(waits[sl], dt),
-            jnp.asarray(owner[sl], jnp.int32))])
+            problem, perm, host_put(speed0, dt), host_put(wait0, dt), others,
+            host_put(speeds[sl], dt), host_put(waits[sl], dt),
+            host_put(owner[sl], jnp.int32))])
     return [np.concatenate(x)[:c] for x in zip(*out)]
 
 
@@ -180,13 +184,13 @@ def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = RO
     sp0, wt0 = speed.copy(), wait.copy()
     d_len = np.asarray(problem.length, np.float64)[np.arange(problem.n), np.asarray(perm)]
 
-    dist = np.asarray(_distances(pm, perm, jnp.asarray(speed, dt), jnp.asarray(wait, dt)))
+    dist = np.asarray(_distances(pm, perm, host_put(speed, dt), host_put(wait, dt)))
     ms, msm = float(problem.min_sep), float(pm.min_sep)
     before = int(np.triu(dist < ms, 1).sum())
     # The current total with the margin: UAV 0's row recomputed, the others counted.
     conf = np.triu(dist < msm, 1)
     others0 = int(conf.sum()) - (conf | conf.T).sum(axis=1)
-    tot0 = _scores(pm, perm, speed, wait, jnp.asarray(others0, jnp.int32), speed[None],
+    tot0 = _scores(pm, perm, speed, wait, host_put(others0, jnp.int32), speed[None],
                    wait[None], np.zeros(1, int))
     total = float(tot0[0][0])
     changed = set()
@@ -201,7 +205,7 @@ def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = RO
         owner = np.concatenate([np.full(c[0].shape[0], k) for k, c in zip(uavs, cands)])
         s_all = np.concatenate([c[0] for c in cands])
         w_all = np.concatenate([c[1] for c in cands])
-        tot, cnt, ok = _scores(pm, perm, speed, wait, jnp.asarray(others, jnp.int32), s_all,
+        tot, cnt, ok = _scores(pm, perm, speed, wait, host_put(others, jnp.int32), s_all,
                                w_all, owner)
         tot = np.where(ok, tot, np.inf)
         if not tot.min() < total:
@@ -215,10 +219,11 @@ def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = RO
         speed, wait = s_all[best].copy(), w_all[best].copy()
         total = float(tot[best])
         changed.add(k)
-        dist = np.asarray(_distances(pm, perm, jnp.asarray(speed, dt), jnp.asarray(wait, dt)))
+        dist = np.asarray(_distances(pm, perm, host_put(speed, dt), host_put(wait, dt)))
         if progress is not None:
             progress(f"      de-confliction: UAV {k} at {speed[k]:.6g} (of "
-                     f"[{float(problem.vmin[k]):.6g}, {float(problem.vmax[k]):.6g}]), wait "
+                     f"[{float(np.asarray(problem.vmin)[k]):.6g}, "
+                     f"{float(np.asarray(problem.vmax)[k]):.6g}]), wait "
                      f"{wait[k]:.6g} h: {int(np.triu(dist < ms, 1).sum())} separation "
                      f"conflict(s) left, total {total:.6g}")
     if not changed:
@@ -248,7 +253,7 @@ def deconflict_check(problem: AssignProblem, out, timed_check, took=None, progre
     new = None
     if got is not None:
         dt = problem.length.dtype
-        new = timed_check(jnp.asarray(got["speed"], dt), jnp.asarray(got["wait"], dt))
+        new = timed_check(host_put(got["speed"], dt), host_put(got["wait"], dt))
     if took is not None:
         took("deconflict", 0.0, time.perf_counter() - t0)
     if new is None or not float(new[0].total) < float(result.total):
