@@ -69,6 +69,7 @@ from ._contract import PlanError, check_plan_document, plain
 
 __all__ = [
     "MAX_WAYPOINTS",
+    "infeasible_reasons",
     "mission_rows",
     "write_outputs",
 ]
@@ -272,3 +273,66 @@ def mission_rows(
     for q, p in enumerate(xyz[1:]):
         rows.append([q + 2, 0, frame, MAV_CMD_NAV_WAYPOINT, 0, 0, 0, 0, *map(float, p), 1])
     return rows
+
+
+def infeasible_reasons(doc: dict) -> list[str]:
+    """Why no assignment can be feasible, where the plan document shows it (host, from
+    ``pairs`` and ``scenario`` alone): a UAV with no usable pair, a mission point no UAV
+    can take, or no assignment of usable pairs at all (scipy's ``linear_sum_assignment`` on
+    0/1 costs). A pair is usable when it was searched and found feasible, its route's
+    length is within the UAV's ``max_range`` and its time at top speed within ``max_time``
+    (the contract's `rel_slack`), and the UAV carries the point's payload. Empty when an
+    assignment of usable pairs exists (the violations left are then the search's, or
+    separation's and order's, which pairs alone do not say) or the plan is feasible."""
+    from scipy.optimize import linear_sum_assignment
+
+    from ._contract import rel_slack
+
+    if doc.get("feasible", True):
+        return []
+    s, pairs = doc["scenario"], doc["pairs"]
+    uavs, targets = s["uavs"], s["targets"]
+    length = np.asarray(pairs["length"], np.float64)
+    n, m = length.shape
+    feasible = np.asarray(pairs["feasible"], bool)
+    searched = np.asarray(pairs.get("searched", np.ones((n, m), bool)), bool)
+    rng = np.array([u["max_range"] for u in uavs], np.float64)[:, None]
+    hours = length / np.array([u["speed"][1] for u in uavs], np.float64)[:, None]
+    tmax = np.array([u["max_time"] for u in uavs], np.float64)[:, None]
+    cap = np.array([u["payload"] for u in uavs], np.float64)[:, None]
+    load = np.array([t["payload"] for t in targets], np.float64)[None, :]
+    in_range = length <= rng + np.vectorize(rel_slack)(rng)
+    in_time = hours <= tmax + np.vectorize(rel_slack)(tmax)
+    carries = load <= cap
+    usable = feasible & searched & in_range & in_time & carries
+    unit = doc["units"]["length"]
+    out = []
+    for i in np.flatnonzero(~usable.any(axis=1)):
+        why = []
+        if not (feasible[i] & searched[i]).any():
+            why.append("no pair of it was found feasible" if searched[i].any() else
+                       "no pair of it was searched")
+        else:
+            ok = feasible[i] & searched[i]
+            k = int(np.argmin(np.where(ok, length[i], np.inf)))
+            if not (ok & in_range[i]).any():
+                why.append(f"its shortest feasible route ({length[i, k]:.4g} {unit}, to mission "
+                           f"point {k}) is longer than its max_range {rng[i, 0]:.4g} {unit}")
+            elif not (ok & in_range[i] & in_time[i]).any():
+                why.append(f"each feasible route in range takes longer than its max_time "
+                           f"{tmax[i, 0]:.4g} h at its top speed")
+            else:
+                why.append("it carries no payload of a mission point it can reach")
+        out.append(f"UAV {int(i)} has no usable mission point: {'; '.join(why)}")
+    for j in np.flatnonzero(~usable.any(axis=0)):
+        if usable.any(axis=1).all():  # else said above, per UAV
+            out.append(f"mission point {int(j)}: no UAV has a usable pair to it (feasible, "
+                       "searched, in range and time, payload)")
+    if not out and n == m:
+        r, c = linear_sum_assignment(np.where(usable, 0.0, 1.0))
+        missing = int(np.sum(~usable[r, c]))
+        if missing:
+            out.append(f"no assignment gives every UAV a usable pair (feasible, in range and "
+                       f"time, payload): the best leaves {missing} UAV(s) without one")
+    return out
+

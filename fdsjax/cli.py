@@ -294,6 +294,10 @@ def _summary(doc: dict, out, wall: float) -> None:
         print(f"  VIOLATION {v['constraint']}: uav {v['uav']}, target {v['target']}: "
               f"value {v['value']:.6g}, limit {v['limit']:.6g}"
               + (f" ({v['reason']})" if v.get("reason") else ""))
+    from ._export import infeasible_reasons
+
+    for why in infeasible_reasons(doc):  # where the pairs alone show no plan can be feasible
+        print(f"  why: {why}")
     t = doc["timing"]
     print(f"  time: compile {t['compile_s']:.1f} s, run {t['run_s']:.2f} s, wall {wall:.1f} s")
     print(f"  wrote {out}/")

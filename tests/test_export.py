@@ -957,3 +957,41 @@ def test_save_tight_crops_as_matplotlib_tight(tmp_path):
         sizes[way] = np.array(mpimg.imread(path).shape[:2])
     assert np.all(np.abs(sizes["ours"] - sizes["matplotlib"]) <= 1), sizes
     assert np.all(sizes["uncropped"] - sizes["ours"] > 50), sizes
+
+
+def test_infeasible_reasons_name_what_the_pairs_show():
+    """`infeasible_reasons` on plan documents whose pairs make every assignment infeasible
+    (a UAV out of range of all, a mission point no UAV carries the payload of, two UAVs
+    sharing the only point they can reach) and one where an assignment of usable pairs
+    exists; the missing count against a brute force over every permutation."""
+    import itertools
+
+    from fdsjax._export import infeasible_reasons
+
+    def doc(length, feasible=None, rng=(10.0, 10.0, 10.0), payload=(1, 1, 1), cap=(1, 1, 1)):
+        n = len(length)
+        return {"feasible": False, "units": {"length": "km"},
+                "scenario": {"uavs": [{"max_range": r, "speed": [50.0, 100.0], "max_time": 1.0,
+                                       "payload": c} for r, c in zip(rng, cap)],
+                             "targets": [{"payload": p} for p in payload[:n]]},
+                "pairs": {"length": length, "searched": np.ones((n, n), bool).tolist(),
+                          "feasible": (np.ones((n, n), bool) if feasible is None
+                                       else np.asarray(feasible)).tolist()}}
+
+    L = [[5.0, 6.0, 7.0], [5.0, 6.0, 7.0], [5.0, 6.0, 7.0]]
+    assert infeasible_reasons(doc(L)) == []
+    assert infeasible_reasons({**doc(L), "feasible": True}) == []
+    out = infeasible_reasons(doc(L, rng=(4.9, 10.0, 10.0)))
+    assert len(out) == 1 and out[0].startswith("UAV 0 has no usable mission point")
+    assert "(5 km, to mission point 0)" in out[0] and "max_range 4.9 km" in out[0]
+    out = infeasible_reasons(doc(L, payload=(1, 2, 1)))
+    assert out == ["mission point 1: no UAV has a usable pair to it (feasible, searched, in "
+                   "range and time, payload)"]
+    feas = [[True, False, False], [True, False, False], [True, True, True]]
+    out = infeasible_reasons(doc(L, feasible=feas))
+    best = min(sum(not feas[i][p[i]] for i in range(3)) for p in itertools.permutations(range(3)))
+    assert best == 1 and out == ["no assignment gives every UAV a usable pair (feasible, in "
+                                 "range and time, payload): the best leaves 1 UAV(s) without one"]
+    # 100 km/h for 1 h at most: a 150 km route is past max_time at top speed.
+    out = infeasible_reasons(doc([[150.0, 160.0], [5.0, 6.0]], rng=(500.0, 10.0)))
+    assert out and "max_time 1 h" in out[0]
