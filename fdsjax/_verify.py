@@ -908,7 +908,11 @@ def compare_with_reported(found: list[dict], reported: list[dict]) -> list[dict]
 
     A found violation is reported when some entry of `reported` has the same
     ``constraint`` and agrees on ``uav`` and ``target``, where ``None`` on either side
-    matches anything (a plan may report a team-level breach).
+    matches anything (a plan may report a team-level breach). A route the plan itself
+    reports as no plan (an ``assignment`` entry naming its UAV: a pair not searched, whose
+    route is a straight placeholder) covers every constraint found on it, separation with it
+    included (the plan leaves such a UAV out of its separation checks); never a ``report``
+    kind or ``endpoints`` entry (inconsistencies of the document itself).
 
     Args:
         found: violations from :func:`verify_plan`.
@@ -921,10 +925,17 @@ def compare_with_reported(found: list[dict], reported: list[dict]) -> list[dict]
     def agree(a, b):
         return a is None or b is None or a == b
 
+    placeholder = {r["uav"] for r in reported
+                   if r.get("constraint") == "assignment" and r.get("uav") is not None}
+
+    def covered(f):
+        return (f.get("kind", "constraint") == "constraint" and f["constraint"] != "endpoints"
+                and (f["uav"] in placeholder or f.get("other_uav") in placeholder))
+
     return [
         f
         for f in found
-        if not any(
+        if not covered(f) and not any(
             r.get("constraint") == f["constraint"]
             and agree(r.get("uav"), f["uav"])
             and agree(r.get("target"), f["target"])

@@ -826,6 +826,16 @@ def test_compare_with_reported():
     assert compare_with_reported(found, []) == found
     team = [{"constraint": "radar", "uav": None, "target": None, "value": 0.0, "limit": 0.0}]
     assert compare_with_reported(found[:2], team) == []
+    # A route the plan reports as a placeholder (a pair not searched: `assignment`) covers
+    # what is found on it, separation with it too, but not the document's inconsistencies
+    # (var-big30m-swarm64 seed 0: 38 separation conflicts with placeholder routes).
+    held = [{"constraint": "assignment", "uav": 2, "target": 2, "value": 0.0, "limit": 1.0}]
+    sep = {"constraint": "separation", "uav": 0, "target": 0, "value": 0.1, "limit": 1.0,
+           "other_uav": 2, "other_target": 2}
+    ends = {"constraint": "endpoints", "uav": 2, "target": 2, "value": 1.0, "limit": 0.0}
+    rep = {**found[4], "kind": "report"}
+    assert compare_with_reported([found[3], sep, ends, rep, found[0]], held) == [ends, rep,
+                                                                                  found[0]]
 
 
 def test_reported_violations_are_matched_end_to_end(tmp_path):
