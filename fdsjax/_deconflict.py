@@ -16,8 +16,14 @@ time:
   counts as the check counts it (flight time ``T_time``, order, range, separation with every
   other UAV) and a slower UAV that becomes the longest flight pays Eq. (11)'s time term;
 - per round, the best single-UAV change over both UAVs of every conflicting pair is kept
-  when it lowers the total; rounds repeat until no conflict is left, no change lowers the
-  total, or :data:`ROUNDS` rounds.
+  when it lowers the total; where none does (every slow-down that clears one conflict makes
+  another: a dense swarm), the best joint change of two UAVs (:func:`_joint`): for the
+  :data:`JOINT_PAIRS` least deep conflicts ``(i, j)``, each UAV's candidates crossed with the
+  other's, and where one UAV's candidate leaves it in conflict with one other UAV ``m``
+  only, that candidate crossed with ``m``'s (scored by :func:`_score2`, both UAVs' changes
+  in the check's evaluation); rounds repeat until no conflict is left, no change lowers the
+  total, or :data:`ROUNDS` rounds. The greedy's rounds are as without the joint changes up
+  to the first round none lowers the total: the result is never worse.
 
 The result is a timing for :func:`fdsjax._assign.evaluate_assignment` (``speed``, ``wait``);
 the check and the verifier judge it as they judge any timing.
@@ -39,7 +45,7 @@ import numpy as np
 
 from ._assign import (AssignProblem, AssignResult, _base, _cpa, _given_timing, _lattice_ends,
                       _positions, _row_distances, _separation, _total, _uav_points)
-from ._xla import host_put
+from ._xla import host_put, where
 
 __all__ = ["ROUNDS", "deconflict", "deconflict_check"]
 
@@ -51,6 +57,11 @@ N_SPEEDS = 40
 N_WAITS = 24
 #: Candidate timings scored per compiled call (a fixed shape: one compile).
 CHUNK = 32
+#: Joint timings of two UAVs scored per compiled call (a fixed shape: one compile).
+JOINT_CHUNK = 128
+#: Conflicts whose two UAVs a joint round tries (the least deep first): bounds a round's cost
+#: (at most ``JOINT_PAIRS * 2 * 2 * N_SPEEDS**2`` candidates without wait windows).
+JOINT_PAIRS = 4
 
 
 #: Candidates are scored against ``min_sep * (1 + SEP_MARGIN)``: a timing that clears the
@@ -74,7 +85,8 @@ def _distances(problem: AssignProblem, perm, speed, wait):
 
 @eqx.filter_jit
 def _score(problem: AssignProblem, perm, speed0, wait0, others, speed, wait, k):
-    """Eq. (11) totals ``[B]``, violation counts ``[B]`` and lattice flags ``[B]`` of the
+    """Eq. (11) totals ``[B]``, violation counts ``[B]``, lattice flags ``[B]`` and UAV
+    ``k[b]``'s separation rows ``[B, N]`` of the
     timings ``speed``, ``wait`` ([B, N]), candidate ``b`` changing UAV ``k[b]`` only from the
     current timing ``speed0``, ``wait0`` ([N]).
 
@@ -114,6 +126,50 @@ def _score(problem: AssignProblem, perm, speed0, wait0, others, speed, wait, k):
     d = _row_distances(p, perm, sq, lo, hi, k)  # as the check's rows
     count = bases.count + others[k] + jnp.sum(d < p.min_sep, axis=1, dtype=jnp.int32)
     total = jax.vmap(lambda bs, sc, c: _total(p, bs, sc, c))(bases, scheds, count)
+    return total, count, ok, d
+
+
+@eqx.filter_jit
+def _score2(problem: AssignProblem, perm, speed0, wait0, others, speed, wait, k, k2):
+    """:func:`_score` for candidates that change two UAVs: ``k[b]`` and ``k2[b]`` (the
+    timings ``speed``, ``wait`` [B, N] hold both changes; every other UAV as in ``speed0``,
+    ``wait0``). UAV ``k[b]``'s row is computed against the candidate's timing (``k2[b]``'s
+    lattice positions and interval ends under its change); ``others`` ([B]): the conflicts
+    without UAV ``k[b]`` under the candidate's timing (``k2[b]``'s row included)."""
+    p = problem
+    n, b = p.n, k.shape[0]
+    sched0 = _given_timing(p, perm, speed0, wait0)
+    lo0, hi0 = _lattice_ends(p, sched0)
+    times = jnp.linspace(lo0, hi0, p.n_time)
+    scheds = jax.vmap(lambda s, w: _given_timing(p, perm, s, w))(speed, wait)
+    bases = jax.vmap(lambda sc: _base(p, perm, sc))(scheds)
+    ends = jax.vmap(lambda sc: jnp.stack(_lattice_ends(p, sc)))(scheds)
+    ok = (ends[:, 0] == lo0) & (ends[:, 1] == hi0)
+    rows = jnp.arange(b)
+    wk, ak = scheds.wait[rows, k], scheds.arrival[rows, k]  # [B]
+    lo = jnp.maximum(wk[:, None], scheds.wait)  # [B, N]: the candidate's own timing
+    hi = jnp.minimum(ak[:, None], scheds.arrival)
+    nt = times.shape[0]
+    q = jnp.concatenate([jnp.broadcast_to(times, (b, nt)), lo, hi], axis=1)
+    mine = jax.vmap(lambda sc, kk, t: _uav_points(p, perm, sc, kk[None], t[None])[0])(
+        scheds, k, q)  # [B, T + 2N, 3]
+    second = jax.vmap(lambda sc, kk: _uav_points(p, perm, sc, kk[None], times[None])[0])(
+        scheds, k2)  # [B, T, 3]: UAV k2 on the lattice under its change
+    theirs = jax.vmap(lambda sc, a, z: _uav_points(p, perm, sc, jnp.arange(n),
+                                                   jnp.stack([a, z], axis=1)))(
+        scheds, lo, hi)  # [B, N, 2, 3]
+    pos = jnp.concatenate([_positions(p, perm, sched0, times, jnp.arange(n)),
+                           jnp.transpose(mine[:, :nt], (1, 2, 0)),
+                           jnp.transpose(second, (1, 2, 0))], axis=2)  # [T, C, N + 2B]
+    r_lo = jnp.moveaxis(mine[:, nt:nt + n] - theirs[:, :, 0], -1, 0)
+    r_hi = jnp.moveaxis(mine[:, nt + n:] - theirs[:, :, 1], -1, 0)
+    ia = jnp.broadcast_to((n + rows)[:, None], (b, n))
+    ib = jnp.arange(n)[None, :]
+    ib = where(ib == k2[:, None], (n + b + rows)[:, None], ib)
+    sq, _ = _cpa(times, pos, ia, ib, r_lo, r_hi, lo, hi, False)
+    d = _row_distances(p, perm, sq, lo, hi, k)
+    count = bases.count + others + jnp.sum(d < p.min_sep, axis=1, dtype=jnp.int32)
+    total = jax.vmap(lambda bs, sc, c: _total(p, bs, sc, c))(bases, scheds, count)
     return total, count, ok
 
 
@@ -135,34 +191,89 @@ def _candidates(problem: AssignProblem, k: int, speed, wait):
     return rows_s, rows_w
 
 
-def _scores(problem: AssignProblem, perm, speed0, wait0, others, speeds, waits, owner):
-    """Totals, counts and lattice flags of ``[C, N]`` timings, :data:`CHUNK` at a time (the
-    last padded)."""
-    c = speeds.shape[0]
-    pad = -c % CHUNK
-    speeds = np.concatenate([speeds, np.repeat(speeds[-1:], pad, 0)])
-    waits = np.concatenate([waits, np.repeat(waits[-1:], pad, 0)])
-    owner = np.concatenate([owner, np.repeat(owner[-1:], pad, 0)])
-    dt = problem.length.dtype
+def _chunked(fn, chunk, batched, dtypes):
+    """``fn`` on the arrays ``batched`` (a common first axis), ``chunk`` rows at a time (the
+    last padded: one compiled shape), its outputs concatenated (numpy)."""
+    c = batched[0].shape[0]
+    pad = -c % chunk
+    batched = [np.concatenate([a, np.repeat(a[-1:], pad, 0)]) for a in batched]
     out = []
-    for i in range(0, speeds.shape[0], CHUNK):
-        sl = slice(i, i + CHUNK)
-        out.append([np.asarray(x) for x in _score(
-            problem, perm, host_put(speed0, dt), host_put(wait0, dt), others,
-            host_put(speeds[sl], dt), host_put(waits[sl], dt),
-            host_put(owner[sl], jnp.int32))])
+    for i in range(0, c + pad, chunk):
+        out.append([np.asarray(x) for x in fn(*(host_put(a[i:i + chunk], t)
+                                                 for a, t in zip(batched, dtypes)))])
     return [np.concatenate(x)[:c] for x in zip(*out)]
 
 
+def _scores(problem: AssignProblem, perm, speed0, wait0, others, speeds, waits, owner):
+    """Totals, counts, lattice flags and rows of ``[C, N]`` timings, :data:`CHUNK` at a
+    time (the last padded)."""
+    dt = problem.length.dtype
+    s0, w0 = host_put(speed0, dt), host_put(wait0, dt)
+    return _chunked(lambda s, w, k: _score(problem, perm, s0, w0, others, s, w, k), CHUNK,
+                    [speeds, waits, owner], [dt, dt, jnp.int32])
+
+
+def _joint(problem: AssignProblem, pm: AssignProblem, perm, speed, wait, conf, dist):
+    """Two-UAV changes for the conflicts ``conf`` (``[N, N]`` upper triangle, with the
+    margin; ``dist``: the distances, the :data:`JOINT_PAIRS` least deep conflicts tried): for
+    each UAV ``f`` of a conflicting pair ``(f, o)`` and each of ``f``'s candidate timings,
+    every candidate timing of ``o`` and, where ``f``'s change leaves ``f`` in conflict with
+    one other UAV ``m`` only, of ``m`` (the conflict moved on, then cleared), each scored by
+    the check's evaluation with both changes. Returns ``(speeds,
+    waits, totals, pairs)`` (``[C, N]``, ``[C, N]``, ``[C]`` with +inf where the lattice
+    moves, ``[C, 2]``) or None."""
+    dt = problem.length.dtype
+    sym = conf | conf.T
+    n_conf = int(conf.sum())
+    others = n_conf - sym.sum(axis=1)
+    msm = float(pm.min_sep)
+    oth, cand_s, cand_w, kk, kk2 = [], [], [], [], []
+    ii, jj = np.nonzero(conf)
+    order = np.argsort(-dist[ii, jj], kind="stable")[:JOINT_PAIRS]
+    for i, j in zip(ii[order], jj[order]):
+        for f, o in ((int(i), int(j)), (int(j), int(i))):
+            sf, wf = _candidates(problem, f, speed, wait)
+            _, _, ok_f, d_f = _scores(pm, perm, speed, wait, host_put(others, jnp.int32),
+                                      sf, wf, np.full(sf.shape[0], f))
+            near = d_f < msm  # f's row under each of its candidates
+            for a in np.nonzero(ok_f)[0]:
+                partners = set(np.nonzero(near[a])[0].tolist()) - {o}
+                ms = [o] + (sorted(partners) if len(partners) == 1 else [])
+                for m in ms:
+                    # Conflicts without m under f's change: those without f or m now, and
+                    # f's new row with every UAV but m.
+                    rest = n_conf - sym[f].sum() - sym[m].sum() + sym[f, m]
+                    sm, wm = _candidates(problem, m, speed, wait)
+                    s_new = np.repeat(sf[a][None], sm.shape[0], 0)
+                    w_new = np.repeat(wf[a][None], sm.shape[0], 0)
+                    s_new[:, m], w_new[:, m] = sm[:, m], wm[:, m]
+                    cand_s.append(s_new)
+                    cand_w.append(w_new)
+                    oth.append(np.full(sm.shape[0], rest + near[a].sum() - near[a, m]))
+                    kk.append(np.full(sm.shape[0], m))
+                    kk2.append(np.full(sm.shape[0], f))
+    if not cand_s:
+        return None
+    s_all, w_all = np.concatenate(cand_s), np.concatenate(cand_w)
+    k, k2 = np.concatenate(kk), np.concatenate(kk2)
+    s0, w0 = host_put(speed, dt), host_put(wait, dt)
+    tot, _, ok = _chunked(
+        lambda o, s, w, a, b: _score2(pm, perm, s0, w0, o, s, w, a, b), JOINT_CHUNK,
+        [np.concatenate(oth), s_all, w_all, k, k2], [jnp.int32, dt, dt, jnp.int32, jnp.int32])
+    return s_all, w_all, np.where(ok, tot, np.inf), np.stack([k2, k], axis=1)
+
+
 def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = ROUNDS,
-               progress=None) -> dict | None:
+               joint: bool = True, progress=None) -> dict | None:
     """A timing with fewer separation conflicts than ``result``'s, or None.
 
     Args:
         problem: the plan's check problem (the instants the check judges separation on;
             ``sep_bound`` off, else ValueError).
         result: the checked assignment (``evaluate_assignment(problem, perm)``).
-        rounds: at most this many single-UAV changes.
+        rounds: at most this many changes (of one UAV, or of two together).
+        joint: where no single-UAV change lowers the total, try changing both UAVs of each
+            remaining conflict together (their candidate grids crossed).
         progress: optional callable taking a progress line.
 
     Returns:
@@ -205,27 +316,38 @@ def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = RO
         owner = np.concatenate([np.full(c[0].shape[0], k) for k, c in zip(uavs, cands)])
         s_all = np.concatenate([c[0] for c in cands])
         w_all = np.concatenate([c[1] for c in cands])
-        tot, cnt, ok = _scores(pm, perm, speed, wait, host_put(others, jnp.int32), s_all,
-                               w_all, owner)
+        tot, _, ok, _ = _scores(pm, perm, speed, wait, host_put(others, jnp.int32), s_all,
+                                  w_all, owner)
         tot = np.where(ok, tot, np.inf)
-        if not tot.min() < total:
-            break
-        # Of the lowest totals, the smallest shift of the UAV's arrival.
-        shift = np.abs(d_len[owner] / s_all[np.arange(owner.size), owner]
-                       + w_all[np.arange(owner.size), owner]
-                       - d_len[owner] / sp0[owner] - wt0[owner])
-        best = int(np.lexsort((shift, tot))[0])
-        k = int(owner[best])
+        if tot.min() < total:
+            # Of the lowest totals, the smallest shift of the UAV's arrival.
+            shift = np.abs(d_len[owner] / s_all[np.arange(owner.size), owner]
+                           + w_all[np.arange(owner.size), owner]
+                           - d_len[owner] / sp0[owner] - wt0[owner])
+            best = int(np.lexsort((shift, tot))[0])
+            moved = [int(owner[best])]
+        else:
+            # No single change lowers the total: both UAVs of a conflict at once.
+            got = _joint(problem, pm, perm, speed, wait, conf, dist) if joint else None
+            if got is None or not got[2].min() < total:
+                break
+            s_all, w_all, tot, pair = got
+            shift = np.abs(d_len[pair] / np.take_along_axis(s_all, pair, 1)
+                           + np.take_along_axis(w_all, pair, 1)
+                           - d_len[pair] / sp0[pair] - wt0[pair]).sum(axis=1)
+            best = int(np.lexsort((shift, tot))[0])
+            moved = [int(x) for x in pair[best]]
         speed, wait = s_all[best].copy(), w_all[best].copy()
         total = float(tot[best])
-        changed.add(k)
+        changed.update(moved)
         dist = np.asarray(_distances(pm, perm, host_put(speed, dt), host_put(wait, dt)))
         if progress is not None:
-            progress(f"      de-confliction: UAV {k} at {speed[k]:.6g} (of "
-                     f"[{float(np.asarray(problem.vmin)[k]):.6g}, "
-                     f"{float(np.asarray(problem.vmax)[k]):.6g}]), wait "
-                     f"{wait[k]:.6g} h: {int(np.triu(dist < ms, 1).sum())} separation "
-                     f"conflict(s) left, total {total:.6g}")
+            what = " and ".join(
+                f"UAV {k} at {speed[k]:.6g} (of [{float(np.asarray(problem.vmin)[k]):.6g}, "
+                f"{float(np.asarray(problem.vmax)[k]):.6g}]), wait {wait[k]:.6g} h"
+                for k in moved)
+            progress(f"      de-confliction: {what}: {int(np.triu(dist < ms, 1).sum())} "
+                     f"separation conflict(s) left, total {total:.6g}")
     if not changed:
         return None
     return {"speed": speed, "wait": wait, "changed": sorted(changed), "total": total,
