@@ -213,24 +213,28 @@ def _scores(problem: AssignProblem, perm, speed0, wait0, others, speeds, waits, 
                     [speeds, waits, owner], [dt, dt, jnp.int32])
 
 
-def _joint(problem: AssignProblem, pm: AssignProblem, perm, speed, wait, conf, dist):
+def _joint(problem: AssignProblem, pm: AssignProblem, perm, speed, wait, conf, dist,
+           total):
     """Two-UAV changes for the conflicts ``conf`` (``[N, N]`` upper triangle, with the
     margin; ``dist``: the distances, the :data:`JOINT_PAIRS` least deep conflicts tried): for
     each UAV ``f`` of a conflicting pair ``(f, o)`` and each of ``f``'s candidate timings,
     every candidate timing of ``o`` and, where ``f``'s change leaves ``f`` in conflict with
     one other UAV ``m`` only, of ``m`` (the conflict moved on, then cleared), each scored by
-    the check's evaluation with both changes. Returns ``(speeds,
-    waits, totals, pairs)`` (``[C, N]``, ``[C, N]``, ``[C]`` with +inf where the lattice
+    the check's evaluation with both changes; the conflicts one at a time, up to the first
+    with a change whose total is below ``total``. Returns ``(speeds, waits, totals, pairs)``
+    of the last conflict tried (``[C, N]``, ``[C, N]``, ``[C]`` with +inf where the lattice
     moves, ``[C, 2]``) or None."""
     dt = problem.length.dtype
     sym = conf | conf.T
     n_conf = int(conf.sum())
     others = n_conf - sym.sum(axis=1)
     msm = float(pm.min_sep)
-    oth, cand_s, cand_w, kk, kk2 = [], [], [], [], []
+    s0, w0 = host_put(speed, dt), host_put(wait, dt)
     ii, jj = np.nonzero(conf)
     order = np.argsort(-dist[ii, jj], kind="stable")[:JOINT_PAIRS]
+    got = None
     for i, j in zip(ii[order], jj[order]):
+        oth, cand_s, cand_w, kk, kk2 = [], [], [], [], []
         for f, o in ((int(i), int(j)), (int(j), int(i))):
             sf, wf = _candidates(problem, f, speed, wait)
             _, _, ok_f, d_f = _scores(pm, perm, speed, wait, host_put(others, jnp.int32),
@@ -252,15 +256,18 @@ def _joint(problem: AssignProblem, pm: AssignProblem, perm, speed, wait, conf, d
                     oth.append(np.full(sm.shape[0], rest + near[a].sum() - near[a, m]))
                     kk.append(np.full(sm.shape[0], m))
                     kk2.append(np.full(sm.shape[0], f))
-    if not cand_s:
-        return None
-    s_all, w_all = np.concatenate(cand_s), np.concatenate(cand_w)
-    k, k2 = np.concatenate(kk), np.concatenate(kk2)
-    s0, w0 = host_put(speed, dt), host_put(wait, dt)
-    tot, _, ok = _chunked(
-        lambda o, s, w, a, b: _score2(pm, perm, s0, w0, o, s, w, a, b), JOINT_CHUNK,
-        [np.concatenate(oth), s_all, w_all, k, k2], [jnp.int32, dt, dt, jnp.int32, jnp.int32])
-    return s_all, w_all, np.where(ok, tot, np.inf), np.stack([k2, k], axis=1)
+        if not cand_s:
+            continue
+        s_all, w_all = np.concatenate(cand_s), np.concatenate(cand_w)
+        k, k2 = np.concatenate(kk), np.concatenate(kk2)
+        tot, _, ok = _chunked(
+            lambda o, s, w, a, b: _score2(pm, perm, s0, w0, o, s, w, a, b), JOINT_CHUNK,
+            [np.concatenate(oth), s_all, w_all, k, k2],
+            [jnp.int32, dt, dt, jnp.int32, jnp.int32])
+        got = s_all, w_all, np.where(ok, tot, np.inf), np.stack([k2, k], axis=1)
+        if got[2].min() < total:  # the first conflict with a change that lowers the total
+            break
+    return got
 
 
 def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = ROUNDS,
@@ -328,7 +335,7 @@ def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = RO
             moved = [int(owner[best])]
         else:
             # No single change lowers the total: both UAVs of a conflict at once.
-            got = _joint(problem, pm, perm, speed, wait, conf, dist) if joint else None
+            got = _joint(problem, pm, perm, speed, wait, conf, dist, total) if joint else None
             if got is None or not got[2].min() < total:
                 break
             s_all, w_all, tot, pair = got
@@ -370,7 +377,7 @@ def deconflict_check(problem: AssignProblem, out, timed_check, took=None, progre
     if progress is not None:
         n = int(np.triu(np.asarray(result.violations.pair_violated), 1).sum())
         progress(f"      {n} separation conflict(s): de-confliction by speeds and waits, "
-                 f"one UAV at a time, scored by the check")
+                 f"one UAV at a time (two where one cannot), scored by the check")
     got = deconflict(problem, result, progress=progress)
     new = None
     if got is not None:
