@@ -21,8 +21,11 @@ time:
   :data:`JOINT_PAIRS` least deep conflicts ``(i, j)``, each UAV's candidates crossed with the
   other's, and where one UAV's candidate leaves it in conflict with one other UAV ``m``
   only, that candidate crossed with ``m``'s (scored by :func:`_score2`, both UAVs' changes
-  in the check's evaluation); rounds repeat until no conflict is left, no change lowers the
-  total, or :data:`ROUNDS` rounds. The greedy's rounds are as without the joint changes up
+  in the check's evaluation); where neither lowers it, a plateau move (at most
+  :data:`PLATEAU`): one UAV's change with as many violations that moves the conflicts on to
+  a set not seen yet (the shallowest new conflicts first), for the next rounds to clear;
+  rounds repeat until no conflict is left, no change lowers the total, or :data:`ROUNDS`
+  rounds, and the lowest total reached is the result. The greedy's rounds are as without the joint changes up
   to the first round none lowers the total: the result is never worse.
 
 The result is a timing for :func:`fdsjax._assign.evaluate_assignment` (``speed``, ``wait``);
@@ -62,6 +65,9 @@ JOINT_CHUNK = 128
 #: Conflicts whose two UAVs a joint round tries (the least deep first): bounds a round's cost
 #: (at most ``JOINT_PAIRS * 2 * 2 * N_SPEEDS**2`` candidates without wait windows).
 JOINT_PAIRS = 4
+#: Plateau moves (the conflict moved on, as many violations) allowed where neither a single
+#: nor a joint change lowers the total; the lowest total reached is kept.
+PLATEAU = 4
 
 
 #: Candidates are scored against ``min_sep * (1 + SEP_MARGIN)``: a timing that clears the
@@ -271,7 +277,7 @@ def _joint(problem: AssignProblem, pm: AssignProblem, perm, speed, wait, conf, d
 
 
 def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = ROUNDS,
-               joint: bool = True, progress=None) -> dict | None:
+               joint: bool = True, plateau: int = PLATEAU, progress=None) -> dict | None:
     """A timing with fewer separation conflicts than ``result``'s, or None.
 
     Args:
@@ -279,8 +285,9 @@ def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = RO
             ``sep_bound`` off, else ValueError).
         result: the checked assignment (``evaluate_assignment(problem, perm)``).
         rounds: at most this many changes (of one UAV, or of two together).
-        joint: where no single-UAV change lowers the total, try changing both UAVs of each
-            remaining conflict together (their candidate grids crossed).
+        joint: where no single-UAV change lowers the total, try changing two UAVs together
+            (:func:`_joint`), then plateau moves (False: the single changes only).
+        plateau: at most this many plateau moves.
         progress: optional callable taking a progress line.
 
     Returns:
@@ -312,10 +319,13 @@ def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = RO
                    wait[None], np.zeros(1, int))
     total = float(tot0[0][0])
     changed = set()
+    kept = (total, speed, wait, set())  # the lowest total reached (plateau moves may not)
+    seen, plateaus = set(), 0
     for _ in range(rounds):
         conf = np.triu(dist < msm, 1)
         if not conf.any():
             break
+        seen.add(conf.tobytes())
         sym = conf | conf.T
         others = int(conf.sum()) - sym.sum(axis=1)
         uavs = np.unique(np.nonzero(conf)[0].tolist() + np.nonzero(conf)[1].tolist())
@@ -323,9 +333,12 @@ def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = RO
         owner = np.concatenate([np.full(c[0].shape[0], k) for k, c in zip(uavs, cands)])
         s_all = np.concatenate([c[0] for c in cands])
         w_all = np.concatenate([c[1] for c in cands])
-        tot, _, ok, _ = _scores(pm, perm, speed, wait, host_put(others, jnp.int32), s_all,
-                                  w_all, owner)
+        tot, _, ok, rows = _scores(pm, perm, speed, wait, host_put(others, jnp.int32),
+                                   s_all, w_all, owner)
         tot = np.where(ok, tot, np.inf)
+        got = None
+        if not tot.min() < total and joint:
+            got = _joint(problem, pm, perm, speed, wait, conf, dist, total)
         if tot.min() < total:
             # Of the lowest totals, the smallest shift of the UAV's arrival.
             shift = np.abs(d_len[owner] / s_all[np.arange(owner.size), owner]
@@ -333,20 +346,42 @@ def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = RO
                            - d_len[owner] / sp0[owner] - wt0[owner])
             best = int(np.lexsort((shift, tot))[0])
             moved = [int(owner[best])]
-        else:
-            # No single change lowers the total: both UAVs of a conflict at once.
-            got = _joint(problem, pm, perm, speed, wait, conf, dist, total) if joint else None
-            if got is None or not got[2].min() < total:
-                break
+        elif got is not None and got[2].min() < total:
+            # No single change lowers the total: two UAVs at once.
             s_all, w_all, tot, pair = got
             shift = np.abs(d_len[pair] / np.take_along_axis(s_all, pair, 1)
                            + np.take_along_axis(w_all, pair, 1)
                            - d_len[pair] / sp0[pair] - wt0[pair]).sum(axis=1)
             best = int(np.lexsort((shift, tot))[0])
             moved = [int(x) for x in pair[best]]
+        else:
+            # Neither: a plateau move (one UAV's change with as many violations that moves
+            # the conflicts on to a set not seen yet; the shallowest new conflicts first).
+            if not joint or plateaus >= plateau:
+                break
+            depth = np.full(owner.size, np.inf)
+            keys = {}
+            idx = np.arange(problem.n)
+            for c in np.nonzero(tot < total + 0.5 * float(problem.violation))[0]:
+                k = int(owner[c])
+                new = conf.copy()
+                new[k, :] = new[:, k] = False
+                near = rows[c] < msm
+                new[np.minimum(k, idx)[near], np.maximum(k, idx)[near]] = True
+                if new.tobytes() not in seen:
+                    depth[c] = np.max(msm - rows[c][near], initial=0.0)
+                    keys[c] = new.tobytes()
+            if not np.isfinite(depth).any():
+                break
+            best = int(np.argmin(depth))
+            seen.add(keys[best])
+            plateaus += 1
+            moved = [int(owner[best])]
         speed, wait = s_all[best].copy(), w_all[best].copy()
         total = float(tot[best])
         changed.update(moved)
+        if total < kept[0]:
+            kept = (total, speed.copy(), wait.copy(), set(changed))
         dist = np.asarray(_distances(pm, perm, host_put(speed, dt), host_put(wait, dt)))
         if progress is not None:
             what = " and ".join(
@@ -355,8 +390,10 @@ def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = RO
                 for k in moved)
             progress(f"      de-confliction: {what}: {int(np.triu(dist < ms, 1).sum())} "
                      f"separation conflict(s) left, total {total:.6g}")
+    total, speed, wait, changed = kept
     if not changed:
         return None
+    dist = np.asarray(_distances(pm, perm, host_put(speed, dt), host_put(wait, dt)))
     return {"speed": speed, "wait": wait, "changed": sorted(changed), "total": total,
             "conflicts_before": before, "conflicts_after": int(np.triu(dist < ms, 1).sum())}
 
