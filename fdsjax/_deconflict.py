@@ -65,6 +65,9 @@ JOINT_CHUNK = 128
 #: Conflicts whose two UAVs a joint round tries (the least deep first): bounds a round's cost
 #: (at most ``JOINT_PAIRS * 2 * 2 * N_SPEEDS**2`` candidates without wait windows).
 JOINT_PAIRS = 4
+#: Joint candidates one de-confliction may score in all (then single changes only): bounds
+#: the cost where conflicts stay (about 160 compiled calls of JOINT_CHUNK).
+JOINT_BUDGET = 20_000
 #: Plateau moves (the conflict moved on, as many violations) allowed where neither a single
 #: nor a joint change lowers the total; the lowest total reached is kept.
 PLATEAU = 4
@@ -220,14 +223,15 @@ def _scores(problem: AssignProblem, perm, speed0, wait0, others, speeds, waits, 
 
 
 def _joint(problem: AssignProblem, pm: AssignProblem, perm, speed, wait, conf, dist,
-           total):
+           total, budget):
     """Two-UAV changes for the conflicts ``conf`` (``[N, N]`` upper triangle, with the
     margin; ``dist``: the distances, the :data:`JOINT_PAIRS` least deep conflicts tried): for
     each UAV ``f`` of a conflicting pair ``(f, o)`` and each of ``f``'s candidate timings,
     every candidate timing of ``o`` and, where ``f``'s change leaves ``f`` in conflict with
     one other UAV ``m`` only, of ``m`` (the conflict moved on, then cleared), each scored by
     the check's evaluation with both changes; the conflicts one at a time, up to the first
-    with a change whose total is below ``total``. Returns ``(speeds, waits, totals, pairs)``
+    with a change whose total is below ``total`` or one whose candidates would pass
+    ``budget[0]`` (the candidates left to this de-confliction, decremented). Returns ``(speeds, waits, totals, pairs)``
     of the last conflict tried (``[C, N]``, ``[C, N]``, ``[C]`` with +inf where the lattice
     moves, ``[C, 2]``) or None."""
     dt = problem.length.dtype
@@ -265,6 +269,9 @@ def _joint(problem: AssignProblem, pm: AssignProblem, perm, speed, wait, conf, d
         if not cand_s:
             continue
         s_all, w_all = np.concatenate(cand_s), np.concatenate(cand_w)
+        if s_all.shape[0] > budget[0]:
+            break
+        budget[0] -= s_all.shape[0]
         k, k2 = np.concatenate(kk), np.concatenate(kk2)
         tot, _, ok = _chunked(
             lambda o, s, w, a, b: _score2(pm, perm, s0, w0, o, s, w, a, b), JOINT_CHUNK,
@@ -320,7 +327,7 @@ def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = RO
     total = float(tot0[0][0])
     changed = set()
     kept = (total, speed, wait, set())  # the lowest total reached (plateau moves may not)
-    seen, plateaus = set(), 0
+    seen, plateaus, budget = set(), 0, [JOINT_BUDGET]
     for _ in range(rounds):
         conf = np.triu(dist < msm, 1)
         if not conf.any():
@@ -338,7 +345,7 @@ def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = RO
         tot = np.where(ok, tot, np.inf)
         got = None
         if not tot.min() < total and joint:
-            got = _joint(problem, pm, perm, speed, wait, conf, dist, total)
+            got = _joint(problem, pm, perm, speed, wait, conf, dist, total, budget)
         if tot.min() < total:
             # Of the lowest totals, the smallest shift of the UAV's arrival.
             shift = np.abs(d_len[owner] / s_all[np.arange(owner.size), owner]
@@ -357,7 +364,7 @@ def deconflict(problem: AssignProblem, result: AssignResult, *, rounds: int = RO
         else:
             # Neither: a plateau move (one UAV's change with as many violations that moves
             # the conflicts on to a set not seen yet; the shallowest new conflicts first).
-            if not joint or plateaus >= plateau:
+            if not joint or plateaus >= plateau or budget[0] <= 0:
                 break
             depth = np.full(owner.size, np.inf)
             keys = {}
