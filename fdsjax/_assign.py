@@ -170,7 +170,9 @@ class AssignProblem(eqx.Module):
             mission points it searched (``planner.pair_candidates``; distinct, in ``[0, M)``).
             A UAV assigned a mission point outside its row flies no route (a placeholder:
             give it ``path_ok`` False): it takes no part in separation (C8), in the search and
-            in the checks alike, and only its path violation counts.
+            in the checks alike (no separation violation is listed for it), and it counts N
+            violations in Eq. (11): its path, and the N - 1 separations it cannot be judged
+            for, so that no assignment trades conflicts of searched routes for a placeholder.
         n_time: instants of the separation lattice (static), see :func:`_lattice`.
         sep_bound: (static) between two instants, a sound lower bound of the closest
             approach instead of the linear relative motion's: each UAV's largest distance
@@ -879,6 +881,13 @@ def _base(p: AssignProblem, perm, sched: Schedule) -> _Base:
     else:
         before = after = jnp.zeros((0,), d.dtype)
     count = jnp.sum(uav_violated, dtype=jnp.int32) + jnp.sum(before >= after, dtype=jnp.int32)
+    if p.routes is not None:
+        # A UAV on a placeholder (a pair never searched) flies no route, so its separation
+        # cannot be judged: it counts as conflicting with each of the other N - 1 UAVs, on top
+        # of its path violation. Else, in a dense swarm, moving a UAV with separation
+        # conflicts onto a pair never searched lowers the count (the stress harness's
+        # var-big30m-swarm64, seed 0: 17 of 64 UAVs on placeholders in the final plan).
+        count = count + (n - 1) * jnp.sum(~_on_route(p, perm), dtype=jnp.int32)
     return _Base(d, value, lower, upper, uav_violated, before, after, count)
 
 
@@ -2007,12 +2016,18 @@ def _de_perm(problem: AssignProblem, solver: AbstractSolver, key, generations: i
 
 def _pair_penalty_counts(problem: AssignProblem) -> np.ndarray:
     """``[N, M]`` constraints pair (i, j) breaks whatever the rest of the team does: range
-    (C1), payload (C4), path (C7), and flight time when even the top speed breaks it (C3)."""
+    (C1), payload (C4), path (C7), flight time when even the top speed breaks it (C3), and a
+    placeholder's N - 1 separations (a pair outside ``routes``, see `_base`)."""
     d = np.asarray(problem.length, np.float64)
     c = (d > np.asarray(problem.max_range)[:, None]).astype(np.int64)
     c += np.asarray(problem.need)[None, :] > np.asarray(problem.capacity)[:, None]
     c += ~np.asarray(problem.path_ok)
     c += d / np.asarray(problem.vmax)[:, None] > np.asarray(problem.max_time)[:, None]
+    if problem.routes is not None:  # a placeholder's N - 1 unjudged separations (`_base`)
+        n, m = d.shape
+        on = np.zeros((n, m), bool)
+        on[np.arange(n)[:, None], np.asarray(problem.routes)] = True
+        c += (n - 1) * ~on
     return c
 
 

@@ -1034,9 +1034,10 @@ def route_perms(on: np.ndarray, count: int, seed: int) -> np.ndarray:
 
 def test_placeholders_take_no_part_in_separation():
     """With ``routes`` (candidate pairs), a UAV on a mission point outside its routes flies a
-    placeholder: its path violation counts, its separation does not (the float64 reference
-    with those UAVs' rows of the separation matrix struck out); on routes the evaluation is
-    the one without ``routes``."""
+    placeholder: its separation is not judged (the float64 reference with those UAVs' rows of
+    the separation matrix struck out), and it counts its path violation plus the N - 1
+    separations it cannot be judged for; on routes the evaluation is the one without
+    ``routes``."""
     from fdsjax._assign import _evaluate
 
     from fdsjax._assign import _lattice, _positions, _rows
@@ -1073,14 +1074,45 @@ def test_placeholders_take_no_part_in_separation():
                if r.violations.pair_violated[i, j]]
         assert got == ref["pairs"]
         assert np.isinf(np.asarray(r.violations.pair_distance)[off]).all()
-        assert int(r.n_violations) == ref["count"]
-        np.testing.assert_allclose(r.total, ref["total"], rtol=1e-5)
+        # Each placeholder also counts the 5 separations it cannot be judged for.
+        extra = 5 * int(off.sum())
+        assert int(r.n_violations) == ref["count"] + extra
+        np.testing.assert_allclose(r.total, ref["total"] + d["tau"] * d["violation"] * extra,
+                                   rtol=1e-5)
         # The local search's incremental rows: the full evaluation's, placeholders included.
         np.testing.assert_array_equal(inc[b], r.violations.pair_distance)
         if not off.any():  # on routes: what the problem without routes gives
             assert int(res0.n_violations[b]) == int(r.n_violations)
             np.testing.assert_allclose(res0.total[b], r.total, rtol=1e-6)
     assert 0 < placeholders < len(perms)
+
+
+@pytest.mark.parametrize("seed", [1, 5])
+def test_no_assignment_trades_separation_conflicts_for_a_placeholder(seed):
+    """In a dense team (min_sep 25), flying a UAV with separation conflicts on a pair never
+    searched dropped its conflicts for one path violation: the optimum of the old count flies
+    placeholders (checked here on the reference). A placeholder counts its path and the N - 1
+    separations it cannot be judged for, so the exact optimum is the float64 brute force's
+    under that rule, and it flies searched routes only."""
+    n = 6
+    d0 = random_problem(seed, n, n_order=0, n_time=24)
+    d, on = with_routes(dict(d0, min_sep=25.0), 3, seed)
+    old, new = [], []
+    for perm in itertools.permutations(range(n)):
+        perm = np.array(perm)
+        sep = ref_separation_grid(d, perm, ref_schedule(d, perm))
+        off = ~on[np.arange(n), perm]
+        sep[off, :] = sep[:, off] = np.inf
+        r = ref_evaluate(d, perm, sep=sep)
+        extra = (n - 1) * int(off.sum())
+        old.append((r["total"], int(off.sum())))
+        new.append((r["total"] + d["tau"] * d["violation"] * extra, int(off.sum())))
+    assert min(old)[1] > 0  # the old count's optimum flies a placeholder
+    best = min(new)
+    assert best[1] == 0
+    got = exact_assignment(problem(d))
+    assert on[np.arange(n), np.asarray(got.perm)].all()
+    np.testing.assert_allclose(float(got.total), best[0], rtol=1e-5)
 
 
 @pytest.mark.parametrize("seed,n,n_order,k,bound", [(0, 7, 0, None, False), (4, 10, 2, None, False),
