@@ -284,12 +284,11 @@ def infeasible_reasons(doc: dict) -> list[str]:
     (the contract's `rel_slack`), and the UAV carries the point's payload. Empty when an
     assignment of usable pairs exists (the violations left are then the search's, or
     separation's and order's, which pairs alone do not say) or the plan is feasible."""
-    from scipy.optimize import linear_sum_assignment
-
-    from ._contract import rel_slack
-
     if doc.get("feasible", True):
         return []
+    from ._assign import linear_sum_assignment  # scipy's, without importing scipy.optimize
+    from ._contract import rel_slack
+
     s, pairs = doc["scenario"], doc["pairs"]
     uavs, targets = s["uavs"], s["targets"]
     length = np.asarray(pairs["length"], np.float64)
@@ -329,7 +328,7 @@ def infeasible_reasons(doc: dict) -> list[str]:
             out.append(f"mission point {int(j)}: no UAV has a usable pair to it (feasible, "
                        "searched, in range and time, payload)")
     if not out and n == m:
-        r, c = linear_sum_assignment(np.where(usable, 0.0, 1.0))
+        r, c = linear_sum_assignment()(np.where(usable, 0.0, 1.0))
         missing = int(np.sum(~usable[r, c]))
         if missing:
             out.append(f"no assignment gives every UAV a usable pair (feasible, in range and "
