@@ -92,6 +92,20 @@ def _distances(problem: AssignProblem, perm, speed, wait):
     return _separation(problem, perm, _given_timing(problem, perm, speed, wait), False)[1]
 
 
+def _candidate_timings(p: AssignProblem, perm, speed0, wait0, speed, wait):
+    """What `_score` and `_score2` share (traced inside them): the current timing's schedule
+    and lattice instants, each candidate's schedule and per-UAV base, and whether it keeps
+    the current lattice (``ok``)."""
+    sched0 = _given_timing(p, perm, speed0, wait0)
+    lo0, hi0 = _lattice_ends(p, sched0)
+    times = jnp.linspace(lo0, hi0, p.n_time)
+    scheds = jax.vmap(lambda s, w: _given_timing(p, perm, s, w))(speed, wait)
+    bases = jax.vmap(lambda sc: _base(p, perm, sc))(scheds)
+    ends = jax.vmap(lambda sc: jnp.stack(_lattice_ends(p, sc)))(scheds)
+    ok = (ends[:, 0] == lo0) & (ends[:, 1] == hi0)
+    return sched0, times, scheds, bases, ok
+
+
 @eqx.filter_jit
 def _score(problem: AssignProblem, perm, speed0, wait0, others, speed, wait, k):
     """Eq. (11) totals ``[B]``, violation counts ``[B]``, lattice flags ``[B]`` and UAV
@@ -107,13 +121,7 @@ def _score(problem: AssignProblem, perm, speed0, wait0, others, speed, wait, k):
     meaningless)."""
     p = problem
     n, b = p.n, k.shape[0]
-    sched0 = _given_timing(p, perm, speed0, wait0)
-    lo0, hi0 = _lattice_ends(p, sched0)
-    times = jnp.linspace(lo0, hi0, p.n_time)
-    scheds = jax.vmap(lambda s, w: _given_timing(p, perm, s, w))(speed, wait)
-    bases = jax.vmap(lambda sc: _base(p, perm, sc))(scheds)
-    ends = jax.vmap(lambda sc: jnp.stack(_lattice_ends(p, sc)))(scheds)
-    ok = (ends[:, 0] == lo0) & (ends[:, 1] == hi0)
+    sched0, times, scheds, bases, ok = _candidate_timings(p, perm, speed0, wait0, speed, wait)
     rows = jnp.arange(b)
     wk, ak = scheds.wait[rows, k], scheds.arrival[rows, k]  # [B]
     lo = jnp.maximum(wk[:, None], sched0.wait[None, :])  # [B, N]
@@ -147,13 +155,7 @@ def _score2(problem: AssignProblem, perm, speed0, wait0, others, speed, wait, k,
     without UAV ``k[b]`` under the candidate's timing (``k2[b]``'s row included)."""
     p = problem
     n, b = p.n, k.shape[0]
-    sched0 = _given_timing(p, perm, speed0, wait0)
-    lo0, hi0 = _lattice_ends(p, sched0)
-    times = jnp.linspace(lo0, hi0, p.n_time)
-    scheds = jax.vmap(lambda s, w: _given_timing(p, perm, s, w))(speed, wait)
-    bases = jax.vmap(lambda sc: _base(p, perm, sc))(scheds)
-    ends = jax.vmap(lambda sc: jnp.stack(_lattice_ends(p, sc)))(scheds)
-    ok = (ends[:, 0] == lo0) & (ends[:, 1] == hi0)
+    sched0, times, scheds, bases, ok = _candidate_timings(p, perm, speed0, wait0, speed, wait)
     rows = jnp.arange(b)
     wk, ak = scheds.wait[rows, k], scheds.arrival[rows, k]  # [B]
     lo = jnp.maximum(wk[:, None], scheds.wait)  # [B, N]: the candidate's own timing
