@@ -522,28 +522,42 @@ def _pairs_case(problem, pop: int, groups: int, gens: int, args, ceil) -> dict:
     from fdsjax import ADEA, solve_pairs
 
     solver = ADEA(population=pop, groups=groups)
+    compiled, out = _search_rule(
+        lambda: solve_pairs.lower(problem, solver, key=jr.key(0), generations=gens).compile(),
+        lambda fn, r: fn(problem, solver, key=jr.key(r + 1), generations=gens),
+        problem, pop, gens, args, ceil)
+    out["devices"] = 1
+    out["xla_memory_mib"] = _memory(compiled)
+    return out
+
+
+def _search_rule(build, run, problem, pop: int, gens: int, args, ceil):
+    """A pair search under the bench's rule: ``repeats`` builds (``build()``, each after
+    ``jax.clear_caches()``: the compile figures), then `_timed` calls ``run(built, r)`` of the
+    last build (key ``r + 1``); returns the build and `_search_figures` with the calls'
+    voluntary context switches."""
+    import jax
+
     comp, comp_cpu = [], []
-    compiled = None
+    built = None
     for _ in range(args.repeats):
         jax.clear_caches()
         t0, c0 = time.perf_counter(), time.process_time()
-        compiled = solve_pairs.lower(problem, solver, key=jr.key(0), generations=gens).compile()
+        built = build()
         comp.append(time.perf_counter() - t0)
         comp_cpu.append(time.process_time() - c0)
     sols = []
 
     def call(r):
-        sols.append(compiled(problem, solver, key=jr.key(r + 1), generations=gens))
+        sols.append(run(built, r))
         return sols[-1].fitness
 
     cpus, sw = [], []
     runs = _timed(call, args.repeats, cpus, sw)
     out = _search_figures(problem, pop, gens, comp, comp_cpu, runs, cpus, sols[0], ceil,
                           args.scipy_pairs)
-    out["devices"] = 1
     out["voluntary_switches_per_call"] = _stats(sw)
-    out["xla_memory_mib"] = _memory(compiled)
-    return out
+    return built, out
 
 
 #: The problems of the pair cases (`_problem`), which the peers are timed on.
@@ -643,27 +657,17 @@ def case_pairs_exp2_sharded(args, ceil) -> dict:
     solver = ADEA(population=pop, groups=groups)
     mesh = device_mesh(jax.devices()[:k])
     aot = lambda fn, *a: fn.lower(*a).compile()
-    comp, comp_cpu = [], []
-    for _ in range(args.repeats):
-        jax.clear_caches()
-        t0, c0 = time.perf_counter(), time.process_time()
+
+    def build():  # the compile figure includes the first call (the assembly program)
         sp = split_search(problem, solver, key=jr.key(0), generations=gens, mesh=mesh,
                           compile=aot)
         jax.block_until_ready(sp(problem, solver, key=jr.key(0), generations=gens).fitness)
-        comp.append(time.perf_counter() - t0)
-        comp_cpu.append(time.process_time() - c0)
-    sols = []
+        return sp
 
-    def call(r):
-        sols.append(sp(problem, solver, key=jr.key(r + 1), generations=gens))
-        return sols[-1].fitness
-
-    cpus, sw = [], []
-    runs = _timed(call, args.repeats, cpus, sw)
-    out = _search_figures(problem, pop, gens, comp, comp_cpu, runs, cpus, sols[0], ceil,
-                          args.scipy_pairs)
+    _, out = _search_rule(build, lambda sp, r: sp(problem, solver, key=jr.key(r + 1),
+                                                  generations=gens),
+                          problem, pop, gens, args, ceil)
     out["devices"] = k
-    out["voluntary_switches_per_call"] = _stats(sw)
     return out
 
 
